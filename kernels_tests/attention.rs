@@ -1,0 +1,142 @@
+//! attention with a key-padding mask. Tolerance 1e-5 relative: f32 dot products over dh <= 64
+//! terms and a softmax over <= 40 keys.
+
+use crate::common::*;
+use rand::{rngs::StdRng, Rng};
+use unshuffle::ops::attention::{reference, Dims};
+use unshuffle::Device;
+
+const TOL: f64 = 1e-5;
+
+/// Random masks with ragged real-token counts; scene 0 fully masked, scene 1 a single real
+/// token (when there are at least 2 scenes).
+fn masks(rng: &mut StdRng, batch: usize, n: usize) -> Vec<u32> {
+    let mut m = vec![0u32; batch * n];
+    for b in 0..batch {
+        let real = match b {
+            0 if batch > 1 => 0,
+            1 => 1,
+            _ => rng.random_range(1..=n),
+        };
+        // Real tokens at random places, not only a prefix.
+        let mut places: Vec<usize> = (0..n).collect();
+        for i in (1..n).rev() {
+            places.swap(i, rng.random_range(0..=i));
+        }
+        for &j in &places[..real] {
+            m[b * n + j] = 1;
+        }
+    }
+    m
+}
+
+fn check(dev: &Device, name: &str, dims: Dims) {
+    let Dims {
+        batch,
+        tokens: n,
+        d,
+        heads,
+    } = dims;
+    let (mut rng, seed) = rng(&format!("attention {name} {dims:?}"));
+    let qkv = normal(&mut rng, batch * n * 3 * d, 1.0);
+    let mask = masks(&mut rng, batch, n);
+    let out = dev
+        .attention(
+            &dev.upload(&qkv, &[batch, n, 3 * d]).unwrap(),
+            &dev.upload(&mask, &[batch, n]).unwrap(),
+            heads,
+        )
+        .unwrap();
+    let got = dev.to_vec(&out).unwrap();
+    let want = reference(&qkv, &mask, dims);
+    assert_close(
+        &format!("attention {name} {dims:?}"),
+        seed,
+        &got,
+        &want,
+        TOL,
+    );
+    for (i, &v) in got.iter().enumerate() {
+        if mask[i / d] == 0 {
+            assert_eq!(v, 0.0, "padded query row {} not zero (seed {seed})", i / d);
+        }
+    }
+}
+
+const CASES: &[(usize, usize, usize, usize)] = &[
+    (1, 1, 4, 1),
+    (3, 5, 8, 2),
+    (4, 16, 128, 4),
+    (2, 33, 96, 3),
+    (5, 40, 64, 8),
+    (2, 7, 160, 1), // dh = 160: more than one 64-wide block
+];
+
+fn all_cases(dev: &Device, name: &str) {
+    for &(batch, tokens, d, heads) in CASES {
+        check(
+            dev,
+            name,
+            Dims {
+                batch,
+                tokens,
+                d,
+                heads,
+            },
+        );
+    }
+}
+
+#[test]
+fn attention_cpu_matches_reference() {
+    all_cases(&cpu(), "cpu");
+}
+
+#[test]
+fn attention_fallback_matches_reference() {
+    if let Some(dev) = fallback() {
+        all_cases(&dev, "fallback");
+    }
+}
+
+#[test]
+fn attention_fallback_chunked_over_scenes() {
+    let Some(dev) = fresh_fallback() else { return };
+    dev.gpu().unwrap().set_max_binding(8192);
+    let dims = Dims {
+        batch: 9,
+        tokens: 12,
+        d: 16,
+        heads: 2,
+    };
+    check(&dev, "chunked", dims);
+}
+
+#[test]
+fn padded_tokens_never_change_real_outputs() {
+    let (mut rng, seed) = rng("attention padding");
+    let (batch, n, d, heads) = (3, 10, 32, 4);
+    let mut qkv = normal(&mut rng, batch * n * 3 * d, 1.0);
+    let mask = masks(&mut rng, batch, n);
+    let mut devices = vec![cpu()];
+    devices.extend(fallback());
+    for dev in devices {
+        let run = |qkv: &[f32]| {
+            let out = dev
+                .attention(
+                    &dev.upload(qkv, &[batch, n, 3 * d]).unwrap(),
+                    &dev.upload(&mask, &[batch, n]).unwrap(),
+                    heads,
+                )
+                .unwrap();
+            dev.to_vec(&out).unwrap()
+        };
+        let before = run(&qkv);
+        for (i, v) in qkv.iter_mut().enumerate() {
+            if mask[i / (3 * d)] == 0 {
+                *v = 1e3 * (i as f32).sin();
+            }
+        }
+        assert_eq!(before, run(&qkv), "{} (seed {seed})", dev.backend_name());
+    }
+}

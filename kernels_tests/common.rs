@@ -1,0 +1,102 @@
+//! Shared test plumbing: the devices under test, fresh random inputs, error measures.
+
+use rand::{rngs::StdRng, Rng, SeedableRng};
+use std::sync::OnceLock;
+use unshuffle::{BackendKind, Device};
+
+/// The software adapter with output poisoning on, or `None` (with the reason printed) where
+/// lavapipe is missing. Under `CI=true` a missing adapter fails the test instead.
+pub fn fallback() -> Option<Device> {
+    static DEVICE: OnceLock<Result<Device, String>> = OnceLock::new();
+    let dev = DEVICE.get_or_init(|| {
+        Device::open(BackendKind::Fallback, None)
+            .map(|d| {
+                d.set_poison(true);
+                eprintln!("fallback adapter: {}", d.describe());
+                d
+            })
+            .map_err(|e| e.to_string())
+    });
+    match dev {
+        Ok(d) => Some(d.clone()),
+        Err(e) if std::env::var("CI").is_ok_and(|v| v == "true") => {
+            panic!("CI=true needs the software adapter: {e}")
+        }
+        Err(e) => {
+            eprintln!("skipped: {e}");
+            None
+        }
+    }
+}
+
+/// A fresh software-adapter device of its own (for tests that change device settings).
+pub fn fresh_fallback() -> Option<Device> {
+    fallback()?;
+    let d = Device::open(BackendKind::Fallback, None).expect("second fallback device");
+    d.set_poison(true);
+    Some(d)
+}
+
+/// The native backend with output poisoning on.
+pub fn cpu() -> Device {
+    let d = Device::cpu();
+    d.set_poison(true);
+    d
+}
+
+/// A generator seeded afresh for every case; the seed is printed so a failure can be replayed
+/// with `UNSHUFFLE_TEST_SEED`.
+pub fn rng(case: &str) -> (StdRng, u64) {
+    let seed = std::env::var("UNSHUFFLE_TEST_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(rand::random::<u64>);
+    eprintln!("{case}: seed {seed}");
+    (StdRng::seed_from_u64(seed), seed)
+}
+
+pub fn normal(rng: &mut StdRng, n: usize, scale: f32) -> Vec<f32> {
+    (0..n)
+        .map(|_| {
+            // Box-Muller; tests need no more than a plausible spread of values.
+            let u: f32 = rng.random_range(1e-7..1.0);
+            let v: f32 = rng.random();
+            scale * (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+        })
+        .collect()
+}
+
+/// ||got - want||_2 / ||want||_2 (absolute when want is zero); infinite if got holds a NaN.
+pub fn rel_err(got: &[f32], want: &[f64]) -> f64 {
+    assert_eq!(got.len(), want.len(), "output length");
+    if got.iter().any(|v| !v.is_finite()) {
+        return f64::INFINITY;
+    }
+    let num: f64 = got
+        .iter()
+        .zip(want)
+        .map(|(&g, &w)| (g as f64 - w).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let den: f64 = want.iter().map(|w| w * w).sum::<f64>().sqrt();
+    if den > 0.0 {
+        num / den
+    } else {
+        num
+    }
+}
+
+#[track_caller]
+pub fn assert_close(what: &str, seed: u64, got: &[f32], want: &[f64], tol: f64) {
+    let err = rel_err(got, want);
+    if let Some(i) = got.iter().position(|v| !v.is_finite()) {
+        panic!(
+            "{what} (seed {seed}): element {i} is {} (unwritten or overflow)",
+            got[i]
+        );
+    }
+    assert!(
+        err <= tol,
+        "{what} (seed {seed}): relative error {err:.3e} above {tol:.0e}"
+    );
+}

@@ -1,0 +1,12 @@
+//! Every kernel against its f64 reference: the WGSL on the software adapter (lavapipe) and the
+//! native backend, on random inputs drawn afresh per case, with outputs poisoned (NaN) so an
+//! element a kernel fails to write fails the test.
+
+mod attention;
+mod backend;
+mod common;
+mod elementwise;
+mod linear;
+mod norm;
+mod rows;
+mod shaders;

@@ -1,0 +1,159 @@
+//! Backend selection (SPEC section 2): `gpu`, `fallback`, `cpu`, and `auto`.
+
+use crate::error::{Error, Result};
+use crate::gpu::{AdapterChoice, GpuContext};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// The backend a command asks for.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendKind {
+    /// `gpu` if a hardware adapter exists, else `cpu`; never the software adapter.
+    #[default]
+    Auto,
+    /// wgpu on a hardware adapter.
+    Gpu,
+    /// The same WGSL kernels on the software adapter (Mesa lavapipe).
+    Fallback,
+    /// Native Rust on all cores.
+    Cpu,
+}
+
+impl std::str::FromStr for BackendKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "gpu" => Ok(Self::Gpu),
+            "fallback" => Ok(Self::Fallback),
+            "cpu" => Ok(Self::Cpu),
+            _ => Err(Error::UnknownBackend(s.to_string())),
+        }
+    }
+}
+
+impl std::fmt::Display for BackendKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Auto => "auto",
+            Self::Gpu => "gpu",
+            Self::Fallback => "fallback",
+            Self::Cpu => "cpu",
+        })
+    }
+}
+
+/// The native backend. Its results do not depend on the number of threads: every output element
+/// is computed by one thread in a fixed order.
+#[derive(Default)]
+pub struct CpuDevice {
+    poison: AtomicBool,
+}
+
+impl CpuDevice {
+    /// A fresh output buffer: NaN-filled when poisoning is on (tests), else zeros.
+    pub(crate) fn alloc<T: crate::tensor::Element>(&self, n: usize) -> Vec<T> {
+        if self.poison.load(Ordering::Relaxed) {
+            vec![bytemuck::cast(0x7fc0_0000u32); n]
+        } else {
+            vec![T::zeroed(); n]
+        }
+    }
+}
+
+/// Where tensors live and ops run. Cloning shares the device.
+#[derive(Clone)]
+pub enum Device {
+    Cpu(Arc<CpuDevice>),
+    Gpu(Arc<GpuContext>),
+}
+
+impl Device {
+    /// Opens the backend `kind` asks for; `adapter` picks a hardware adapter by name.
+    pub fn open(kind: BackendKind, adapter: Option<&str>) -> Result<Self> {
+        let hardware = || {
+            GpuContext::open(&AdapterChoice::Hardware {
+                name: adapter.map(str::to_string),
+            })
+        };
+        match kind {
+            BackendKind::Cpu => Ok(Self::cpu()),
+            BackendKind::Gpu => Ok(Self::Gpu(Arc::new(hardware()?))),
+            BackendKind::Fallback => Ok(Self::Gpu(Arc::new(GpuContext::open(
+                &AdapterChoice::Software,
+            )?))),
+            BackendKind::Auto => match hardware() {
+                Ok(ctx) => Ok(Self::Gpu(Arc::new(ctx))),
+                // A named adapter that is missing is an explicit request that failed.
+                Err(e) if adapter.is_some() => Err(e),
+                Err(_) => Ok(Self::cpu()),
+            },
+        }
+    }
+
+    pub fn cpu() -> Self {
+        Self::Cpu(Arc::new(CpuDevice::default()))
+    }
+
+    /// `cpu`, `gpu` or `fallback`: the backend actually running.
+    pub fn backend_name(&self) -> &'static str {
+        match self {
+            Self::Cpu(_) => "cpu",
+            Self::Gpu(ctx) if ctx.summary().is_software() => "fallback",
+            Self::Gpu(_) => "gpu",
+        }
+    }
+
+    /// A human-readable description: the backend and, for wgpu, the adapter.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Cpu(_) => format!("cpu (native, {} threads)", rayon::current_num_threads()),
+            Self::Gpu(ctx) => {
+                let s = ctx.summary();
+                format!(
+                    "{} ({}, {:?} {}, {})",
+                    self.backend_name(),
+                    s.name,
+                    s.backend,
+                    s.device_type,
+                    s.driver_info
+                )
+            }
+        }
+    }
+
+    pub fn gpu(&self) -> Option<&GpuContext> {
+        match self {
+            Self::Gpu(ctx) => Some(ctx),
+            Self::Cpu(_) => None,
+        }
+    }
+
+    /// Fills every op output with NaN before the op writes it, so an element an op fails to
+    /// write shows up in tests.
+    pub fn set_poison(&self, on: bool) {
+        match self {
+            Self::Cpu(c) => c.poison.store(on, Ordering::Relaxed),
+            Self::Gpu(g) => g.set_poison(on),
+        }
+    }
+
+    /// Submits recorded GPU work and waits for it (a no-op on `cpu`).
+    pub fn synchronize(&self) {
+        if let Self::Gpu(ctx) = self {
+            ctx.submit();
+            ctx.wait();
+        }
+    }
+}

@@ -1,0 +1,18 @@
+//! unshuffle: visual room rearrangement by Brownian-bridge diffusion, in Rust and WGSL.
+//!
+//! The pipeline (SPEC.md section 1) runs on one of three backends (section 2): WGSL kernels on a
+//! hardware adapter (`gpu`) or on the software adapter (`fallback`), or native Rust (`cpu`).
+//! Stages are written once against [`Device`] and its tensor ops.
+
+pub mod backend;
+pub mod bench;
+pub mod error;
+pub mod gpu;
+pub mod ops;
+pub mod shaders;
+pub mod tensor;
+
+pub use backend::{BackendKind, Device};
+pub use error::{Error, Result};
+pub use ops::Activation;
+pub use tensor::Tensor;

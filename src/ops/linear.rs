@@ -1,0 +1,278 @@
+//! Linear layer `y = x W^T + b` with an optional fused GELU (`shaders/linear.wgsl`).
+//! x `[m, k]`, W `[n, k]` (PyTorch's layout), b `[n]`, y `[m, n]`.
+
+use super::{
+    check_binding, device_range, device_rows, host, host_tensor, shape_err, with_last, Activation,
+};
+use crate::backend::{CpuDevice, Device};
+use crate::error::Result;
+use crate::gpu::{Access, GpuContext, Kernel};
+use crate::ops::elementwise::gelu_f32;
+use crate::shaders;
+use crate::tensor::Tensor;
+use rayon::prelude::*;
+
+pub(crate) fn run(
+    dev: &Device,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    act: Activation,
+) -> Result<Tensor> {
+    let (m, k) = (x.rows(), x.last_dim());
+    if w.shape().len() != 2 || w.shape()[1] != k {
+        return Err(shape_err!(
+            "linear",
+            "weight {:?} does not match input {:?}: expected [n, {k}]",
+            w.shape(),
+            x.shape()
+        ));
+    }
+    let n = w.shape()[0];
+    if let Some(b) = b {
+        if b.shape() != [n] {
+            return Err(shape_err!("linear", "bias {:?} should be [{n}]", b.shape()));
+        }
+    }
+    let shape = with_last(x.shape(), n);
+    match dev {
+        Device::Cpu(cpu) => {
+            let bias = b.map(|b| host("linear", b)).transpose()?;
+            let y = native(
+                cpu,
+                host("linear", x)?,
+                host("linear", w)?,
+                bias,
+                [m, n, k],
+                act,
+            );
+            Ok(host_tensor(shape, y))
+        }
+        Device::Gpu(ctx) => gpu(ctx, x, w, b, [m, n, k], act, shape),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// WGSL dispatch
+
+static LINEAR: Kernel = Kernel {
+    shader: &shaders::LINEAR,
+    entry: "linear",
+    bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+};
+
+/// The output tile of one workgroup (`TILE` in linear.wgsl).
+const TILE: usize = 64;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,
+}
+
+fn gpu(
+    ctx: &GpuContext,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    [m, n, k]: [usize; 3],
+    act: Activation,
+    shape: Vec<usize>,
+) -> Result<Tensor> {
+    check_binding("linear", ctx, "weight", w)?;
+    let y = Device::output_gpu(ctx, &shape);
+    let w_range = device_range("linear", w)?;
+    // Without a bias the kernel never reads binding 3; bind the weight there.
+    let b_range = match b {
+        Some(b) => device_range("linear", b)?,
+        None => w_range.clone(),
+    };
+    let flags = b.is_some() as u32 | ((act == Activation::Gelu) as u32) << 1;
+    let max_rows = ctx.limits().max_compute_workgroups_per_dimension as usize * TILE;
+    for rows in ctx.row_chunks(m, &[(k * 4) as u64, (n * 4) as u64], max_rows) {
+        let params = Params {
+            m: rows.len() as u32,
+            n: n as u32,
+            k: k as u32,
+            flags,
+        };
+        let buffers = [
+            device_rows("linear", x, rows.clone())?,
+            w_range.clone(),
+            b_range.clone(),
+            device_rows("linear", &y, rows.clone())?,
+        ];
+        let groups = [n.div_ceil(TILE) as u32, rows.len().div_ceil(TILE) as u32, 1];
+        ctx.dispatch(&LINEAR, &params, &buffers, groups);
+    }
+    Ok(y)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Native twin: a register-blocked GEMM. W is packed once per call into panels of NR columns so
+// the microkernel reads NR contiguous weights per k; each MR x NR block of y is accumulated over
+// the whole of k in registers, in ascending k, by exactly one thread: results do not depend on
+// the number of threads.
+
+/// Rows of the microkernel's block.
+const MR: usize = 6;
+/// Columns of the microkernel's block (two 8-wide AVX registers).
+const NR: usize = 16;
+/// Rows and columns of one parallel task (a multiple of MR and NR).
+const TASK_ROWS: usize = 48;
+const TASK_COLS: usize = 128;
+
+fn native(
+    cpu: &CpuDevice,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    [m, n, k]: [usize; 3],
+    act: Activation,
+) -> Vec<f32> {
+    let mut y = cpu.alloc::<f32>(m * n);
+    if m == 0 || n == 0 {
+        return y;
+    }
+    // packed[p][kk][j] = w[p*NR + j][kk], zero-padded past n.
+    let panels = n.div_ceil(NR);
+    let mut packed = vec![0.0f32; panels * k * NR];
+    packed
+        .par_chunks_mut(k * NR)
+        .enumerate()
+        .for_each(|(p, panel)| {
+            for j in 0..NR.min(n - p * NR) {
+                let row = &w[(p * NR + j) * k..][..k];
+                for (kk, &v) in row.iter().enumerate() {
+                    panel[kk * NR + j] = v;
+                }
+            }
+        });
+    let zeros = vec![0.0f32; k];
+    let kernel = microkernel_for_cpu();
+    let tasks_n = n.div_ceil(TASK_COLS);
+    let tasks = m.div_ceil(TASK_ROWS) * tasks_n;
+    let out = SharedOut(y.as_mut_ptr());
+    (0..tasks).into_par_iter().for_each(|task| {
+        let r0 = (task / tasks_n) * TASK_ROWS;
+        let c0 = (task % tasks_n) * TASK_COLS;
+        for p in (c0 / NR)..((c0 + TASK_COLS).min(n)).div_ceil(NR) {
+            let panel = &packed[p * k * NR..][..k * NR];
+            for i0 in (r0..(r0 + TASK_ROWS).min(m)).step_by(MR) {
+                let rows: [&[f32]; MR] = std::array::from_fn(|i| {
+                    if i0 + i < m {
+                        &x[(i0 + i) * k..][..k]
+                    } else {
+                        &zeros[..]
+                    }
+                });
+                let mut acc = [[0.0f32; NR]; MR];
+                kernel(&rows, panel, k, &mut acc);
+                for (i, acc_row) in acc.iter().enumerate().take(m - i0) {
+                    let cols = NR.min(n - p * NR);
+                    for (j, &a) in acc_row.iter().enumerate().take(cols) {
+                        let c = p * NR + j;
+                        let mut v = a + b.map_or(0.0, |b| b[c]);
+                        if act == Activation::Gelu {
+                            v = gelu_f32(v);
+                        }
+                        // SAFETY: task (r0, c0) is the only writer of rows r0.. and columns
+                        // c0.. of its tile, and (i0 + i, c) lies inside it and inside y.
+                        unsafe { out.write((i0 + i) * n + c, v) };
+                    }
+                }
+            }
+        }
+    });
+    y
+}
+
+/// y's base pointer, shared by tasks that write disjoint tiles.
+struct SharedOut(*mut f32);
+// SAFETY: tasks write disjoint elements (see the call site) and y outlives the parallel loop.
+unsafe impl Sync for SharedOut {}
+unsafe impl Send for SharedOut {}
+
+impl SharedOut {
+    /// # Safety
+    /// `i` is inside y and no other thread writes element `i`.
+    unsafe fn write(&self, i: usize, v: f32) {
+        unsafe { *self.0.add(i) = v }
+    }
+}
+
+type Microkernel = fn(&[&[f32]; MR], &[f32], usize, &mut [[f32; NR]; MR]);
+
+/// acc[i][j] += sum_kk rows[i][kk] * panel[kk][j], in ascending kk.
+#[inline(always)]
+fn microkernel_body<const FMA: bool>(
+    rows: &[&[f32]; MR],
+    panel: &[f32],
+    k: usize,
+    acc: &mut [[f32; NR]; MR],
+) {
+    let panel = &panel[..k * NR];
+    let rows: [&[f32]; MR] = std::array::from_fn(|i| &rows[i][..k]);
+    for kk in 0..k {
+        let wv: &[f32; NR] = panel[kk * NR..][..NR].try_into().expect("panel row");
+        for i in 0..MR {
+            let a = rows[i][kk];
+            for j in 0..NR {
+                acc[i][j] = if FMA {
+                    a.mul_add(wv[j], acc[i][j])
+                } else {
+                    acc[i][j] + a * wv[j]
+                };
+            }
+        }
+    }
+}
+
+fn microkernel_portable(rows: &[&[f32]; MR], panel: &[f32], k: usize, acc: &mut [[f32; NR]; MR]) {
+    microkernel_body::<false>(rows, panel, k, acc)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn microkernel_avx2(rows: &[&[f32]; MR], panel: &[f32], k: usize, acc: &mut [[f32; NR]; MR]) {
+    microkernel_body::<true>(rows, panel, k, acc)
+}
+
+fn microkernel_for_cpu() -> Microkernel {
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        // SAFETY: the features the function is compiled for were detected on this CPU.
+        return |rows, panel, k, acc| unsafe { microkernel_avx2(rows, panel, k, acc) };
+    }
+    microkernel_portable
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reference
+
+/// f64 reference: y = x W^T + b (then GELU), accumulated in f64.
+pub fn reference(
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    [m, n, k]: [usize; 3],
+    act: Activation,
+) -> Vec<f64> {
+    let mut y = vec![0.0f64; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let mut s = b.map_or(0.0, |b| b[c] as f64);
+            for kk in 0..k {
+                s += x[r * k + kk] as f64 * w[c * k + kk] as f64;
+            }
+            y[r * n + c] = match act {
+                Activation::None => s,
+                Activation::Gelu => super::elementwise::gelu_f64(s),
+            };
+        }
+    }
+    y
+}

@@ -1,0 +1,106 @@
+//! LayerNorm over the last axis (`shaders/norm.wgsl`), PyTorch's `nn.LayerNorm` with biased
+//! variance. x `[rows, d]`, gamma and beta `[d]`.
+
+use super::{device_range, device_rows, host, host_tensor, shape_err};
+use crate::backend::Device;
+use crate::error::Result;
+use crate::gpu::{Access, Kernel};
+use crate::shaders;
+use crate::tensor::Tensor;
+use rayon::prelude::*;
+
+static LAYER_NORM: Kernel = Kernel {
+    shader: &shaders::NORM,
+    entry: "layer_norm",
+    bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    d: u32,
+    eps: f32,
+    _pad: u32,
+}
+
+pub(crate) fn run(
+    dev: &Device,
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f32,
+) -> Result<Tensor> {
+    let (rows, d) = (x.rows(), x.last_dim());
+    if gamma.shape() != [d] || beta.shape() != [d] {
+        return Err(shape_err!(
+            "layer_norm",
+            "gamma {:?} and beta {:?} should be [{d}] for input {:?}",
+            gamma.shape(),
+            beta.shape(),
+            x.shape()
+        ));
+    }
+    match dev {
+        Device::Cpu(cpu) => {
+            let (xv, g, b) = (
+                host("layer_norm", x)?,
+                host("layer_norm", gamma)?,
+                host("layer_norm", beta)?,
+            );
+            let mut y = cpu.alloc::<f32>(rows * d);
+            if d > 0 {
+                y.par_chunks_mut(d).enumerate().for_each(|(r, yr)| {
+                    let xr = &xv[r * d..][..d];
+                    // Shifted by the row's first element, as norm.wgsl: see there.
+                    let shift = xr[0];
+                    let mean = shift + xr.iter().map(|&v| v - shift).sum::<f32>() / d as f32;
+                    let var = xr.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+                    let inv = 1.0 / (var + eps).sqrt();
+                    for c in 0..d {
+                        yr[c] = (xr[c] - mean) * inv * g[c] + b[c];
+                    }
+                });
+            }
+            Ok(host_tensor(x.shape().to_vec(), y))
+        }
+        Device::Gpu(ctx) => {
+            let y = Device::output_gpu(ctx, x.shape());
+            let (g, b) = (
+                device_range("layer_norm", gamma)?,
+                device_range("layer_norm", beta)?,
+            );
+            let row_bytes = (d * 4) as u64;
+            for chunk in ctx.row_chunks(rows, &[row_bytes, row_bytes], usize::MAX) {
+                let params = Params {
+                    rows: chunk.len() as u32,
+                    d: d as u32,
+                    eps,
+                    _pad: 0,
+                };
+                let buffers = [
+                    device_rows("layer_norm", x, chunk.clone())?,
+                    g.clone(),
+                    b.clone(),
+                    device_rows("layer_norm", &y, chunk.clone())?,
+                ];
+                ctx.dispatch(&LAYER_NORM, &params, &buffers, ctx.grid(chunk.len() as u32));
+            }
+            Ok(y)
+        }
+    }
+}
+
+/// f64 reference, two-pass.
+pub fn reference(x: &[f32], gamma: &[f32], beta: &[f32], d: usize, eps: f64) -> Vec<f64> {
+    let mut y = vec![0.0; x.len()];
+    for (xr, yr) in x.chunks(d).zip(y.chunks_mut(d)) {
+        let mean = xr.iter().map(|&v| v as f64).sum::<f64>() / d as f64;
+        let var = xr.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / d as f64;
+        let inv = 1.0 / (var + eps).sqrt();
+        for c in 0..d {
+            yr[c] = (xr[c] as f64 - mean) * inv * gamma[c] as f64 + beta[c] as f64;
+        }
+    }
+    y
+}

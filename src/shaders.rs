@@ -1,0 +1,29 @@
+//! The WGSL programs, one per kernel family (files in `shaders/`). Helper files are concatenated
+//! in front of the kernels that use them; WGSL has no include.
+
+use crate::gpu::Shader;
+
+macro_rules! shader {
+    ($name:literal $(, $helper:literal)*) => {
+        Shader {
+            name: $name,
+            source: concat!(
+                $(include_str!(concat!("../shaders/", $helper, ".wgsl")), "\n",)*
+                include_str!(concat!("../shaders/", $name, ".wgsl"))
+            ),
+        }
+    };
+}
+
+pub static LINEAR: Shader = shader!("linear", "gelu");
+pub static NORM: Shader = shader!("norm");
+pub static ELEMENTWISE: Shader = shader!("elementwise", "gelu");
+pub static ATTENTION: Shader = shader!("attention");
+pub static ROWS: Shader = shader!("rows");
+pub static FILL: Shader = shader!("fill");
+
+/// Every program the engine compiles.
+pub static ALL: &[&Shader] = &[&LINEAR, &NORM, &ELEMENTWISE, &ATTENTION, &ROWS, &FILL];
+
+/// Files in `shaders/` that are only prepended to others (not programs of their own).
+pub static HELPERS: &[&str] = &["gelu"];
