@@ -122,7 +122,7 @@ impl Device {
             Self::Gpu(ctx) => {
                 let s = ctx.summary();
                 format!(
-                    "{} ({}, {:?} {}, {})",
+                    "{} ({}, {} {}, {})",
                     self.backend_name(),
                     s.name,
                     s.backend,

@@ -84,7 +84,7 @@ pub fn enumerate_adapters() -> Vec<AdapterSummary> {
         .collect()
 }
 
-const INSTALL_HINT: &str = "on Debian/Ubuntu the software adapter is Mesa lavapipe: \
+const INSTALL_HINT: &str = "On Debian/Ubuntu the software adapter is Mesa lavapipe: \
     `apt-get install mesa-vulkan-drivers libvulkan1`; a hardware adapter needs the vendor's Vulkan \
     driver (or Metal / DX12)";
 
