@@ -6,7 +6,11 @@ use unshuffle::bench::kernels::{self, Options};
 use unshuffle::{gpu, BackendKind, Device};
 
 #[derive(Parser)]
-#[command(name = "unshuffle", version, about = "Visual room rearrangement by Brownian-bridge diffusion")]
+#[command(
+    name = "unshuffle",
+    version,
+    about = "Visual room rearrangement by Brownian-bridge diffusion"
+)]
 struct Cli {
     /// Backend: auto (a hardware GPU if there is one, else cpu), gpu, fallback (software
     /// adapter), cpu (native).
@@ -43,6 +47,9 @@ enum Bench {
         /// Measure each case for at least this many seconds.
         #[arg(long, default_value_t = 0.5)]
         min_seconds: f64,
+        /// Only ops whose name contains this (repeatable), e.g. `--op linear`.
+        #[arg(long = "op")]
+        ops: Vec<String>,
         #[arg(long)]
         json: bool,
     },
@@ -67,6 +74,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 Bench::Kernels {
                     batches,
                     min_seconds,
+                    ops,
                     json,
                 },
         } => {
@@ -74,6 +82,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             let opts = Options {
                 batches: (!batches.is_empty()).then_some(batches),
                 min_seconds,
+                ops,
                 ..Options::default()
             };
             let report = kernels::run(&dev, &opts)?;
@@ -87,7 +96,11 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
     }
 }
 
-fn info(kind: BackendKind, adapter: Option<&str>, json: bool) -> Result<(), Box<dyn std::error::Error>> {
+fn info(
+    kind: BackendKind,
+    adapter: Option<&str>,
+    json: bool,
+) -> Result<(), Box<dyn std::error::Error>> {
     let adapters = gpu::enumerate_adapters();
     let selected = Device::open(kind, adapter).map(|d| d.describe());
     let cpu_threads = rayon::current_num_threads();

@@ -22,6 +22,8 @@ pub struct Options {
     pub min_seconds: f64,
     /// Skip cases whose FLOPs exceed this many seconds at the backend's expected rate.
     pub max_seconds_per_call: f64,
+    /// Only ops whose name contains one of these (all when empty).
+    pub ops: Vec<String>,
 }
 
 impl Default for Options {
@@ -32,6 +34,7 @@ impl Default for Options {
             widths: vec![(128, 4), (512, 8)],
             min_seconds: 0.5,
             max_seconds_per_call: 3.0,
+            ops: Vec::new(),
         }
     }
 }
@@ -58,6 +61,8 @@ pub struct Report {
     pub backend: String,
     pub device: String,
     pub host_peak_gflops: f64,
+    /// The instruction set of the peak measurement (the widest the CPU has).
+    pub host_peak_isa: &'static str,
     pub host_copy_gbs: f64,
     pub rows: Vec<Row>,
     pub skipped: Vec<String>,
@@ -76,7 +81,10 @@ fn random(n: usize, seed: u32) -> Vec<f32> {
     // A cheap deterministic fill in [-1, 1): benchmark inputs only need to be finite and varied.
     (0..n as u32)
         .map(|i| {
-            let h = (i ^ seed).wrapping_mul(0x9E37_79B9).rotate_left(13).wrapping_mul(0x85EB_CA6B);
+            let h = (i ^ seed)
+                .wrapping_mul(0x9E37_79B9)
+                .rotate_left(13)
+                .wrapping_mul(0x85EB_CA6B);
             (h >> 8) as f32 / (1u32 << 23) as f32 - 1.0
         })
         .collect()
@@ -106,7 +114,10 @@ fn cases(dev: &Device, batch: usize, tokens: usize, d: usize, heads: usize) -> R
             run: Box::new(move |dev| dev.linear(&input, &w, Some(&b), act)),
         });
     }
-    let (g, b) = (dev.upload(&random(d, 5), &[d])?, dev.upload(&random(d, 6), &[d])?);
+    let (g, b) = (
+        dev.upload(&random(d, 5), &[d])?,
+        dev.upload(&random(d, 6), &[d])?,
+    );
     let xn = x.clone();
     out.push(Case {
         op: "layer_norm",
@@ -123,7 +134,10 @@ fn cases(dev: &Device, batch: usize, tokens: usize, d: usize, heads: usize) -> R
         bytes: 8.0 * (rows * 4 * d) as f64,
         run: Box::new(move |dev| dev.gelu(&h)),
     });
-    let (xa, xb) = (x.clone(), dev.upload(&random(rows * d, 8), &[batch, tokens, d])?);
+    let (xa, xb) = (
+        x.clone(),
+        dev.upload(&random(rows * d, 8), &[batch, tokens, d])?,
+    );
     out.push(Case {
         op: "add",
         shape: format!("[{rows},{d}]"),
@@ -197,6 +211,9 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
     for &(d, heads) in &opts.widths {
         for &batch in &batches {
             for case in cases(dev, batch, opts.tokens, d, heads)? {
+                if !opts.ops.is_empty() && !opts.ops.iter().any(|o| case.op.contains(o.as_str())) {
+                    continue;
+                }
                 let label = format!("{} d={d} batch={batch} {}", case.op, case.shape);
                 let estimate = case.flops / (expected_gflops * 1e9);
                 if estimate > opts.max_seconds_per_call {
@@ -241,6 +258,7 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
         backend: dev.backend_name().to_string(),
         device: dev.describe(),
         host_peak_gflops,
+        host_peak_isa: machine::peak_isa(),
         host_copy_gbs,
         rows,
         skipped,
@@ -251,7 +269,15 @@ impl Report {
     /// The table as Markdown-compatible text.
     pub fn to_table(&self) -> String {
         let header = [
-            "op", "d", "batch", "shape", "median ms", "GFLOP/s", "GB/s", "% peak", "timing",
+            "op",
+            "d",
+            "batch",
+            "shape",
+            "median ms",
+            "GFLOP/s",
+            "GB/s",
+            "% peak",
+            "timing",
         ];
         let rows: Vec<Vec<String>> = self
             .rows
@@ -272,8 +298,8 @@ impl Report {
             })
             .collect();
         let mut out = format!(
-            "backend: {}\nhost: peak f32 {:.1} GFLOP/s (FMA loop, all threads), copy {:.1} GB/s\n\n",
-            self.device, self.host_peak_gflops, self.host_copy_gbs
+            "backend: {}\nhost: peak f32 {:.1} GFLOP/s ({} FMA loop, all threads), copy {:.1} GB/s\n\n",
+            self.device, self.host_peak_gflops, self.host_peak_isa, self.host_copy_gbs
         );
         out.push_str(&table(&header, &rows));
         for s in &self.skipped {

@@ -88,10 +88,40 @@ pub(crate) fn run(dev: &Device, op: Op, a: &Tensor, b: Option<&Tensor>) -> Resul
     }
 }
 
-/// erfc through Numerical Recipes' Chebyshev fit (fractional error < 1.2e-7), the same formula
-/// as `shaders/gelu.wgsl`.
-fn erfc_f32(x: f32) -> f32 {
-    let z = x.abs();
+/// e^x in f32 without libm, so loops over it vectorise. Cody-Waite reduction x = n ln2 + r with
+/// |r| <= ln2/2 (ln2 split in a high part with few bits, so n * LN2_HI is exact), e^r by its
+/// degree-6 Taylor polynomial (truncation r^7/7! < 5e-8 relative) and 2^n from exponent bits.
+/// Results below e^-87 flush to zero.
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Adding 1.5 * 2^23 rounds to the nearest integer n and leaves n in the low mantissa bits:
+    // no float-to-int conversion, so the loop vectorises on every x86 level.
+    const ROUND: f32 = 12_582_912.0;
+    let xc = x.clamp(-87.0, 88.0);
+    let shifted = xc * LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let n_int = shifted.to_bits().wrapping_sub(ROUND.to_bits());
+    let r = (xc - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r / 720.0)))));
+    let scale = f32::from_bits(n_int.wrapping_add(127) << 23);
+    if x < -87.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// Exact-erf GELU in f32 (the native backend's): x/2 erfc(-x/sqrt 2), with erfc from Numerical
+/// Recipes' Chebyshev fit (fractional error < 1.2e-7), the same formula as `shaders/gelu.wgsl`.
+/// Branch-free, so it vectorises.
+#[inline(always)]
+pub fn gelu_f32(x: f32) -> f32 {
+    let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
     let t = 1.0 / (1.0 + 0.5 * z);
     let poly = -1.265_512_2
         + t * (1.000_023_7
@@ -101,17 +131,37 @@ fn erfc_f32(x: f32) -> f32 {
                         + t * (0.278_868_07
                             + t * (-1.135_203_9
                                 + t * (1.488_515_9 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    let r = t * (-z * z + poly).exp();
-    if x >= 0.0 {
-        r
-    } else {
-        2.0 - r
-    }
+    // r = erfc(|x|/sqrt 2); erfc(-x/sqrt 2) is r for x <= 0 and 2 - r for x > 0.
+    let r = t * exp_f32(-z * z + poly);
+    let erfc = if x > 0.0 { 2.0 - r } else { r };
+    0.5 * x * erfc
 }
 
-/// Exact-erf GELU in f32 (the native backend's, matching the WGSL one).
-pub fn gelu_f32(x: f32) -> f32 {
-    0.5 * x * erfc_f32(-std::f32::consts::FRAC_1_SQRT_2 * x)
+/// GELU over a slice in place, compiled for the widest vector unit the CPU has.
+pub(crate) fn gelu_in_place(v: &mut [f32]) {
+    #[inline(always)]
+    fn body(v: &mut [f32]) {
+        v.iter_mut().for_each(|x| *x = gelu_f32(*x));
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(v: &mut [f32]) {
+            body(v)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(v: &mut [f32]) {
+            body(v)
+        }
+        // SAFETY: each variant runs only where its features were detected.
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return unsafe { avx512(v) };
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return unsafe { avx2(v) };
+        }
+    }
+    body(v)
 }
 
 /// Exact-erf GELU in f64 (the reference): x/2 erfc(-x/sqrt 2).

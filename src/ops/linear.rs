@@ -7,7 +7,7 @@ use super::{
 use crate::backend::{CpuDevice, Device};
 use crate::error::Result;
 use crate::gpu::{Access, GpuContext, Kernel};
-use crate::ops::elementwise::gelu_f32;
+use crate::ops::elementwise::gelu_in_place;
 use crate::shaders;
 use crate::tensor::Tensor;
 use rayon::prelude::*;
@@ -114,19 +114,60 @@ fn gpu(
 // ---------------------------------------------------------------------------------------------
 // Native twin: a register-blocked GEMM. W is packed once per call into panels of NR columns so
 // the microkernel reads NR contiguous weights per k; each MR x NR block of y is accumulated over
-// the whole of k in registers, in ascending k, by exactly one thread: results do not depend on
-// the number of threads.
+// the whole of k in registers by exactly one thread, one fused multiply-add per k in ascending
+// order. So every element is the same sequence of FMAs whatever the thread count and whatever
+// the panel width (AVX2 and AVX-512 machines agree bit for bit); only CPUs without FMA differ.
 
 /// Rows of the microkernel's block.
 const MR: usize = 6;
-/// Columns of the microkernel's block (two 8-wide AVX registers).
-const NR: usize = 16;
-/// Rows and columns of one parallel task (a multiple of MR and NR).
+/// Rows and columns of one parallel task (multiples of MR and of both panel widths).
 const TASK_ROWS: usize = 48;
 const TASK_COLS: usize = 128;
 
+/// acc[i][j] = sum_kk rows[i][kk] * panel[kk][j], in ascending kk.
+type Microkernel<const NR: usize> = fn(&[&[f32]; MR], &[f32], usize) -> [[f32; NR]; MR];
+
 fn native(
     cpu: &CpuDevice,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    mnk: [usize; 3],
+    act: Activation,
+) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY (all three): the features the kernels are compiled for were detected.
+            return gemm::<32>(
+                cpu,
+                |r, p, k| unsafe { microkernel_avx512(r, p, k) },
+                x,
+                w,
+                b,
+                mnk,
+                act,
+            );
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return gemm::<16>(
+                cpu,
+                |r, p, k| unsafe { microkernel_avx2(r, p, k) },
+                x,
+                w,
+                b,
+                mnk,
+                act,
+            );
+        }
+    }
+    gemm::<16>(cpu, microkernel_body::<16, false>, x, w, b, mnk, act)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn gemm<const NR: usize>(
+    cpu: &CpuDevice,
+    kernel: Microkernel<NR>,
     x: &[f32],
     w: &[f32],
     b: Option<&[f32]>,
@@ -140,19 +181,20 @@ fn native(
     // packed[p][kk][j] = w[p*NR + j][kk], zero-padded past n.
     let panels = n.div_ceil(NR);
     let mut packed = vec![0.0f32; panels * k * NR];
-    packed
-        .par_chunks_mut(k * NR)
-        .enumerate()
-        .for_each(|(p, panel)| {
-            for j in 0..NR.min(n - p * NR) {
-                let row = &w[(p * NR + j) * k..][..k];
-                for (kk, &v) in row.iter().enumerate() {
-                    panel[kk * NR + j] = v;
+    if k > 0 {
+        packed
+            .par_chunks_mut(k * NR)
+            .enumerate()
+            .for_each(|(p, panel)| {
+                for j in 0..NR.min(n - p * NR) {
+                    let row = &w[(p * NR + j) * k..][..k];
+                    for (kk, &v) in row.iter().enumerate() {
+                        panel[kk * NR + j] = v;
+                    }
                 }
-            }
-        });
+            });
+    }
     let zeros = vec![0.0f32; k];
-    let kernel = microkernel_for_cpu();
     let tasks_n = n.div_ceil(TASK_COLS);
     let tasks = m.div_ceil(TASK_ROWS) * tasks_n;
     let out = SharedOut(y.as_mut_ptr());
@@ -161,6 +203,7 @@ fn native(
         let c0 = (task % tasks_n) * TASK_COLS;
         for p in (c0 / NR)..((c0 + TASK_COLS).min(n)).div_ceil(NR) {
             let panel = &packed[p * k * NR..][..k * NR];
+            let cols = NR.min(n - p * NR);
             for i0 in (r0..(r0 + TASK_ROWS).min(m)).step_by(MR) {
                 let rows: [&[f32]; MR] = std::array::from_fn(|i| {
                     if i0 + i < m {
@@ -169,20 +212,20 @@ fn native(
                         &zeros[..]
                     }
                 });
-                let mut acc = [[0.0f32; NR]; MR];
-                kernel(&rows, panel, k, &mut acc);
-                for (i, acc_row) in acc.iter().enumerate().take(m - i0) {
-                    let cols = NR.min(n - p * NR);
-                    for (j, &a) in acc_row.iter().enumerate().take(cols) {
-                        let c = p * NR + j;
-                        let mut v = a + b.map_or(0.0, |b| b[c]);
-                        if act == Activation::Gelu {
-                            v = gelu_f32(v);
+                let mut acc = kernel(&rows, panel, k);
+                for (i, acc_row) in acc.iter_mut().enumerate().take(m - i0) {
+                    let acc_row = &mut acc_row[..cols];
+                    if let Some(b) = b {
+                        for (a, &bias) in acc_row.iter_mut().zip(&b[p * NR..]) {
+                            *a += bias;
                         }
-                        // SAFETY: task (r0, c0) is the only writer of rows r0.. and columns
-                        // c0.. of its tile, and (i0 + i, c) lies inside it and inside y.
-                        unsafe { out.write((i0 + i) * n + c, v) };
                     }
+                    if act == Activation::Gelu {
+                        gelu_in_place(acc_row);
+                    }
+                    // SAFETY: task (r0, c0) is the only writer of rows r0.. and columns c0..
+                    // of its tile, and row i0 + i, columns p*NR.. lie inside it and inside y.
+                    unsafe { out.write_row((i0 + i) * n + p * NR, acc_row) };
                 }
             }
         }
@@ -198,26 +241,24 @@ unsafe impl Send for SharedOut {}
 
 impl SharedOut {
     /// # Safety
-    /// `i` is inside y and no other thread writes element `i`.
-    unsafe fn write(&self, i: usize, v: f32) {
-        unsafe { *self.0.add(i) = v }
+    /// `start..start + v.len()` is inside y and no other thread writes those elements.
+    unsafe fn write_row(&self, start: usize, v: &[f32]) {
+        unsafe { std::ptr::copy_nonoverlapping(v.as_ptr(), self.0.add(start), v.len()) }
     }
 }
 
-type Microkernel = fn(&[&[f32]; MR], &[f32], usize, &mut [[f32; NR]; MR]);
-
-/// acc[i][j] += sum_kk rows[i][kk] * panel[kk][j], in ascending kk.
+/// The microkernel, written once; the wrappers below compile it for each instruction set. The
+/// accumulators are a local array so they stay in registers (6 x NR/8 or NR/16 vectors).
 #[inline(always)]
-fn microkernel_body<const FMA: bool>(
+fn microkernel_body<const NR: usize, const FMA: bool>(
     rows: &[&[f32]; MR],
     panel: &[f32],
     k: usize,
-    acc: &mut [[f32; NR]; MR],
-) {
+) -> [[f32; NR]; MR] {
     let panel = &panel[..k * NR];
     let rows: [&[f32]; MR] = std::array::from_fn(|i| &rows[i][..k]);
-    for kk in 0..k {
-        let wv: &[f32; NR] = panel[kk * NR..][..NR].try_into().expect("panel row");
+    let mut acc = [[0.0f32; NR]; MR];
+    for (kk, wv) in panel.chunks_exact(NR).enumerate() {
         for i in 0..MR {
             let a = rows[i][kk];
             for j in 0..NR {
@@ -229,25 +270,19 @@ fn microkernel_body<const FMA: bool>(
             }
         }
     }
-}
-
-fn microkernel_portable(rows: &[&[f32]; MR], panel: &[f32], k: usize, acc: &mut [[f32; NR]; MR]) {
-    microkernel_body::<false>(rows, panel, k, acc)
+    acc
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn microkernel_avx2(rows: &[&[f32]; MR], panel: &[f32], k: usize, acc: &mut [[f32; NR]; MR]) {
-    microkernel_body::<true>(rows, panel, k, acc)
+fn microkernel_avx2(rows: &[&[f32]; MR], panel: &[f32], k: usize) -> [[f32; 16]; MR] {
+    microkernel_body::<16, true>(rows, panel, k)
 }
 
-fn microkernel_for_cpu() -> Microkernel {
-    #[cfg(target_arch = "x86_64")]
-    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-        // SAFETY: the features the function is compiled for were detected on this CPU.
-        return |rows, panel, k, acc| unsafe { microkernel_avx2(rows, panel, k, acc) };
-    }
-    microkernel_portable
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+fn microkernel_avx512(rows: &[&[f32]; MR], panel: &[f32], k: usize) -> [[f32; 32]; MR] {
+    microkernel_body::<32, true>(rows, panel, k)
 }
 
 // ---------------------------------------------------------------------------------------------
