@@ -2,8 +2,10 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterChoice, GpuContext};
+use crate::tensor::{Element, HostVec, Storage, Tensor};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 /// The backend a command asks for.
 #[derive(
@@ -59,16 +61,70 @@ impl std::fmt::Display for BackendKind {
 #[derive(Default)]
 pub struct CpuDevice {
     poison: AtomicBool,
+    pool: Arc<HostPool>,
+}
+
+/// Reuses op output allocations by exact length: a large fresh allocation is mapped lazily and
+/// pays a page fault per 4 KiB on first write, which costs more than the ops themselves.
+#[derive(Default)]
+pub struct HostPool {
+    free: Mutex<HashMap<usize, Vec<Vec<u32>>>>,
+}
+
+/// Allocations below this many elements are not pooled (malloc serves them from its arenas).
+const POOL_MIN_LEN: usize = 1 << 14;
+
+impl HostPool {
+    fn take<T: Element>(&self, n: usize) -> Option<Vec<T>> {
+        let v = self
+            .free
+            .lock()
+            .expect("host pool lock")
+            .get_mut(&n)?
+            .pop()?;
+        Some(bytemuck::allocation::cast_vec(v))
+    }
+
+    pub(crate) fn give_back<T: Element>(&self, v: Vec<T>) {
+        if v.len() >= POOL_MIN_LEN {
+            let v: Vec<u32> = bytemuck::allocation::cast_vec(v);
+            self.free
+                .lock()
+                .expect("host pool lock")
+                .entry(v.len())
+                .or_default()
+                .push(v);
+        }
+    }
 }
 
 impl CpuDevice {
-    /// A fresh output buffer: NaN-filled when poisoning is on (tests), else zeros.
-    pub(crate) fn alloc<T: crate::tensor::Element>(&self, n: usize) -> Vec<T> {
-        if self.poison.load(Ordering::Relaxed) {
-            vec![bytemuck::cast(0x7fc0_0000u32); n]
-        } else {
-            vec![T::zeroed(); n]
+    /// An output buffer of `n` elements, reused from the pool where possible: its contents are
+    /// undefined (NaN when poisoning is on), so ops write every element.
+    pub(crate) fn alloc<T: Element>(&self, n: usize) -> Vec<T> {
+        let poison = self.poison.load(Ordering::Relaxed);
+        let nan: T = bytemuck::cast(0x7fc0_0000u32);
+        match self.pool.take::<T>(n) {
+            Some(mut v) => {
+                if poison {
+                    v.fill(nan);
+                }
+                v
+            }
+            None if poison => vec![nan; n],
+            None => vec![T::zeroed(); n],
         }
+    }
+
+    /// Wraps an op's output so its allocation returns to the pool when the tensor drops.
+    pub(crate) fn tensor(&self, shape: Vec<usize>, data: Vec<f32>) -> Tensor {
+        Tensor::new(
+            shape,
+            Storage::Cpu(Arc::new(HostVec {
+                data,
+                pool: Some(Arc::clone(&self.pool)),
+            })),
+        )
     }
 }
 

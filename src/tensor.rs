@@ -14,12 +14,33 @@ impl Element for u32 {
     const NAME: &'static str = "u32";
 }
 
-pub(crate) enum Storage<T> {
-    Cpu(Arc<Vec<T>>),
+pub(crate) enum Storage<T: Element> {
+    Cpu(Arc<HostVec<T>>),
     Gpu(Arc<PooledBuffer>),
 }
 
-impl<T> Clone for Storage<T> {
+/// Host storage; op outputs return their allocation to the native backend's pool on drop.
+pub(crate) struct HostVec<T: Element> {
+    pub data: Vec<T>,
+    pub pool: Option<Arc<crate::backend::HostPool>>,
+}
+
+impl<T: Element> std::ops::Deref for HostVec<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        &self.data
+    }
+}
+
+impl<T: Element> Drop for HostVec<T> {
+    fn drop(&mut self) {
+        if let Some(pool) = &self.pool {
+            pool.give_back(std::mem::take(&mut self.data));
+        }
+    }
+}
+
+impl<T: Element> Clone for Storage<T> {
     fn clone(&self) -> Self {
         match self {
             Storage::Cpu(v) => Storage::Cpu(Arc::clone(v)),

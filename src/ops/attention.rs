@@ -5,7 +5,7 @@
 //! out `[batch, tokens, d]` = per head softmax(q k^T / sqrt(dh)) v over the real keys. Padded
 //! queries, and queries of a scene with no real key, get zeros (PyTorch gives NaN there).
 
-use super::{device_rows, host, host_tensor, shape_err};
+use super::{device_rows, host, shape_err};
 use crate::backend::Device;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
@@ -99,7 +99,7 @@ pub(crate) fn run(dev: &Device, qkv: &Tensor, mask: &Tensor<u32>, heads: usize) 
                     native_scene(dm, &q[b * n * 3 * d..][..n * 3 * d], &m[b * n..][..n], o)
                 });
             }
-            Ok(host_tensor(out_shape, out))
+            Ok(cpu.tensor(out_shape, out))
         }
         Device::Gpu(ctx) => {
             let out = Device::output_gpu(ctx, &out_shape);

@@ -1,6 +1,6 @@
 //! Element-wise maps: exact-erf GELU and the residual add (`shaders/elementwise.wgsl`).
 
-use super::{device_rows, host, host_tensor, shape_err};
+use super::{device_rows, host, shape_err};
 use crate::backend::Device;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
@@ -60,7 +60,7 @@ pub(crate) fn run(dev: &Device, op: Op, a: &Tensor, b: Option<&Tensor>) -> Resul
                     }
                 }
             });
-            Ok(host_tensor(a.shape().to_vec(), out))
+            Ok(cpu.tensor(a.shape().to_vec(), out))
         }
         Device::Gpu(ctx) => {
             let out = Device::output_gpu(ctx, a.shape());

@@ -1,9 +1,7 @@
 //! Linear layer `y = x W^T + b` with an optional fused GELU (`shaders/linear.wgsl`).
 //! x `[m, k]`, W `[n, k]` (PyTorch's layout), b `[n]`, y `[m, n]`.
 
-use super::{
-    check_binding, device_range, device_rows, host, host_tensor, shape_err, with_last, Activation,
-};
+use super::{check_binding, device_range, device_rows, host, shape_err, with_last, Activation};
 use crate::backend::{CpuDevice, Device};
 use crate::error::Result;
 use crate::gpu::{Access, GpuContext, Kernel};
@@ -46,7 +44,7 @@ pub(crate) fn run(
                 [m, n, k],
                 act,
             );
-            Ok(host_tensor(shape, y))
+            Ok(cpu.tensor(shape, y))
         }
         Device::Gpu(ctx) => gpu(ctx, x, w, b, [m, n, k], act, shape),
     }
@@ -279,10 +277,38 @@ fn microkernel_avx2(rows: &[&[f32]; MR], panel: &[f32], k: usize) -> [[f32; 16];
     microkernel_body::<16, true>(rows, panel, k)
 }
 
+/// The AVX-512 build with intrinsics: LLVM prefers 256-bit vectors on these CPUs and would not
+/// use the zmm registers from the generic body. Same FMA sequence per element as the others.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
+#[target_feature(enable = "avx512f")]
 fn microkernel_avx512(rows: &[&[f32]; MR], panel: &[f32], k: usize) -> [[f32; 32]; MR] {
-    microkernel_body::<32, true>(rows, panel, k)
+    use std::arch::x86_64::*;
+    let panel = &panel[..k * 32];
+    let rows: [&[f32]; MR] = std::array::from_fn(|i| &rows[i][..k]);
+    let mut c = [[_mm512_setzero_ps(); 2]; MR];
+    for (kk, wv) in panel.chunks_exact(32).enumerate() {
+        // SAFETY: `wv` holds 32 f32, read as two unaligned 16-lane vectors.
+        let (w0, w1) = unsafe {
+            (
+                _mm512_loadu_ps(wv.as_ptr()),
+                _mm512_loadu_ps(wv.as_ptr().add(16)),
+            )
+        };
+        for i in 0..MR {
+            let a = _mm512_set1_ps(rows[i][kk]);
+            c[i][0] = _mm512_fmadd_ps(a, w0, c[i][0]);
+            c[i][1] = _mm512_fmadd_ps(a, w1, c[i][1]);
+        }
+    }
+    let mut out = [[0.0f32; 32]; MR];
+    for (o, ci) in out.iter_mut().zip(&c) {
+        // SAFETY: each output row holds 32 f32.
+        unsafe {
+            _mm512_storeu_ps(o.as_mut_ptr(), ci[0]);
+            _mm512_storeu_ps(o.as_mut_ptr().add(16), ci[1]);
+        }
+    }
+    out
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ pub mod rows;
 use crate::backend::Device;
 use crate::error::{shape_err, Error, Result};
 use crate::gpu::{BufferRange, GpuContext};
-use crate::tensor::{Element, Storage, Tensor};
+use crate::tensor::{Element, HostVec, Storage, Tensor};
 use std::sync::Arc;
 
 /// Activation fused into a linear layer's epilogue.
@@ -40,7 +40,13 @@ impl Device {
             ));
         }
         Ok(match self {
-            Device::Cpu(_) => Tensor::new(shape.to_vec(), Storage::Cpu(Arc::new(data.to_vec()))),
+            Device::Cpu(_) => Tensor::new(
+                shape.to_vec(),
+                Storage::Cpu(Arc::new(HostVec {
+                    data: data.to_vec(),
+                    pool: None,
+                })),
+            ),
             Device::Gpu(ctx) => Tensor::new(
                 shape.to_vec(),
                 Storage::Gpu(Arc::new(ctx.upload(bytemuck::cast_slice(data)))),
@@ -51,7 +57,7 @@ impl Device {
     /// Copies a tensor back to the host (submitting recorded GPU work first).
     pub fn to_vec<T: Element>(&self, t: &Tensor<T>) -> Result<Vec<T>> {
         match (&t.storage, self) {
-            (Storage::Cpu(v), _) => Ok(v.as_ref().clone()),
+            (Storage::Cpu(v), _) => Ok(v.data.clone()),
             (Storage::Gpu(_), Device::Gpu(ctx)) => {
                 if t.is_empty() {
                     return Ok(Vec::new());
@@ -181,11 +187,6 @@ pub(crate) fn check_binding<T: Element>(
         ));
     }
     Ok(())
-}
-
-/// Wraps a freshly computed host vector as a tensor.
-pub(crate) fn host_tensor(shape: Vec<usize>, data: Vec<f32>) -> Tensor {
-    Tensor::new(shape, Storage::Cpu(Arc::new(data)))
 }
 
 /// `shape` with its last dimension replaced.

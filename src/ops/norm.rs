@@ -1,7 +1,7 @@
 //! LayerNorm over the last axis (`shaders/norm.wgsl`), PyTorch's `nn.LayerNorm` with biased
 //! variance. x `[rows, d]`, gamma and beta `[d]`.
 
-use super::{device_range, device_rows, host, host_tensor, shape_err};
+use super::{device_range, device_rows, host, shape_err};
 use crate::backend::Device;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
@@ -62,7 +62,7 @@ pub(crate) fn run(
                     }
                 });
             }
-            Ok(host_tensor(x.shape().to_vec(), y))
+            Ok(cpu.tensor(x.shape().to_vec(), y))
         }
         Device::Gpu(ctx) => {
             let y = Device::output_gpu(ctx, x.shape());

@@ -1,7 +1,7 @@
 //! Gather and scatter of token rows (`shaders/rows.wgsl`): picking the query tokens out of a
 //! scene for the decoder, and putting rows back.
 
-use super::{check_binding, device_range, device_rows, host, host_tensor, shape_err};
+use super::{check_binding, device_range, device_rows, host, shape_err};
 use crate::backend::Device;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
@@ -54,7 +54,7 @@ pub(crate) fn gather(dev: &Device, src: &Tensor, idx: &Tensor<u32>) -> Result<Te
                     }
                 });
             }
-            Ok(host_tensor(vec![m, d], out))
+            Ok(cpu.tensor(vec![m, d], out))
         }
         Device::Gpu(ctx) => {
             check_binding("gather_rows", ctx, "source", src)?;
@@ -98,10 +98,11 @@ pub(crate) fn scatter(
         ));
     }
     match dev {
-        Device::Cpu(_) => {
+        Device::Cpu(cpu) => {
             let (s, ix) = (host("scatter_rows", src)?, host("scatter_rows", idx)?);
             // Rows no index names are zeros by definition, so start from zeros.
-            let mut out = vec![0.0f32; rows * d];
+            let mut out = cpu.alloc::<f32>(rows * d);
+            out.fill(0.0);
             let mut seen = vec![false; rows];
             for (r, &t) in ix.iter().enumerate() {
                 let t = t as usize;
@@ -112,7 +113,7 @@ pub(crate) fn scatter(
                     out[t * d..][..d].copy_from_slice(&s[r * d..][..d]);
                 }
             }
-            Ok(host_tensor(vec![rows, d], out))
+            Ok(cpu.tensor(vec![rows, d], out))
         }
         Device::Gpu(ctx) => {
             let out = Device::output_gpu(ctx, &[rows, d]);
