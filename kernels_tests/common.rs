@@ -10,10 +10,9 @@ pub fn fallback() -> Option<Device> {
     static DEVICE: OnceLock<Result<Device, String>> = OnceLock::new();
     let dev = DEVICE.get_or_init(|| {
         Device::open(BackendKind::Fallback, None)
-            .map(|d| {
+            .inspect(|d| {
                 d.set_poison(true);
                 eprintln!("fallback adapter: {}", d.describe());
-                d
             })
             .map_err(|e| e.to_string())
     });

@@ -151,9 +151,10 @@ impl Device {
             )?))),
             BackendKind::Auto => match hardware() {
                 Ok(ctx) => Ok(Self::Gpu(Arc::new(ctx))),
-                // A named adapter that is missing is an explicit request that failed.
-                Err(e) if adapter.is_some() => Err(e),
-                Err(_) => Ok(Self::cpu()),
+                // No hardware adapter at all: the native backend. A named adapter that is
+                // missing, or one that exists and fails to open, is an error, not a switch.
+                Err(Error::BackendUnavailable { .. }) if adapter.is_none() => Ok(Self::cpu()),
+                Err(e) => Err(e),
             },
         }
     }

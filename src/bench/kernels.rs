@@ -68,13 +68,16 @@ pub struct Report {
     pub skipped: Vec<String>,
 }
 
+/// Runs a case's op once on its device-resident inputs.
+type RunOp = Box<dyn Fn(&Device) -> Result<Tensor>>;
+
 /// One op at one shape: its inputs on the device, its cost, and how to run it.
 struct Case {
     op: &'static str,
     shape: String,
     flops: f64,
     bytes: f64,
-    run: Box<dyn Fn(&Device) -> Result<Tensor>>,
+    run: RunOp,
 }
 
 fn random(n: usize, seed: u32) -> Vec<f32> {

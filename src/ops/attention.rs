@@ -62,7 +62,7 @@ fn dims(qkv: &Tensor, mask: &Tensor<u32>, heads: usize) -> Result<Dims> {
         d: s[2] / 3,
         heads,
     };
-    if heads == 0 || dims.d % heads != 0 {
+    if heads == 0 || !dims.d.is_multiple_of(heads) {
         return Err(shape_err!(
             "attention",
             "model width {} is not a multiple of {heads} heads",

@@ -144,7 +144,7 @@ pub(crate) fn scatter(
 
 /// References (exact: copies only).
 pub fn gather_reference(src: &[f32], d: usize, idx: &[u32]) -> Vec<f64> {
-    let rows = if d == 0 { 0 } else { src.len() / d };
+    let rows = src.len().checked_div(d).unwrap_or(0);
     idx.iter()
         .flat_map(|&i| {
             let i = i as usize;
