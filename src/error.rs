@@ -13,6 +13,10 @@ pub enum Error {
     #[error("unknown backend `{0}` (expected one of: auto, gpu, fallback, cpu)")]
     UnknownBackend(String),
 
+    /// A configuration value outside its valid range.
+    #[error("invalid configuration: {0}")]
+    InvalidConfig(String),
+
     /// The adapter was found but the device could not be created or a GPU operation failed.
     #[error("GPU error: {0}")]
     Gpu(String),

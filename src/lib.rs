@@ -6,6 +6,7 @@
 
 pub mod backend;
 pub mod bench;
+pub mod bridge;
 pub mod error;
 pub mod gpu;
 pub mod ops;

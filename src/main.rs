@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 use unshuffle::bench::kernels::{self, Options};
+use unshuffle::bridge::{MtType, Schedule, ScheduleConfig};
 use unshuffle::{gpu, BackendKind, Device};
 
 #[derive(Parser)]
@@ -27,6 +28,20 @@ struct Cli {
 enum Command {
     /// Backends and adapters found on this machine.
     Info {
+        #[arg(long)]
+        json: bool,
+    },
+    /// The bridge schedule (SPEC section 7): m_t, var_t and the sampler's step list.
+    Schedule {
+        #[arg(long, default_value_t = 1000)]
+        timesteps: usize,
+        #[arg(long, default_value_t = 200)]
+        sample_steps: usize,
+        #[arg(long, value_enum, default_value_t = MtType::Linear)]
+        mt: MtType,
+        #[arg(long, default_value_t = 1.0)]
+        max_var: f64,
+        /// Print JSON ({"m", "var", "steps"}) instead of a summary.
         #[arg(long)]
         json: bool,
     },
@@ -69,6 +84,45 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
     match cli.command {
         Command::Info { json } => info(cli.backend, cli.adapter.as_deref(), json),
+        Command::Schedule {
+            timesteps,
+            sample_steps,
+            mt,
+            max_var,
+            json,
+        } => {
+            let schedule = Schedule::new(ScheduleConfig {
+                timesteps,
+                mt,
+                max_var,
+            })?;
+            let steps = schedule.sample_steps(sample_steps)?;
+            let (m, var) = (schedule.m_f32(), schedule.var_f32());
+            if json {
+                // A struct, not json!(): serde_json then prints each f32 in its shortest form.
+                #[derive(serde::Serialize)]
+                struct Out<'a> {
+                    m: &'a [f32],
+                    var: &'a [f32],
+                    steps: &'a [usize],
+                }
+                let out = Out {
+                    m: &m,
+                    var: &var,
+                    steps: &steps,
+                };
+                println!("{}", serde_json::to_string(&out)?);
+            } else {
+                println!(
+                    "T = {timesteps}, {mt:?}, max_var {max_var}: m_0 = {}, m_(T-1) = {}, max var = {}",
+                    m[0],
+                    m[timesteps - 1],
+                    var.iter().cloned().fold(0.0f32, f32::max)
+                );
+                println!("{} sampling steps: {steps:?}", steps.len());
+            }
+            Ok(())
+        }
         Command::Bench {
             what:
                 Bench::Kernels {
