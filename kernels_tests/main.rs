@@ -8,5 +8,6 @@ mod common;
 mod elementwise;
 mod linear;
 mod norm;
+mod random;
 mod rows;
 mod shaders;

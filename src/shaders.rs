@@ -21,9 +21,18 @@ pub static ELEMENTWISE: Shader = shader!("elementwise", "gelu");
 pub static ATTENTION: Shader = shader!("attention");
 pub static ROWS: Shader = shader!("rows");
 pub static FILL: Shader = shader!("fill");
+pub static RANDOM: Shader = shader!("random");
 
 /// Every program the engine compiles.
-pub static ALL: &[&Shader] = &[&LINEAR, &NORM, &ELEMENTWISE, &ATTENTION, &ROWS, &FILL];
+pub static ALL: &[&Shader] = &[
+    &LINEAR,
+    &NORM,
+    &ELEMENTWISE,
+    &ATTENTION,
+    &ROWS,
+    &FILL,
+    &RANDOM,
+];
 
 /// Files in `shaders/` that are only prepended to others (not programs of their own).
 pub static HELPERS: &[&str] = &["gelu"];
