@@ -69,7 +69,7 @@ pub fn stream(dev: &Device, len: usize, c: [u32; 3], key: [u32; 2]) -> Result<Te
                     "a stream of {len} counters exceeds one storage binding"
                 )));
             }
-            let out = ctx.lease(bytes);
+            let out = Device::output_gpu::<u32>(ctx, &[len, 4]);
             let params = Params {
                 len: len as u32,
                 c1: c[0],
@@ -78,17 +78,14 @@ pub fn stream(dev: &Device, len: usize, c: [u32; 3], key: [u32; 2]) -> Result<Te
                 key,
                 _pad: [0; 2],
             };
-            let range = crate::gpu::BufferRange::whole(out.buffer(), bytes);
+            let range = out.gpu_range().expect("gpu tensor");
             ctx.dispatch(
                 &STREAM,
                 &params,
                 &[range],
                 ctx.grid((len as u32).div_ceil(64)),
             );
-            Ok(Tensor::new(
-                vec![len, 4],
-                crate::tensor::Storage::Gpu(std::sync::Arc::new(out)),
-            ))
+            Ok(out)
         }
     }
 }

@@ -77,8 +77,10 @@ impl Device {
         }
     }
 
-    /// An output tensor of `shape` whose contents the op will write (NaN when poisoning).
-    pub(crate) fn output_gpu(ctx: &GpuContext, shape: &[usize]) -> Tensor<f32> {
+    /// An output tensor of `shape` whose contents the op will write (NaN bits when poisoning).
+    /// Elements are 4 bytes (f32 or u32), which the fill kernel's word pattern relies on.
+    pub(crate) fn output_gpu<T: Element>(ctx: &GpuContext, shape: &[usize]) -> Tensor<T> {
+        const { assert!(std::mem::size_of::<T>() == 4) };
         let n: usize = shape.iter().product();
         let buffer = ctx.lease((n * 4) as u64);
         if ctx.poison() {
