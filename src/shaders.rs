@@ -21,7 +21,7 @@ pub static ELEMENTWISE: Shader = shader!("elementwise", "gelu");
 pub static ATTENTION: Shader = shader!("attention");
 pub static ROWS: Shader = shader!("rows");
 pub static FILL: Shader = shader!("fill");
-pub static RANDOM: Shader = shader!("random");
+pub static RANDOM: Shader = shader!("random", "philox");
 
 /// Every program the engine compiles.
 pub static ALL: &[&Shader] = &[
@@ -35,4 +35,4 @@ pub static ALL: &[&Shader] = &[
 ];
 
 /// Files in `shaders/` that are only prepended to others (not programs of their own).
-pub static HELPERS: &[&str] = &["gelu"];
+pub static HELPERS: &[&str] = &["gelu", "philox"];

@@ -1,6 +1,8 @@
-//! Philox4x32-10, the counter-based generator of the sampler's noise (SPEC.md section 7), and
-//! its WGSL twin (`shaders/random.wgsl`). Counter-based: any element's noise is a pure function
-//! of (seed, counter), so chains, batches and backends never change what a seed draws.
+//! The sampler's noise (SPEC.md section 7): Philox4x32-10, uniforms, and Box-Muller normals with
+//! polynomial ln and cos, the same functions as `shaders/philox.wgsl` (not the builtins, whose
+//! accuracy differs between GPUs). Counter-based: any element's noise is a pure function of
+//! (seed, counter), so chains, batches and backends never change what a seed draws. The u32
+//! stream is bit-identical on every backend; normals agree to about 1e-6.
 
 use crate::backend::Device;
 use crate::error::{Error, Result};
@@ -36,10 +38,65 @@ pub fn key_of(seed: u64) -> [u32; 2] {
     [seed as u32, (seed >> 32) as u32]
 }
 
-static STREAM: Kernel = Kernel {
+/// Uniform in (0, 1) from the top 24 bits: (x >> 8) 2^-24 + 2^-25 (x near 2^32 rounds to 1.0,
+/// where ln gives 0 and the normal 0: finite either way).
+pub fn uniform01(x: u32) -> f32 {
+    (x >> 8) as f32 * 5.960_464_5e-8 + 2.980_232_2e-8
+}
+
+/// ln(u) for u > 0: u = 2^e m with m in [sqrt(1/2), sqrt(2)), ln m = 2 atanh((m-1)/(m+1)) by its
+/// series to s^9 (|s| < 0.172: the next term is below 4e-10).
+pub fn ln_poly(u: f32) -> f32 {
+    let bits = u.to_bits();
+    let mut e = ((bits >> 23) as i32 - 127) as f32;
+    let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    if m > std::f32::consts::SQRT_2 {
+        m *= 0.5;
+        e += 1.0;
+    }
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    let series =
+        s * (2.0 + s2 * (0.666_666_7 + s2 * (0.4 + s2 * (0.285_714_3 + s2 * 0.222_222_22))));
+    e * std::f32::consts::LN_2 + series
+}
+
+/// cos(2 pi u): reduced to a in [0, 1/4] by symmetry, then the Taylor series of cos to x^12
+/// (x <= pi/2: the next term is below 1e-11).
+pub fn cos_2pi_poly(u: f32) -> f32 {
+    let mut a = (u - (u + 0.5).floor()).abs();
+    let mut sign = 1.0;
+    if a > 0.25 {
+        a = 0.5 - a;
+        sign = -1.0;
+    }
+    let x = a * std::f32::consts::TAU;
+    let x2 = x * x;
+    let c = 1.0
+        + x2 * (-0.5
+            + x2 * (0.041_666_668
+                + x2 * (-0.001_388_888_9
+                    + x2 * (2.480_158_7e-5 + x2 * (-2.755_731_9e-7 + x2 * 2.087_675_7e-9)))));
+    sign * c
+}
+
+/// The standard normal of `counter` under `key`: Box-Muller on the first two words.
+pub fn normal(counter: [u32; 4], key: [u32; 2]) -> f32 {
+    let r = philox4x32_10(counter, key);
+    (-2.0 * ln_poly(uniform01(r[0]))).sqrt() * cos_2pi_poly(uniform01(r[1]))
+}
+
+/// The same normal from the same two words in f64 with libm's ln and cos (tests' reference).
+pub fn normal_f64(counter: [u32; 4], key: [u32; 2]) -> f64 {
+    let r = philox4x32_10(counter, key);
+    let (u0, u1) = (uniform01(r[0]) as f64, uniform01(r[1]) as f64);
+    (-2.0 * u0.ln()).sqrt() * (std::f64::consts::TAU * u1).cos()
+}
+
+static STREAMS: Kernel = Kernel {
     shader: &shaders::RANDOM,
-    entry: "philox_stream",
-    bindings: &[Access::ReadWrite],
+    entry: "streams",
+    bindings: &[Access::ReadWrite, Access::ReadWrite],
 };
 
 #[repr(C)]
@@ -53,23 +110,34 @@ struct Params {
     _pad: [u32; 2],
 }
 
-/// The raw stream: philox((i, c1, c2, c3), key) for i in 0..len, 4 words each, `[len, 4]`.
-pub fn stream(dev: &Device, len: usize, c: [u32; 3], key: [u32; 2]) -> Result<Tensor<u32>> {
+/// The raw streams for counters (i, c1, c2, c3), i in 0..len: the four Philox words `[len, 4]`
+/// and the normal of each counter `[len]`.
+pub fn streams(
+    dev: &Device,
+    len: usize,
+    c: [u32; 3],
+    key: [u32; 2],
+) -> Result<(Tensor<u32>, Tensor<f32>)> {
+    let counter = |i: usize| [i as u32, c[0], c[1], c[2]];
     match dev {
         Device::Cpu(_) => {
-            let words: Vec<u32> = (0..len as u32)
-                .flat_map(|i| philox4x32_10([i, c[0], c[1], c[2]], key))
+            let words: Vec<u32> = (0..len)
+                .flat_map(|i| philox4x32_10(counter(i), key))
                 .collect();
-            dev.upload(&words, &[len, 4])
+            let normals: Vec<f32> = (0..len).map(|i| normal(counter(i), key)).collect();
+            Ok((
+                dev.upload(&words, &[len, 4])?,
+                dev.upload(&normals, &[len])?,
+            ))
         }
         Device::Gpu(ctx) => {
-            let bytes = (len * 16) as u64;
-            if bytes > ctx.max_binding() {
+            if (len * 16) as u64 > ctx.max_binding() {
                 return Err(Error::InvalidConfig(format!(
                     "a stream of {len} counters exceeds one storage binding"
                 )));
             }
-            let out = Device::output_gpu::<u32>(ctx, &[len, 4]);
+            let words = Device::output_gpu::<u32>(ctx, &[len, 4]);
+            let normals = Device::output_gpu::<f32>(ctx, &[len]);
             let params = Params {
                 len: len as u32,
                 c1: c[0],
@@ -78,21 +146,24 @@ pub fn stream(dev: &Device, len: usize, c: [u32; 3], key: [u32; 2]) -> Result<Te
                 key,
                 _pad: [0; 2],
             };
-            let range = out.gpu_range().expect("gpu tensor");
+            let ranges = [
+                words.gpu_range().expect("gpu tensor"),
+                normals.gpu_range().expect("gpu tensor"),
+            ];
             ctx.dispatch(
-                &STREAM,
+                &STREAMS,
                 &params,
-                &[range],
+                &ranges,
                 ctx.grid((len as u32).div_ceil(64)),
             );
-            Ok(out)
+            Ok((words, normals))
         }
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::philox4x32_10;
+    use super::*;
 
     /// Known-answer vectors of Random123's kat_vectors for philox4x32 with 10 rounds.
     #[test]
@@ -111,6 +182,51 @@ mod tests {
                 [0xa409_3822, 0x299f_31d0]
             ),
             [0xd16c_fe09, 0x94fd_cceb, 0x5001_e420, 0x2412_6ea1]
+        );
+    }
+}
+
+#[cfg(test)]
+mod normal_tests {
+    use super::*;
+
+    #[test]
+    fn polynomial_ln_and_cos_are_accurate() {
+        for i in 1..=2000 {
+            let u = i as f32 / 2001.0;
+            assert!(
+                (ln_poly(u) as f64 - (u as f64).ln()).abs() < 3e-7 * (1.0 + (u as f64).ln().abs()),
+                "ln {u}"
+            );
+            let c = (std::f64::consts::TAU * u as f64).cos();
+            assert!((cos_2pi_poly(u) as f64 - c).abs() < 5e-7, "cos {u}");
+        }
+        assert!((ln_poly(2.980_232_2e-8) as f64 - (2.980_232_2e-8f64).ln()).abs() < 1e-5);
+    }
+
+    #[test]
+    fn normals_match_the_f64_formula_and_have_unit_moments() {
+        let key = key_of(0x1234_5678_9abc_def0);
+        let n = 200_000;
+        let (mut sum, mut sq, mut worst) = (0.0f64, 0.0f64, 0.0f64);
+        for i in 0..n {
+            let c = [i, 7, 3, 0];
+            let z = normal(c, key) as f64;
+            worst = worst.max((z - normal_f64(c, key)).abs());
+            sum += z;
+            sq += z * z;
+        }
+        let mean = sum / n as f64;
+        let var = sq / n as f64 - mean * mean;
+        assert!(
+            worst < 2e-6,
+            "largest deviation from the f64 formula {worst:e}"
+        );
+        // 5 standard errors: sd(mean) = 1/sqrt(n), sd(var) = sqrt(2/n).
+        assert!(mean.abs() < 5.0 / (n as f64).sqrt(), "mean {mean}");
+        assert!(
+            (var - 1.0).abs() < 5.0 * (2.0 / n as f64).sqrt(),
+            "variance {var}"
         );
     }
 }
