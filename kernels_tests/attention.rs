@@ -1,5 +1,5 @@
-//! attention with a key-padding mask. Tolerance 1e-5 relative: f32 dot products over dh <= 64
-//! terms and a softmax over <= 40 keys.
+//! attention with a key-padding mask. Tolerance 1e-5 relative to the softmax-weighted |v|:
+//! f32 dot products over dh <= 64 terms and a softmax over <= 40 keys.
 
 use crate::common::*;
 use rand::{rngs::StdRng, Rng};
@@ -49,11 +49,19 @@ fn check(dev: &Device, name: &str, dims: Dims) {
         .unwrap();
     let got = dev.to_vec(&out).unwrap();
     let want = reference(&qkv, &mask, dims);
-    assert_close(
+    // The weighted sum of v can cancel: scale by the same weights applied to |v|.
+    let abs_v: Vec<f32> = qkv
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| if i % (3 * d) >= 2 * d { v.abs() } else { v })
+        .collect();
+    let scale = reference(&abs_v, &mask, dims);
+    assert_close_scaled(
         &format!("attention {name} {dims:?}"),
         seed,
         &got,
         &want,
+        &scale,
         TOL,
     );
     for (i, &v) in got.iter().enumerate() {

@@ -65,8 +65,8 @@ pub fn normal(rng: &mut StdRng, n: usize, scale: f32) -> Vec<f32> {
         .collect()
 }
 
-/// ||got - want||_2 / ||want||_2 (absolute when want is zero); infinite if got holds a NaN.
-pub fn rel_err(got: &[f32], want: &[f64]) -> f64 {
+/// ||got - want||_2 / ||scale||_2 (absolute when the scale is zero); infinite on a NaN.
+pub fn rel_err(got: &[f32], want: &[f64], scale: &[f64]) -> f64 {
     assert_eq!(got.len(), want.len(), "output length");
     if got.iter().any(|v| !v.is_finite()) {
         return f64::INFINITY;
@@ -77,7 +77,7 @@ pub fn rel_err(got: &[f32], want: &[f64]) -> f64 {
         .map(|(&g, &w)| (g as f64 - w).powi(2))
         .sum::<f64>()
         .sqrt();
-    let den: f64 = want.iter().map(|w| w * w).sum::<f64>().sqrt();
+    let den: f64 = scale.iter().map(|w| w * w).sum::<f64>().sqrt();
     if den > 0.0 {
         num / den
     } else {
@@ -85,9 +85,25 @@ pub fn rel_err(got: &[f32], want: &[f64]) -> f64 {
     }
 }
 
+/// Relative error against the reference itself (ops that round once or normalise).
 #[track_caller]
 pub fn assert_close(what: &str, seed: u64, got: &[f32], want: &[f64], tol: f64) {
-    let err = rel_err(got, want);
+    assert_close_scaled(what, seed, got, want, want, tol)
+}
+
+/// Relative error against `scale`, the same op on the absolute values of its terms: a sum's
+/// rounding error is bounded by its terms' magnitudes, not by the sum, which can cancel to
+/// nearly zero (a 1x1 output of x w + b with x w ~ -b).
+#[track_caller]
+pub fn assert_close_scaled(
+    what: &str,
+    seed: u64,
+    got: &[f32],
+    want: &[f64],
+    scale: &[f64],
+    tol: f64,
+) {
+    let err = rel_err(got, want, scale);
     if let Some(i) = got.iter().position(|v| !v.is_finite()) {
         panic!(
             "{what} (seed {seed}): element {i} is {} (unwritten or overflow)",

@@ -1,6 +1,6 @@
 //! linear: x W^T + b (+ GELU).
 //!
-//! Tolerance 1e-5 relative (whole output, L2): f32 accumulation over k <= 600 terms loses about
+//! Tolerance 1e-5 relative to |x| |W|^T + |b| (whole output, L2): f32 accumulation over k <= 600 terms loses about
 //! sqrt(k) * 6e-8 = 1.5e-6 in the worst rows; GELU adds its 1.2e-7 erfc fit.
 
 use crate::common::*;
@@ -34,11 +34,22 @@ fn check(dev: &Device, name: &str, [m, n, k]: [usize; 3], bias: bool, act: Activ
     assert_eq!(y.shape(), [m, n]);
     let got = dev.to_vec(&y).unwrap();
     let want = reference(&x, &w, bias.then_some(&b[..]), [m, n, k], act);
-    assert_close(
+    // GELU's slope is at most 1.13, so the linear part's magnitudes scale its error too.
+    let abs = |v: &[f32]| v.iter().map(|a| a.abs()).collect::<Vec<f32>>();
+    let (ax, aw, ab) = (abs(&x), abs(&w), abs(&b));
+    let scale = reference(
+        &ax,
+        &aw,
+        bias.then_some(&ab[..]),
+        [m, n, k],
+        Activation::None,
+    );
+    assert_close_scaled(
         &format!("linear {name} {m}x{n}x{k}"),
         seed,
         &got,
         &want,
+        &scale,
         TOL,
     );
 }
