@@ -4,6 +4,7 @@
 
 mod attention;
 mod backend;
+mod bridge;
 mod common;
 mod elementwise;
 mod linear;

@@ -22,6 +22,7 @@ pub static ATTENTION: Shader = shader!("attention");
 pub static ROWS: Shader = shader!("rows");
 pub static FILL: Shader = shader!("fill");
 pub static RANDOM: Shader = shader!("random", "philox");
+pub static BRIDGE: Shader = shader!("bridge", "philox");
 
 /// Every program the engine compiles.
 pub static ALL: &[&Shader] = &[
@@ -32,6 +33,7 @@ pub static ALL: &[&Shader] = &[
     &ROWS,
     &FILL,
     &RANDOM,
+    &BRIDGE,
 ];
 
 /// Files in `shaders/` that are only prepended to others (not programs of their own).
