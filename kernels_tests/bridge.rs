@@ -4,22 +4,32 @@ use crate::common::*;
 use rand::{rngs::StdRng, Rng};
 use unshuffle::bridge::random::{self, key_of, normal_f64};
 use unshuffle::bridge::{
-    reverse_step, Denoiser, NoiseSource, Sampler, SamplerConfig, Schedule, ScheduleConfig,
-    StepCoefficients, STATE,
+    reverse_step, Denoiser, NoiseSource, Objective, Sampler, SamplerConfig, Schedule,
+    ScheduleConfig, StepCoefficients, STATE,
 };
 use unshuffle::{Activation, Device, Result, Tensor};
 
-/// x0_hat = x_t A^T + b per token: cheap, deterministic, and the same on every backend.
+/// x0_hat = x_t A^T + b per token: cheap, deterministic, and the same on every backend. It
+/// answers in the `grad` form, x_t - x0_hat = x_t (I - A)^T - b, so the sampler's folding of the
+/// objective into the step is exercised too.
 struct LinearDenoiser {
     a: Vec<f32>,
     b: Vec<f32>,
 }
 
 impl Denoiser for LinearDenoiser {
-    fn x0_hat(&self, dev: &Device, x_t: &Tensor, _t: usize) -> Result<Tensor> {
+    fn objective(&self) -> Objective {
+        Objective::Grad
+    }
+
+    fn predict(&self, dev: &Device, x_t: &Tensor, _t: usize) -> Result<Tensor> {
         let rows = x_t.len() / STATE;
-        let a = dev.upload(&self.a, &[STATE, STATE])?;
-        let b = dev.upload(&self.b, &[STATE])?;
+        let eye_minus_a: Vec<f32> = (0..STATE * STATE)
+            .map(|i| (i / STATE == i % STATE) as u8 as f32 - self.a[i])
+            .collect();
+        let minus_b: Vec<f32> = self.b.iter().map(|v| -v).collect();
+        let a = dev.upload(&eye_minus_a, &[STATE, STATE])?;
+        let b = dev.upload(&minus_b, &[STATE])?;
         let y = dev.linear(
             &x_t.reshape(&[rows, STATE]).unwrap(),
             &a,

@@ -6,16 +6,19 @@
 
 use super::random::key_of;
 use super::step::{reverse_step, NoiseSource, StepCoefficients, STATE};
-use super::Schedule;
+use super::{Objective, Schedule};
 use crate::backend::Device;
 use crate::error::{shape_err, Result};
 use crate::tensor::Tensor;
 
-/// The network inside the loop, seen by the sampler: states in, x0 estimates out.
+/// The network inside the loop, seen by the sampler: states in, objective outputs out.
 pub trait Denoiser {
-    /// x0_hat `[episodes, chains, tokens, 10]` for the states x_t of the same shape at integer
-    /// step t. What it returns for padded query tokens does not matter: the step keeps their state.
-    fn x0_hat(&self, dev: &Device, x_t: &Tensor, t: usize) -> Result<Tensor>;
+    /// What [`Denoiser::predict`] returns (grad: x_t - x0_hat, ...).
+    fn objective(&self) -> Objective;
+
+    /// The output `[episodes, chains, tokens, 10]` for the states x_t of the same shape at
+    /// integer step t. Padded query tokens may hold anything: the step keeps their state.
+    fn predict(&self, dev: &Device, x_t: &Tensor, t: usize) -> Result<Tensor>;
 }
 
 /// Sampling settings; defaults are SPEC's (200 steps, eta 1).
@@ -105,15 +108,19 @@ impl Sampler<'_> {
             .expect("same length");
         let key = key_of(self.config.seed);
         for (i, &t) in steps.iter().enumerate() {
-            let x0_hat = denoiser.x0_hat(dev, &x, t)?;
+            let out = denoiser.predict(dev, &x, t)?;
             let n = steps.get(i + 1).copied().unwrap_or(0);
-            let coef = StepCoefficients::new(self.schedule, t, n, self.config.eta);
+            let coef = StepCoefficients::new(self.schedule, t, n, self.config.eta).for_output(
+                denoiser.objective(),
+                self.schedule,
+                t,
+            );
             let noise = NoiseSource {
                 key,
                 step_index: i as u32,
                 first_episode: first_episode as u32,
             };
-            x = reverse_step(dev, coef, noise, &x, &x0_hat, x_big_t, mask)?;
+            x = reverse_step(dev, coef, noise, &x, &out, x_big_t, mask)?;
             trace(i, &x)?;
         }
         Ok(x)

@@ -4,11 +4,13 @@
 //! sigma2 = (var_t - var_n (1-m_t)^2 / (1-m_n)^2) var_n / var_t   (clamped at 0)
 //! mean   = (1-m_n) x0_hat + m_n x_T + sqrt((var_n - sigma2) / var_t) (x_t - (1-m_t) x0_hat - m_t x_T)
 //! x_n    = mean + eta sqrt(sigma2) z
-//! which is linear in (x0_hat, x_T, x_t, z): the host folds the schedule into four coefficients
-//! in f64 and the kernel does one multiply-add per term.
+//! which is linear in (x0_hat, x_T, x_t, z). Every objective's x0_hat is itself linear in
+//! (network output, x_T, x_t) (see [`Objective`]), so the host folds schedule and objective into
+//! four coefficients in f64 and the kernel takes the network output directly: one multiply-add
+//! per term, no separate conversion pass.
 
 use super::random::normal;
-use super::Schedule;
+use super::{Objective, Schedule};
 use crate::backend::Device;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, Kernel};
@@ -20,10 +22,11 @@ use rayon::prelude::*;
 /// Width of a token's state: (mu, Cholesky factor, log pi) of SPEC section 5.
 pub const STATE: usize = 10;
 
-/// x_n = x0 * x0_hat + x_big_t * x_T + xt * x_t + z * noise.
+/// x_n = pred * p + x_big_t * x_T + xt * x_t + z * noise, where p is x0_hat (as built by
+/// [`StepCoefficients::new`]) or the network output (after [`StepCoefficients::for_output`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepCoefficients {
-    pub x0: f64,
+    pub pred: f64,
     pub x_big_t: f64,
     pub xt: f64,
     pub z: f64,
@@ -34,7 +37,7 @@ impl StepCoefficients {
     pub fn new(schedule: &Schedule, t: usize, n: usize, eta: f64) -> Self {
         if t == 0 {
             return Self {
-                x0: 1.0,
+                pred: 1.0,
                 x_big_t: 0.0,
                 xt: 0.0,
                 z: 0.0,
@@ -46,10 +49,27 @@ impl StepCoefficients {
             ((var_t - var_n * (1.0 - m_t).powi(2) / (1.0 - m_n).powi(2)) * var_n / var_t).max(0.0);
         let c = ((var_n - sigma2) / var_t).sqrt();
         Self {
-            x0: (1.0 - m_n) - c * (1.0 - m_t),
+            pred: (1.0 - m_n) - c * (1.0 - m_t),
             x_big_t: m_n - c * m_t,
             xt: c,
             z: eta * sigma2.sqrt(),
+        }
+    }
+
+    /// The same step taking the network output of `objective` at step t instead of x0_hat:
+    /// x0_hat = a x_t + b x_T + g out.
+    pub fn for_output(self, objective: Objective, schedule: &Schedule, t: usize) -> Self {
+        let (m, s) = (schedule.m(t), schedule.var(t).sqrt());
+        let (a, b, g) = match objective {
+            Objective::Grad => (1.0, 0.0, -1.0),
+            Objective::Noise => (1.0 / (1.0 - m), -m / (1.0 - m), -s / (1.0 - m)),
+            Objective::Ysubx => (0.0, 1.0, -1.0),
+        };
+        Self {
+            pred: self.pred * g,
+            x_big_t: self.x_big_t + self.pred * b,
+            xt: self.xt + self.pred * a,
+            z: self.z,
         }
     }
 }
@@ -92,7 +112,7 @@ struct Params {
     c_z: f32,
 }
 
-/// One reverse step for every chain. x_t, x0_hat `[episodes, chains, tokens, 10]`,
+/// One reverse step for every chain. x_t, pred `[episodes, chains, tokens, 10]`,
 /// x_T `[episodes, tokens, 10]`, mask `[episodes, tokens]` -> x_n like x_t. Padded tokens keep
 /// x_t.
 pub fn reverse_step(
@@ -133,7 +153,7 @@ pub fn reverse_step(
                 host("reverse_step", mask)?,
             );
             let c = [
-                coef.x0 as f32,
+                coef.pred as f32,
                 coef.x_big_t as f32,
                 coef.xt as f32,
                 coef.z as f32,
@@ -177,7 +197,7 @@ pub fn reverse_step(
                 key_lo: noise.key[0],
                 key_hi: noise.key[1],
                 _pad: 0,
-                c_x0: coef.x0 as f32,
+                c_x0: coef.pred as f32,
                 c_x_big_t: coef.x_big_t as f32,
                 c_xt: coef.xt as f32,
                 c_z: coef.z as f32,
@@ -201,6 +221,31 @@ pub fn reverse_step(
             let groups = ctx.grid((x_t.len() as u32).div_ceil(256));
             ctx.dispatch(&REVERSE_STEP, &params, &buffers, groups);
             Ok(out)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bridge::ScheduleConfig;
+
+    #[test]
+    fn folding_the_objective_gives_the_same_step() {
+        let schedule = Schedule::new(ScheduleConfig::default()).unwrap();
+        let (x0, xb, xt) = (0.37f32, -1.1f32, 0.52f32);
+        for obj in [Objective::Grad, Objective::Noise, Objective::Ysubx] {
+            for (t, n) in [(999, 993), (400, 380), (1, 0), (0, 0)] {
+                let c = StepCoefficients::new(&schedule, t, n, 0.0);
+                let via_x0 = c.pred * x0 as f64 + c.x_big_t * xb as f64 + c.xt * xt as f64;
+                let out = obj.from_x0_hat(&schedule, t, xt, xb, x0);
+                let f = c.for_output(obj, &schedule, t);
+                let via_out = f.pred * out as f64 + f.x_big_t * xb as f64 + f.xt * xt as f64;
+                assert!(
+                    (via_x0 - via_out).abs() < 1e-5,
+                    "{obj:?} {t}->{n}: {via_x0} vs {via_out}"
+                );
+            }
         }
     }
 }
