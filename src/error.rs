@@ -25,6 +25,20 @@ pub enum Error {
     #[error("{op}: {msg}")]
     Shape { op: &'static str, msg: String },
 
+    /// A file that cannot be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+
+    /// A file whose contents are not what was expected (wrong dtype, shape, names, values).
+    #[error("{path}: {msg}")]
+    Format {
+        path: std::path::PathBuf,
+        msg: String,
+    },
+
     /// A tensor of one device handed to an op of another.
     #[error("{op}: tensor lives on `{found}` but the op runs on `{expected}`")]
     WrongDevice {

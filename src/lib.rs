@@ -9,6 +9,7 @@ pub mod bench;
 pub mod bridge;
 pub mod error;
 pub mod gpu;
+pub mod io;
 pub mod ops;
 pub mod shaders;
 pub mod tensor;

@@ -1,0 +1,134 @@
+//! `.npy` arrays (numpy's format, little-endian, C order) through the npyz crate, with the
+//! checks the pipeline needs: dtype and rank, and errors that name the file.
+
+use super::write_atomic;
+use crate::error::{Error, Result};
+use npyz::WriterBuilder;
+use std::path::Path;
+
+/// An array read from disk: its shape and elements.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Array<T> {
+    pub shape: Vec<usize>,
+    pub data: Vec<T>,
+}
+
+fn format(path: &Path, msg: impl Into<String>) -> Error {
+    Error::Format {
+        path: path.to_path_buf(),
+        msg: msg.into(),
+    }
+}
+
+/// Reads an array of element type `T` (`f32`, `u32`, `i32`, `u8`) and rank `rank`.
+pub fn read<T>(path: &Path, rank: usize) -> Result<Array<T>>
+where
+    T: npyz::Deserialize + npyz::AutoSerialize,
+{
+    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let file = npyz::NpyFile::new(&bytes[..])
+        .map_err(|e| format(path, format!("not a valid .npy file: {e}")))?;
+    let shape: Vec<usize> = file.shape().iter().map(|&d| d as usize).collect();
+    if shape.len() != rank {
+        return Err(format(
+            path,
+            format!("expected {rank} dimensions, found shape {shape:?}"),
+        ));
+    }
+    if file.order() != npyz::Order::C {
+        return Err(format(
+            path,
+            "Fortran-ordered arrays are not supported; save with C order",
+        ));
+    }
+    let want = T::default_dtype();
+    if file.dtype() != want {
+        return Err(format(
+            path,
+            format!(
+                "expected dtype {}, found {}",
+                want.descr(),
+                file.dtype().descr()
+            ),
+        ));
+    }
+    let data = file
+        .into_vec::<T>()
+        .map_err(|e| format(path, format!("cannot read the elements: {e}")))?;
+    Ok(Array { shape, data })
+}
+
+/// Reads an f32 array and rejects NaN or infinite elements (they would travel on silently).
+pub fn read_f32(path: &Path, rank: usize) -> Result<Array<f32>> {
+    let a = read::<f32>(path, rank)?;
+    if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
+        return Err(format(
+            path,
+            format!("element {i} is {} (not finite)", a.data[i]),
+        ));
+    }
+    Ok(a)
+}
+
+/// Writes an array atomically.
+pub fn write<T>(path: &Path, shape: &[usize], data: &[T]) -> Result<()>
+where
+    T: npyz::Serialize + npyz::AutoSerialize + Copy,
+{
+    assert_eq!(
+        shape.iter().product::<usize>(),
+        data.len(),
+        "npy shape and data disagree"
+    );
+    let mut bytes = Vec::new();
+    {
+        let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&shape)
+            .writer(&mut bytes)
+            .begin_nd()
+            .map_err(|e| format(path, format!("cannot encode: {e}")))?;
+        w.extend(data.iter().copied())
+            .map_err(|e| format(path, format!("cannot encode: {e}")))?;
+        w.finish()
+            .map_err(|e| format(path, format!("cannot encode: {e}")))?;
+    }
+    write_atomic(path, &bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_clear_errors() {
+        let dir = std::env::temp_dir().join(format!("unshuffle-npy-{}", std::process::id()));
+        let p = dir.join("a.npy");
+        write(&p, &[2, 3], &[1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]).unwrap();
+        let a = read_f32(&p, 2).unwrap();
+        assert_eq!(a.shape, [2, 3]);
+        assert_eq!(a.data[5], 6.0);
+        let err = read_f32(&p, 3).unwrap_err().to_string();
+        assert!(
+            err.contains("a.npy") && err.contains("expected 3 dimensions"),
+            "{err}"
+        );
+        let err = read::<u32>(&p, 2).unwrap_err().to_string();
+        assert!(err.contains("expected dtype '<u4', found '<f4'"), "{err}");
+        write(&p, &[1], &[f32::NAN]).unwrap();
+        assert!(read_f32(&p, 1)
+            .unwrap_err()
+            .to_string()
+            .contains("not finite"));
+        std::fs::write(&p, b"garbage").unwrap();
+        assert!(read_f32(&p, 1)
+            .unwrap_err()
+            .to_string()
+            .contains("not a valid .npy"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,188 @@
+//! Token batches on disk (SPEC.md section 9): a directory with `query.npy [B,Nq,24]` (its x_t
+//! slots hold x_T), `context.npy [B,Nc,24]`, `query_mask.npy [B,Nq] u8`,
+//! `context_mask.npy [B,Nc] u8` (1 = real token) and optionally `meta.json`.
+
+use super::npy;
+use crate::error::{Error, Result};
+use std::path::{Path, PathBuf};
+
+/// Width of a token: x_t (10), anchor state (10), features (4) (SPEC section 5).
+pub const TOKEN: usize = 24;
+
+/// `meta.json`: what turns token units back into metres.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BatchMeta {
+    pub version: u32,
+    /// s_p, metres per token unit.
+    pub position_scale: f64,
+    pub episodes: Vec<EpisodeMeta>,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpisodeMeta {
+    pub id: String,
+    /// The episode centre c, metres.
+    pub centre: [f64; 3],
+}
+
+/// A batch of B episodes' tokens, padded to Nq query and Nc context tokens.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TokenBatch {
+    pub episodes: usize,
+    pub query_tokens: usize,
+    pub context_tokens: usize,
+    /// `[B, Nq, 24]`.
+    pub query: Vec<f32>,
+    /// `[B, Nc, 24]`.
+    pub context: Vec<f32>,
+    /// `[B, Nq]`, 1 = real.
+    pub query_mask: Vec<u8>,
+    /// `[B, Nc]`, 1 = real.
+    pub context_mask: Vec<u8>,
+    pub meta: Option<BatchMeta>,
+}
+
+fn format(path: PathBuf, msg: String) -> Error {
+    Error::Format { path, msg }
+}
+
+fn read_mask(path: &Path, b: usize, n: usize) -> Result<Vec<u8>> {
+    let m = npy::read::<u8>(path, 2)?;
+    if m.shape != [b, n] {
+        return Err(format(
+            path.into(),
+            format!("shape {:?}, expected [{b}, {n}]", m.shape),
+        ));
+    }
+    if let Some(i) = m.data.iter().position(|&v| v > 1) {
+        return Err(format(
+            path.into(),
+            format!("element {i} is {}, masks hold 0 or 1", m.data[i]),
+        ));
+    }
+    Ok(m.data)
+}
+
+impl TokenBatch {
+    pub fn read(dir: &Path) -> Result<Self> {
+        let q = npy::read_f32(&dir.join("query.npy"), 3)?;
+        let c = npy::read_f32(&dir.join("context.npy"), 3)?;
+        for (name, a) in [("query.npy", &q), ("context.npy", &c)] {
+            if a.shape[2] != TOKEN {
+                return Err(format(
+                    dir.join(name),
+                    format!("shape {:?}: tokens must have {TOKEN} slots", a.shape),
+                ));
+            }
+        }
+        let (b, nq, nc) = (q.shape[0], q.shape[1], c.shape[1]);
+        if c.shape[0] != b {
+            return Err(format(
+                dir.join("context.npy"),
+                format!("{} episodes, but query.npy has {b}", c.shape[0]),
+            ));
+        }
+        let query_mask = read_mask(&dir.join("query_mask.npy"), b, nq)?;
+        let context_mask = read_mask(&dir.join("context_mask.npy"), b, nc)?;
+        let meta_path = dir.join("meta.json");
+        let meta = if meta_path.exists() {
+            let text = std::fs::read_to_string(&meta_path).map_err(|source| Error::Io {
+                path: meta_path.clone(),
+                source,
+            })?;
+            let meta: BatchMeta = serde_json::from_str(&text)
+                .map_err(|e| format(meta_path.clone(), format!("invalid: {e}")))?;
+            if meta.episodes.len() != b {
+                return Err(format(
+                    meta_path,
+                    format!(
+                        "lists {} episodes, the tokens hold {b}",
+                        meta.episodes.len()
+                    ),
+                ));
+            }
+            Some(meta)
+        } else {
+            None
+        };
+        Ok(Self {
+            episodes: b,
+            query_tokens: nq,
+            context_tokens: nc,
+            query: q.data,
+            context: c.data,
+            query_mask,
+            context_mask,
+            meta,
+        })
+    }
+
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let (b, nq, nc) = (self.episodes, self.query_tokens, self.context_tokens);
+        npy::write(&dir.join("query.npy"), &[b, nq, TOKEN], &self.query)?;
+        npy::write(&dir.join("context.npy"), &[b, nc, TOKEN], &self.context)?;
+        npy::write(&dir.join("query_mask.npy"), &[b, nq], &self.query_mask)?;
+        npy::write(&dir.join("context_mask.npy"), &[b, nc], &self.context_mask)?;
+        if let Some(meta) = &self.meta {
+            let text = serde_json::to_string_pretty(meta).expect("meta serialises");
+            super::write_atomic(&dir.join("meta.json"), text.as_bytes())?;
+        }
+        Ok(())
+    }
+
+    /// The shuffled-side states x_T `[B, Nq, 10]`: the x_t slots of the query tokens.
+    pub fn x_big_t(&self) -> Vec<f32> {
+        self.query
+            .chunks(TOKEN)
+            .flat_map(|t| t[..10].to_vec())
+            .collect()
+    }
+
+    /// The position scale s_p of `meta.json`, else SPEC's default of 2 m.
+    pub fn position_scale(&self) -> f64 {
+        self.meta.as_ref().map_or(2.0, |m| m.position_scale)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn token_batches_round_trip_and_bad_masks_are_named() {
+        let dir = std::env::temp_dir().join(format!("unshuffle-tokens-{}", std::process::id()));
+        let batch = TokenBatch {
+            episodes: 2,
+            query_tokens: 3,
+            context_tokens: 4,
+            query: (0..2 * 3 * TOKEN).map(|i| i as f32 * 0.01).collect(),
+            context: (0..2 * 4 * TOKEN).map(|i| i as f32 * -0.01).collect(),
+            query_mask: vec![1, 1, 0, 1, 0, 0],
+            context_mask: vec![1, 1, 1, 0, 1, 1, 0, 0],
+            meta: Some(BatchMeta {
+                version: 1,
+                position_scale: 2.0,
+                episodes: vec![
+                    EpisodeMeta {
+                        id: "a".into(),
+                        centre: [0.0, 1.0, 2.0],
+                    },
+                    EpisodeMeta {
+                        id: "b".into(),
+                        centre: [1.0, 1.0, 1.0],
+                    },
+                ],
+            }),
+        };
+        batch.write(&dir).unwrap();
+        assert_eq!(TokenBatch::read(&dir).unwrap(), batch);
+        assert_eq!(batch.x_big_t().len(), 2 * 3 * 10);
+        npy::write(&dir.join("query_mask.npy"), &[2, 3], &[1u8, 2, 0, 1, 0, 0]).unwrap();
+        let err = TokenBatch::read(&dir).unwrap_err().to_string();
+        assert!(
+            err.contains("query_mask.npy") && err.contains("0 or 1"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
