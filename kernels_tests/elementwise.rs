@@ -15,15 +15,40 @@ fn check(dev: &Device, name: &str, op: Op, n: usize) {
     let out = match op {
         Op::Gelu => dev.gelu(&at),
         Op::Add => dev.add(&at, &bt),
+        Op::AddRow { .. } => unreachable!("see add_row_cases"),
     }
     .unwrap();
     let got = dev.to_vec(&out).unwrap();
-    let want = reference(op, &a, Some(&b));
+    let want = reference(op, &a, Some(&b), 1);
     let tol = match op {
         Op::Gelu => 1e-5,
-        Op::Add => 1e-7,
+        _ => 1e-7,
     };
     assert_close(&format!("{op:?} {name} {n}"), seed, &got, &want, tol);
+}
+
+/// x + table[row] repeated: widths that do and do not divide 256, the last row of the table.
+fn add_row_cases(dev: &Device, name: &str) {
+    for (reps, m, rows) in [(1, 1, 1), (7, 33, 3), (100, 128, 5), (3, 1000, 2)] {
+        let (mut rng, seed) = rng(&format!("add_row {name} {reps}x{m} of {rows} rows"));
+        let x = normal(&mut rng, reps * m, 1.0);
+        let table = normal(&mut rng, rows * m, 1.0);
+        let out = dev
+            .add_row(
+                &dev.upload(&x, &[reps, m]).unwrap(),
+                &dev.upload(&table, &[rows, m]).unwrap(),
+                rows - 1,
+            )
+            .unwrap();
+        let want = reference(Op::AddRow { row: rows - 1 }, &x, Some(&table), m);
+        assert_close(
+            &format!("add_row {name}"),
+            seed,
+            &dev.to_vec(&out).unwrap(),
+            &want,
+            1e-7,
+        );
+    }
 }
 
 fn all_cases(dev: &Device, name: &str) {
@@ -31,6 +56,7 @@ fn all_cases(dev: &Device, name: &str) {
         check(dev, name, Op::Gelu, n);
         check(dev, name, Op::Add, n);
     }
+    add_row_cases(dev, name);
 }
 
 #[test]
@@ -51,6 +77,7 @@ fn elementwise_fallback_chunked() {
     dev.gpu().unwrap().set_max_binding(1024);
     check(&dev, "chunked", Op::Add, 5000);
     check(&dev, "chunked", Op::Gelu, 3333);
+    add_row_cases(&dev, "chunked");
 }
 
 #[test]

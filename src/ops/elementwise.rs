@@ -1,6 +1,6 @@
 //! Element-wise maps: exact-erf GELU and the residual add (`shaders/elementwise.wgsl`).
 
-use super::{device_rows, host, shape_err};
+use super::{device_range, device_rows, host, shape_err};
 use crate::backend::Device;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
@@ -12,6 +12,10 @@ use rayon::prelude::*;
 pub enum Op {
     Gelu,
     Add,
+    /// Add row `row` of a table `[rows, m]`, repeated over the operand (m divides its length).
+    AddRow {
+        row: usize,
+    },
 }
 
 static MAP: Kernel = Kernel {
@@ -25,23 +29,39 @@ static MAP: Kernel = Kernel {
 struct Params {
     len: u32,
     op: u32,
+    m: u32,
+    row: u32,
+    offset: u32,
+    _pad: [u32; 3],
 }
 
 /// Elements per parallel task on the native backend.
 const CHUNK: usize = 1 << 14;
 
 pub(crate) fn run(dev: &Device, op: Op, a: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    if let Some(b) = b {
-        if a.shape() != b.shape() {
+    let len = a.len();
+    // Width of the repeated row (AddRow), else unused.
+    let m = b.map_or(1, |b| b.last_dim().max(1));
+    match (op, b) {
+        (Op::Add, Some(b)) if a.shape() != b.shape() => {
             return Err(shape_err!(
                 "add",
                 "operands differ in shape: {:?} and {:?}",
                 a.shape(),
                 b.shape()
-            ));
+            ))
         }
+        (Op::AddRow { row }, Some(b)) if row >= b.rows() || len % m != 0 => {
+            return Err(shape_err!(
+                "add_row",
+                "row {row} of table {:?} cannot repeat over {:?}",
+                b.shape(),
+                a.shape()
+            ))
+        }
+        (Op::Gelu, _) | (_, Some(_)) => {}
+        (_, None) => return Err(shape_err!("elementwise", "{op:?} needs a second operand")),
     }
-    let len = a.len();
     match dev {
         Device::Cpu(cpu) => {
             let av = host("elementwise", a)?;
@@ -50,14 +70,24 @@ pub(crate) fn run(dev: &Device, op: Op, a: &Tensor, b: Option<&Tensor>) -> Resul
             out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| {
                 let base = c * CHUNK;
                 let av = &av[base..base + o.len()];
-                match bv {
-                    None => o.iter_mut().zip(av).for_each(|(o, &x)| *o = gelu_f32(x)),
-                    Some(bv) => {
+                match (op, bv) {
+                    (Op::Gelu, _) => {
+                        o.copy_from_slice(av);
+                        gelu_in_place(o);
+                    }
+                    (Op::Add, Some(bv)) => {
                         let bv = &bv[base..base + o.len()];
                         for ((o, &x), &y) in o.iter_mut().zip(av).zip(bv) {
                             *o = x + y;
                         }
                     }
+                    (Op::AddRow { row }, Some(bv)) => {
+                        let table_row = &bv[row * m..][..m];
+                        for (i, (o, &x)) in o.iter_mut().zip(av).enumerate() {
+                            *o = x + table_row[(base + i) % m];
+                        }
+                    }
+                    (_, None) => unreachable!("checked above"),
                 }
             });
             Ok(cpu.tensor(a.shape().to_vec(), out))
@@ -65,19 +95,31 @@ pub(crate) fn run(dev: &Device, op: Op, a: &Tensor, b: Option<&Tensor>) -> Resul
         Device::Gpu(ctx) => {
             let out = Device::output_gpu(ctx, a.shape());
             let flat_a = a.reshape(&[len, 1]).expect("same length");
-            let flat_b = b.unwrap_or(a).reshape(&[len, 1]).expect("same length");
             let flat_out = out.reshape(&[len, 1]).expect("same length");
+            let (code, row) = match op {
+                Op::Gelu => (0, 0),
+                Op::Add => (1, 0),
+                Op::AddRow { row } => (2, row),
+            };
             for chunk in ctx.row_chunks(len, &[4, 4, 4], usize::MAX) {
                 let params = Params {
                     len: chunk.len() as u32,
-                    op: match op {
-                        Op::Gelu => 0,
-                        Op::Add => 1,
-                    },
+                    op: code,
+                    m: m as u32,
+                    row: row as u32,
+                    offset: chunk.start as u32,
+                    _pad: [0; 3],
+                };
+                let b_range = match (op, b) {
+                    (Op::AddRow { .. }, Some(table)) => device_range("elementwise", table)?,
+                    _ => {
+                        let flat_b = b.unwrap_or(a).reshape(&[len, 1]).expect("same length");
+                        device_rows("elementwise", &flat_b, chunk.clone())?
+                    }
                 };
                 let buffers = [
                     device_rows("elementwise", &flat_a, chunk.clone())?,
-                    device_rows("elementwise", &flat_b, chunk.clone())?,
+                    b_range,
                     device_rows("elementwise", &flat_out, chunk.clone())?,
                 ];
                 let groups = ctx.grid((chunk.len() as u32).div_ceil(256));
@@ -169,8 +211,8 @@ pub fn gelu_f64(x: f64) -> f64 {
     0.5 * x * libm::erfc(-std::f64::consts::FRAC_1_SQRT_2 * x)
 }
 
-/// f64 references of the two maps.
-pub fn reference(op: Op, a: &[f32], b: Option<&[f32]>) -> Vec<f64> {
+/// f64 references of the maps; for AddRow, `b` is the table and `m` its row width.
+pub fn reference(op: Op, a: &[f32], b: Option<&[f32]>, m: usize) -> Vec<f64> {
     match op {
         Op::Gelu => a.iter().map(|&x| gelu_f64(x as f64)).collect(),
         Op::Add => {
@@ -178,6 +220,13 @@ pub fn reference(op: Op, a: &[f32], b: Option<&[f32]>) -> Vec<f64> {
             a.iter()
                 .zip(b)
                 .map(|(&x, &y)| x as f64 + y as f64)
+                .collect()
+        }
+        Op::AddRow { row } => {
+            let b = b.expect("add_row needs a table");
+            a.iter()
+                .enumerate()
+                .map(|(i, &x)| x as f64 + b[row * m + i % m] as f64)
                 .collect()
         }
     }

@@ -122,6 +122,12 @@ impl Device {
         elementwise::run(self, elementwise::Op::Add, a, Some(b))
     }
 
+    /// `x + table[row]`, the row repeated over x (its width must divide x's length): adds an
+    /// embedding `[tokens, d]` or `[d]` to every scene of a batch.
+    pub fn add_row(&self, x: &Tensor, table: &Tensor, row: usize) -> Result<Tensor> {
+        elementwise::run(self, elementwise::Op::AddRow { row }, x, Some(table))
+    }
+
     /// Multi-head self-attention core. qkv `[batch, tokens, 3d]` (PyTorch's in_proj output),
     /// mask `[batch, tokens]` (1 = real) -> `[batch, tokens, d]`, zeros for padded queries.
     pub fn attention(&self, qkv: &Tensor, mask: &Tensor<u32>, heads: usize) -> Result<Tensor> {
