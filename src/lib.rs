@@ -10,6 +10,7 @@ pub mod bridge;
 pub mod error;
 pub mod gpu;
 pub mod io;
+pub mod model;
 pub mod ops;
 pub mod shaders;
 pub mod tensor;

@@ -23,6 +23,7 @@ pub static ROWS: Shader = shader!("rows");
 pub static FILL: Shader = shader!("fill");
 pub static RANDOM: Shader = shader!("random", "philox");
 pub static BRIDGE: Shader = shader!("bridge", "philox");
+pub static TOKENS: Shader = shader!("tokens");
 
 /// Every program the engine compiles.
 pub static ALL: &[&Shader] = &[
@@ -34,6 +35,7 @@ pub static ALL: &[&Shader] = &[
     &FILL,
     &RANDOM,
     &BRIDGE,
+    &TOKENS,
 ];
 
 /// Files in `shaders/` that are only prepended to others (not programs of their own).

@@ -1,0 +1,116 @@
+//! The model configuration, stored as JSON in the weights file's `__metadata__` (SPEC section 6)
+//! so a weights file says everything needed to sample with it.
+
+use crate::bridge::{Objective, ScheduleConfig};
+use crate::error::{Error, Result};
+use crate::io::tokens::TOKEN;
+
+/// Version of the weights format (names, shapes, metadata).
+pub const FORMAT_VERSION: u32 = 1;
+
+/// How the query outputs are decoded.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Decoder {
+    /// The paper's MLP: Linear(d, d) -> GELU -> Linear(d, 10) on the query tokens.
+    #[default]
+    Regress,
+    /// Attention over the context anchors plus a stay option (SPEC section 6).
+    Pointer,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ModelConfig {
+    pub format_version: u32,
+    /// Model width d.
+    pub d: usize,
+    /// Encoder layers L.
+    pub layers: usize,
+    /// Attention heads h.
+    pub heads: usize,
+    pub decoder: Decoder,
+    pub objective: Objective,
+    pub schedule: ScheduleConfig,
+    /// s_p, metres per token position unit.
+    pub position_scale: f64,
+    /// 1 keeps a token slot, 0 zeroes it (ablations: coordinate-only keeps slots 0-2, 10-12).
+    pub token_mask: Vec<u8>,
+}
+
+impl ModelConfig {
+    /// `small`: d=128, L=4, h=4 (the shipped default).
+    pub fn small() -> Self {
+        Self::with_shape(128, 4, 4)
+    }
+
+    /// `paper`: d=512, L=6, h=8.
+    pub fn paper() -> Self {
+        Self::with_shape(512, 6, 8)
+    }
+
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "small" => Ok(Self::small()),
+            "paper" => Ok(Self::paper()),
+            _ => Err(Error::InvalidConfig(format!(
+                "unknown model config `{name}` (expected small or paper)"
+            ))),
+        }
+    }
+
+    fn with_shape(d: usize, layers: usize, heads: usize) -> Self {
+        Self {
+            format_version: FORMAT_VERSION,
+            d,
+            layers,
+            heads,
+            decoder: Decoder::Regress,
+            objective: Objective::Grad,
+            schedule: ScheduleConfig::default(),
+            position_scale: 2.0,
+            token_mask: vec![1; TOKEN],
+        }
+    }
+
+    /// The token mask as the bits the token kernel takes.
+    pub fn slot_bits(&self) -> u32 {
+        self.token_mask
+            .iter()
+            .enumerate()
+            .fold(0, |bits, (i, &keep)| bits | ((keep != 0) as u32) << i)
+    }
+
+    /// Checks the numbers a forward pass relies on.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: String| Err(Error::InvalidConfig(msg));
+        if self.format_version != FORMAT_VERSION {
+            return bad(format!(
+                "weights format version {} (this build reads {FORMAT_VERSION})",
+                self.format_version
+            ));
+        }
+        if self.d == 0 || self.d % 2 != 0 || self.heads == 0 || self.d % self.heads != 0 {
+            return bad(format!(
+                "d = {} must be even and a multiple of h = {}",
+                self.d, self.heads
+            ));
+        }
+        if self.token_mask.len() != TOKEN {
+            return bad(format!(
+                "token_mask has {} slots, tokens have {TOKEN}",
+                self.token_mask.len()
+            ));
+        }
+        crate::bridge::Schedule::new(self.schedule).map(|_| ())
+    }
+}
