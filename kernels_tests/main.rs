@@ -8,6 +8,7 @@ mod bridge;
 mod common;
 mod elementwise;
 mod linear;
+mod model;
 mod norm;
 mod random;
 mod rows;

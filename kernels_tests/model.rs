@@ -1,0 +1,268 @@
+//! The transformer eps_theta (SPEC section 6): cpu and fallback against an f64 composition of
+//! the op references, padding invariance, and the token assembly kernel.
+
+use crate::common::*;
+use rand::{rngs::StdRng, Rng};
+use unshuffle::io::tokens::{TokenBatch, TOKEN};
+use unshuffle::model::transformer::step_embedding;
+use unshuffle::model::{tokens::assemble, ModelConfig, Transformer, Weights};
+use unshuffle::ops::{attention, linear, norm};
+use unshuffle::{Activation, Device};
+
+fn tiny() -> ModelConfig {
+    ModelConfig {
+        d: 32,
+        layers: 2,
+        heads: 4,
+        ..ModelConfig::small()
+    }
+}
+
+/// A random token batch with ragged real-token counts (at least one real query per episode).
+pub fn random_batch(rng: &mut StdRng, episodes: usize, nq: usize, nc: usize) -> TokenBatch {
+    let mask = |rng: &mut StdRng, n: usize| -> Vec<u8> {
+        let real = rng.random_range(1..=n);
+        (0..n).map(|k| (k < real) as u8).collect()
+    };
+    TokenBatch {
+        episodes,
+        query_tokens: nq,
+        context_tokens: nc,
+        query: normal(rng, episodes * nq * TOKEN, 0.5),
+        context: normal(rng, episodes * nc * TOKEN, 0.5),
+        query_mask: (0..episodes).flat_map(|_| mask(rng, nq)).collect(),
+        context_mask: (0..episodes).flat_map(|_| mask(rng, nc)).collect(),
+        meta: None,
+    }
+}
+
+/// The whole forward pass from the ops' f64 references (rounded to f32 between ops, as the
+/// backends store them), one scene at a time (the x_t slots
+/// of the query tokens as in the batch, chains = 1).
+fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
+    let c = &w.config;
+    let (d, nq, nc) = (c.d, b.query_tokens, b.context_tokens);
+    let n = nq + nc;
+    let p = |name: &str| &w.get(name).data[..];
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let lin = |x: &[f64], name: &str, rows: usize, out: usize, inp: usize, act| {
+        linear::reference(
+            &f32s(x),
+            p(&format!("{name}.weight")),
+            Some(p(&format!("{name}.bias"))),
+            [rows, out, inp],
+            act,
+        )
+    };
+    let steps = step_embedding(c.schedule.timesteps, d);
+    let types = p("type_embedding.weight");
+    let mut out = Vec::new();
+    for e in 0..b.episodes {
+        let tokens: Vec<f64> = b.query[e * nq * TOKEN..][..nq * TOKEN]
+            .iter()
+            .chain(&b.context[e * nc * TOKEN..][..nc * TOKEN])
+            .map(|&v| v as f64)
+            .collect();
+        let mask: Vec<u32> = b.query_mask[e * nq..][..nq]
+            .iter()
+            .chain(&b.context_mask[e * nc..][..nc])
+            .map(|&m| m as u32)
+            .collect();
+        let h = lin(&tokens, "encoder.0", n, d, TOKEN, Activation::Gelu);
+        let mut x = lin(&h, "encoder.2", n, d, d, Activation::None);
+        for k in 0..n {
+            for j in 0..d {
+                x[k * d + j] += types[(k >= nq) as usize * d + j] as f64 + steps[t * d + j] as f64;
+            }
+        }
+        for i in 0..c.layers {
+            let l = format!("layers.{i}");
+            let a = norm::reference(
+                &f32s(&x),
+                p(&format!("{l}.norm1.weight")),
+                p(&format!("{l}.norm1.bias")),
+                d,
+                1e-5,
+            );
+            let qkv = linear::reference(
+                &f32s(&a),
+                p(&format!("{l}.self_attn.in_proj_weight")),
+                Some(p(&format!("{l}.self_attn.in_proj_bias"))),
+                [n, 3 * d, d],
+                Activation::None,
+            );
+            let dims = attention::Dims {
+                batch: 1,
+                tokens: n,
+                d,
+                heads: c.heads,
+            };
+            let att = attention::reference(&f32s(&qkv), &mask, dims);
+            let o = lin(
+                &att,
+                &format!("{l}.self_attn.out_proj"),
+                n,
+                d,
+                d,
+                Activation::None,
+            );
+            x.iter_mut().zip(&o).for_each(|(x, o)| *x += o);
+            let a = norm::reference(
+                &f32s(&x),
+                p(&format!("{l}.norm2.weight")),
+                p(&format!("{l}.norm2.bias")),
+                d,
+                1e-5,
+            );
+            let f = lin(&a, &format!("{l}.linear1"), n, 4 * d, d, Activation::Gelu);
+            let f = lin(&f, &format!("{l}.linear2"), n, d, 4 * d, Activation::None);
+            x.iter_mut().zip(&f).for_each(|(x, f)| *x += f);
+        }
+        let x = norm::reference(
+            &f32s(&x),
+            p("final_norm.weight"),
+            p("final_norm.bias"),
+            d,
+            1e-5,
+        );
+        let y = lin(&x[..nq * d], "decoder.0", nq, d, d, Activation::Gelu);
+        let y = lin(&y, "decoder.2", nq, 10, d, Activation::None);
+        for k in 0..nq {
+            let real = b.query_mask[e * nq + k] != 0;
+            out.extend(
+                y[k * 10..][..10]
+                    .iter()
+                    .map(|&v| if real { v } else { 0.0 }),
+            );
+        }
+    }
+    out
+}
+
+fn forward(dev: &Device, w: &Weights, b: &TokenBatch, t: usize) -> Vec<f32> {
+    let model = Transformer::new(dev, w).unwrap();
+    let layout = model
+        .layout(dev, &b.query_mask, &b.context_mask, b.episodes, 1)
+        .unwrap();
+    let x_t: Vec<f32> = b.x_big_t();
+    let tokens = assemble(
+        dev,
+        &dev.upload(&x_t, &[b.episodes, 1, b.query_tokens, 10])
+            .unwrap(),
+        &dev.upload(&b.query, &[b.episodes, b.query_tokens, TOKEN])
+            .unwrap(),
+        &dev.upload(&b.context, &[b.episodes, b.context_tokens, TOKEN])
+            .unwrap(),
+        w.config.slot_bits(),
+    )
+    .unwrap();
+    dev.to_vec(&model.forward(dev, &layout, &tokens, t).unwrap())
+        .unwrap()
+}
+
+/// Tolerance 1e-4 relative: two layers of f32 linear, norm and attention (each ~1e-6..1e-5).
+fn check_forward(dev: &Device, name: &str) {
+    let (mut rng, seed) = rng(&format!("model forward {name}"));
+    let w = Weights::init(tiny(), rng.random()).unwrap();
+    let b = random_batch(&mut rng, 3, 4, 6);
+    let t = rng.random_range(0..1000);
+    let got = forward(dev, &w, &b, t);
+    let want = reference_forward(&w, &b, t);
+    assert_close(&format!("forward {name} t={t}"), seed, &got, &want, 1e-4);
+}
+
+#[test]
+fn forward_cpu_matches_the_f64_composition() {
+    check_forward(&cpu(), "cpu");
+}
+
+#[test]
+fn forward_fallback_matches_the_f64_composition() {
+    if let Some(dev) = fallback() {
+        check_forward(&dev, "fallback");
+    }
+}
+
+#[test]
+fn padded_tokens_never_change_real_outputs_and_give_zeros() {
+    let (mut rng, seed) = rng("model padding");
+    let w = Weights::init(tiny(), 5).unwrap();
+    let b = random_batch(&mut rng, 3, 5, 7);
+    let mut devices = vec![cpu()];
+    devices.extend(fallback());
+    for dev in &devices {
+        let before = forward(dev, &w, &b, 321);
+        let mut changed = b.clone();
+        for (i, v) in changed.query.iter_mut().enumerate() {
+            if b.query_mask[i / TOKEN] == 0 {
+                *v = 7.0 * (i as f32).cos();
+            }
+        }
+        for (i, v) in changed.context.iter_mut().enumerate() {
+            if b.context_mask[i / TOKEN] == 0 {
+                *v = -3.0 * (i as f32).sin();
+            }
+        }
+        let after = forward(dev, &w, &changed, 321);
+        assert_eq!(before, after, "{} (seed {seed})", dev.backend_name());
+        for (i, &v) in after.iter().enumerate() {
+            if b.query_mask[i / 10] == 0 {
+                assert_eq!(
+                    v,
+                    0.0,
+                    "padded query output not zero ({})",
+                    dev.backend_name()
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn token_assembly_is_identical_on_cpu_and_fallback() {
+    let Some(gpu) = fallback() else { return };
+    let (mut rng, seed) = rng("token assembly");
+    let (e, c, nq, nc) = (2, 3, 4, 5);
+    let x = normal(&mut rng, e * c * nq * 10, 1.0);
+    let q = normal(&mut rng, e * nq * TOKEN, 1.0);
+    let k = normal(&mut rng, e * nc * TOKEN, 1.0);
+    let bits = rng.random::<u32>() & 0x00ff_ffff;
+    let run = |dev: &Device| {
+        let out = assemble(
+            dev,
+            &dev.upload(&x, &[e, c, nq, 10]).unwrap(),
+            &dev.upload(&q, &[e, nq, TOKEN]).unwrap(),
+            &dev.upload(&k, &[e, nc, TOKEN]).unwrap(),
+            bits,
+        )
+        .unwrap();
+        dev.to_vec(&out).unwrap()
+    };
+    let want = run(&cpu());
+    assert_eq!(want.len(), e * c * (nq + nc) * TOKEN);
+    assert_eq!(run(&gpu), want, "seed {seed}");
+    // Spot checks of the layout: chain 2 of episode 1, query 3, slot 4 is x_t; context 0 slot 20.
+    let n = nq + nc;
+    let at = |scene: usize, tok: usize, slot: usize| want[(scene * n + tok) * TOKEN + slot];
+    let keep = |slot: usize| (bits >> slot) & 1 != 0;
+    assert_eq!(
+        at(5, 3, 4),
+        if keep(4) {
+            x[((5 * nq) + 3) * 10 + 4]
+        } else {
+            0.0
+        }
+    );
+    assert_eq!(
+        at(5, nq, 20),
+        if keep(20) { k[nc * TOKEN + 20] } else { 0.0 }
+    );
+    assert_eq!(
+        at(5, 1, 15),
+        if keep(15) {
+            q[(nq + 1) * TOKEN + 15]
+        } else {
+            0.0
+        }
+    );
+}
