@@ -266,3 +266,29 @@ fn token_assembly_is_identical_on_cpu_and_fallback() {
         }
     );
 }
+
+/// The whole sampler with the transformer inside: cpu and fallback give the same chains for one
+/// seed and weights, within 1e-4 of the state's norm (8 steps of two-layer forward passes).
+#[test]
+fn sampled_chains_agree_on_cpu_and_fallback() {
+    use unshuffle::bridge::SamplerConfig;
+    let Some(gpu) = fallback() else { return };
+    let (mut rng, seed) = rng("model sampling cpu vs fallback");
+    let w = Weights::init(tiny(), rng.random()).unwrap();
+    let b = random_batch(&mut rng, 3, 4, 5);
+    let config = SamplerConfig {
+        sample_steps: 8,
+        eta: 1.0,
+        chains: 3,
+        seed: rng.random(),
+    };
+    let run = |dev: &Device| {
+        let model = Transformer::new(dev, &w).unwrap();
+        unshuffle::model::sample_batch(dev, &model, &b, config, 4, &mut |_| {}).unwrap()
+    };
+    let (a, g) = (run(&cpu()), run(&gpu));
+    let want: Vec<f64> = a.x0.iter().map(|&v| v as f64).collect();
+    assert_close("sampled chains, fallback vs cpu", seed, &g.x0, &want, 1e-4);
+    assert_eq!(a.spread.len(), 3 * 4);
+    assert!(a.spread.iter().all(|s| s.is_finite() && *s >= 0.0));
+}

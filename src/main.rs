@@ -1,9 +1,13 @@
 //! The `unshuffle` command line: a thin layer over the library.
 
 use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
 use std::process::ExitCode;
-use unshuffle::bench::kernels::{self, Options};
-use unshuffle::bridge::{MtType, Schedule, ScheduleConfig};
+use unshuffle::bench::{chains, kernels};
+use unshuffle::bridge::{MtType, Objective, SamplerConfig, Schedule, ScheduleConfig};
+use unshuffle::io::{npy, tokens::TokenBatch};
+use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::{gpu, BackendKind, Device};
 
 #[derive(Parser)]
@@ -45,6 +49,49 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Randomly initialised weights (PyTorch's default initialisation scheme).
+    Init {
+        /// small (d=128, L=4, h=4) or paper (d=512, L=6, h=8).
+        #[arg(long, default_value = "small")]
+        config: String,
+        #[arg(long, value_enum, default_value_t = Decoder::Regress)]
+        decoder: Decoder,
+        #[arg(long, value_enum, default_value_t = Objective::Grad)]
+        objective: Objective,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// The network output eps_theta [B,Nq,10] for a token batch at integer step t.
+    Eps {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        batch: PathBuf,
+        #[arg(long)]
+        t: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Runs the bridge sampler on a token batch: C chains per episode, S steps.
+    Sample {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        batch: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        sample_steps: usize,
+        #[arg(long, default_value_t = 1.0)]
+        eta: f64,
+        #[arg(long, default_value_t = 16)]
+        chains: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Directory for x0.npy, x0_mean.npy, spread.npy.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -68,6 +115,18 @@ enum Bench {
         #[arg(long)]
         json: bool,
     },
+    /// Chain-steps per second of the sampler (transformer + step kernel) for 64, 1024 and 8192
+    /// chains, small and paper configs, with the share of time in each part.
+    Chains {
+        /// Total chains (repeatable); default 64, 1024, 8192.
+        #[arg(long = "chains")]
+        chains: Vec<usize>,
+        /// Time each case over at least this many seconds of steps.
+        #[arg(long, default_value_t = 2.0)]
+        min_seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> ExitCode {
@@ -81,7 +140,10 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
+type CliResult = Result<(), Box<dyn std::error::Error>>;
+
+fn run(cli: Cli) -> CliResult {
+    let open = || Device::open(cli.backend, cli.adapter.as_deref());
     match cli.command {
         Command::Info { json } => info(cli.backend, cli.adapter.as_deref(), json),
         Command::Schedule {
@@ -90,64 +152,179 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             mt,
             max_var,
             json,
-        } => {
-            let schedule = Schedule::new(ScheduleConfig {
+        } => schedule(
+            ScheduleConfig {
                 timesteps,
                 mt,
                 max_var,
-            })?;
-            let steps = schedule.sample_steps(sample_steps)?;
-            let (m, var) = (schedule.m_f32(), schedule.var_f32());
-            if json {
-                // A struct, not json!(): serde_json then prints each f32 in its shortest form.
-                #[derive(serde::Serialize)]
-                struct Out<'a> {
-                    m: &'a [f32],
-                    var: &'a [f32],
-                    steps: &'a [usize],
-                }
-                let out = Out {
-                    m: &m,
-                    var: &var,
-                    steps: &steps,
-                };
-                println!("{}", serde_json::to_string(&out)?);
-            } else {
-                println!(
-                    "T = {timesteps}, {mt:?}, max_var {max_var}: m_0 = {}, m_(T-1) = {}, max var = {}",
-                    m[0],
-                    m[timesteps - 1],
-                    var.iter().cloned().fold(0.0f32, f32::max)
-                );
-                println!("{} sampling steps: {steps:?}", steps.len());
-            }
+            },
+            sample_steps,
+            json,
+        ),
+        Command::Init {
+            config,
+            decoder,
+            objective,
+            seed,
+            out,
+        } => {
+            let config = ModelConfig {
+                decoder,
+                objective,
+                ..ModelConfig::preset(&config)?
+            };
+            Weights::init(config, seed)?.save(&out)?;
+            eprintln!("wrote {}", out.display());
             Ok(())
         }
-        Command::Bench {
-            what:
+        Command::Eps {
+            weights,
+            batch,
+            t,
+            out,
+        } => {
+            let dev = open()?;
+            let weights = Weights::load(&weights)?;
+            let batch = TokenBatch::read(&batch)?;
+            let model = Transformer::new(&dev, &weights)?;
+            let denoiser = BatchDenoiser::new(&dev, &model, &batch, 1)?;
+            let (b, nq) = (batch.episodes, batch.query_tokens);
+            let x_t = dev.upload(&batch.x_big_t(), &[b, 1, nq, 10])?;
+            let eps = unshuffle::bridge::Denoiser::predict(&denoiser, &dev, &x_t, t)?;
+            npy::write(&out, &[b, nq, 10], &dev.to_vec(&eps)?)?;
+            eprintln!("wrote {} on {}", out.display(), dev.describe());
+            Ok(())
+        }
+        Command::Sample {
+            weights,
+            batch,
+            sample_steps,
+            eta,
+            chains,
+            seed,
+            out,
+        } => {
+            let dev = open()?;
+            let weights = Weights::load(&weights)?;
+            let batch = TokenBatch::read(&batch)?;
+            let model = Transformer::new(&dev, &weights)?;
+            let config = SamplerConfig {
+                sample_steps,
+                eta,
+                chains,
+                seed,
+            };
+            let bar = progress(batch.episodes as u64, "episodes");
+            let t0 = std::time::Instant::now();
+            let result = model::sample_batch(&dev, &model, &batch, config, 0, &mut |done| {
+                bar.set_position(done as u64)
+            })?;
+            bar.finish_and_clear();
+            let (b, c, nq) = (batch.episodes, chains, batch.query_tokens);
+            npy::write(&out.join("x0.npy"), &[b, c, nq, 10], &result.x0)?;
+            npy::write(&out.join("x0_mean.npy"), &[b, nq, 10], &result.mean)?;
+            npy::write(&out.join("spread.npy"), &[b, nq], &result.spread)?;
+            let secs = t0.elapsed().as_secs_f64();
+            eprintln!(
+                "{b} episodes x {c} chains x {sample_steps} steps in {secs:.2} s on {} ({:.0} chain-steps/s); wrote {}",
+                dev.describe(),
+                (b * c * sample_steps) as f64 / secs,
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Bench { what } => {
+            let dev = open()?;
+            match what {
                 Bench::Kernels {
                     batches,
                     min_seconds,
                     ops,
                     json,
-                },
-        } => {
-            let dev = Device::open(cli.backend, cli.adapter.as_deref())?;
-            let opts = Options {
-                batches: (!batches.is_empty()).then_some(batches),
-                min_seconds,
-                ops,
-                ..Options::default()
-            };
-            let report = kernels::run(&dev, &opts)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                println!("{}", report.to_table());
+                } => {
+                    let opts = kernels::Options {
+                        batches: (!batches.is_empty()).then_some(batches),
+                        min_seconds,
+                        ops,
+                        ..kernels::Options::default()
+                    };
+                    let report = kernels::run(&dev, &opts)?;
+                    print_report(json, &report, report.to_table())
+                }
+                Bench::Chains {
+                    chains: counts,
+                    min_seconds,
+                    json,
+                } => {
+                    let opts = chains::Options {
+                        chains: if counts.is_empty() {
+                            vec![64, 1024, 8192]
+                        } else {
+                            counts
+                        },
+                        min_seconds,
+                        ..chains::Options::default()
+                    };
+                    let report = chains::run(&dev, &opts)?;
+                    print_report(json, &report, report.to_table())
+                }
             }
-            Ok(())
         }
     }
+}
+
+fn print_report<T: serde::Serialize>(json: bool, report: &T, table: String) -> CliResult {
+    if json {
+        println!("{}", serde_json::to_string_pretty(report)?);
+    } else {
+        println!("{table}");
+    }
+    Ok(())
+}
+
+/// A progress bar on stderr with rate and ETA.
+fn progress(len: u64, unit: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{bar:40}} {{pos}}/{{len}} {unit} {{per_sec}} eta {{eta}}"
+        ))
+        .expect("progress template"),
+    );
+    bar
+}
+
+fn schedule(config: ScheduleConfig, sample_steps: usize, json: bool) -> CliResult {
+    let schedule = Schedule::new(config)?;
+    let steps = schedule.sample_steps(sample_steps)?;
+    let (m, var) = (schedule.m_f32(), schedule.var_f32());
+    if json {
+        // A struct, not json!(): serde_json then prints each f32 in its shortest form.
+        #[derive(serde::Serialize)]
+        struct Out<'a> {
+            m: &'a [f32],
+            var: &'a [f32],
+            steps: &'a [usize],
+        }
+        let out = Out {
+            m: &m,
+            var: &var,
+            steps: &steps,
+        };
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        let t = config.timesteps;
+        println!(
+            "T = {t}, {:?}, max_var {}: m_0 = {}, m_(T-1) = {}, max var = {}",
+            config.mt,
+            config.max_var,
+            m[0],
+            m[t - 1],
+            var.iter().cloned().fold(0.0f32, f32::max)
+        );
+        println!("{} sampling steps: {steps:?}", steps.len());
+    }
+    Ok(())
 }
 
 fn info(

@@ -1,6 +1,7 @@
 //! Benchmarks: the machine's limits (peak f32 rate, memory bandwidth) and the kernels measured
 //! against them.
 
+pub mod chains;
 pub mod kernels;
 pub mod machine;
 

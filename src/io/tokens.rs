@@ -130,6 +130,24 @@ impl TokenBatch {
         Ok(())
     }
 
+    /// Episodes `range` as a batch of their own.
+    pub fn slice(&self, range: std::ops::Range<usize>) -> Self {
+        let (nq, nc) = (self.query_tokens, self.context_tokens);
+        Self {
+            episodes: range.len(),
+            query_tokens: nq,
+            context_tokens: nc,
+            query: self.query[range.start * nq * TOKEN..range.end * nq * TOKEN].to_vec(),
+            context: self.context[range.start * nc * TOKEN..range.end * nc * TOKEN].to_vec(),
+            query_mask: self.query_mask[range.start * nq..range.end * nq].to_vec(),
+            context_mask: self.context_mask[range.start * nc..range.end * nc].to_vec(),
+            meta: self.meta.as_ref().map(|m| BatchMeta {
+                episodes: m.episodes[range.clone()].to_vec(),
+                ..m.clone()
+            }),
+        }
+    }
+
     /// The shuffled-side states x_T `[B, Nq, 10]`: the x_t slots of the query tokens.
     pub fn x_big_t(&self) -> Vec<f32> {
         self.query

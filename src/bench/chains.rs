@@ -1,0 +1,247 @@
+//! `unshuffle bench chains`: the sampler's throughput, chain-steps per second, for a number of
+//! chains and the `small` and `paper` models, split into the transformer (token assembly and
+//! forward pass), the reverse-step kernel, and the rest (host recording, submits, waits).
+//! Each case is timed over a few seconds of steps, not whole 200-step runs.
+
+use super::table;
+use crate::backend::Device;
+use crate::bridge::{reverse_step, Denoiser, NoiseSource, Schedule, StepCoefficients, STATE};
+use crate::error::Result;
+use crate::io::tokens::{TokenBatch, TOKEN};
+use crate::model::{BatchDenoiser, ModelConfig, Transformer, Weights};
+use crate::tensor::Tensor;
+use std::time::Instant;
+
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// Total chains per case (episodes x chains per episode).
+    pub chains: Vec<usize>,
+    /// Chains per episode.
+    pub chains_per_episode: usize,
+    /// Query and context tokens per episode (16 tokens a scene in all).
+    pub queries: usize,
+    pub contexts: usize,
+    pub configs: Vec<(&'static str, ModelConfig)>,
+    pub min_seconds: f64,
+    /// Skip cases whose estimated step takes longer than this on the backend.
+    pub max_seconds_per_step: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            chains: vec![64, 1024, 8192],
+            chains_per_episode: 16,
+            queries: 8,
+            contexts: 8,
+            configs: vec![
+                ("small", ModelConfig::small()),
+                ("paper", ModelConfig::paper()),
+            ],
+            min_seconds: 2.0,
+            max_seconds_per_step: 5.0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Row {
+    pub config: String,
+    pub chains: usize,
+    pub episodes: usize,
+    pub steps_timed: usize,
+    pub step_ms: f64,
+    pub chain_steps_per_s: f64,
+    /// FLOPs of one forward pass over all chains, per second of transformer time.
+    pub transformer_gflops: f64,
+    pub transformer_share: f64,
+    pub step_kernel_share: f64,
+    pub other_share: f64,
+    /// `gpu-timestamps` for the two parts (the whole step is always wall-clock) or `wall`.
+    pub timing: &'static str,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Report {
+    pub backend: String,
+    pub device: String,
+    pub rows: Vec<Row>,
+    pub skipped: Vec<String>,
+}
+
+/// FLOPs of one forward pass: per token and layer 24 d^2 (qkv, out, two feed-forward) plus
+/// attention 4 N d; the encoder MLP 2 (24 d + d^2) per token; the decoder 2 (d^2 + 10 d) per query.
+fn forward_flops(c: &ModelConfig, scenes: usize, nq: usize, nc: usize) -> f64 {
+    let (d, n) = (c.d as f64, (nq + nc) as f64);
+    let per_token = c.layers as f64 * (24.0 * d * d + 4.0 * n * d) + 2.0 * (24.0 * d + d * d);
+    scenes as f64 * (n * per_token + nq as f64 * 2.0 * (d * d + 10.0 * d))
+}
+
+/// A deterministic synthetic batch: benchmark inputs only need plausible magnitudes.
+fn synthetic_batch(episodes: usize, nq: usize, nc: usize) -> TokenBatch {
+    let value =
+        |i: usize, salt: usize| (((i * 7919 + salt * 104_729) % 2001) as f32 / 1000.0 - 1.0) * 0.5;
+    TokenBatch {
+        episodes,
+        query_tokens: nq,
+        context_tokens: nc,
+        query: (0..episodes * nq * TOKEN).map(|i| value(i, 1)).collect(),
+        context: (0..episodes * nc * TOKEN).map(|i| value(i, 2)).collect(),
+        query_mask: (0..episodes * nq)
+            .map(|i| (i % nq < nq - (i / nq) % 3) as u8)
+            .collect(),
+        context_mask: (0..episodes * nc)
+            .map(|i| (i % nc < nc - (i / nc) % 2) as u8)
+            .collect(),
+        meta: None,
+    }
+}
+
+/// Runs `f` `k` times and returns seconds per call: GPU time between the recording's first and
+/// last pass where the adapter has timestamps, else wall-clock to completion.
+fn time_per_call(dev: &Device, k: usize, f: &mut dyn FnMut() -> Result<()>) -> Result<(f64, bool)> {
+    let t = Instant::now();
+    for _ in 0..k {
+        f()?;
+    }
+    let gpu = match dev.gpu() {
+        Some(ctx) => ctx.submit_timed(),
+        None => None,
+    };
+    let wall = t.elapsed().as_secs_f64();
+    Ok(match gpu {
+        Some(g) => (g / k as f64, true),
+        None => (wall / k as f64, false),
+    })
+}
+
+pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
+    let expected_gflops = match dev.backend_name() {
+        "fallback" => 4.0,
+        "cpu" => 100.0,
+        _ => f64::INFINITY,
+    };
+    let (nq, nc) = (opts.queries, opts.contexts);
+    let mut rows = Vec::new();
+    let mut skipped = Vec::new();
+    for (name, config) in &opts.configs {
+        for &total in &opts.chains {
+            let chains = opts.chains_per_episode.min(total).max(1);
+            let episodes = total.div_ceil(chains);
+            let flops = forward_flops(config, episodes * chains, nq, nc);
+            let estimate = flops / (expected_gflops * 1e9);
+            if estimate > opts.max_seconds_per_step {
+                skipped.push(format!(
+                    "{name} with {total} chains: {:.0} GFLOP a step would take about {estimate:.0} s on {}",
+                    flops / 1e9,
+                    dev.backend_name()
+                ));
+                continue;
+            }
+            eprintln!("  {name}, {total} chains ({episodes} episodes x {chains})");
+            let weights = Weights::init(config.clone(), 1)?;
+            let model = Transformer::new(dev, &weights)?;
+            let batch = synthetic_batch(episodes, nq, nc);
+            let denoiser = BatchDenoiser::new(dev, &model, &batch, chains)?;
+            let schedule = Schedule::new(config.schedule)?;
+            let x_big_t = dev.upload(&batch.x_big_t(), &[episodes, nq, STATE])?;
+            let mask: Vec<u32> = batch.query_mask.iter().map(|&m| m as u32).collect();
+            let mask = dev.upload(&mask, &[episodes, nq])?;
+            let states: Vec<f32> = (0..episodes * chains)
+                .flat_map(|s| batch.x_big_t()[(s / chains) * nq * STATE..][..nq * STATE].to_vec())
+                .collect();
+            let x0: Tensor = dev.upload(&states, &[episodes, chains, nq, STATE])?;
+            let coef = StepCoefficients::new(&schedule, 500, 495, 1.0);
+            let noise = NoiseSource {
+                key: [1, 2],
+                step_index: 7,
+                first_episode: 0,
+            };
+            let full_step = |x: &Tensor| -> Result<Tensor> {
+                let out = denoiser.predict(dev, x, 500)?;
+                reverse_step(dev, coef, noise, x, &out, &x_big_t, &mask)
+            };
+            // Warm-up: pipelines, pools, caches; its time sets how many steps to measure.
+            let t = Instant::now();
+            let warm = full_step(&x0)?;
+            dev.to_vec(&warm)?;
+            let k = ((opts.min_seconds / t.elapsed().as_secs_f64()).ceil() as usize).clamp(2, 200);
+            // Whole steps, chained as in the sampler, wall-clock to completion.
+            let t = Instant::now();
+            let mut x = x0.clone();
+            for _ in 0..k {
+                x = full_step(&x)?;
+            }
+            dev.to_vec(&x)?;
+            let step = t.elapsed().as_secs_f64() / k as f64;
+            let (transformer, gpu_timed) =
+                time_per_call(dev, k, &mut || denoiser.predict(dev, &x0, 500).map(drop))?;
+            let out = denoiser.predict(dev, &x0, 500)?;
+            let (kernel, _) = time_per_call(dev, k, &mut || {
+                reverse_step(dev, coef, noise, &x0, &out, &x_big_t, &mask).map(drop)
+            })?;
+            rows.push(Row {
+                config: name.to_string(),
+                chains: episodes * chains,
+                episodes,
+                steps_timed: k,
+                step_ms: step * 1e3,
+                chain_steps_per_s: (episodes * chains) as f64 / step,
+                transformer_gflops: flops / transformer / 1e9,
+                transformer_share: transformer / step,
+                step_kernel_share: kernel / step,
+                other_share: (1.0 - (transformer + kernel) / step).max(0.0),
+                timing: if gpu_timed { "gpu-timestamps" } else { "wall" },
+            });
+        }
+    }
+    Ok(Report {
+        backend: dev.backend_name().to_string(),
+        device: dev.describe(),
+        rows,
+        skipped,
+    })
+}
+
+impl Report {
+    pub fn to_table(&self) -> String {
+        let header = [
+            "config",
+            "chains",
+            "episodes",
+            "steps",
+            "ms/step",
+            "chain-steps/s",
+            "transformer GFLOP/s",
+            "transformer %",
+            "step kernel %",
+            "other %",
+            "timing",
+        ];
+        let rows: Vec<Vec<String>> = self
+            .rows
+            .iter()
+            .map(|r| {
+                vec![
+                    r.config.clone(),
+                    r.chains.to_string(),
+                    r.episodes.to_string(),
+                    r.steps_timed.to_string(),
+                    format!("{:.2}", r.step_ms),
+                    format!("{:.0}", r.chain_steps_per_s),
+                    format!("{:.1}", r.transformer_gflops),
+                    format!("{:.1}", 100.0 * r.transformer_share),
+                    format!("{:.1}", 100.0 * r.step_kernel_share),
+                    format!("{:.1}", 100.0 * r.other_share),
+                    r.timing.to_string(),
+                ]
+            })
+            .collect();
+        let mut out = format!("backend: {}\n\n", self.device);
+        out.push_str(&table(&header, &rows));
+        for s in &self.skipped {
+            out.push_str(&format!("\nskipped: {s}"));
+        }
+        out
+    }
+}
