@@ -5,6 +5,7 @@
 mod attention;
 mod backend;
 mod bridge;
+mod cli;
 mod common;
 mod elementwise;
 mod linear;

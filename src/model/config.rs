@@ -99,7 +99,11 @@ impl ModelConfig {
                 self.format_version
             ));
         }
-        if self.d == 0 || self.d % 2 != 0 || self.heads == 0 || self.d % self.heads != 0 {
+        if self.d == 0
+            || !self.d.is_multiple_of(2)
+            || self.heads == 0
+            || !self.d.is_multiple_of(self.heads)
+        {
             return bad(format!(
                 "d = {} must be even and a multiple of h = {}",
                 self.d, self.heads

@@ -112,7 +112,10 @@ impl Transformer {
         episodes: usize,
         chains: usize,
     ) -> Result<SceneLayout> {
-        if episodes == 0 || query_mask.len() % episodes != 0 || context_mask.len() % episodes != 0 {
+        if episodes == 0
+            || !query_mask.len().is_multiple_of(episodes)
+            || !context_mask.len().is_multiple_of(episodes)
+        {
             return Err(shape_err!(
                 "layout",
                 "masks do not split into {episodes} episodes"

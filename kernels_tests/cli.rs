@@ -1,0 +1,152 @@
+//! The command line end to end on the native backend: init, eps, sample, schedule, and errors
+//! that name the bad file.
+
+use crate::common::*;
+use crate::model::random_batch;
+use std::path::Path;
+use std::process::Command;
+use unshuffle::io::npy;
+
+fn unshuffle(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_unshuffle"))
+        .args(["--backend", "cpu"])
+        .args(args)
+        .output()
+        .expect("run unshuffle")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = unshuffle(args);
+    assert!(
+        out.status.success(),
+        "unshuffle {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn init_eps_and_sample_write_their_files() {
+    let dir = std::env::temp_dir().join(format!("unshuffle-cli-{}", std::process::id()));
+    let (mut rng, _) = rng("cli batch");
+    let batch = random_batch(&mut rng, 3, 4, 5);
+    batch.write(&dir.join("batch")).unwrap();
+    let p = |name: &str| dir.join(name).to_string_lossy().to_string();
+    ok(&[
+        "init",
+        "--config",
+        "small",
+        "--seed",
+        "3",
+        "--out",
+        &p("w.safetensors"),
+    ]);
+    ok(&[
+        "eps",
+        "--weights",
+        &p("w.safetensors"),
+        "--batch",
+        &p("batch"),
+        "--t",
+        "500",
+        "--out",
+        &p("eps.npy"),
+    ]);
+    let eps = npy::read_f32(&dir.join("eps.npy"), 3).unwrap();
+    assert_eq!(eps.shape, [3, 4, 10]);
+    ok(&[
+        "sample",
+        "--weights",
+        &p("w.safetensors"),
+        "--batch",
+        &p("batch"),
+        "--sample-steps",
+        "5",
+        "--chains",
+        "2",
+        "--seed",
+        "9",
+        "--out",
+        &p("out"),
+    ]);
+    let read = |name: &str, rank| {
+        npy::read_f32(&Path::new(&p("out")).join(name), rank)
+            .unwrap()
+            .shape
+    };
+    assert_eq!(read("x0.npy", 4), [3, 2, 4, 10]);
+    assert_eq!(read("x0_mean.npy", 3), [3, 4, 10]);
+    assert_eq!(read("spread.npy", 2), [3, 4]);
+    // The same seed gives the same chains.
+    let first = npy::read_f32(&dir.join("out/x0.npy"), 4).unwrap();
+    ok(&[
+        "sample",
+        "--weights",
+        &p("w.safetensors"),
+        "--batch",
+        &p("batch"),
+        "--sample-steps",
+        "5",
+        "--chains",
+        "2",
+        "--seed",
+        "9",
+        "--out",
+        &p("out"),
+    ]);
+    assert_eq!(npy::read_f32(&dir.join("out/x0.npy"), 4).unwrap(), first);
+
+    // A broken input names its file and fails without a panic.
+    std::fs::write(dir.join("batch/context_mask.npy"), b"not numpy").unwrap();
+    let out = unshuffle(&[
+        "eps",
+        "--weights",
+        &p("w.safetensors"),
+        "--batch",
+        &p("batch"),
+        "--t",
+        "1",
+        "--out",
+        &p("e.npy"),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("context_mask.npy") && !err.contains("panicked"),
+        "{err}"
+    );
+    let out = unshuffle(&[
+        "sample",
+        "--weights",
+        &p("w.safetensors"),
+        "--batch",
+        &p("batch"),
+        "--sample-steps",
+        "2",
+        "--out",
+        &p("o"),
+    ]);
+    assert!(!out.status.success());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn schedule_prints_the_step_list_as_json() {
+    let out = ok(&[
+        "schedule",
+        "--timesteps",
+        "1000",
+        "--sample-steps",
+        "10",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["m"].as_array().unwrap().len(), 1000);
+    assert_eq!(
+        v["steps"],
+        serde_json::json!([999, 874, 749, 624, 499, 374, 249, 124, 1, 0])
+    );
+    assert_eq!(v["var"][0].as_f64().unwrap() as f32, 0.001998);
+    let out = unshuffle(&["schedule", "--sample-steps", "2"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("3..=1000"));
+}
