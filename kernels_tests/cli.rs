@@ -96,6 +96,44 @@ fn init_eps_and_sample_write_their_files() {
     ]);
     assert_eq!(npy::read_f32(&dir.join("out/x0.npy"), 4).unwrap(), first);
 
+    // The pointer decoder also writes the chain-averaged assignment probabilities.
+    ok(&[
+        "init",
+        "--config",
+        "small",
+        "--decoder",
+        "pointer",
+        "--out",
+        &p("wp.safetensors"),
+    ]);
+    ok(&[
+        "sample",
+        "--weights",
+        &p("wp.safetensors"),
+        "--batch",
+        &p("batch"),
+        "--sample-steps",
+        "4",
+        "--chains",
+        "2",
+        "--out",
+        &p("outp"),
+    ]);
+    let assign = npy::read_f32(&dir.join("outp/assign.npy"), 3).unwrap();
+    assert_eq!(assign.shape, [3, 4, 6]);
+    for (row, p) in assign.data.chunks(6).enumerate() {
+        let total: f32 = p.iter().sum();
+        let real = batch.query_mask[row] != 0;
+        assert!(
+            if real {
+                (total - 1.0).abs() < 1e-5
+            } else {
+                total == 0.0
+            },
+            "row {row}: {total}"
+        );
+    }
+
     // A broken input names its file and fails without a panic.
     std::fs::write(dir.join("batch/context_mask.npy"), b"not numpy").unwrap();
     let out = unshuffle(&[

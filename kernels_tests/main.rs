@@ -2,6 +2,9 @@
 //! native backend, on random inputs drawn afresh per case, with outputs poisoned (NaN) so an
 //! element a kernel fails to write fails the test.
 
+// References index several arrays by the same loop variable; iterator chains would hide that.
+#![allow(clippy::needless_range_loop)]
+
 mod attention;
 mod backend;
 mod bridge;

@@ -3,9 +3,10 @@
 
 use crate::common::*;
 use rand::{rngs::StdRng, Rng};
+use unshuffle::bridge::{Objective, Schedule};
 use unshuffle::io::tokens::{TokenBatch, TOKEN};
 use unshuffle::model::transformer::step_embedding;
-use unshuffle::model::{tokens::assemble, ModelConfig, Transformer, Weights};
+use unshuffle::model::{tokens::assemble, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::ops::{attention, linear, norm};
 use unshuffle::{Activation, Device};
 
@@ -127,6 +128,10 @@ fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
         );
         let y = lin(&x[..nq * d], "decoder.0", nq, d, d, Activation::Gelu);
         let y = lin(&y, "decoder.2", nq, 10, d, Activation::None);
+        let y = match c.decoder {
+            Decoder::Regress => y,
+            Decoder::Pointer => pointer_reference(w, b, e, &x, &y, t, &mask),
+        };
         for k in 0..nq {
             let real = b.query_mask[e * nq + k] != 0;
             out.extend(
@@ -139,31 +144,107 @@ fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
     out
 }
 
-fn forward(dev: &Device, w: &Weights, b: &TokenBatch, t: usize) -> Vec<f32> {
+/// The model's output `[E, 1, Nq, 10]` with x_t = x_T, and its assignment probabilities.
+/// The pointer decoder of SPEC section 6 in f64 for one episode, x_t = x_T (the query tokens'
+/// first 10 slots), all token slots kept.
+fn pointer_reference(
+    w: &Weights,
+    b: &TokenBatch,
+    e: usize,
+    h: &[f64],
+    dec: &[f64],
+    t: usize,
+    mask: &[u32],
+) -> Vec<f64> {
+    let c = &w.config;
+    let (d, nq, nc) = (c.d, b.query_tokens, b.context_tokens);
+    let p = |name: &str| &w.get(name).data[..];
+    let dense = |x: &[f64], name: &str, out: usize| -> Vec<f64> {
+        (0..out)
+            .map(|o| {
+                p(&format!("{name}.bias"))[o] as f64
+                    + (0..d)
+                        .map(|k| p(&format!("{name}.weight"))[o * d + k] as f64 * x[k])
+                        .sum::<f64>()
+            })
+            .collect()
+    };
+    let schedule = Schedule::new(c.schedule).unwrap();
+    let [alpha, beta, gamma] = c.objective.output_coefficients(&schedule, t);
+    let token = |k: usize| -> &[f32] {
+        if k < nq {
+            &b.query[(e * nq + k) * TOKEN..][..TOKEN]
+        } else {
+            &b.context[(e * nc + k - nq) * TOKEN..][..TOKEN]
+        }
+    };
+    let mut out = vec![0.0; nq * 10];
+    for i in 0..nq {
+        let hq = &h[i * d..][..d];
+        let q = dense(hq, "pointer.query", d);
+        let stay = dense(hq, "pointer.stay", 1)[0];
+        let mut scores: Vec<Option<f64>> = (0..nc)
+            .map(|j| {
+                (mask[nq + j] != 0).then(|| {
+                    let k = dense(&h[(nq + j) * d..][..d], "pointer.key", d);
+                    q.iter().zip(&k).map(|(a, b)| a * b).sum::<f64>() / (d as f64).sqrt()
+                })
+            })
+            .collect();
+        scores.push(Some(stay));
+        let max = scores
+            .iter()
+            .flatten()
+            .cloned()
+            .fold(f64::NEG_INFINITY, f64::max);
+        let ex: Vec<f64> = scores
+            .iter()
+            .map(|s| s.map_or(0.0, |v| (v - max).exp()))
+            .collect();
+        let total: f64 = ex.iter().sum();
+        for s in 0..10 {
+            let mut x0 = ex[nc] / total * token(i)[10 + s] as f64 + 0.1 * dec[i * 10 + s];
+            for j in 0..nc {
+                x0 += ex[j] / total * token(nq + j)[10 + s] as f64;
+            }
+            let xt = token(i)[s] as f64;
+            out[i * 10 + s] = alpha * xt + beta * xt + gamma * x0;
+        }
+    }
+    out
+}
+
+fn forward_both(
+    dev: &Device,
+    w: &Weights,
+    b: &TokenBatch,
+    t: usize,
+) -> (Vec<f32>, Option<Vec<f32>>) {
     let model = Transformer::new(dev, w).unwrap();
-    let layout = model
-        .layout(dev, &b.query_mask, &b.context_mask, b.episodes, 1)
+    let scenes = model.scenes(dev, b, 1).unwrap();
+    let x_t = dev
+        .upload(&b.x_big_t(), &[b.episodes, 1, b.query_tokens, 10])
         .unwrap();
-    let x_t: Vec<f32> = b.x_big_t();
-    let tokens = assemble(
-        dev,
-        &dev.upload(&x_t, &[b.episodes, 1, b.query_tokens, 10])
-            .unwrap(),
-        &dev.upload(&b.query, &[b.episodes, b.query_tokens, TOKEN])
-            .unwrap(),
-        &dev.upload(&b.context, &[b.episodes, b.context_tokens, TOKEN])
-            .unwrap(),
-        w.config.slot_bits(),
+    let (out, p) = model.forward(dev, &scenes, &x_t, t).unwrap();
+    (
+        dev.to_vec(&out).unwrap(),
+        p.map(|p| dev.to_vec(&p).unwrap()),
     )
-    .unwrap();
-    dev.to_vec(&model.forward(dev, &layout, &tokens, t).unwrap())
-        .unwrap()
+}
+
+fn forward(dev: &Device, w: &Weights, b: &TokenBatch, t: usize) -> Vec<f32> {
+    forward_both(dev, w, b, t).0
 }
 
 /// Tolerance 1e-4 relative: two layers of f32 linear, norm and attention (each ~1e-6..1e-5).
-fn check_forward(dev: &Device, name: &str) {
-    let (mut rng, seed) = rng(&format!("model forward {name}"));
-    let w = Weights::init(tiny(), rng.random()).unwrap();
+fn check_forward(dev: &Device, name: &str, decoder: Decoder, objective: Objective) {
+    let (mut rng, seed) = rng(&format!("model forward {name} {decoder:?} {objective:?}"));
+    let config = ModelConfig {
+        decoder,
+        objective,
+        ..tiny()
+    };
+    let w = Weights::init(config, rng.random()).unwrap();
     let b = random_batch(&mut rng, 3, 4, 6);
     let t = rng.random_range(0..1000);
     let got = forward(dev, &w, &b, t);
@@ -171,15 +252,65 @@ fn check_forward(dev: &Device, name: &str) {
     assert_close(&format!("forward {name} t={t}"), seed, &got, &want, 1e-4);
 }
 
+const VARIANTS: [(Decoder, Objective); 4] = [
+    (Decoder::Regress, Objective::Grad),
+    (Decoder::Pointer, Objective::Grad),
+    (Decoder::Pointer, Objective::Noise),
+    (Decoder::Pointer, Objective::Ysubx),
+];
+
 #[test]
 fn forward_cpu_matches_the_f64_composition() {
-    check_forward(&cpu(), "cpu");
+    for (decoder, objective) in VARIANTS {
+        check_forward(&cpu(), "cpu", decoder, objective);
+    }
 }
 
 #[test]
 fn forward_fallback_matches_the_f64_composition() {
     if let Some(dev) = fallback() {
-        check_forward(&dev, "fallback");
+        for (decoder, objective) in VARIANTS {
+            check_forward(&dev, "fallback", decoder, objective);
+        }
+    }
+}
+
+#[test]
+fn pointer_assignments_are_distributions_over_real_partners() {
+    let (mut rng, seed) = rng("pointer assignment");
+    let w = Weights::init(
+        ModelConfig {
+            decoder: Decoder::Pointer,
+            ..tiny()
+        },
+        4,
+    )
+    .unwrap();
+    let b = random_batch(&mut rng, 3, 4, 6);
+    let mut devices = vec![cpu()];
+    devices.extend(fallback());
+    for dev in &devices {
+        let p = forward_both(dev, &w, &b, 0)
+            .1
+            .expect("pointer decoder gives p");
+        let width = b.context_tokens + 1;
+        for (row, pr) in p.chunks(width).enumerate() {
+            let (e, k) = (row / b.query_tokens, row % b.query_tokens);
+            let total: f32 = pr.iter().sum();
+            if b.query_mask[e * b.query_tokens + k] == 0 {
+                assert_eq!(total, 0.0, "padded query row {row} (seed {seed})");
+                continue;
+            }
+            assert!(
+                (total - 1.0).abs() < 1e-5,
+                "row {row} sums to {total} (seed {seed})"
+            );
+            for j in 0..b.context_tokens {
+                if b.context_mask[e * b.context_tokens + j] == 0 {
+                    assert_eq!(pr[j], 0.0, "padded context {j} has mass (seed {seed})");
+                }
+            }
+        }
     }
 }
 

@@ -88,7 +88,7 @@ enum Command {
         chains: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Directory for x0.npy, x0_mean.npy, spread.npy.
+        /// Directory for x0.npy, x0_mean.npy, spread.npy (and assign.npy for the pointer decoder).
         #[arg(long)]
         out: PathBuf,
     },
@@ -224,6 +224,13 @@ fn run(cli: Cli) -> CliResult {
             npy::write(&out.join("x0.npy"), &[b, c, nq, 10], &result.x0)?;
             npy::write(&out.join("x0_mean.npy"), &[b, nq, 10], &result.mean)?;
             npy::write(&out.join("spread.npy"), &[b, nq], &result.spread)?;
+            if let Some(p) = &result.assignment {
+                npy::write(
+                    &out.join("assign.npy"),
+                    &[b, nq, batch.context_tokens + 1],
+                    p,
+                )?;
+            }
             let secs = t0.elapsed().as_secs_f64();
             eprintln!(
                 "{b} episodes x {c} chains x {sample_steps} steps in {secs:.2} s on {} ({:.0} chain-steps/s); wrote {}",

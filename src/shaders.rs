@@ -24,6 +24,7 @@ pub static FILL: Shader = shader!("fill");
 pub static RANDOM: Shader = shader!("random", "philox");
 pub static BRIDGE: Shader = shader!("bridge", "philox");
 pub static TOKENS: Shader = shader!("tokens");
+pub static POINTER: Shader = shader!("pointer");
 
 /// Every program the engine compiles.
 pub static ALL: &[&Shader] = &[
@@ -36,6 +37,7 @@ pub static ALL: &[&Shader] = &[
     &RANDOM,
     &BRIDGE,
     &TOKENS,
+    &POINTER,
 ];
 
 /// Files in `shaders/` that are only prepended to others (not programs of their own).

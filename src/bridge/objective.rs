@@ -79,7 +79,18 @@ impl Objective {
         }) as f32
     }
 
-    /// The output that the x0 estimate `x0_hat` corresponds to (the pointer decoder's form).
+    /// (alpha, beta, gamma) with output = alpha x_t + beta x_T + gamma x0_hat at step t: the
+    /// form the pointer decoder turns its x0 estimate into.
+    pub fn output_coefficients(self, schedule: &Schedule, t: usize) -> [f64; 3] {
+        let (m, s) = (schedule.m(t), schedule.var(t).sqrt());
+        match self {
+            Objective::Grad => [1.0, 0.0, -1.0],
+            Objective::Noise => [1.0 / s, -m / s, -(1.0 - m) / s],
+            Objective::Ysubx => [0.0, 1.0, -1.0],
+        }
+    }
+
+    /// The output that the x0 estimate `x0_hat` corresponds to.
     pub fn from_x0_hat(
         self,
         schedule: &Schedule,
@@ -88,13 +99,8 @@ impl Objective {
         x_big_t: f32,
         x0_hat: f32,
     ) -> f32 {
-        let (m, s) = (schedule.m(t), schedule.var(t).sqrt());
-        let (xt, xb, x0) = (x_t as f64, x_big_t as f64, x0_hat as f64);
-        (match self {
-            Objective::Grad => xt - x0,
-            Objective::Noise => (xt - (1.0 - m) * x0 - m * xb) / s,
-            Objective::Ysubx => xb - x0,
-        }) as f32
+        let [a, b, g] = self.output_coefficients(schedule, t);
+        (a * x_t as f64 + b * x_big_t as f64 + g * x0_hat as f64) as f32
     }
 }
 

@@ -140,6 +140,9 @@ pub struct SampleOutput {
     pub mean: Vec<f32>,
     /// RMS distance of the chains' means mu~ from their average, in metres `[episodes, tokens]`.
     pub spread: Vec<f32>,
+    /// With the pointer decoder: the chain-averaged assignment probabilities of the final step
+    /// `[episodes, tokens, contexts + 1]` (last column: stay).
+    pub assignment: Option<Vec<f32>>,
 }
 
 impl SampleOutput {
@@ -175,6 +178,7 @@ impl SampleOutput {
             x0,
             mean,
             spread,
+            assignment: None,
         }
     }
 }

@@ -2,29 +2,29 @@
 //! adapter that lets the bridge sampler run it over every chain.
 
 pub mod config;
+pub mod pointer;
 pub mod tokens;
 pub mod transformer;
 pub mod weights;
 
 pub use config::{Decoder, ModelConfig};
-pub use transformer::{SceneLayout, Transformer};
+pub use transformer::{Scenes, Transformer};
 pub use weights::Weights;
 
 use crate::backend::Device;
 use crate::bridge::{Denoiser, Objective, SampleOutput, Sampler, SamplerConfig, Schedule, STATE};
 use crate::error::Result;
-use crate::io::tokens::{TokenBatch, TOKEN};
+use crate::io::tokens::TokenBatch;
 use crate::tensor::Tensor;
+use std::cell::RefCell;
 
 /// The transformer over a token batch's episodes, each repeated over `chains` chains: the
-/// sampler's [`Denoiser`].
+/// sampler's [`Denoiser`]. With the pointer decoder it keeps the assignment probabilities of
+/// the last call at t = 0 (the sampler's final step).
 pub struct BatchDenoiser<'a> {
     model: &'a Transformer,
-    layout: SceneLayout,
-    query: Tensor,
-    context: Tensor,
-    episodes: usize,
-    chains: usize,
+    scenes: Scenes,
+    final_assignment: RefCell<Option<Tensor>>,
 }
 
 impl<'a> BatchDenoiser<'a> {
@@ -34,15 +34,16 @@ impl<'a> BatchDenoiser<'a> {
         batch: &TokenBatch,
         chains: usize,
     ) -> Result<Self> {
-        let (e, nq, nc) = (batch.episodes, batch.query_tokens, batch.context_tokens);
         Ok(Self {
             model,
-            layout: model.layout(dev, &batch.query_mask, &batch.context_mask, e, chains)?,
-            query: dev.upload(&batch.query, &[e, nq, TOKEN])?,
-            context: dev.upload(&batch.context, &[e, nc, TOKEN])?,
-            episodes: e,
-            chains,
+            scenes: model.scenes(dev, batch, chains)?,
+            final_assignment: RefCell::new(None),
         })
+    }
+
+    /// The pointer decoder's p `[E*C*Nq, Nc+1]` of the last prediction at t = 0, if any.
+    pub fn final_assignment(&self) -> Option<Tensor> {
+        self.final_assignment.borrow().clone()
     }
 }
 
@@ -52,17 +53,11 @@ impl Denoiser for BatchDenoiser<'_> {
     }
 
     fn predict(&self, dev: &Device, x_t: &Tensor, t: usize) -> Result<Tensor> {
-        let tokens = tokens::assemble(
-            dev,
-            x_t,
-            &self.query,
-            &self.context,
-            self.model.config.slot_bits(),
-        )?;
-        let out = self.model.forward(dev, &self.layout, &tokens, t)?;
-        Ok(out
-            .reshape(&[self.episodes, self.chains, self.layout.queries, STATE])
-            .expect("len"))
+        let (out, p) = self.model.forward(dev, &self.scenes, x_t, t)?;
+        if t == 0 {
+            *self.final_assignment.borrow_mut() = p;
+        }
+        Ok(out)
     }
 }
 
@@ -103,7 +98,9 @@ pub fn sample_batch(
         config,
     };
     let step = episodes_per_chunk(dev, model, batch, config.chains);
-    let mut x0 = Vec::with_capacity(batch.episodes * config.chains * batch.query_tokens * STATE);
+    let (nq, width) = (batch.query_tokens, batch.context_tokens + 1);
+    let mut x0 = Vec::with_capacity(batch.episodes * config.chains * nq * STATE);
+    let mut assignment: Option<Vec<f32>> = None;
     for start in (0..batch.episodes).step_by(step) {
         let part = batch.slice(start..(start + step).min(batch.episodes));
         let denoiser = BatchDenoiser::new(dev, model, &part, config.chains)?;
@@ -112,15 +109,29 @@ pub fn sample_batch(
         let mask = dev.upload(&mask, &[part.episodes, part.query_tokens])?;
         let x = sampler.run(dev, &denoiser, &x_big_t, &mask, first_episode + start)?;
         x0.extend(dev.to_vec(&x)?);
+        if let Some(p) = denoiser.final_assignment() {
+            // Chain average of p: [E*C*Nq, Nc+1] -> [E, Nq, Nc+1].
+            let p = dev.to_vec(&p)?;
+            let c_n = config.chains;
+            let out = assignment.get_or_insert_with(Vec::new);
+            for e in 0..part.episodes {
+                for k in 0..nq {
+                    for j in 0..width {
+                        let sum: f32 = (0..c_n)
+                            .map(|c| p[((e * c_n + c) * nq + k) * width + j])
+                            .sum();
+                        out.push(sum / c_n as f32);
+                    }
+                }
+            }
+        }
         on_chunk(start + part.episodes);
     }
     let scale = batch
         .meta
         .as_ref()
         .map_or(model.config.position_scale, |m| m.position_scale);
-    Ok(SampleOutput::aggregate(
-        x0,
-        [batch.episodes, config.chains, batch.query_tokens],
-        scale,
-    ))
+    let mut out = SampleOutput::aggregate(x0, [batch.episodes, config.chains, nq], scale);
+    out.assignment = assignment;
+    Ok(out)
 }
