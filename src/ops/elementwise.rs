@@ -158,12 +158,11 @@ fn exp_f32(x: f32) -> f32 {
     }
 }
 
-/// Exact-erf GELU in f32 (the native backend's): x/2 erfc(-x/sqrt 2), with erfc from Numerical
-/// Recipes' Chebyshev fit (fractional error < 1.2e-7), the same formula as `shaders/gelu.wgsl`.
-/// Branch-free, so it vectorises.
+/// erfc(x) in f32 by Numerical Recipes' Chebyshev fit (fractional error < 1.2e-7), the same
+/// formula as `shaders/gelu.wgsl`. Branch-free, so loops over it vectorise.
 #[inline(always)]
-pub fn gelu_f32(x: f32) -> f32 {
-    let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
+fn erfc_f32(x: f32) -> f32 {
+    let z = x.abs();
     let t = 1.0 / (1.0 + 0.5 * z);
     let poly = -1.265_512_2
         + t * (1.000_023_7
@@ -173,10 +172,24 @@ pub fn gelu_f32(x: f32) -> f32 {
                         + t * (0.278_868_07
                             + t * (-1.135_204
                                 + t * (1.488_515_9 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    // r = erfc(|x|/sqrt 2); erfc(-x/sqrt 2) is r for x <= 0 and 2 - r for x > 0.
     let r = t * exp_f32(-z * z + poly);
-    let erfc = if x > 0.0 { 2.0 - r } else { r };
-    0.5 * x * erfc
+    if x < 0.0 {
+        2.0 - r
+    } else {
+        r
+    }
+}
+
+/// Exact-erf GELU in f32 (the native backend's): x/2 erfc(-x/sqrt 2).
+#[inline(always)]
+pub fn gelu_f32(x: f32) -> f32 {
+    0.5 * x * erfc_f32(-std::f32::consts::FRAC_1_SQRT_2 * x)
+}
+
+/// d gelu / dx = Phi(x) + x phi(x), with Phi(x) = erfc(-x/sqrt 2)/2.
+pub fn gelu_grad_f32(x: f32) -> f32 {
+    const INV_SQRT_2PI: f32 = 0.398_942_3;
+    0.5 * erfc_f32(-std::f32::consts::FRAC_1_SQRT_2 * x) + x * INV_SQRT_2PI * exp_f32(-0.5 * x * x)
 }
 
 /// GELU over a slice in place, compiled for the widest vector unit the CPU has.

@@ -337,3 +337,68 @@ pub fn reference(
     }
     y
 }
+
+// ---------------------------------------------------------------------------------------------
+// Backward (native backend; the WGSL twins are a later issue)
+
+/// Gradients of y = act(x W^T + b).
+pub struct LinearGrads {
+    /// `[m, k]`.
+    pub dx: Vec<f32>,
+    /// `[n, k]`.
+    pub dw: Vec<f32>,
+    /// `[n]`.
+    pub db: Vec<f32>,
+}
+
+/// `[rows, cols]` -> `[cols, rows]`.
+pub fn transpose(a: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0f32; a.len()];
+    if rows == 0 || cols == 0 {
+        return t;
+    }
+    t.par_chunks_mut(rows).enumerate().for_each(|(c, out)| {
+        for (r, o) in out.iter_mut().enumerate() {
+            *o = a[r * cols + c];
+        }
+    });
+    t
+}
+
+/// Backward of [`Device::linear`] on host data: `z` is the pre-activation x W^T + b (needed
+/// for GELU, ignored otherwise), `dy` the gradient of the output. The products run on the
+/// native GEMM: dx = dz W, dW = dz^T x, db = column sums of dz (in fixed row order).
+pub fn backward(
+    x: &[f32],
+    w: &[f32],
+    z: &[f32],
+    dy: &[f32],
+    [m, n, k]: [usize; 3],
+    act: Activation,
+) -> LinearGrads {
+    let dz: Vec<f32> = match act {
+        Activation::None => dy.to_vec(),
+        Activation::Gelu => dy
+            .iter()
+            .zip(z)
+            .map(|(&g, &v)| g * crate::ops::elementwise::gelu_grad_f32(v))
+            .collect(),
+    };
+    let cpu = CpuDevice::default();
+    let dx = native(&cpu, &dz, &transpose(w, n, k), None, [m, k, n], Activation::None);
+    let dw = native(
+        &cpu,
+        &transpose(&dz, m, n),
+        &transpose(x, m, k),
+        None,
+        [n, k, m],
+        Activation::None,
+    );
+    let mut db = vec![0.0f32; n];
+    for row in dz.chunks(n.max(1)) {
+        for (b, &g) in db.iter_mut().zip(row) {
+            *b += g;
+        }
+    }
+    LinearGrads { dx, dw, db }
+}

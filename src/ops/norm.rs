@@ -104,3 +104,58 @@ pub fn reference(x: &[f32], gamma: &[f32], beta: &[f32], d: usize, eps: f64) -> 
     }
     y
 }
+
+/// Gradients of LayerNorm.
+pub struct NormGrads {
+    pub dx: Vec<f32>,
+    pub dgamma: Vec<f32>,
+    pub dbeta: Vec<f32>,
+}
+
+/// Rows per partial sum of dgamma and dbeta: fixed, so the sums do not depend on threads.
+const GRAD_ROWS: usize = 64;
+
+/// Backward of [`Device::layer_norm`] on host data (statistics recomputed from x):
+/// dx = inv (dxhat - mean(dxhat) - xhat mean(dxhat xhat)), dxhat = dy gamma.
+pub fn backward(x: &[f32], gamma: &[f32], dy: &[f32], d: usize, eps: f32) -> NormGrads {
+    let mut dx = vec![0.0f32; x.len()];
+    if d == 0 {
+        return NormGrads { dx, dgamma: vec![], dbeta: vec![] };
+    }
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
+        .par_chunks_mut(GRAD_ROWS * d)
+        .enumerate()
+        .map(|(chunk, dxc)| {
+            let (mut dg, mut db) = (vec![0.0f32; d], vec![0.0f32; d]);
+            for (r, dxr) in dxc.chunks_mut(d).enumerate() {
+                let row = chunk * GRAD_ROWS + r;
+                let (xr, gr) = (&x[row * d..][..d], &dy[row * d..][..d]);
+                let shift = xr[0];
+                let mean = shift + xr.iter().map(|&v| v - shift).sum::<f32>() / d as f32;
+                let var = xr.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+                let inv = 1.0 / (var + eps).sqrt();
+                let (mut m1, mut m2) = (0.0f32, 0.0f32);
+                for c in 0..d {
+                    let xhat = (xr[c] - mean) * inv;
+                    let g = gr[c] * gamma[c];
+                    m1 += g;
+                    m2 += g * xhat;
+                    dg[c] += gr[c] * xhat;
+                    db[c] += gr[c];
+                }
+                let (m1, m2) = (m1 / d as f32, m2 / d as f32);
+                for c in 0..d {
+                    let xhat = (xr[c] - mean) * inv;
+                    dxr[c] = inv * (gr[c] * gamma[c] - m1 - xhat * m2);
+                }
+            }
+            (dg, db)
+        })
+        .collect();
+    let (mut dgamma, mut dbeta) = (vec![0.0f32; d], vec![0.0f32; d]);
+    for (dg, db) in partials {
+        dgamma.iter_mut().zip(&dg).for_each(|(a, b)| *a += b);
+        dbeta.iter_mut().zip(&db).for_each(|(a, b)| *a += b);
+    }
+    NormGrads { dx, dgamma, dbeta }
+}

@@ -164,3 +164,17 @@ pub fn scatter_reference(src: &[f32], d: usize, idx: &[u32], rows: usize) -> Vec
     }
     out
 }
+
+/// Backward of [`Device::gather_rows`]: dsrc `[rows, d]` with dout's row r added to row idx[r]
+/// (in ascending r, so repeated indices sum deterministically).
+pub fn gather_backward(dout: &[f32], idx: &[u32], rows: usize, d: usize) -> Vec<f32> {
+    let mut dsrc = vec![0.0f32; rows * d];
+    for (r, &i) in idx.iter().enumerate() {
+        if (i as usize) < rows {
+            for c in 0..d {
+                dsrc[i as usize * d + c] += dout[r * d + c];
+            }
+        }
+    }
+    dsrc
+}
