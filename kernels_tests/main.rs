@@ -11,6 +11,7 @@ mod bridge;
 mod cli;
 mod common;
 mod elementwise;
+mod grad;
 mod linear;
 mod model;
 mod norm;

@@ -222,40 +222,44 @@ pub fn backward(qkv: &[f32], mask: &[u32], dout: &[f32], dm: Dims) -> Vec<f32> {
     if n * d == 0 {
         return dqkv;
     }
-    dqkv.par_chunks_mut(n * 3 * d).enumerate().for_each(|(b, g)| {
-        let q = &qkv[b * n * 3 * d..][..n * 3 * d];
-        let m = &mask[b * n..][..n];
-        let o = &dout[b * n * d..][..n * d];
-        let keys: Vec<usize> = (0..n).filter(|&j| m[j] != 0).collect();
-        let at = |i: usize, part: usize, h: usize| &q[i * 3 * d + part * d + h * dh..][..dh];
-        for h in 0..dm.heads {
-            for i in (0..n).filter(|&i| m[i] != 0) {
-                let qi = at(i, 0, h);
-                let s: Vec<f32> = keys
-                    .iter()
-                    .map(|&j| qi.iter().zip(at(j, 1, h)).map(|(a, b)| a * b).sum::<f32>() * scale)
-                    .collect();
-                let max = s.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-                let e: Vec<f32> = s.iter().map(|v| (v - max).exp()).collect();
-                let total: f32 = e.iter().sum();
-                let p: Vec<f32> = e.iter().map(|v| v / total).collect();
-                let doi = &o[i * d + h * dh..][..dh];
-                let dp: Vec<f32> = keys
-                    .iter()
-                    .map(|&j| doi.iter().zip(at(j, 2, h)).map(|(a, b)| a * b).sum::<f32>())
-                    .collect();
-                let rowsum: f32 = p.iter().zip(&dp).map(|(a, b)| a * b).sum();
-                for (idx, &j) in keys.iter().enumerate() {
-                    let ds = p[idx] * (dp[idx] - rowsum) * scale;
-                    // dV_j += p_ij dO_i; dq_i += ds k_j; dk_j += ds q_i.
-                    for c in 0..dh {
-                        g[j * 3 * d + 2 * d + h * dh + c] += p[idx] * doi[c];
-                        g[i * 3 * d + h * dh + c] += ds * at(j, 1, h)[c];
-                        g[j * 3 * d + d + h * dh + c] += ds * qi[c];
+    dqkv.par_chunks_mut(n * 3 * d)
+        .enumerate()
+        .for_each(|(b, g)| {
+            let q = &qkv[b * n * 3 * d..][..n * 3 * d];
+            let m = &mask[b * n..][..n];
+            let o = &dout[b * n * d..][..n * d];
+            let keys: Vec<usize> = (0..n).filter(|&j| m[j] != 0).collect();
+            let at = |i: usize, part: usize, h: usize| &q[i * 3 * d + part * d + h * dh..][..dh];
+            for h in 0..dm.heads {
+                for i in (0..n).filter(|&i| m[i] != 0) {
+                    let qi = at(i, 0, h);
+                    let s: Vec<f32> = keys
+                        .iter()
+                        .map(|&j| {
+                            qi.iter().zip(at(j, 1, h)).map(|(a, b)| a * b).sum::<f32>() * scale
+                        })
+                        .collect();
+                    let max = s.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+                    let e: Vec<f32> = s.iter().map(|v| (v - max).exp()).collect();
+                    let total: f32 = e.iter().sum();
+                    let p: Vec<f32> = e.iter().map(|v| v / total).collect();
+                    let doi = &o[i * d + h * dh..][..dh];
+                    let dp: Vec<f32> = keys
+                        .iter()
+                        .map(|&j| doi.iter().zip(at(j, 2, h)).map(|(a, b)| a * b).sum::<f32>())
+                        .collect();
+                    let rowsum: f32 = p.iter().zip(&dp).map(|(a, b)| a * b).sum();
+                    for (idx, &j) in keys.iter().enumerate() {
+                        let ds = p[idx] * (dp[idx] - rowsum) * scale;
+                        // dV_j += p_ij dO_i; dq_i += ds k_j; dk_j += ds q_i.
+                        for c in 0..dh {
+                            g[j * 3 * d + 2 * d + h * dh + c] += p[idx] * doi[c];
+                            g[i * 3 * d + h * dh + c] += ds * at(j, 1, h)[c];
+                            g[j * 3 * d + d + h * dh + c] += ds * qi[c];
+                        }
                     }
                 }
             }
-        }
-    });
+        });
     dqkv
 }

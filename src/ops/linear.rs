@@ -385,7 +385,14 @@ pub fn backward(
             .collect(),
     };
     let cpu = CpuDevice::default();
-    let dx = native(&cpu, &dz, &transpose(w, n, k), None, [m, k, n], Activation::None);
+    let dx = native(
+        &cpu,
+        &dz,
+        &transpose(w, n, k),
+        None,
+        [m, k, n],
+        Activation::None,
+    );
     let dw = native(
         &cpu,
         &transpose(&dz, m, n),

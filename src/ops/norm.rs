@@ -120,7 +120,11 @@ const GRAD_ROWS: usize = 64;
 pub fn backward(x: &[f32], gamma: &[f32], dy: &[f32], d: usize, eps: f32) -> NormGrads {
     let mut dx = vec![0.0f32; x.len()];
     if d == 0 {
-        return NormGrads { dx, dgamma: vec![], dbeta: vec![] };
+        return NormGrads {
+            dx,
+            dgamma: vec![],
+            dbeta: vec![],
+        };
     }
     let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
         .par_chunks_mut(GRAD_ROWS * d)

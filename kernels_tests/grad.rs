@@ -1,0 +1,132 @@
+//! Backward passes of the native backend against central finite differences of the f64
+//! references, on small random shapes. For a random cotangent r the loss is L = sum r * y;
+//! each checked coordinate compares dL/dv from the backward pass with
+//! (L(v + h) - L(v - h)) / 2h, h = 1e-2 (truncation O(h^2) ~ 1e-4 relative for these smooth
+//! ops), to 2e-3 of the gradient's scale (its largest magnitude in the tensor).
+
+use crate::common::*;
+use rand::{rngs::StdRng, Rng};
+use unshuffle::ops::{attention, linear, norm, rows};
+use unshuffle::Activation;
+
+const H: f32 = 1e-2;
+const TOL: f64 = 2e-3;
+
+fn dot(r: &[f32], y: &[f64]) -> f64 {
+    r.iter().zip(y).map(|(&a, &b)| a as f64 * b).sum()
+}
+
+/// Checks `grad` (the backward pass's dL/dv) at 12 random coordinates of `v`.
+fn check(
+    what: &str,
+    seed: u64,
+    rng: &mut StdRng,
+    v: &[f32],
+    grad: &[f32],
+    loss: &dyn Fn(&[f32]) -> f64,
+) {
+    assert_eq!(v.len(), grad.len(), "{what}: gradient length");
+    let scale = grad.iter().fold(1e-6f32, |a, b| a.max(b.abs())) as f64;
+    for _ in 0..12 {
+        let i = rng.random_range(0..v.len());
+        let (mut up, mut down) = (v.to_vec(), v.to_vec());
+        up[i] += H;
+        down[i] -= H;
+        let fd = (loss(&up) - loss(&down)) / (up[i] as f64 - down[i] as f64);
+        let err = (fd - grad[i] as f64).abs() / scale;
+        assert!(err < TOL, "{what} (seed {seed}) coordinate {i}: backward {} vs fd {fd} ({err:.1e} of {scale:.2e})", grad[i]);
+    }
+}
+
+#[test]
+fn linear_backward_matches_finite_differences() {
+    for act in [Activation::None, Activation::Gelu] {
+        let (mut rng, seed) = rng(&format!("linear backward {act:?}"));
+        let (m, n, k) = (7, 5, 9);
+        let x = normal(&mut rng, m * k, 1.0);
+        let w = normal(&mut rng, n * k, 0.5);
+        let b = normal(&mut rng, n, 0.5);
+        let r = normal(&mut rng, m * n, 1.0);
+        let z: Vec<f32> = linear::reference(&x, &w, Some(&b), [m, n, k], Activation::None)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let g = linear::backward(&x, &w, &z, &r, [m, n, k], act);
+        let y = |x: &[f32], w: &[f32], b: &[f32]| {
+            dot(&r, &linear::reference(x, w, Some(b), [m, n, k], act))
+        };
+        check("linear dx", seed, &mut rng, &x, &g.dx, &|v| y(v, &w, &b));
+        check("linear dw", seed, &mut rng, &w, &g.dw, &|v| y(&x, v, &b));
+        check("linear db", seed, &mut rng, &b, &g.db, &|v| y(&x, &w, v));
+    }
+}
+
+#[test]
+fn layer_norm_backward_matches_finite_differences() {
+    let (mut rng, seed) = rng("layer_norm backward");
+    let (rows, d) = (70, 13);
+    let x = normal(&mut rng, rows * d, 1.0);
+    let gamma = normal(&mut rng, d, 1.0);
+    let beta = normal(&mut rng, d, 1.0);
+    let r = normal(&mut rng, rows * d, 1.0);
+    let g = norm::backward(&x, &gamma, &r, d, 1e-5);
+    let y = |x: &[f32], g: &[f32], b: &[f32]| dot(&r, &norm::reference(x, g, b, d, 1e-5));
+    check("layer_norm dx", seed, &mut rng, &x, &g.dx, &|v| {
+        y(v, &gamma, &beta)
+    });
+    check(
+        "layer_norm dgamma",
+        seed,
+        &mut rng,
+        &gamma,
+        &g.dgamma,
+        &|v| y(&x, v, &beta),
+    );
+    check("layer_norm dbeta", seed, &mut rng, &beta, &g.dbeta, &|v| {
+        y(&x, &gamma, v)
+    });
+}
+
+#[test]
+fn attention_backward_matches_finite_differences() {
+    let (mut rng, seed) = rng("attention backward");
+    let dims = attention::Dims {
+        batch: 3,
+        tokens: 6,
+        d: 8,
+        heads: 2,
+    };
+    let qkv = normal(&mut rng, 3 * 6 * 24, 1.0);
+    // Scene 0: all real; scene 1: two padded tokens; scene 2: a single real token.
+    let mask: Vec<u32> = (0..18)
+        .map(|i| match i / 6 {
+            0 => 1,
+            1 => (i % 6 < 4) as u32,
+            _ => (i % 6 == 2) as u32,
+        })
+        .collect();
+    let r = normal(&mut rng, 3 * 6 * 8, 1.0);
+    let g = attention::backward(&qkv, &mask, &r, dims);
+    check("attention dqkv", seed, &mut rng, &qkv, &g, &|v| {
+        dot(&r, &attention::reference(v, &mask, dims))
+    });
+    // Padded tokens receive no gradient at all.
+    for (i, &v) in g.iter().enumerate() {
+        if mask[i / 24] == 0 {
+            assert_eq!(v, 0.0, "padded token element {i} got a gradient");
+        }
+    }
+}
+
+#[test]
+fn gather_backward_matches_finite_differences() {
+    let (mut rng, seed) = rng("gather backward");
+    let (rows, d) = (6, 4);
+    let src = normal(&mut rng, rows * d, 1.0);
+    let idx = [3u32, 0, 3, 9, 5];
+    let r = normal(&mut rng, idx.len() * d, 1.0);
+    let g = rows::gather_backward(&r, &idx, rows, d);
+    check("gather dsrc", seed, &mut rng, &src, &g, &|v| {
+        dot(&r, &rows::gather_reference(v, d, &idx))
+    });
+}
