@@ -423,3 +423,79 @@ fn sampled_chains_agree_on_cpu_and_fallback() {
     assert_eq!(a.spread.len(), 3 * 4);
     assert!(a.spread.iter().all(|s| s.is_finite() && *s >= 0.0));
 }
+
+/// The whole model's parameter gradients (the training backward pass) against central finite
+/// differences of the f64 composition above, at 3 random coordinates of every tensor. The loss
+/// is the mean squared error over real query tokens; h = 1e-2 on the weights; tolerance 2e-3 of
+/// the tensor's largest gradient, or 2e-2 relative for the coordinate itself.
+#[test]
+fn model_gradients_match_finite_differences() {
+    use unshuffle::train::{loss_and_grads, TrainBatch};
+    let (mut rng, seed) = rng("model gradients");
+    let mut w = Weights::init(tiny(), rng.random()).unwrap();
+    let b = random_batch(&mut rng, 2, 3, 4);
+    let t = rng.random_range(0..1000);
+    let (nq, nc) = (b.query_tokens, b.context_tokens);
+    let target = normal(&mut rng, 2 * nq * 10, 1.0);
+    let batch = TrainBatch {
+        scenes: 2,
+        queries: nq,
+        contexts: nc,
+        tokens: unshuffle::train::backprop::assemble_host(
+            &w.config,
+            &b.x_big_t(),
+            &b.query,
+            &b.context,
+            nq,
+            nc,
+        ),
+        mask: (0..2)
+            .flat_map(|e| {
+                b.query_mask[e * nq..][..nq]
+                    .iter()
+                    .chain(&b.context_mask[e * nc..][..nc])
+                    .map(|&m| m as u32)
+                    .collect::<Vec<_>>()
+            })
+            .collect(),
+        t: vec![t, t],
+        target: target.clone(),
+    };
+    let (_, grads) = loss_and_grads(&w, &batch).unwrap();
+    let reference_loss = |w: &Weights| {
+        let y = reference_forward(w, &b, t);
+        let (mut sum, mut count) = (0.0, 0usize);
+        for (r, chunk) in y.chunks(10).enumerate() {
+            if b.query_mask[r] != 0 {
+                sum += chunk
+                    .iter()
+                    .zip(&target[r * 10..])
+                    .map(|(a, &b)| (a - b as f64).powi(2))
+                    .sum::<f64>();
+                count += 10;
+            }
+        }
+        sum / count as f64
+    };
+    let names: Vec<String> = w.params.keys().cloned().collect();
+    for name in names {
+        let g = &grads[&name];
+        let scale = g.iter().fold(1e-8f32, |a, b| a.max(b.abs())) as f64;
+        for _ in 0..3 {
+            let i = rng.random_range(0..g.len());
+            let v = w.params[&name].data[i];
+            w.params.get_mut(&name).unwrap().data[i] = v + 1e-2;
+            let up = reference_loss(&w);
+            w.params.get_mut(&name).unwrap().data[i] = v - 1e-2;
+            let down = reference_loss(&w);
+            w.params.get_mut(&name).unwrap().data[i] = v;
+            let fd = (up - down) / 2e-2;
+            let err = (fd - g[i] as f64).abs();
+            assert!(
+                err < 2e-3 * scale || err < 2e-2 * fd.abs(),
+                "{name}[{i}] (seed {seed}): backward {} vs finite difference {fd}",
+                g[i]
+            );
+        }
+    }
+}

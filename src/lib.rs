@@ -14,6 +14,7 @@ pub mod model;
 pub mod ops;
 pub mod shaders;
 pub mod tensor;
+pub mod train;
 
 pub use backend::{BackendKind, Device};
 pub use error::{Error, Result};
