@@ -18,3 +18,4 @@ mod norm;
 mod random;
 mod rows;
 mod shaders;
+mod train;

@@ -6,8 +6,12 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use unshuffle::bench::{chains, kernels};
 use unshuffle::bridge::{MtType, Objective, SamplerConfig, Schedule, ScheduleConfig};
-use unshuffle::io::{npy, tokens::TokenBatch};
+use unshuffle::io::{
+    npy,
+    tokens::{TokenBatch, TokenDataset},
+};
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
+use unshuffle::train::{train, RunFiles, TrainConfig};
 use unshuffle::{gpu, BackendKind, Device};
 
 #[derive(Parser)]
@@ -91,6 +95,42 @@ enum Command {
         /// Directory for x0.npy, x0_mean.npy, spread.npy (and assign.npy for the pointer decoder).
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Trains eps_theta on a token data set (Algorithm 1) on the native backend.
+    Train {
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        val: PathBuf,
+        #[arg(long, default_value = "small")]
+        config: String,
+        #[arg(long, value_enum, default_value_t = Decoder::Regress)]
+        decoder: Decoder,
+        #[arg(long, value_enum, default_value_t = Objective::Grad)]
+        objective: Objective,
+        #[arg(long, default_value_t = 1000)]
+        steps: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Episodes per step.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Standard deviation of the jitter of input means, token units.
+        #[arg(long, default_value_t = 0.005)]
+        augment_sigma: f64,
+        #[arg(long, default_value_t = 500)]
+        checkpoint_every: u64,
+        #[arg(long, default_value_t = 100)]
+        val_every: u64,
+        /// The weights file; the optimiser checkpoint and the loss curve (.loss.jsonl,
+        /// .loss.png) go beside it.
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue the run in --out from its last checkpoint, bit for bit.
+        #[arg(long)]
+        resume: bool,
     },
     /// Benchmarks.
     Bench {
@@ -236,6 +276,70 @@ fn run(cli: Cli) -> CliResult {
                 "{b} episodes x {c} chains x {sample_steps} steps in {secs:.2} s on {} ({:.0} chain-steps/s); wrote {}",
                 dev.describe(),
                 (b * c * sample_steps) as f64 / secs,
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Train {
+            data,
+            val,
+            config,
+            decoder,
+            objective,
+            steps,
+            seed,
+            batch,
+            lr,
+            augment_sigma,
+            checkpoint_every,
+            val_every,
+            out,
+            resume,
+        } => {
+            let data = TokenDataset::read(&data)?;
+            let val = TokenDataset::read(&val)?;
+            let model = ModelConfig {
+                decoder,
+                objective,
+                ..ModelConfig::preset(&config)?
+            };
+            let cfg = TrainConfig {
+                steps,
+                batch,
+                lr,
+                seed,
+                augment_sigma,
+                checkpoint_every,
+                val_every,
+                ..TrainConfig::default()
+            };
+            let bar = progress(steps, "steps");
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} steps {per_sec} eta {eta} {msg}",
+                )
+                .expect("progress template"),
+            );
+            let report = train(
+                Weights::init(model, seed)?,
+                &data,
+                &val,
+                &cfg,
+                &RunFiles::beside(&out),
+                resume,
+                &mut |step, loss| {
+                    bar.set_position(step);
+                    bar.set_message(format!("loss {loss:.4}"));
+                },
+            )?;
+            bar.finish_and_clear();
+            eprintln!(
+                "{} steps in {:.0} s: train loss {:.4}, val loss {:.4} (predicting zero: {:.4}); wrote {}",
+                report.steps,
+                report.seconds,
+                report.final_loss,
+                report.val_loss,
+                report.val_zero_loss,
                 out.display()
             );
             Ok(())

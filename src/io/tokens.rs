@@ -204,3 +204,58 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// A token data set (SPEC section 9): a token batch with `meta.json`, plus `target.npy
+/// [B,Nq,10]` (the paired x_0 of every query token) and `pair.npy [B,Nq] i32` (index of the
+/// partner context token, -1 = itself).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TokenDataset {
+    pub batch: TokenBatch,
+    pub target: Vec<f32>,
+    pub pair: Vec<i32>,
+}
+
+impl TokenDataset {
+    pub fn read(dir: &Path) -> Result<Self> {
+        let batch = TokenBatch::read(dir)?;
+        if batch.meta.is_none() {
+            return Err(format(
+                dir.join("meta.json"),
+                "missing: a token data set needs its meta.json".into(),
+            ));
+        }
+        let (b, nq, nc) = (batch.episodes, batch.query_tokens, batch.context_tokens);
+        let target = npy::read_f32(&dir.join("target.npy"), 3)?;
+        if target.shape != [b, nq, 10] {
+            return Err(format(
+                dir.join("target.npy"),
+                format!("shape {:?}, expected [{b}, {nq}, 10]", target.shape),
+            ));
+        }
+        let pair = npy::read::<i32>(&dir.join("pair.npy"), 2)?;
+        if pair.shape != [b, nq] {
+            return Err(format(
+                dir.join("pair.npy"),
+                format!("shape {:?}, expected [{b}, {nq}]", pair.shape),
+            ));
+        }
+        if let Some(i) = pair.data.iter().position(|&p| p < -1 || p >= nc as i32) {
+            return Err(format(
+                dir.join("pair.npy"),
+                format!("element {i} is {}, outside -1..{nc}", pair.data[i]),
+            ));
+        }
+        Ok(Self {
+            batch,
+            target: target.data,
+            pair: pair.data,
+        })
+    }
+
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let (b, nq) = (self.batch.episodes, self.batch.query_tokens);
+        self.batch.write(dir)?;
+        npy::write(&dir.join("target.npy"), &[b, nq, 10], &self.target)?;
+        npy::write(&dir.join("pair.npy"), &[b, nq], &self.pair)
+    }
+}

@@ -107,6 +107,7 @@ fn acc(grads: &mut Grads, name: &str, g: Vec<f32>) {
     }
 }
 
+#[allow(clippy::too_many_arguments)] // the linear layer's operands, named as in its backward
 fn lin_back(
     grads: &mut Grads,
     w: &Weights,

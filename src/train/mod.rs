@@ -1,5 +1,10 @@
 //! Training eps_theta (the paper's Algorithm 1) on the native backend.
 
+pub mod adam;
 pub mod backprop;
+pub mod fixture;
+pub mod plot;
+pub mod trainer;
 
 pub use backprop::{loss, loss_and_grads, Grads, TrainBatch};
+pub use trainer::{train, validate, RunFiles, TrainConfig, TrainReport};

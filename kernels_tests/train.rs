@@ -1,0 +1,168 @@
+//! Training (Algorithm 1) on the synthetic fixture: resume is bit for bit, validation loss
+//! falls well below predicting zero, and the trained model run through the bridge sampler moves
+//! the query means to their partners.
+
+use unshuffle::bridge::SamplerConfig;
+use unshuffle::model::{sample_batch, ModelConfig, Transformer, Weights};
+use unshuffle::train::fixture::synthetic_dataset;
+use unshuffle::train::{train, RunFiles, TrainConfig};
+use unshuffle::Device;
+
+fn config(d: usize, layers: usize) -> ModelConfig {
+    ModelConfig {
+        d,
+        layers,
+        heads: 4,
+        ..ModelConfig::small()
+    }
+}
+
+fn temp(name: &str) -> std::path::PathBuf {
+    std::env::temp_dir().join(format!("unshuffle-train-{name}-{}", std::process::id()))
+}
+
+#[test]
+fn training_resumes_bit_for_bit() {
+    let data = synthetic_dataset(1, 32, 5);
+    let val = synthetic_dataset(2, 8, 5);
+    let cfg = TrainConfig {
+        steps: 4,
+        batch: 8,
+        checkpoint_every: 2,
+        val_every: 2,
+        ..TrainConfig::default()
+    };
+    let dir = temp("resume");
+    let straight = RunFiles::beside(&dir.join("a.safetensors"));
+    let w0 = Weights::init(config(32, 1), 7).unwrap();
+    train(
+        w0.clone(),
+        &data,
+        &val,
+        &cfg,
+        &straight,
+        false,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let resumed = RunFiles::beside(&dir.join("b.safetensors"));
+    train(
+        w0.clone(),
+        &data,
+        &val,
+        &TrainConfig {
+            steps: 2,
+            ..cfg.clone()
+        },
+        &resumed,
+        false,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    train(w0, &data, &val, &cfg, &resumed, true, &mut |_, _| {}).unwrap();
+    assert_eq!(
+        Weights::load(&straight.weights).unwrap(),
+        Weights::load(&resumed.weights).unwrap(),
+        "2 + 2 resumed steps differ from 4 straight ones"
+    );
+    assert_eq!(
+        std::fs::read_to_string(&straight.log).unwrap(),
+        std::fs::read_to_string(&resumed.log).unwrap()
+    );
+    assert!(resumed.plot.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Mean distance, in metres, from each real query's mean (slots 0..3 of `states` [B, Nq, 10])
+/// to its partner's (the target), over the moved queries (those whose x_T is not already there),
+/// with their count and the share within 0.1 m.
+fn moved_error(
+    states: &[f32],
+    target: &[f32],
+    start: &[f32],
+    mask: &[u8],
+    scale: f64,
+) -> (f64, usize, f64) {
+    let dist = |a: &[f32], b: &[f32]| {
+        (0..3)
+            .map(|i| ((a[i] - b[i]) as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+            * scale
+    };
+    let (mut sum, mut n, mut close) = (0.0, 0, 0);
+    for r in 0..mask.len() {
+        let (s, t, x) = (&states[r * 10..], &target[r * 10..], &start[r * 10..]);
+        if mask[r] != 0 && dist(x, t) > 0.05 {
+            sum += dist(s, t);
+            n += 1;
+            close += (dist(s, t) < 0.1) as usize;
+        }
+    }
+    (sum / n.max(1) as f64, n, close as f64 / n.max(1) as f64)
+}
+
+#[test]
+fn training_learns_the_synthetic_pairing_and_the_sampler_uses_it() {
+    let data = synthetic_dataset(11, 512, 6);
+    let val = synthetic_dataset(12, 128, 6);
+    let cfg = TrainConfig {
+        steps: 1500,
+        batch: 64,
+        checkpoint_every: 1500,
+        val_every: 250,
+        val_episodes: 128,
+        ..TrainConfig::default()
+    };
+    let dir = temp("learn");
+    let files = RunFiles::beside(&dir.join("w.safetensors"));
+    let t0 = std::time::Instant::now();
+    let report = train(
+        Weights::init(config(64, 2), 3).unwrap(),
+        &data,
+        &val,
+        &cfg,
+        &files,
+        false,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    eprintln!("{report:?} ({:.0} s)", t0.elapsed().as_secs_f64());
+    assert!(
+        report.val_loss < 0.5 * report.val_zero_loss,
+        "validation loss {} not well below predicting zero ({})",
+        report.val_loss,
+        report.val_zero_loss
+    );
+    // Sample the validation episodes with the trained model.
+    let dev = Device::cpu();
+    let w = Weights::load(&files.weights).unwrap();
+    let model = Transformer::new(&dev, &w).unwrap();
+    let out = sample_batch(
+        &dev,
+        &model,
+        &val.batch,
+        SamplerConfig {
+            sample_steps: 50,
+            eta: 1.0,
+            chains: 4,
+            seed: 5,
+        },
+        0,
+        &mut |_| {},
+    )
+    .unwrap();
+    let start = val.batch.x_big_t();
+    let (before, n, _) = moved_error(&start, &val.target, &start, &val.batch.query_mask, 2.0);
+    let (after, _, within) =
+        moved_error(&out.mean, &val.target, &start, &val.batch.query_mask, 2.0);
+    eprintln!(
+        "moved queries: {n}; mean distance to partner {before:.3} m at x_T, {after:.3} m after sampling; {:.0}% within 0.1 m",
+        100.0 * within
+    );
+    assert!(
+        after < 0.6 * before,
+        "sampling moved the means from {before:.3} m only to {after:.3} m"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

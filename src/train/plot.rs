@@ -1,0 +1,111 @@
+//! Loss curves as PNG: training loss (blue) and validation loss (red) against the step, on a
+//! log10 axis, with grid lines at every power of ten. No text: the JSONL beside it has the
+//! numbers.
+
+use crate::error::{Error, Result};
+use std::path::Path;
+
+const W: usize = 800;
+const H: usize = 400;
+const MARGIN: usize = 30;
+
+struct Canvas {
+    px: Vec<u8>,
+}
+
+impl Canvas {
+    fn set(&mut self, x: i64, y: i64, rgb: [u8; 3]) {
+        if (0..W as i64).contains(&x) && (0..H as i64).contains(&y) {
+            let i = (y as usize * W + x as usize) * 3;
+            self.px[i..i + 3].copy_from_slice(&rgb);
+        }
+    }
+
+    fn line(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), rgb: [u8; 3]) {
+        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
+        let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
+        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
+        loop {
+            self.set(x, y, rgb);
+            if x == x1 && y == y1 {
+                break;
+            }
+            let e2 = 2 * err;
+            if e2 >= dy {
+                err += dy;
+                x += sx;
+            }
+            if e2 <= dx {
+                err += dx;
+                y += sy;
+            }
+        }
+    }
+}
+
+/// Draws `(step, loss)` series; non-positive losses are skipped.
+pub fn loss_png(path: &Path, train: &[(u64, f64)], val: &[(u64, f64)]) -> Result<()> {
+    let mut c = Canvas {
+        px: vec![255; W * H * 3],
+    };
+    let all = train.iter().chain(val).filter(|p| p.1 > 0.0);
+    let (mut lo, mut hi, mut last) = (f64::INFINITY, f64::NEG_INFINITY, 1u64);
+    for &(s, l) in all {
+        lo = lo.min(l.log10());
+        hi = hi.max(l.log10());
+        last = last.max(s);
+    }
+    if !lo.is_finite() {
+        lo = -1.0;
+        hi = 0.0;
+    }
+    let (lo, hi) = (lo.floor(), hi.ceil().max(lo.floor() + 1.0));
+    let to_px = |s: u64, l: f64| -> (i64, i64) {
+        let x = MARGIN as f64 + (W - 2 * MARGIN) as f64 * s as f64 / last as f64;
+        let y = (H - MARGIN) as f64 - (H - 2 * MARGIN) as f64 * (l.log10() - lo) / (hi - lo);
+        (x.round() as i64, y.round() as i64)
+    };
+    let grey = [200, 200, 200];
+    let mut decade = lo;
+    while decade <= hi {
+        let (_, y) = to_px(0, 10f64.powf(decade));
+        c.line((MARGIN as i64, y), ((W - MARGIN) as i64, y), grey);
+        decade += 1.0;
+    }
+    c.line(
+        (MARGIN as i64, MARGIN as i64),
+        (MARGIN as i64, (H - MARGIN) as i64),
+        [0, 0, 0],
+    );
+    c.line(
+        (MARGIN as i64, (H - MARGIN) as i64),
+        ((W - MARGIN) as i64, (H - MARGIN) as i64),
+        [0, 0, 0],
+    );
+    for (series, rgb) in [(train, [40, 90, 200]), (val, [210, 40, 40])] {
+        let pts: Vec<(i64, i64)> = series
+            .iter()
+            .filter(|p| p.1 > 0.0)
+            .map(|&(s, l)| to_px(s, l))
+            .collect();
+        for w in pts.windows(2) {
+            c.line(w[0], w[1], rgb);
+        }
+        if let [p] = pts[..] {
+            c.set(p.0, p.1, rgb);
+        }
+    }
+    let mut bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut bytes, W as u32, H as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let encode = |e: png::EncodingError| Error::Format {
+            path: path.to_path_buf(),
+            msg: format!("cannot encode PNG: {e}"),
+        };
+        let mut writer = enc.write_header().map_err(encode)?;
+        writer.write_image_data(&c.px).map_err(encode)?;
+    }
+    crate::io::write_atomic(path, &bytes)
+}

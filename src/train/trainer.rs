@@ -1,0 +1,386 @@
+//! The training loop (Algorithm 1): sample episodes, a step t per episode, noise, the forward
+//! bridge sample, the loss on the objective's target, an Adam step. Every random draw is Philox
+//! keyed by (seed, step), so a run is deterministic and `--resume` continues bit for bit.
+
+use super::adam::Adam;
+use super::backprop::{assemble_host, loss_and_grads, TrainBatch};
+use super::plot::loss_png;
+use crate::bridge::objective::q_sample;
+use crate::bridge::random::{key_of, normal, philox4x32_10};
+use crate::bridge::{Schedule, STATE};
+use crate::error::{Error, Result};
+use crate::io::tokens::{TokenDataset, TOKEN};
+use crate::model::Weights;
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Training settings; defaults are the (batch 64, Adam lr 1e-3).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainConfig {
+    pub steps: u64,
+    /// Episodes per step.
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    /// Standard deviation of the Gaussian perturbation of input GMM means (token units; 0.005
+    /// is 1 cm at s_p = 2 m), the paper's augmentation.
+    pub augment_sigma: f64,
+    pub checkpoint_every: u64,
+    pub val_every: u64,
+    /// Validation episodes used (the first ones of the split).
+    pub val_episodes: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 1000,
+            batch: 64,
+            lr: 1e-3,
+            seed: 0,
+            augment_sigma: 0.005,
+            checkpoint_every: 500,
+            val_every: 100,
+            val_episodes: 256,
+        }
+    }
+}
+
+/// Where a run writes: the weights, the optimiser checkpoint, the loss curve (JSONL and PNG).
+pub struct RunFiles {
+    pub weights: PathBuf,
+    pub optimizer: PathBuf,
+    pub log: PathBuf,
+    pub plot: PathBuf,
+}
+
+impl RunFiles {
+    pub fn beside(weights: &Path) -> Self {
+        Self {
+            weights: weights.to_path_buf(),
+            optimizer: weights.with_extension("opt.safetensors"),
+            log: weights.with_extension("loss.jsonl"),
+            plot: weights.with_extension("loss.png"),
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct LogLine {
+    pub step: u64,
+    pub loss: f64,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub val_loss: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub val_zero_loss: Option<f64>,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TrainReport {
+    pub steps: u64,
+    pub final_loss: f64,
+    pub val_loss: f64,
+    /// The validation loss of predicting zero, the bar to beat.
+    pub val_zero_loss: f64,
+    pub seconds: f64,
+}
+
+fn draw(key: [u32; 2], counter: [u32; 4]) -> u32 {
+    philox4x32_10(counter, key)[0]
+}
+
+/// One batch: episodes `episodes` at steps `ts`, noise and augmentation from `stream` (the
+/// training step, or a fixed value for validation).
+#[allow(clippy::too_many_arguments)] // the batch's inputs and its random stream
+fn batch(
+    w: &Weights,
+    schedule: &Schedule,
+    data: &TokenDataset,
+    episodes: &[usize],
+    ts: &[usize],
+    key: [u32; 2],
+    stream: u32,
+    sigma: f64,
+) -> (TrainBatch, f64) {
+    let b = &data.batch;
+    let (nq, nc) = (b.query_tokens, b.context_tokens);
+    let take = |v: &[f32], per: usize| -> Vec<f32> {
+        episodes
+            .iter()
+            .flat_map(|&e| v[e * per..][..per].to_vec())
+            .collect()
+    };
+    let mut query = take(&b.query, nq * TOKEN);
+    let mut context = take(&b.context, nc * TOKEN);
+    let x0 = take(&data.target, nq * STATE);
+    // Augmentation: jitter every component's mean (slots 0..3 of the state and of the anchor).
+    if sigma > 0.0 {
+        for (which, tokens) in [(0u32, &mut query), (1, &mut context)] {
+            for (i, tok) in tokens.chunks_mut(TOKEN).enumerate() {
+                for s in 0..3 {
+                    let z = sigma as f32 * normal([i as u32, s as u32, which, 20 + stream], key);
+                    tok[s] += z;
+                    tok[10 + s] += z;
+                }
+            }
+        }
+    }
+    let x_big_t: Vec<f32> = query
+        .chunks(TOKEN)
+        .flat_map(|t| t[..STATE].to_vec())
+        .collect();
+    let mut x_t = Vec::with_capacity(x_big_t.len());
+    let mut target = Vec::with_capacity(x_big_t.len());
+    for (s, &t) in ts.iter().enumerate() {
+        let range = s * nq * STATE..(s + 1) * nq * STATE;
+        let eps: Vec<f32> = range
+            .clone()
+            .map(|i| normal([i as u32, stream, 7, 0], key))
+            .collect();
+        x_t.extend(q_sample(
+            schedule,
+            t,
+            &x0[range.clone()],
+            &x_big_t[range.clone()],
+            &eps,
+        ));
+        target.extend(w.config.objective.target(
+            schedule,
+            t,
+            &x0[range.clone()],
+            &x_big_t[range],
+            &eps,
+        ));
+    }
+    let mask: Vec<u32> = episodes
+        .iter()
+        .flat_map(|&e| {
+            b.query_mask[e * nq..][..nq]
+                .iter()
+                .chain(&b.context_mask[e * nc..][..nc])
+                .map(|&m| m as u32)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    // The loss of predicting zero on the same tokens.
+    let (mut zero, mut count) = (0.0f64, 0usize);
+    for (r, chunk) in target.chunks(STATE).enumerate() {
+        if mask[(r / nq) * (nq + nc) + r % nq] != 0 {
+            zero += chunk.iter().map(|&v| (v as f64).powi(2)).sum::<f64>();
+            count += STATE;
+        }
+    }
+    let tokens = assemble_host(&w.config, &x_t, &query, &context, nq, nc);
+    let tb = TrainBatch {
+        scenes: episodes.len(),
+        queries: nq,
+        contexts: nc,
+        tokens,
+        mask,
+        t: ts.to_vec(),
+        target,
+    };
+    (tb, zero / count.max(1) as f64)
+}
+
+/// Mean validation loss and the zero-prediction loss, over the first `val_episodes` episodes at
+/// fixed steps and noise.
+pub fn validate(w: &Weights, val: &TokenDataset, cfg: &TrainConfig) -> Result<(f64, f64)> {
+    let schedule = Schedule::new(w.config.schedule)?;
+    let key = key_of(cfg.seed ^ 0x005e_ed0f_7a11);
+    let n = val.batch.episodes.min(cfg.val_episodes).max(1);
+    let (mut loss, mut zero, mut parts) = (0.0, 0.0, 0.0);
+    for start in (0..n).step_by(cfg.batch.max(1)) {
+        let episodes: Vec<usize> = (start..(start + cfg.batch).min(n)).collect();
+        let ts: Vec<usize> = episodes
+            .iter()
+            .map(|&e| draw(key, [e as u32, 0, 0, 9]) as usize % schedule.timesteps())
+            .collect();
+        let (b, z) = batch(w, &schedule, val, &episodes, &ts, key, 0, 0.0);
+        let weight = episodes.len() as f64;
+        loss += loss_and_grads(w, &b)?.0 * weight;
+        zero += z * weight;
+        parts += weight;
+    }
+    Ok((loss / parts, zero / parts))
+}
+
+fn save_optimizer(path: &Path, adam: &Adam, step: u64, cfg: &TrainConfig) -> Result<()> {
+    let mut views = Vec::new();
+    for (prefix, map) in [("m", &adam.m), ("v", &adam.v)] {
+        for (name, data) in map {
+            let view = safetensors::tensor::TensorView::new(
+                safetensors::Dtype::F32,
+                vec![data.len()],
+                bytemuck::cast_slice(data),
+            )
+            .expect("1-D view");
+            views.push((format!("{prefix}.{name}"), view));
+        }
+    }
+    let meta = HashMap::from([
+        ("step".to_string(), step.to_string()),
+        ("adam_t".to_string(), adam.t.to_string()),
+        (
+            "train".to_string(),
+            serde_json::to_string(cfg).expect("config serialises"),
+        ),
+    ]);
+    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| Error::Format {
+        path: path.into(),
+        msg: e.to_string(),
+    })?;
+    crate::io::write_atomic(path, &bytes)
+}
+
+fn load_optimizer(path: &Path, lr: f64) -> Result<(Adam, u64)> {
+    let bad = |msg: String| Error::Format {
+        path: path.into(),
+        msg,
+    };
+    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        path: path.into(),
+        source,
+    })?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| bad(format!("not a checkpoint: {e}")))?;
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+    let get = |k: &str| {
+        meta.metadata()
+            .as_ref()
+            .and_then(|m| m.get(k))
+            .and_then(|v| v.parse::<u64>().ok())
+    };
+    let (step, t) = (
+        get("step").ok_or_else(|| bad("no step in metadata".into()))?,
+        get("adam_t").unwrap_or(0),
+    );
+    let mut adam = Adam::new(lr);
+    adam.t = t;
+    for (name, view) in st.tensors() {
+        let data: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        match name.split_once('.') {
+            Some(("m", p)) => adam.m.insert(p.to_string(), data),
+            Some(("v", p)) => adam.v.insert(p.to_string(), data),
+            _ => return Err(bad(format!("unexpected tensor `{name}`"))),
+        };
+    }
+    Ok((adam, step))
+}
+
+fn read_log(path: &Path, done: u64) -> Vec<LogLine> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<LogLine>(l).ok())
+        .filter(|l| l.step <= done)
+        .collect()
+}
+
+fn write_log(files: &RunFiles, log: &[LogLine]) -> Result<()> {
+    let mut text = Vec::new();
+    for l in log {
+        writeln!(text, "{}", serde_json::to_string(l).expect("log line")).expect("in memory");
+    }
+    crate::io::write_atomic(&files.log, &text)?;
+    let train: Vec<(u64, f64)> = log.iter().map(|l| (l.step, l.loss)).collect();
+    let val: Vec<(u64, f64)> = log
+        .iter()
+        .filter_map(|l| l.val_loss.map(|v| (l.step, v)))
+        .collect();
+    loss_png(&files.plot, &train, &val)
+}
+
+/// Trains `weights` (fresh, or ignored with `resume`, where the run's files are read back) for
+/// `cfg.steps` steps in all. `on_step(step, loss)` reports progress.
+pub fn train(
+    mut weights: Weights,
+    data: &TokenDataset,
+    val: &TokenDataset,
+    cfg: &TrainConfig,
+    files: &RunFiles,
+    resume: bool,
+    on_step: &mut dyn FnMut(u64, f64),
+) -> Result<TrainReport> {
+    let (mut adam, start) = if resume {
+        weights = Weights::load(&files.weights)?;
+        load_optimizer(&files.optimizer, cfg.lr)?
+    } else {
+        (Adam::new(cfg.lr), 0)
+    };
+    let mut log = if resume {
+        read_log(&files.log, start)
+    } else {
+        Vec::new()
+    };
+    let schedule = Schedule::new(weights.config.schedule)?;
+    let key = key_of(cfg.seed);
+    let n_data = data.batch.episodes;
+    if n_data == 0 {
+        return Err(Error::InvalidConfig(
+            "the training set has no episodes".into(),
+        ));
+    }
+    let t0 = std::time::Instant::now();
+    let mut last = f64::NAN;
+    for step in start..cfg.steps {
+        let s = step as u32;
+        let episodes: Vec<usize> = (0..cfg.batch as u32)
+            .map(|i| draw(key, [s, i, 0, 3]) as usize % n_data)
+            .collect();
+        let ts: Vec<usize> = (0..cfg.batch as u32)
+            .map(|i| draw(key, [s, i, 1, 3]) as usize % schedule.timesteps())
+            .collect();
+        let (b, _) = batch(
+            &weights,
+            &schedule,
+            data,
+            &episodes,
+            &ts,
+            key,
+            s,
+            cfg.augment_sigma,
+        );
+        let (loss, grads) = loss_and_grads(&weights, &b)?;
+        if !loss.is_finite() {
+            return Err(Error::InvalidConfig(format!(
+                "the loss became {loss} at step {step}"
+            )));
+        }
+        adam.step(&mut weights, &grads);
+        last = loss;
+        let done = step + 1;
+        let mut line = LogLine {
+            step: done,
+            loss,
+            val_loss: None,
+            val_zero_loss: None,
+        };
+        if done % cfg.val_every.max(1) == 0 || done == cfg.steps {
+            let (v, z) = validate(&weights, val, cfg)?;
+            line.val_loss = Some(v);
+            line.val_zero_loss = Some(z);
+        }
+        log.push(line);
+        if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
+            weights.save(&files.weights)?;
+            save_optimizer(&files.optimizer, &adam, done, cfg)?;
+            write_log(files, &log)?;
+        }
+        on_step(done, loss);
+    }
+    let (val_loss, val_zero_loss) = validate(&weights, val, cfg)?;
+    Ok(TrainReport {
+        steps: cfg.steps,
+        final_loss: last,
+        val_loss,
+        val_zero_loss,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
