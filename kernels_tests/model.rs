@@ -430,9 +430,21 @@ fn sampled_chains_agree_on_cpu_and_fallback() {
 /// the tensor's largest gradient, or 2e-2 relative for the coordinate itself.
 #[test]
 fn model_gradients_match_finite_differences() {
+    for (decoder, objective) in VARIANTS {
+        model_gradients(decoder, objective);
+    }
+}
+
+fn model_gradients(decoder: Decoder, objective: Objective) {
+    use unshuffle::train::backprop::{anchors_host, assemble_host};
     use unshuffle::train::{loss_and_grads, TrainBatch};
-    let (mut rng, seed) = rng("model gradients");
-    let mut w = Weights::init(tiny(), rng.random()).unwrap();
+    let (mut rng, seed) = rng(&format!("model gradients {decoder:?} {objective:?}"));
+    let config = ModelConfig {
+        decoder,
+        objective,
+        ..tiny()
+    };
+    let mut w = Weights::init(config, rng.random()).unwrap();
     let b = random_batch(&mut rng, 2, 3, 4);
     let t = rng.random_range(0..1000);
     let (nq, nc) = (b.query_tokens, b.context_tokens);
@@ -441,14 +453,9 @@ fn model_gradients_match_finite_differences() {
         scenes: 2,
         queries: nq,
         contexts: nc,
-        tokens: unshuffle::train::backprop::assemble_host(
-            &w.config,
-            &b.x_big_t(),
-            &b.query,
-            &b.context,
-            nq,
-            nc,
-        ),
+        tokens: assemble_host(&w.config, &b.x_big_t(), &b.query, &b.context, nq, nc),
+        x_t: b.x_big_t(),
+        anchors: anchors_host(&w.config, &b.query, &b.context, nq, nc),
         mask: (0..2)
             .flat_map(|e| {
                 b.query_mask[e * nq..][..nq]

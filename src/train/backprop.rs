@@ -5,7 +5,7 @@
 
 use crate::backend::Device;
 use crate::bridge::STATE;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::io::tokens::TOKEN;
 use crate::model::transformer::step_embedding;
 use crate::model::{Decoder, ModelConfig, Weights};
@@ -28,6 +28,11 @@ pub struct TrainBatch {
     pub t: Vec<usize>,
     /// `[B, Nq, 10]` the objective's target.
     pub target: Vec<f32>,
+    /// `[B, Nq, 10]` the states x_t (unmasked; the pointer decoder's objective conversion).
+    pub x_t: Vec<f32>,
+    /// `[B, N, 24]`: query tokens' slots 0..10 hold x_T, slots 10.. the token-masked anchors
+    /// (the pointer decoder's attention values), as `Transformer::scenes` builds them.
+    pub anchors: Vec<f32>,
 }
 
 /// Gradients by parameter name.
@@ -143,11 +148,6 @@ fn norm_back(
 /// Mean squared error over the real query tokens' 10 slots, and its gradients.
 pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     let c: &ModelConfig = &w.config;
-    if c.decoder != Decoder::Regress {
-        return Err(Error::InvalidConfig(
-            "training the pointer decoder needs its backward pass, not written yet".into(),
-        ));
-    }
     let cpu = Cpu { dev: Device::cpu() };
     let (b_n, nq, nc, d) = (batch.scenes, batch.queries, batch.contexts, c.d);
     let n = nq + nc;
@@ -227,6 +227,12 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     let dh: Vec<f32> = dz_pre.iter().map(|&v| gelu_f32(v)).collect();
     let y = cpu.linear(w, "decoder.2", &dh, q_rows, Activation::None);
 
+    let pointer_tape = match c.decoder {
+        Decoder::Regress => None,
+        Decoder::Pointer => Some(pointer_forward(&cpu, w, batch, &xf, &hq, &y)?),
+    };
+    let y = pointer_tape.as_ref().map_or(y, |tp| tp.out.clone());
+
     // Loss over real query tokens.
     let real: Vec<bool> = (0..q_rows)
         .map(|r| batch.mask[(r / nq) * n + r % nq] != 0)
@@ -245,6 +251,13 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
 
     // Backward.
     let mut grads = Grads::new();
+    let (dy, d_hq_pointer, d_hc) = match &pointer_tape {
+        None => (dy, None, None),
+        Some(tp) => {
+            let (ddec, d_hq, d_hc) = pointer_backward(&mut grads, w, batch, tp, &hq, &dy);
+            (ddec, Some(d_hq), Some(d_hc))
+        }
+    };
     let d_dh = lin_back(
         &mut grads,
         w,
@@ -265,7 +278,20 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
         q_rows,
         Activation::Gelu,
     );
-    let d_xf = rows::gather_backward(&d_hq, &query_rows, rows_all, d);
+    let mut d_hq = d_hq;
+    if let Some(extra) = d_hq_pointer {
+        add(&mut d_hq, &extra);
+    }
+    let mut d_xf = rows::gather_backward(&d_hq, &query_rows, rows_all, d);
+    if let Some(d_hc) = d_hc {
+        let context_rows: Vec<u32> = (0..b_n)
+            .flat_map(|s| (0..nc).map(move |j| (s * n + nq + j) as u32))
+            .collect();
+        add(
+            &mut d_xf,
+            &rows::gather_backward(&d_hc, &context_rows, rows_all, d),
+        );
+    }
     let mut dx = norm_back(&mut grads, w, "final_norm", &x, &d_xf, d);
     for (i, tape) in tapes.iter().enumerate().rev() {
         let p = format!("layers.{i}");
@@ -353,6 +379,184 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     Ok((loss, grads))
 }
 
+/// What the pointer decoder's backward pass needs.
+struct PointerTape {
+    /// `[B*Nq, 10]` the output in the objective's form.
+    out: Vec<f32>,
+    /// `[B*Nq, Nc+1]` assignment probabilities (last column: stay).
+    p: Vec<f32>,
+    /// `[B*Nq, d]`, `[B*Nc, d]`.
+    q: Vec<f32>,
+    k: Vec<f32>,
+    /// `[B*Nc, d]` the context tokens' final-norm outputs.
+    hc: Vec<f32>,
+    /// Per scene: gamma of out = alpha x_t + beta x_T + gamma x0_hat.
+    gamma: Vec<f32>,
+}
+
+/// The pointer decoder of SPEC section 6 on the host, with each scene's own step t.
+fn pointer_forward(
+    cpu: &Cpu,
+    w: &Weights,
+    b: &TrainBatch,
+    xf: &[f32],
+    hq: &[f32],
+    dec: &[f32],
+) -> Result<PointerTape> {
+    let c = &w.config;
+    let (b_n, nq, nc, d) = (b.scenes, b.queries, b.contexts, c.d);
+    let n = nq + nc;
+    let schedule = crate::bridge::Schedule::new(c.schedule)?;
+    let hc: Vec<f32> = (0..b_n)
+        .flat_map(|s| xf[(s * n + nq) * d..(s * n + n) * d].to_vec())
+        .collect();
+    let q = cpu.linear(w, "pointer.query", hq, b_n * nq, Activation::None);
+    let stay = cpu.linear(w, "pointer.stay", hq, b_n * nq, Activation::None);
+    let k = cpu.linear(w, "pointer.key", &hc, b_n * nc, Activation::None);
+    let scale = 1.0 / (d as f32).sqrt();
+    let width = nc + 1;
+    let (mut out, mut p) = (
+        vec![0.0f32; b_n * nq * STATE],
+        vec![0.0f32; b_n * nq * width],
+    );
+    let mut gamma = Vec::with_capacity(b_n);
+    for s in 0..b_n {
+        let [alpha, beta, g] = c
+            .objective
+            .output_coefficients(&schedule, b.t[s])
+            .map(|v| v as f32);
+        gamma.push(g);
+        for i in (0..nq).filter(|&i| b.mask[s * n + i] != 0) {
+            let r = s * nq + i;
+            let qi = &q[r * d..][..d];
+            let pr = &mut p[r * width..][..width];
+            let mut max = stay[r];
+            for j in 0..nc {
+                if b.mask[s * n + nq + j] != 0 {
+                    pr[j] = qi
+                        .iter()
+                        .zip(&k[(s * nc + j) * d..][..d])
+                        .map(|(a, b)| a * b)
+                        .sum::<f32>()
+                        * scale;
+                    max = max.max(pr[j]);
+                }
+            }
+            for j in 0..nc {
+                pr[j] = if b.mask[s * n + nq + j] != 0 {
+                    (pr[j] - max).exp()
+                } else {
+                    0.0
+                };
+            }
+            pr[nc] = (stay[r] - max).exp();
+            let total: f32 = pr.iter().sum();
+            pr.iter_mut().for_each(|v| *v /= total);
+            let own = &b.anchors[(s * n + i) * TOKEN..][..TOKEN];
+            for st in 0..STATE {
+                let mut x0 = pr[nc] * own[10 + st] + 0.1 * dec[r * STATE + st];
+                for j in 0..nc {
+                    x0 += pr[j] * b.anchors[(s * n + nq + j) * TOKEN + 10 + st];
+                }
+                out[r * STATE + st] = alpha * b.x_t[r * STATE + st] + beta * own[st] + g * x0;
+            }
+        }
+    }
+    Ok(PointerTape {
+        out,
+        p,
+        q,
+        k,
+        hc,
+        gamma,
+    })
+}
+
+/// Backward of [`pointer_forward`]: accumulates the pointer layers' gradients and returns the
+/// gradient of the MLP decoder's output, of hq and of hc.
+fn pointer_backward(
+    grads: &mut Grads,
+    w: &Weights,
+    b: &TrainBatch,
+    tp: &PointerTape,
+    hq: &[f32],
+    dout: &[f32],
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (b_n, nq, nc, d) = (b.scenes, b.queries, b.contexts, w.config.d);
+    let n = nq + nc;
+    let width = nc + 1;
+    let scale = 1.0 / (d as f32).sqrt();
+    let mut ddec = vec![0.0f32; b_n * nq * STATE];
+    let mut dq = vec![0.0f32; b_n * nq * d];
+    let mut dstay = vec![0.0f32; b_n * nq];
+    let mut dk = vec![0.0f32; b_n * nc * d];
+    for s in 0..b_n {
+        for i in (0..nq).filter(|&i| b.mask[s * n + i] != 0) {
+            let r = s * nq + i;
+            let pr = &tp.p[r * width..][..width];
+            let dx0: Vec<f32> = (0..STATE)
+                .map(|st| tp.gamma[s] * dout[r * STATE + st])
+                .collect();
+            for st in 0..STATE {
+                ddec[r * STATE + st] = 0.1 * dx0[st];
+            }
+            let anchor = |k: usize| &b.anchors[(s * n + k) * TOKEN + 10..][..STATE];
+            let dp: Vec<f32> = (0..width)
+                .map(|j| {
+                    let a = if j < nc { anchor(nq + j) } else { anchor(i) };
+                    a.iter().zip(&dx0).map(|(x, y)| x * y).sum()
+                })
+                .collect();
+            let mean: f32 = pr.iter().zip(&dp).map(|(a, b)| a * b).sum();
+            for j in 0..nc {
+                let ds = pr[j] * (dp[j] - mean) * scale;
+                if ds != 0.0 {
+                    for c in 0..d {
+                        dq[r * d + c] += ds * tp.k[(s * nc + j) * d + c];
+                        dk[(s * nc + j) * d + c] += ds * tp.q[r * d + c];
+                    }
+                }
+            }
+            dstay[r] = pr[nc] * (dp[nc] - mean);
+        }
+    }
+    let rows_q = b_n * nq;
+    let mut d_hq = lin_back(
+        grads,
+        w,
+        "pointer.query",
+        hq,
+        &[],
+        &dq,
+        rows_q,
+        Activation::None,
+    );
+    add(
+        &mut d_hq,
+        &lin_back(
+            grads,
+            w,
+            "pointer.stay",
+            hq,
+            &[],
+            &dstay,
+            rows_q,
+            Activation::None,
+        ),
+    );
+    let d_hc = lin_back(
+        grads,
+        w,
+        "pointer.key",
+        &tp.hc,
+        &[],
+        &dk,
+        b_n * nc,
+        Activation::None,
+    );
+    (ddec, d_hq, d_hc)
+}
+
 /// The loss alone (validation).
 pub fn loss(w: &Weights, batch: &TrainBatch) -> Result<f64> {
     // The forward pass is shared with training; its gradients are dropped.
@@ -390,6 +594,34 @@ pub fn assemble_host(
                     .enumerate()
                     .map(|(slot, &v)| v * c.token_mask[slot] as f32),
             );
+        }
+    }
+    out
+}
+
+/// `[B, N, 24]` pointer anchors: query tokens' raw slots 0..10 (x_T), every other slot with the
+/// token mask applied (as `Transformer::scenes`).
+pub fn anchors_host(
+    c: &ModelConfig,
+    query: &[f32],
+    context: &[f32],
+    nq: usize,
+    nc: usize,
+) -> Vec<f32> {
+    let b_n = query.len() / (nq * TOKEN).max(1);
+    let mut out = Vec::with_capacity(b_n * (nq + nc) * TOKEN);
+    for s in 0..b_n {
+        let tokens = query[s * nq * TOKEN..][..nq * TOKEN]
+            .chunks(TOKEN)
+            .chain(context[s * nc * TOKEN..][..nc * TOKEN].chunks(TOKEN));
+        for tok in tokens {
+            out.extend(tok.iter().enumerate().map(|(slot, &v)| {
+                if slot < STATE {
+                    v
+                } else {
+                    v * c.token_mask[slot] as f32
+                }
+            }));
         }
     }
     out

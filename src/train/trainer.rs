@@ -3,7 +3,7 @@
 //! keyed by (seed, step), so a run is deterministic and `--resume` continues bit for bit.
 
 use super::adam::Adam;
-use super::backprop::{assemble_host, loss_and_grads, TrainBatch};
+use super::backprop::{anchors_host, assemble_host, loss_and_grads, TrainBatch};
 use super::plot::loss_png;
 use crate::bridge::objective::q_sample;
 use crate::bridge::random::{key_of, normal, philox4x32_10};
@@ -172,6 +172,7 @@ fn batch(
         }
     }
     let tokens = assemble_host(&w.config, &x_t, &query, &context, nq, nc);
+    let anchors = anchors_host(&w.config, &query, &context, nq, nc);
     let tb = TrainBatch {
         scenes: episodes.len(),
         queries: nq,
@@ -180,6 +181,8 @@ fn batch(
         mask,
         t: ts.to_vec(),
         target,
+        x_t,
+        anchors,
     };
     (tb, zero / count.max(1) as f64)
 }
