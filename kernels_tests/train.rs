@@ -3,7 +3,7 @@
 //! the query means to their partners.
 
 use unshuffle::bridge::SamplerConfig;
-use unshuffle::model::{sample_batch, ModelConfig, Transformer, Weights};
+use unshuffle::model::{sample_batch, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::train::fixture::synthetic_dataset;
 use unshuffle::train::{train, RunFiles, TrainConfig};
 use unshuffle::Device;
@@ -102,8 +102,10 @@ fn moved_error(
     (sum / n.max(1) as f64, n, close as f64 / n.max(1) as f64)
 }
 
-#[test]
-fn training_learns_the_synthetic_pairing_and_the_sampler_uses_it() {
+/// Trains one decoder on the fixture, samples the validation episodes with it, and returns
+/// (validation loss, zero-prediction loss, mean distance of moved queries to their partners
+/// before and after sampling in metres, share within 0.1 m).
+fn learn(decoder: Decoder) -> (f64, f64, f64, f64, f64) {
     let data = synthetic_dataset(11, 512, 6);
     let val = synthetic_dataset(12, 128, 6);
     let cfg = TrainConfig {
@@ -114,11 +116,15 @@ fn training_learns_the_synthetic_pairing_and_the_sampler_uses_it() {
         val_episodes: 128,
         ..TrainConfig::default()
     };
-    let dir = temp("learn");
+    let dir = temp(&format!("learn-{decoder:?}"));
     let files = RunFiles::beside(&dir.join("w.safetensors"));
     let t0 = std::time::Instant::now();
+    let model = ModelConfig {
+        decoder,
+        ..config(64, 2)
+    };
     let report = train(
-        Weights::init(config(64, 2), 3).unwrap(),
+        Weights::init(model, 3).unwrap(),
         &data,
         &val,
         &cfg,
@@ -127,42 +133,46 @@ fn training_learns_the_synthetic_pairing_and_the_sampler_uses_it() {
         &mut |_, _| {},
     )
     .unwrap();
-    eprintln!("{report:?} ({:.0} s)", t0.elapsed().as_secs_f64());
-    assert!(
-        report.val_loss < 0.5 * report.val_zero_loss,
-        "validation loss {} not well below predicting zero ({})",
-        report.val_loss,
-        report.val_zero_loss
+    eprintln!(
+        "{decoder:?}: {report:?} ({:.0} s)",
+        t0.elapsed().as_secs_f64()
     );
-    // Sample the validation episodes with the trained model.
     let dev = Device::cpu();
     let w = Weights::load(&files.weights).unwrap();
     let model = Transformer::new(&dev, &w).unwrap();
-    let out = sample_batch(
-        &dev,
-        &model,
-        &val.batch,
-        SamplerConfig {
-            sample_steps: 50,
-            eta: 1.0,
-            chains: 4,
-            seed: 5,
-        },
-        0,
-        &mut |_| {},
-    )
-    .unwrap();
+    let sampler = SamplerConfig {
+        sample_steps: 50,
+        eta: 1.0,
+        chains: 4,
+        seed: 5,
+    };
+    let out = sample_batch(&dev, &model, &val.batch, sampler, 0, &mut |_| {}).unwrap();
     let start = val.batch.x_big_t();
     let (before, n, _) = moved_error(&start, &val.target, &start, &val.batch.query_mask, 2.0);
     let (after, _, within) =
         moved_error(&out.mean, &val.target, &start, &val.batch.query_mask, 2.0);
     eprintln!(
-        "moved queries: {n}; mean distance to partner {before:.3} m at x_T, {after:.3} m after sampling; {:.0}% within 0.1 m",
+        "{decoder:?}: {n} moved queries; mean distance to partner {before:.3} m at x_T, {after:.3} m after sampling; {:.0}% within 0.1 m",
         100.0 * within
     );
-    assert!(
-        after < 0.6 * before,
-        "sampling moved the means from {before:.3} m only to {after:.3} m"
-    );
     std::fs::remove_dir_all(&dir).unwrap();
+    (report.val_loss, report.val_zero_loss, before, after, within)
+}
+
+/// Both decoders on the same data (1500 steps of a d=64, L=2 model, batch 64): validation loss
+/// well below predicting zero, and sampling moves the displaced queries' means to their
+/// partners.
+#[test]
+fn both_decoders_learn_the_synthetic_pairing_and_the_sampler_uses_it() {
+    for decoder in [Decoder::Regress, Decoder::Pointer] {
+        let (val, zero, before, after, _) = learn(decoder);
+        assert!(
+            val < 0.5 * zero,
+            "{decoder:?}: validation loss {val} not well below predicting zero ({zero})"
+        );
+        assert!(
+            after < 0.3 * before,
+            "{decoder:?}: sampling moved the means from {before:.3} m only to {after:.3} m"
+        );
+    }
 }
