@@ -167,6 +167,18 @@ enum Bench {
         #[arg(long)]
         json: bool,
     },
+    /// One training step (forward, backward, Adam) on the native backend: ms, GFLOP/s, % peak.
+    Train {
+        /// small or paper (repeatable); default small.
+        #[arg(long = "config")]
+        configs: Vec<String>,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, default_value_t = 3.0)]
+        min_seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> ExitCode {
@@ -360,6 +372,24 @@ fn run(cli: Cli) -> CliResult {
                         ..kernels::Options::default()
                     };
                     let report = kernels::run(&dev, &opts)?;
+                    print_report(json, &report, report.to_table())
+                }
+                Bench::Train {
+                    configs,
+                    batch,
+                    min_seconds,
+                    json,
+                } => {
+                    let names = if configs.is_empty() {
+                        vec!["small".to_string()]
+                    } else {
+                        configs
+                    };
+                    let presets = names
+                        .iter()
+                        .map(|n| Ok((n.as_str(), ModelConfig::preset(n)?)))
+                        .collect::<Result<Vec<_>, unshuffle::Error>>()?;
+                    let report = unshuffle::bench::train::run(&presets, batch, min_seconds)?;
                     print_report(json, &report, report.to_table())
                 }
                 Bench::Chains {

@@ -71,7 +71,7 @@ pub struct Report {
 
 /// FLOPs of one forward pass: per token and layer 24 d^2 (qkv, out, two feed-forward) plus
 /// attention 4 N d; the encoder MLP 2 (24 d + d^2) per token; the decoder 2 (d^2 + 10 d) per query.
-fn forward_flops(c: &ModelConfig, scenes: usize, nq: usize, nc: usize) -> f64 {
+pub fn forward_flops(c: &ModelConfig, scenes: usize, nq: usize, nc: usize) -> f64 {
     let (d, n) = (c.d as f64, (nq + nc) as f64);
     let per_token = c.layers as f64 * (24.0 * d * d + 4.0 * n * d) + 2.0 * (24.0 * d + d * d);
     scenes as f64 * (n * per_token + nq as f64 * 2.0 * (d * d + 10.0 * d))

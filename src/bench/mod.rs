@@ -4,6 +4,7 @@
 pub mod chains;
 pub mod kernels;
 pub mod machine;
+pub mod train;
 
 /// Median of a non-empty sample.
 pub fn median(samples: &mut [f64]) -> f64 {

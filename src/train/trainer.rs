@@ -187,6 +187,19 @@ fn batch(
     (tb, zero / count.max(1) as f64)
 }
 
+/// The first `cfg.batch` episodes at fixed steps and noise, without augmentation, as one
+/// training batch (validation and benchmarks).
+pub fn fixed_batch(w: &Weights, data: &TokenDataset, cfg: &TrainConfig) -> Result<TrainBatch> {
+    let schedule = Schedule::new(w.config.schedule)?;
+    let key = key_of(cfg.seed ^ 0x005e_ed0f_7a11);
+    let episodes: Vec<usize> = (0..cfg.batch.min(data.batch.episodes)).collect();
+    let ts: Vec<usize> = episodes
+        .iter()
+        .map(|&e| draw(key, [e as u32, 0, 0, 9]) as usize % schedule.timesteps())
+        .collect();
+    Ok(batch(w, &schedule, data, &episodes, &ts, key, 0, 0.0).0)
+}
+
 /// Mean validation loss and the zero-prediction loss, over the first `val_episodes` episodes at
 /// fixed steps and noise.
 pub fn validate(w: &Weights, val: &TokenDataset, cfg: &TrainConfig) -> Result<(f64, f64)> {
