@@ -3,6 +3,9 @@
 //! a cpu [`Device`]; the backward composes the ops' native backward passes. WGSL backward kernels
 //! are a later issue: they slot in where `ops::*::backward` are called.
 
+// The pointer and loss loops index several arrays by the same token index.
+#![allow(clippy::needless_range_loop)]
+
 use crate::backend::Device;
 use crate::bridge::STATE;
 use crate::error::Result;

@@ -187,16 +187,27 @@ fn batch(
     (tb, zero / count.max(1) as f64)
 }
 
-/// The first `cfg.batch` episodes at fixed steps and noise, without augmentation, as one
-/// training batch (validation and benchmarks).
-pub fn fixed_batch(w: &Weights, data: &TokenDataset, cfg: &TrainConfig) -> Result<TrainBatch> {
-    let schedule = Schedule::new(w.config.schedule)?;
+/// The key and the fixed steps of validation-style batches: episode e is always drawn at the
+/// same t, with the same noise, whatever the training step.
+fn fixed_draws(
+    cfg: &TrainConfig,
+    schedule: &Schedule,
+    episodes: &[usize],
+) -> ([u32; 2], Vec<usize>) {
     let key = key_of(cfg.seed ^ 0x005e_ed0f_7a11);
-    let episodes: Vec<usize> = (0..cfg.batch.min(data.batch.episodes)).collect();
-    let ts: Vec<usize> = episodes
+    let ts = episodes
         .iter()
         .map(|&e| draw(key, [e as u32, 0, 0, 9]) as usize % schedule.timesteps())
         .collect();
+    (key, ts)
+}
+
+/// The first `cfg.batch` episodes at fixed steps and noise, without augmentation, as one
+/// training batch (benchmarks).
+pub fn fixed_batch(w: &Weights, data: &TokenDataset, cfg: &TrainConfig) -> Result<TrainBatch> {
+    let schedule = Schedule::new(w.config.schedule)?;
+    let episodes: Vec<usize> = (0..cfg.batch.min(data.batch.episodes)).collect();
+    let (key, ts) = fixed_draws(cfg, &schedule, &episodes);
     Ok(batch(w, &schedule, data, &episodes, &ts, key, 0, 0.0).0)
 }
 
@@ -204,15 +215,11 @@ pub fn fixed_batch(w: &Weights, data: &TokenDataset, cfg: &TrainConfig) -> Resul
 /// fixed steps and noise.
 pub fn validate(w: &Weights, val: &TokenDataset, cfg: &TrainConfig) -> Result<(f64, f64)> {
     let schedule = Schedule::new(w.config.schedule)?;
-    let key = key_of(cfg.seed ^ 0x005e_ed0f_7a11);
     let n = val.batch.episodes.min(cfg.val_episodes).max(1);
     let (mut loss, mut zero, mut parts) = (0.0, 0.0, 0.0);
     for start in (0..n).step_by(cfg.batch.max(1)) {
         let episodes: Vec<usize> = (start..(start + cfg.batch).min(n)).collect();
-        let ts: Vec<usize> = episodes
-            .iter()
-            .map(|&e| draw(key, [e as u32, 0, 0, 9]) as usize % schedule.timesteps())
-            .collect();
+        let (key, ts) = fixed_draws(cfg, &schedule, &episodes);
         let (b, z) = batch(w, &schedule, val, &episodes, &ts, key, 0, 0.0);
         let weight = episodes.len() as f64;
         loss += loss_and_grads(w, &b)?.0 * weight;
