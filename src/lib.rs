@@ -13,6 +13,7 @@ pub mod io;
 pub mod model;
 pub mod ops;
 pub mod shaders;
+pub mod sim;
 pub mod tensor;
 pub mod train;
 

@@ -1,0 +1,229 @@
+//! Oriented boxes in AI2-THOR's world frame (SPEC section 9: metres, y up, x right, z forward,
+//! left-handed; yaw in degrees about +y, clockwise seen from above) and the RoomR challenge's
+//! approximate 3D IoU (SPEC section 8), implemented once for shuffling and scoring.
+
+use serde::{Deserialize, Serialize};
+
+/// A yaw-only oriented box: its centre, yaw and size (x, y, z extents before the yaw).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OrientedBox {
+    pub center: [f64; 3],
+    pub yaw: f64,
+    pub size: [f64; 3],
+}
+
+impl OrientedBox {
+    /// A local offset (x, y, z) rotated by the yaw into the world frame: +yaw turns +z towards +x.
+    pub fn rotate(&self, v: [f64; 3]) -> [f64; 3] {
+        let (s, c) = self.yaw.to_radians().sin_cos();
+        [v[0] * c + v[2] * s, v[1], -v[0] * s + v[2] * c]
+    }
+
+    /// The 8 corners; corner i has local signs (bit 0: x, bit 1: y, bit 2: z; 0 = minus), so
+    /// corner 0 is (-x, -y, -z) and corners 1, 2 and 4 end its three edges.
+    pub fn corners(&self) -> [[f64; 3]; 8] {
+        std::array::from_fn(|i| {
+            let half = |bit: usize, axis: usize| if i >> bit & 1 == 1 { 0.5 } else { -0.5 } * self.size[axis];
+            let r = self.rotate([half(0, 0), half(1, 1), half(2, 2)]);
+            [
+                self.center[0] + r[0],
+                self.center[1] + r[1],
+                self.center[2] + r[2],
+            ]
+        })
+    }
+
+    pub fn volume(&self) -> f64 {
+        self.size.iter().product()
+    }
+
+    /// Bottom and top heights.
+    pub fn y_range(&self) -> (f64, f64) {
+        (
+            self.center[1] - 0.5 * self.size[1],
+            self.center[1] + 0.5 * self.size[1],
+        )
+    }
+
+    /// The footprint's corners on the floor plane (x, z), counter-clockwise order irrelevant.
+    pub fn footprint(&self) -> [[f64; 2]; 4] {
+        let c = self.corners();
+        [
+            [c[0][0], c[0][2]],
+            [c[1][0], c[1][2]],
+            [c[5][0], c[5][2]],
+            [c[4][0], c[4][2]],
+        ]
+    }
+
+    /// Whether the two boxes' volumes overlap by more than `margin` (separating-axis test on
+    /// the floor plane plus the vertical intervals).
+    pub fn intersects(&self, other: &OrientedBox, margin: f64) -> bool {
+        let (a0, a1) = self.y_range();
+        let (b0, b1) = other.y_range();
+        if a1 <= b0 + margin || b1 <= a0 + margin {
+            return false;
+        }
+        rectangles_overlap(&self.footprint(), &other.footprint(), margin)
+    }
+}
+
+/// Separating-axis test of two convex quadrilaterals, shrunk by `margin`.
+fn rectangles_overlap(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4], margin: f64) -> bool {
+    for poly in [a, b] {
+        for i in 0..4 {
+            let (p, q) = (poly[i], poly[(i + 1) % 4]);
+            let len = ((q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2))
+                .sqrt()
+                .max(1e-12);
+            let axis = [-(q[1] - p[1]) / len, (q[0] - p[0]) / len];
+            let project = |r: &[[f64; 2]; 4]| {
+                r.iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+                        let d = v[0] * axis[0] + v[1] * axis[1];
+                        (lo.min(d), hi.max(d))
+                    })
+            };
+            let ((a0, a1), (b0, b1)) = (project(a), project(b));
+            if a1 <= b0 + margin || b1 <= a0 + margin {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+/// The angle between two yaw-only rotations in degrees, in [0, 180]: allenact's
+/// `angle_between_rotations`, 2 acos(|q1 . q2|), which for yaws is the wrapped yaw difference.
+pub fn angle_between_yaws(a: f64, b: f64) -> f64 {
+    let half = ((a - b).to_radians() * 0.5).cos().abs().min(1.0);
+    2.0 * half.acos().to_degrees()
+}
+
+/// Points per axis of the IoU's sampling grid.
+const GRID: usize = 13;
+
+/// The Rearrangement Challenge's approximate, asymmetric 3D IoU (rearrange/utils.py): sample a
+/// 13^3 grid at linspace(1/26, 25/26, 13) inside `cur`, count the fraction inside `goal` (in
+/// goal's corner-0 basis, tolerance 1e-3), I = vol(cur) fraction, IoU = I / (vol(goal) +
+/// vol(cur) - I). Centres within 1 cm and rotations within 10 degrees count as IoU 1.
+pub fn iou_box_3d(goal: &OrientedBox, cur: &OrientedBox) -> f64 {
+    let dist = (0..3)
+        .map(|i| (goal.center[i] - cur.center[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    if dist < 0.01 && angle_between_yaws(goal.yaw, cur.yaw) < 10.0 && goal.size == cur.size {
+        return 1.0;
+    }
+    let (g, c) = (goal.corners(), cur.corners());
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let g_axes = [sub(g[1], g[0]), sub(g[2], g[0]), sub(g[4], g[0])];
+    let c_axes = [sub(c[1], c[0]), sub(c[2], c[0]), sub(c[4], c[0])];
+    let at = |i: usize| (2 * i + 1) as f64 / (2 * GRID) as f64;
+    let tol = 1e-3;
+    let mut inside = 0usize;
+    for i in 0..GRID {
+        for j in 0..GRID {
+            for k in 0..GRID {
+                let (a, b, cc) = (at(i), at(j), at(k));
+                let p: [f64; 3] = std::array::from_fn(|d| {
+                    c[0][d] + a * c_axes[0][d] + b * c_axes[1][d] + cc * c_axes[2][d]
+                });
+                let rel = sub(p, g[0]);
+                let within = g_axes.iter().all(|ax| {
+                    let len2 = dot(*ax, *ax);
+                    let u = if len2 > 0.0 {
+                        dot(rel, *ax) / len2
+                    } else {
+                        0.0
+                    };
+                    (-tol..=1.0 + tol).contains(&u)
+                });
+                inside += within as usize;
+            }
+        }
+    }
+    let fraction = inside as f64 / (GRID * GRID * GRID) as f64;
+    let intersection = cur.volume() * fraction;
+    intersection / (goal.volume() + cur.volume() - intersection)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cube(x: f64) -> OrientedBox {
+        OrientedBox {
+            center: [x, 0.5, 0.0],
+            yaw: 0.0,
+            size: [1.0; 3],
+        }
+    }
+
+    #[test]
+    fn iou_matches_hand_computed_cases() {
+        assert_eq!(iou_box_3d(&cube(0.0), &cube(0.0)), 1.0);
+        // 7 of 13 grid columns inside: I = 7/13, IoU = 7/19.
+        assert!((iou_box_3d(&cube(0.0), &cube(0.5)) - 0.368421).abs() < 1e-6);
+        // 10 of 13: IoU = 10/16.
+        assert!((iou_box_3d(&cube(0.0), &cube(0.25)) - 0.625).abs() < 1e-9);
+        assert_eq!(iou_box_3d(&cube(0.0), &cube(2.0)), 0.0);
+        // A cube turned by 90 degrees in place is the same volume: grid points all inside.
+        let turned = OrientedBox {
+            yaw: 90.0,
+            ..cube(0.0)
+        };
+        // (2 cm off centre: no shortcut; every grid point still lands inside the goal box.)
+        assert_eq!(
+            iou_box_3d(
+                &cube(0.0),
+                &OrientedBox {
+                    center: [0.02, 0.5, 0.0],
+                    ..turned
+                }
+            ),
+            1.0
+        );
+    }
+
+    #[test]
+    fn yaw_angles_wrap() {
+        assert!((angle_between_yaws(10.0, 350.0) - 20.0).abs() < 1e-9);
+        assert!((angle_between_yaws(0.0, 180.0) - 180.0).abs() < 1e-9);
+        assert!((angle_between_yaws(-90.0, 90.0) - 180.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn corners_follow_the_yaw_convention() {
+        // +90 degrees turns local +z (forward) to world +x: clockwise seen from above.
+        let b = OrientedBox {
+            center: [0.0; 3],
+            yaw: 90.0,
+            size: [0.0, 0.0, 2.0],
+        };
+        let r = b.rotate([0.0, 0.0, 1.0]);
+        assert!((r[0] - 1.0).abs() < 1e-12 && r[2].abs() < 1e-12);
+        let c = cube(0.0).corners();
+        assert_eq!(c[0], [-0.5, 0.0, -0.5]);
+        assert_eq!(c[7], [0.5, 1.0, 0.5]);
+    }
+
+    #[test]
+    fn intersection_test() {
+        let a = cube(0.0);
+        assert!(a.intersects(&cube(0.9), 1e-6));
+        assert!(!a.intersects(&cube(1.0), 1e-6));
+        let rotated = OrientedBox {
+            center: [1.15, 0.5, 0.0],
+            yaw: 45.0,
+            size: [1.0; 3],
+        };
+        assert!(a.intersects(&rotated, 1e-6)); // its corner reaches x = 1.15 - 0.707
+        let above = OrientedBox {
+            center: [0.0, 1.5, 0.0],
+            ..cube(0.0)
+        };
+        assert!(!a.intersects(&above, 1e-6));
+    }
+}
