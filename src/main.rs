@@ -11,6 +11,7 @@ use unshuffle::io::{
     tokens::{TokenBatch, TokenDataset},
 };
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
+use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stats, EPISODES_PER_LAYOUT};
 use unshuffle::train::{train, RunFiles, TrainConfig};
 use unshuffle::{gpu, BackendKind, Device};
 
@@ -131,6 +132,30 @@ enum Command {
         /// Continue the run in --out from its last checkpoint, bit for bit.
         #[arg(long)]
         resume: bool,
+    },
+    /// Generates a split of the synthetic rearrangement benchmark: one directory per episode
+    /// with its episode.json (frames are rendered on demand from it).
+    Gen {
+        #[arg(long, value_enum)]
+        split: Split,
+        /// At most this many episodes (layouts in turn, then episodes within each layout).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Print statistics of the generated episodes.
+        #[arg(long)]
+        stats: bool,
+        #[arg(long)]
+        json: bool,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Draws an episode's room from above: receptacles, objects, the moved objects' goal
+    /// (green) and shuffled (red) poses with arrows to where they belong.
+    Show {
+        /// An episode directory or its episode.json.
+        episode: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Benchmarks.
     Bench {
@@ -354,6 +379,58 @@ fn run(cli: Cli) -> CliResult {
                 report.val_zero_loss,
                 out.display()
             );
+            Ok(())
+        }
+        Command::Gen {
+            split,
+            episodes,
+            stats,
+            json,
+            out,
+        } => {
+            let total = split.layouts() * EPISODES_PER_LAYOUT;
+            let n = episodes.unwrap_or(total).min(total);
+            let bar = progress(n as u64, "episodes");
+            let intrinsics = Intrinsics::with_fov(224, 224, 90.0);
+            let t0 = std::time::Instant::now();
+            // Layouts in turn first, so a small --episodes still covers many rooms.
+            let made: Vec<Episode> = (0..n)
+                .map(|i| {
+                    let e = Episode::generate(
+                        split,
+                        i % split.layouts(),
+                        i / split.layouts(),
+                        intrinsics,
+                    );
+                    e.write(&out.join(&e.id))?;
+                    bar.inc(1);
+                    Ok(e)
+                })
+                .collect::<Result<_, unshuffle::Error>>()?;
+            bar.finish_and_clear();
+            let secs = t0.elapsed().as_secs_f64();
+            eprintln!(
+                "{n} episodes in {secs:.2} s ({:.0} episodes/s); wrote {}",
+                n as f64 / secs,
+                out.display()
+            );
+            if stats {
+                let s = Stats::of(&made);
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&s)?);
+                } else {
+                    println!(
+                        "{} episodes: objects per room {:.1} (min {}, max {}); moves per episode {:.2} (1..5: {:?}); moves on the same receptacle {:.1}%",
+                        s.episodes, s.objects_mean, s.objects_min, s.objects_max, s.moves_mean, s.moves_histogram, 100.0 * s.same_receptacle_share
+                    );
+                }
+            }
+            Ok(())
+        }
+        Command::Show { episode, out } => {
+            let e = Episode::read(&episode)?;
+            unshuffle::sim::topdown::draw(&e, &out)?;
+            eprintln!("wrote {}", out.display());
             Ok(())
         }
         Command::Bench { what } => {

@@ -2,9 +2,11 @@
 //! later, exploration and rendering.
 
 pub mod catalog;
+pub mod episode;
 pub mod geometry;
 pub mod room;
 pub mod shuffle;
+pub mod topdown;
 
 use crate::bridge::random::{key_of, philox4x32_10};
 

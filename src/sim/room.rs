@@ -75,6 +75,8 @@ pub struct Room {
     pub size: [f64; 2],
     pub receptacles: Vec<Receptacle>,
     pub surfaces: Vec<Surface>,
+    /// The objects in their goal poses (in `episode.json` they are the episode's `objects`).
+    #[serde(skip)]
     pub objects: Vec<RoomObject>,
 }
 

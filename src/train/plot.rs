@@ -2,52 +2,17 @@
 //! log10 axis, with grid lines at every power of ten. No text: the JSONL beside it has the
 //! numbers.
 
-use crate::error::{Error, Result};
+use crate::error::Result;
+use crate::raster::Canvas;
 use std::path::Path;
 
 const W: usize = 800;
 const H: usize = 400;
 const MARGIN: usize = 30;
 
-struct Canvas {
-    px: Vec<u8>,
-}
-
-impl Canvas {
-    fn set(&mut self, x: i64, y: i64, rgb: [u8; 3]) {
-        if (0..W as i64).contains(&x) && (0..H as i64).contains(&y) {
-            let i = (y as usize * W + x as usize) * 3;
-            self.px[i..i + 3].copy_from_slice(&rgb);
-        }
-    }
-
-    fn line(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), rgb: [u8; 3]) {
-        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-        let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
-        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
-        loop {
-            self.set(x, y, rgb);
-            if x == x1 && y == y1 {
-                break;
-            }
-            let e2 = 2 * err;
-            if e2 >= dy {
-                err += dy;
-                x += sx;
-            }
-            if e2 <= dx {
-                err += dx;
-                y += sy;
-            }
-        }
-    }
-}
-
 /// Draws `(step, loss)` series; non-positive losses are skipped.
 pub fn loss_png(path: &Path, train: &[(u64, f64)], val: &[(u64, f64)]) -> Result<()> {
-    let mut c = Canvas {
-        px: vec![255; W * H * 3],
-    };
+    let mut c = Canvas::new(W, H, [255, 255, 255]);
     let all = train.iter().chain(val).filter(|p| p.1 > 0.0);
     let (mut lo, mut hi, mut last) = (f64::INFINITY, f64::NEG_INFINITY, 1u64);
     for &(s, l) in all {
@@ -95,17 +60,5 @@ pub fn loss_png(path: &Path, train: &[(u64, f64)], val: &[(u64, f64)]) -> Result
             c.set(p.0, p.1, rgb);
         }
     }
-    let mut bytes = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut bytes, W as u32, H as u32);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let encode = |e: png::EncodingError| Error::Format {
-            path: path.to_path_buf(),
-            msg: format!("cannot encode PNG: {e}"),
-        };
-        let mut writer = enc.write_header().map_err(encode)?;
-        writer.write_image_data(&c.px).map_err(encode)?;
-    }
-    crate::io::write_atomic(path, &bytes)
+    c.save_png(path)
 }
