@@ -271,7 +271,7 @@ mod tests {
             e,
             Episode::generate(Split::Val, 3, 7, Intrinsics::with_fov(224, 224, 90.0))
         );
-        assert_eq!(e.intrinsics.fx, 112.0);
+        assert!((e.intrinsics.fx - 112.0).abs() < 1e-9);
         e.write(&dir).unwrap();
         let back = Episode::read(&dir).unwrap();
         assert_eq!(back, e);
