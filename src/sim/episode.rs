@@ -156,6 +156,9 @@ impl Episode {
                 start: Pose::from(start),
             })
             .collect();
+        // The objects live in the episode's `objects` (goal and start poses); the stored room
+        // is the geometry alone.
+        let room = Room { objects: Vec::new(), ..room };
         Self {
             version: EPISODE_VERSION,
             id: format!("{}_{layout:03}_{index:02}", split.name()),
