@@ -11,7 +11,7 @@ use unshuffle::io::{
     tokens::{TokenBatch, TokenDataset},
 };
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
-use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stats, EPISODES_PER_LAYOUT};
+use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stage, Stats, EPISODES_PER_LAYOUT};
 use unshuffle::train::{train, RunFiles, TrainConfig};
 use unshuffle::{gpu, BackendKind, Device};
 
@@ -154,6 +154,11 @@ enum Command {
     Show {
         /// An episode directory or its episode.json.
         episode: PathBuf,
+        /// Instead of the view from above, frame N of the exploration trajectory (rgb).
+        #[arg(long)]
+        frame: Option<usize>,
+        #[arg(long, value_enum, default_value_t = Stage::Walkthrough)]
+        stage: Stage,
         #[arg(long)]
         out: PathBuf,
     },
@@ -191,6 +196,14 @@ enum Bench {
         min_seconds: f64,
         #[arg(long)]
         json: bool,
+    },
+    /// The renderer: rays per second over whole exploration trajectories of validation episodes.
+    Render {
+        /// Episodes to render (both stages, the whole trajectory each).
+        #[arg(long, default_value_t = 4)]
+        episodes: usize,
+        #[arg(long, default_value_t = 224)]
+        resolution: u32,
     },
     /// One training step (forward, backward, Adam) on the native backend: ms, GFLOP/s, % peak.
     Train {
@@ -427,9 +440,28 @@ fn run(cli: Cli) -> CliResult {
             }
             Ok(())
         }
-        Command::Show { episode, out } => {
+        Command::Show {
+            episode,
+            frame,
+            stage,
+            out,
+        } => {
             let e = Episode::read(&episode)?;
-            unshuffle::sim::topdown::draw(&e, &out)?;
+            match frame {
+                None => unshuffle::sim::topdown::draw(&e, &out)?,
+                Some(i) => {
+                    let cams = unshuffle::sim::explore::trajectory(&e.goal_room(), 64);
+                    let cam = cams.get(i).ok_or_else(|| {
+                        unshuffle::Error::InvalidConfig(format!(
+                            "frame {i}: the trajectory has {} frames",
+                            cams.len()
+                        ))
+                    })?;
+                    let f =
+                        unshuffle::sim::render::render(&e.stage_scene(stage), &e.intrinsics, cam);
+                    f.save_rgb_png(e.intrinsics.width as usize, &out)?;
+                }
+            }
             eprintln!("wrote {}", out.display());
             Ok(())
         }
@@ -450,6 +482,34 @@ fn run(cli: Cli) -> CliResult {
                     };
                     let report = kernels::run(&dev, &opts)?;
                     print_report(json, &report, report.to_table())
+                }
+                Bench::Render {
+                    episodes,
+                    resolution,
+                } => {
+                    let intr = Intrinsics::with_fov(resolution, resolution, 90.0);
+                    let (mut rays, mut secs) = (0usize, 0.0);
+                    for i in 0..episodes {
+                        let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, intr);
+                        let cams = unshuffle::sim::explore::trajectory(&e.goal_room(), 64);
+                        for stage in [Stage::Walkthrough, Stage::Unshuffle] {
+                            let scene = e.stage_scene(stage);
+                            let t = std::time::Instant::now();
+                            for cam in &cams {
+                                std::hint::black_box(unshuffle::sim::render::render(
+                                    &scene, &intr, cam,
+                                ));
+                            }
+                            secs += t.elapsed().as_secs_f64();
+                            rays += cams.len() * (resolution * resolution) as usize;
+                        }
+                    }
+                    println!(
+                        "{rays} rays in {secs:.2} s: {:.1} M rays/s on {} threads ({resolution}x{resolution}, {episodes} episodes x 2 stages x 64 frames)",
+                        rays as f64 / secs / 1e6,
+                        rayon::current_num_threads()
+                    );
+                    Ok(())
                 }
                 Bench::Train {
                     configs,

@@ -47,6 +47,14 @@ impl Split {
     }
 }
 
+/// The two stages of an episode: the goal state (walkthrough) and the shuffled one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    Walkthrough,
+    Unshuffle,
+}
+
 /// Pinhole intrinsics in pixels.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {
@@ -158,7 +166,10 @@ impl Episode {
             .collect();
         // The objects live in the episode's `objects` (goal and start poses); the stored room
         // is the geometry alone.
-        let room = Room { objects: Vec::new(), ..room };
+        let room = Room {
+            objects: Vec::new(),
+            ..room
+        };
         Self {
             version: EPISODE_VERSION,
             id: format!("{}_{layout:03}_{index:02}", split.name()),
@@ -189,6 +200,20 @@ impl Episode {
             })
             .collect();
         room
+    }
+
+    /// The room with its objects in the poses of `stage`, and the stage's poses.
+    pub fn stage_scene(&self, stage: Stage) -> super::render::Scene {
+        let room = self.goal_room();
+        let poses: Vec<OrientedBox> = self
+            .objects
+            .iter()
+            .map(|o| match stage {
+                Stage::Walkthrough => o.goal.oriented_box(),
+                Stage::Unshuffle => o.start.oriented_box(),
+            })
+            .collect();
+        super::render::Scene::new(&room, &poses)
     }
 
     pub fn write(&self, dir: &Path) -> Result<()> {

@@ -3,7 +3,9 @@
 
 pub mod catalog;
 pub mod episode;
+pub mod explore;
 pub mod geometry;
+pub mod render;
 pub mod room;
 pub mod shuffle;
 pub mod topdown;

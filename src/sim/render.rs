@@ -1,0 +1,546 @@
+//! The depth / rgb / object-id renderer (SPEC section 3): rays from a pinhole camera against
+//! the room's boxes and upright cylinders through a bounding-volume hierarchy, all cores.
+//! Depth is z-depth in metres (distance along the optical axis, as AI2-THOR's depth frames);
+//! ids are 0 for the room and its furniture, k for `objects[k-1]`.
+//!
+//! Camera frame: x right, y up, looking along +z. A camera pose is a position, a yaw (about +y,
+//! clockwise from above, as objects) and a horizon (degrees, positive looks down, as
+//! AI2-THOR's); camera-to-world is R = yaw_rotation * pitch_rotation.
+
+use super::catalog::Shape;
+use super::geometry::OrientedBox;
+use super::room::{Room, WALL_HEIGHT};
+use rayon::prelude::*;
+
+/// A camera pose in the world.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CameraPose {
+    pub position: [f64; 3],
+    pub yaw: f64,
+    pub horizon: f64,
+}
+
+impl CameraPose {
+    /// Camera-to-world rotation applied to a camera-frame direction.
+    pub fn to_world(&self, v: [f64; 3]) -> [f64; 3] {
+        let (sp, cp) = self.horizon.to_radians().sin_cos();
+        // Pitch about camera x: +horizon tilts the forward axis down.
+        let p = [v[0], v[1] * cp - v[2] * sp, v[1] * sp + v[2] * cp];
+        let (sy, cy) = self.yaw.to_radians().sin_cos();
+        [p[0] * cy + p[2] * sy, p[1], -p[0] * sy + p[2] * cy]
+    }
+
+    /// The 4x4 camera-to-world matrix, row-major (`poses.npy` of SPEC section 9).
+    pub fn matrix(&self) -> [[f32; 4]; 4] {
+        let (x, y, z) = (
+            self.to_world([1.0, 0.0, 0.0]),
+            self.to_world([0.0, 1.0, 0.0]),
+            self.to_world([0.0, 0.0, 1.0]),
+        );
+        let p = self.position;
+        [
+            [x[0] as f32, y[0] as f32, z[0] as f32, p[0] as f32],
+            [x[1] as f32, y[1] as f32, z[1] as f32, p[1] as f32],
+            [x[2] as f32, y[2] as f32, z[2] as f32, p[2] as f32],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    }
+}
+
+/// One solid of the scene.
+#[derive(Clone, Debug)]
+struct Primitive {
+    shape: Shape,
+    b: OrientedBox,
+    colour: [f32; 3],
+    id: u32,
+    /// Axis-aligned bounds (min, max).
+    lo: [f64; 3],
+    hi: [f64; 3],
+}
+
+impl Primitive {
+    fn new(shape: Shape, b: OrientedBox, colour: [f32; 3], id: u32) -> Self {
+        let c = b.corners();
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in c {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        Self {
+            shape,
+            b,
+            colour,
+            id,
+            lo,
+            hi,
+        }
+    }
+
+    /// The nearest hit distance along the ray (origin o, direction d) above `t_min`, and the
+    /// world normal there.
+    fn hit(&self, o: [f64; 3], d: [f64; 3], t_max: f64) -> Option<(f64, [f64; 3])> {
+        // To the local frame: translate, then rotate by -yaw.
+        let (s, c) = self.b.yaw.to_radians().sin_cos();
+        let rel = [
+            o[0] - self.b.center[0],
+            o[1] - self.b.center[1],
+            o[2] - self.b.center[2],
+        ];
+        let inv = |v: [f64; 3]| [v[0] * c - v[2] * s, v[1], v[0] * s + v[2] * c];
+        let (lo, ld) = (inv(rel), inv(d));
+        let half = [
+            self.b.size[0] / 2.0,
+            self.b.size[1] / 2.0,
+            self.b.size[2] / 2.0,
+        ];
+        let (t, n) = match self.shape {
+            Shape::Box => {
+                let (mut t0, mut t1, mut axis, mut sign) = (1e-9, t_max, 0, 0.0);
+                for a in 0..3 {
+                    if ld[a].abs() < 1e-15 {
+                        if lo[a].abs() > half[a] {
+                            return None;
+                        }
+                        continue;
+                    }
+                    let (mut ta, mut tb) = ((-half[a] - lo[a]) / ld[a], (half[a] - lo[a]) / ld[a]);
+                    let mut sg = -1.0;
+                    if ta > tb {
+                        std::mem::swap(&mut ta, &mut tb);
+                        sg = 1.0;
+                    }
+                    if ta > t0 {
+                        t0 = ta;
+                        axis = a;
+                        sign = sg;
+                    }
+                    t1 = t1.min(tb);
+                    if t0 > t1 {
+                        return None;
+                    }
+                }
+                if sign == 0.0 {
+                    return None; // origin inside the box
+                }
+                let mut n = [0.0; 3];
+                n[axis] = sign;
+                (t0, n)
+            }
+            Shape::Cylinder => {
+                let r = half[0];
+                let mut best: Option<(f64, [f64; 3])> = None;
+                // The side: (x + t dx)^2 + (z + t dz)^2 = r^2.
+                let a = ld[0] * ld[0] + ld[2] * ld[2];
+                if a > 1e-15 {
+                    let b = lo[0] * ld[0] + lo[2] * ld[2];
+                    let cc = lo[0] * lo[0] + lo[2] * lo[2] - r * r;
+                    let disc = b * b - a * cc;
+                    if disc >= 0.0 {
+                        let t = (-b - disc.sqrt()) / a;
+                        let y = lo[1] + t * ld[1];
+                        if t > 1e-9 && t < t_max && y.abs() <= half[1] {
+                            let (x, z) = (lo[0] + t * ld[0], lo[2] + t * ld[2]);
+                            best = Some((t, [x / r, 0.0, z / r]));
+                        }
+                    }
+                }
+                // The caps.
+                if ld[1].abs() > 1e-15 {
+                    for (cap, ny) in [(half[1], 1.0), (-half[1], -1.0)] {
+                        let t = (cap - lo[1]) / ld[1];
+                        let (x, z) = (lo[0] + t * ld[0], lo[2] + t * ld[2]);
+                        if t > 1e-9
+                            && t < t_max
+                            && x * x + z * z <= r * r
+                            && best.is_none_or(|(bt, _)| t < bt)
+                        {
+                            best = Some((t, [0.0, ny, 0.0]));
+                        }
+                    }
+                }
+                best?
+            }
+        };
+        if t >= t_max {
+            return None;
+        }
+        // Back to the world frame: rotate by +yaw.
+        Some((t, [n[0] * c + n[2] * s, n[1], -n[0] * s + n[2] * c]))
+    }
+}
+
+/// A bounding-volume hierarchy node: a leaf holds primitives `start..start + count`.
+#[derive(Clone, Debug)]
+struct Node {
+    lo: [f64; 3],
+    hi: [f64; 3],
+    /// Leaf: first primitive; inner: index of the left child.
+    start: usize,
+    /// Primitives of a leaf; 0 for inner nodes.
+    count: usize,
+    /// Inner: index of the right child.
+    right: usize,
+}
+
+/// The scene of one stage: the room's shell, its furniture and the objects in given poses.
+pub struct Scene {
+    prims: Vec<Primitive>,
+    nodes: Vec<Node>,
+}
+
+const LEAF: usize = 4;
+
+fn build(prims: &mut [Primitive], offset: usize, nodes: &mut Vec<Node>) -> usize {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in prims.iter() {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p.lo[a]);
+            hi[a] = hi[a].max(p.hi[a]);
+        }
+    }
+    let index = nodes.len();
+    nodes.push(Node {
+        lo,
+        hi,
+        start: offset,
+        count: prims.len(),
+        right: 0,
+    });
+    if prims.len() > LEAF {
+        let axis = (0..3)
+            .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+            .unwrap_or(0);
+        prims.sort_by(|p, q| (p.lo[axis] + p.hi[axis]).total_cmp(&(q.lo[axis] + q.hi[axis])));
+        let mid = prims.len() / 2;
+        let (left, right) = prims.split_at_mut(mid);
+        let l = build(left, offset, nodes);
+        let r = build(right, offset + mid, nodes);
+        nodes[index].start = l;
+        nodes[index].right = r;
+        nodes[index].count = 0;
+    }
+    index
+}
+
+/// The ray's entry distance into the axis-aligned box, if it enters before `t_max`.
+fn slab(lo: &[f64; 3], hi: &[f64; 3], o: [f64; 3], inv_d: [f64; 3], t_max: f64) -> Option<f64> {
+    let (mut t0, mut t1) = (0.0f64, t_max);
+    for a in 0..3 {
+        let (mut ta, mut tb) = ((lo[a] - o[a]) * inv_d[a], (hi[a] - o[a]) * inv_d[a]);
+        if ta > tb {
+            std::mem::swap(&mut ta, &mut tb);
+        }
+        t0 = t0.max(ta);
+        t1 = t1.min(tb);
+        if t0 > t1 {
+            return None;
+        }
+    }
+    Some(t0)
+}
+
+/// What one ray sees.
+#[derive(Clone, Copy, Debug)]
+pub struct Hit {
+    pub t: f64,
+    pub normal: [f64; 3],
+    pub colour: [f32; 3],
+    pub id: u32,
+}
+
+impl Scene {
+    /// The room's floor, walls and ceiling, its receptacles' parts, and object k (id k + 1) at
+    /// `poses[k]`.
+    pub fn new(room: &Room, poses: &[OrientedBox]) -> Self {
+        let (w, d, h, th) = (room.size[0], room.size[1], WALL_HEIGHT, 0.1);
+        let slab = |center: [f64; 3], size: [f64; 3]| OrientedBox {
+            center,
+            yaw: 0.0,
+            size,
+        };
+        let wall = [0.85, 0.83, 0.78];
+        let mut prims = vec![
+            Primitive::new(
+                Shape::Box,
+                slab(
+                    [w / 2.0, -th / 2.0, d / 2.0],
+                    [w + 2.0 * th, th, d + 2.0 * th],
+                ),
+                [0.6, 0.5, 0.4],
+                0,
+            ),
+            Primitive::new(
+                Shape::Box,
+                slab(
+                    [w / 2.0, h + th / 2.0, d / 2.0],
+                    [w + 2.0 * th, th, d + 2.0 * th],
+                ),
+                [0.95, 0.95, 0.95],
+                0,
+            ),
+            Primitive::new(
+                Shape::Box,
+                slab([-th / 2.0, h / 2.0, d / 2.0], [th, h, d + 2.0 * th]),
+                wall,
+                0,
+            ),
+            Primitive::new(
+                Shape::Box,
+                slab([w + th / 2.0, h / 2.0, d / 2.0], [th, h, d + 2.0 * th]),
+                wall,
+                0,
+            ),
+            Primitive::new(
+                Shape::Box,
+                slab([w / 2.0, h / 2.0, -th / 2.0], [w, h, th]),
+                wall,
+                0,
+            ),
+            Primitive::new(
+                Shape::Box,
+                slab([w / 2.0, h / 2.0, d + th / 2.0], [w, h, th]),
+                wall,
+                0,
+            ),
+        ];
+        for r in &room.receptacles {
+            prims.extend(
+                r.parts
+                    .iter()
+                    .map(|p| Primitive::new(Shape::Box, *p, r.colour, 0)),
+            );
+        }
+        for (k, (o, pose)) in room.objects.iter().zip(poses).enumerate() {
+            prims.push(Primitive::new(o.shape, *pose, o.colour, k as u32 + 1));
+        }
+        let mut nodes = Vec::new();
+        build(&mut prims, 0, &mut nodes);
+        Self { prims, nodes }
+    }
+
+    /// The nearest hit of the ray from `o` along `d`.
+    pub fn trace(&self, o: [f64; 3], d: [f64; 3]) -> Option<Hit> {
+        let inv_d = d.map(|v| {
+            if v.abs() > 1e-300 {
+                1.0 / v
+            } else {
+                f64::INFINITY.copysign(v)
+            }
+        });
+        let mut best: Option<Hit> = None;
+        let mut t_max = f64::INFINITY;
+        // Front to back: the nearer child is visited first, so most far boxes are culled by
+        // the hit found there.
+        let mut stack = [(0usize, 0.0f64); 64];
+        let mut top = 0;
+        let root = &self.nodes[0];
+        if let Some(t) = slab(&root.lo, &root.hi, o, inv_d, t_max) {
+            stack[0] = (0, t);
+            top = 1;
+        }
+        while top > 0 {
+            top -= 1;
+            let (index, entry) = stack[top];
+            if entry > t_max {
+                continue;
+            }
+            let node = &self.nodes[index];
+            if node.count > 0 {
+                for p in &self.prims[node.start..node.start + node.count] {
+                    if let Some((t, normal)) = p.hit(o, d, t_max) {
+                        t_max = t;
+                        best = Some(Hit { t, normal, colour: p.colour, id: p.id });
+                    }
+                }
+                continue;
+            }
+            let (l, r) = (&self.nodes[node.start], &self.nodes[node.right]);
+            let tl = slab(&l.lo, &l.hi, o, inv_d, t_max);
+            let tr = slab(&r.lo, &r.hi, o, inv_d, t_max);
+            let mut push = |i: usize, t: f64| {
+                stack[top] = (i, t);
+                top += 1;
+            };
+            match (tl, tr) {
+                (Some(a), Some(b)) if a <= b => {
+                    push(node.right, b);
+                    push(node.start, a);
+                }
+                (Some(a), Some(b)) => {
+                    push(node.start, a);
+                    push(node.right, b);
+                }
+                (Some(a), None) => push(node.start, a),
+                (None, Some(b)) => push(node.right, b),
+                (None, None) => {}
+            }
+        }
+        best
+    }
+}
+
+/// One rendered frame, row-major `[H, W]` (rgb `[H, W, 3]`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    pub depth: Vec<f32>,
+    pub rgb: Vec<u8>,
+    pub ids: Vec<u32>,
+}
+
+impl Frame {
+    /// The rgb image as PNG.
+    pub fn save_rgb_png(&self, width: usize, path: &std::path::Path) -> crate::error::Result<()> {
+        let height = self.ids.len() / width.max(1);
+        let mut c = crate::raster::Canvas::new(width, height, [0, 0, 0]);
+        for (i, px) in self.rgb.chunks(3).enumerate() {
+            c.set(
+                (i % width) as i64,
+                (i / width) as i64,
+                [px[0], px[1], px[2]],
+            );
+        }
+        c.save_png(path)
+    }
+}
+
+/// Fixed light direction (from above, slightly to the side); surfaces also get a headlight
+/// term so walls facing away from the light stay readable.
+const LIGHT: [f64; 3] = [0.27, 0.92, 0.28];
+
+/// Renders what the camera sees. Pixel (u, v) looks along ((u + 1/2 - cx)/fx, -(v + 1/2 -
+/// cy)/fy, 1) in the camera frame; its depth is the hit's distance along the optical axis.
+pub fn render(scene: &Scene, intr: &super::episode::Intrinsics, cam: &CameraPose) -> Frame {
+    let (w, h) = (intr.width as usize, intr.height as usize);
+    let mut depth = vec![0.0f32; w * h];
+    let mut rgb = vec![0u8; w * h * 3];
+    let mut ids = vec![0u32; w * h];
+    depth
+        .par_chunks_mut(w)
+        .zip(rgb.par_chunks_mut(w * 3))
+        .zip(ids.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(v, ((drow, crow), irow))| {
+            for u in 0..w {
+                let dc = [
+                    (u as f64 + 0.5 - intr.cx) / intr.fx,
+                    -(v as f64 + 0.5 - intr.cy) / intr.fy,
+                    1.0,
+                ];
+                let d = cam.to_world(dc);
+                if let Some(hit) = scene.trace(cam.position, d) {
+                    // d has unit z in the camera frame, so t is the z-depth.
+                    drow[u] = hit.t as f32;
+                    irow[u] = hit.id;
+                    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                    let n = hit.normal;
+                    let lambert = (n[0] * LIGHT[0] + n[1] * LIGHT[1] + n[2] * LIGHT[2]).max(0.0);
+                    let head = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
+                    let shade = (0.25 + 0.45 * lambert + 0.3 * head) as f32;
+                    for c in 0..3 {
+                        crow[u * 3 + c] = (hit.colour[c] * shade * 255.0).clamp(0.0, 255.0) as u8;
+                    }
+                }
+            }
+        });
+    Frame { depth, rgb, ids }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::episode::{Episode, Intrinsics, Split};
+    use super::super::explore::trajectory;
+    use super::*;
+
+    /// Whether world point p lies within `tol` of the surface of solid (shape, b).
+    fn on_surface(shape: Shape, b: &OrientedBox, p: [f64; 3], tol: f64) -> bool {
+        let (s, c) = b.yaw.to_radians().sin_cos();
+        let r = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
+        let l = [r[0] * c - r[2] * s, r[1], r[0] * s + r[2] * c];
+        let half = [b.size[0] / 2.0, b.size[1] / 2.0, b.size[2] / 2.0];
+        match shape {
+            Shape::Box => {
+                let inside_grown = (0..3).all(|a| l[a].abs() <= half[a] + tol);
+                let inside_shrunk = (0..3).all(|a| l[a].abs() < half[a] - tol);
+                inside_grown && !inside_shrunk
+            }
+            Shape::Cylinder => {
+                let rad = (l[0] * l[0] + l[2] * l[2]).sqrt();
+                let grown = rad <= half[0] + tol && l[1].abs() <= half[1] + tol;
+                let shrunk = rad < half[0] - tol && l[1].abs() < half[1] - tol;
+                grown && !shrunk
+            }
+        }
+    }
+
+    #[test]
+    fn depth_pixels_back_project_onto_the_object_their_id_names() {
+        let e = Episode::generate(Split::Val, 2, 0, Intrinsics::with_fov(96, 96, 90.0));
+        let room = e.goal_room();
+        let poses: Vec<OrientedBox> = room.objects.iter().map(|o| o.pose).collect();
+        let scene = Scene::new(&room, &poses);
+        let intr = e.intrinsics;
+        let (mut checked, mut seen) = (0usize, std::collections::BTreeSet::new());
+        for cam in trajectory(&room, 64) {
+            let f = render(&scene, &intr, &cam);
+            assert_eq!(
+                f,
+                render(&scene, &intr, &cam),
+                "rendering is not deterministic"
+            );
+            for v in 0..intr.height as usize {
+                for u in 0..intr.width as usize {
+                    let i = v * intr.width as usize + u;
+                    let id = f.ids[i];
+                    if id == 0 {
+                        continue;
+                    }
+                    let dc = [
+                        (u as f64 + 0.5 - intr.cx) / intr.fx,
+                        -(v as f64 + 0.5 - intr.cy) / intr.fy,
+                        1.0,
+                    ];
+                    let d = cam.to_world(dc);
+                    let z = f.depth[i] as f64;
+                    let p = [
+                        cam.position[0] + z * d[0],
+                        cam.position[1] + z * d[1],
+                        cam.position[2] + z * d[2],
+                    ];
+                    let o = &room.objects[id as usize - 1];
+                    // f32 depth at ~3 m is good to 0.2 um; 2 mm is the geometry's own slack.
+                    assert!(
+                        on_surface(o.shape, &o.pose, p, 2e-3),
+                        "pixel ({u},{v}) of id {id} ({}) lands off its surface at {p:?}",
+                        o.name
+                    );
+                    checked += 1;
+                    seen.insert(id);
+                }
+            }
+        }
+        assert!(
+            checked > 100 && seen.len() >= 3,
+            "only {checked} object pixels of {} objects seen",
+            seen.len()
+        );
+    }
+
+    #[test]
+    fn camera_matrix_matches_its_rotation() {
+        let cam = CameraPose {
+            position: [1.0, 1.576, 2.0],
+            yaw: 90.0,
+            horizon: 30.0,
+        };
+        let m = cam.matrix();
+        // Looking along world +x (yaw 90), tilted 30 degrees down.
+        assert!((m[0][2] - 30f32.to_radians().cos()).abs() < 1e-6);
+        assert!((m[1][2] + 30f32.to_radians().sin()).abs() < 1e-6);
+        assert_eq!(m[1][3], 1.576);
+    }
+}
