@@ -12,6 +12,7 @@ pub mod gpu;
 pub mod io;
 pub mod model;
 pub mod ops;
+pub mod perception;
 pub mod raster;
 pub mod shaders;
 pub mod sim;

@@ -12,6 +12,7 @@ use unshuffle::io::{
 };
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stage, Stats, EPISODES_PER_LAYOUT};
+use unshuffle::sim::frames::{render_stage, stage_frames};
 use unshuffle::train::{train, RunFiles, TrainConfig};
 use unshuffle::{gpu, BackendKind, Device};
 
@@ -141,6 +142,10 @@ enum Command {
         /// At most this many episodes (layouts in turn, then episodes within each layout).
         #[arg(long)]
         episodes: Option<usize>,
+        /// Also render and write every episode's frames (walkthrough/ and unshuffle/ with
+        /// depth, rgb, ids and poses .npy): about 70 MB an episode at 224x224.
+        #[arg(long)]
+        frames: bool,
         /// Print statistics of the generated episodes.
         #[arg(long)]
         stats: bool,
@@ -157,6 +162,15 @@ enum Command {
         /// Instead of the view from above, frame N of the exploration trajectory (rgb).
         #[arg(long)]
         frame: Option<usize>,
+        #[arg(long, value_enum, default_value_t = Stage::Walkthrough)]
+        stage: Stage,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Writes an episode stage's fused point cloud as binary PLY (frames read from the
+    /// episode directory, or rendered from its episode.json).
+    ExportPly {
+        episode: PathBuf,
         #[arg(long, value_enum, default_value_t = Stage::Walkthrough)]
         stage: Stage,
         #[arg(long)]
@@ -397,6 +411,7 @@ fn run(cli: Cli) -> CliResult {
         Command::Gen {
             split,
             episodes,
+            frames,
             stats,
             json,
             out,
@@ -415,7 +430,13 @@ fn run(cli: Cli) -> CliResult {
                         i / split.layouts(),
                         intrinsics,
                     );
-                    e.write(&out.join(&e.id))?;
+                    let dir = out.join(&e.id);
+                    e.write(&dir)?;
+                    if frames {
+                        for stage in [Stage::Walkthrough, Stage::Unshuffle] {
+                            render_stage(&e, stage, 0.0).write(&dir.join(stage.dir_name()))?;
+                        }
+                    }
                     bar.inc(1);
                     Ok(e)
                 })
@@ -463,6 +484,29 @@ fn run(cli: Cli) -> CliResult {
                 }
             }
             eprintln!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::ExportPly {
+            episode,
+            stage,
+            out,
+        } => {
+            let e = Episode::read(&episode)?;
+            let dir = if episode.is_dir() {
+                episode.clone()
+            } else {
+                episode.parent().map(PathBuf::from).unwrap_or_default()
+            };
+            let frames = stage_frames(&dir, &e, stage)?;
+            let cloud = unshuffle::perception::fuse::fuse(&frames, &e.intrinsics);
+            cloud.write_ply(&out)?;
+            eprintln!(
+                "{} points from {} frames ({} pixels without depth); wrote {}",
+                cloud.xyz.len(),
+                frames.frames,
+                cloud.skipped,
+                out.display()
+            );
             Ok(())
         }
         Command::Bench { what } => {

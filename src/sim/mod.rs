@@ -4,6 +4,7 @@
 pub mod catalog;
 pub mod episode;
 pub mod explore;
+pub mod frames;
 pub mod geometry;
 pub mod render;
 pub mod room;

@@ -354,7 +354,12 @@ impl Scene {
                 for p in &self.prims[node.start..node.start + node.count] {
                     if let Some((t, normal)) = p.hit(o, d, t_max) {
                         t_max = t;
-                        best = Some(Hit { t, normal, colour: p.colour, id: p.id });
+                        best = Some(Hit {
+                            t,
+                            normal,
+                            colour: p.colour,
+                            id: p.id,
+                        });
                     }
                 }
                 continue;

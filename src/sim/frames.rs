@@ -1,0 +1,179 @@
+//! An episode's frames (SPEC sections 3 and 9): rendered on demand from `episode.json` (the
+//! simulator is deterministic, so frames are a cache), or read from `walkthrough/` and
+//! `unshuffle/` when present (`gen --frames`, imported recordings).
+
+use super::episode::{Episode, Stage};
+use super::explore::trajectory;
+use super::render::render;
+use crate::bridge::random::{key_of, normal};
+use crate::error::{Error, Result};
+use crate::io::npy;
+use rayon::prelude::*;
+use std::path::Path;
+
+/// Frames per stage by default (SPEC section 3).
+pub const MAX_FRAMES: usize = 64;
+
+/// One stage's frames: `depth [F,H,W]` z-depth in metres (0 = no return), `rgb [F,H,W,3]`,
+/// `ids [F,H,W]` (0 = background, k = objects[k-1]), `poses [F,4,4]` camera to world.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StageFrames {
+    pub frames: usize,
+    pub height: usize,
+    pub width: usize,
+    pub depth: Vec<f32>,
+    pub rgb: Vec<u8>,
+    pub ids: Vec<u32>,
+    pub poses: Vec<[[f32; 4]; 4]>,
+}
+
+impl Stage {
+    pub fn dir_name(self) -> &'static str {
+        match self {
+            Stage::Walkthrough => "walkthrough",
+            Stage::Unshuffle => "unshuffle",
+        }
+    }
+}
+
+/// Renders a stage; `depth_noise` adds N(0, sigma^2) metres to every returned depth (the
+/// paper's robustness test uses 0.01), drawn from Philox keyed by the episode's seed.
+pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames {
+    let cams = trajectory(&e.goal_room(), MAX_FRAMES);
+    let scene = e.stage_scene(stage);
+    let (w, h) = (e.intrinsics.width as usize, e.intrinsics.height as usize);
+    let mut out = StageFrames {
+        frames: cams.len(),
+        height: h,
+        width: w,
+        depth: Vec::with_capacity(cams.len() * w * h),
+        rgb: Vec::with_capacity(cams.len() * w * h * 3),
+        ids: Vec::with_capacity(cams.len() * w * h),
+        poses: cams.iter().map(|c| c.matrix()).collect(),
+    };
+    let key = key_of(e.seed);
+    for (f, cam) in cams.iter().enumerate() {
+        let mut frame = render(&scene, &e.intrinsics, cam);
+        if depth_noise > 0.0 {
+            frame.depth.par_iter_mut().enumerate().for_each(|(i, d)| {
+                if *d > 0.0 {
+                    let z = normal([i as u32, f as u32, stage as u32, 11], key);
+                    *d = (*d + depth_noise as f32 * z).max(1e-3);
+                }
+            });
+        }
+        out.depth.extend(frame.depth);
+        out.rgb.extend(frame.rgb);
+        out.ids.extend(frame.ids);
+    }
+    out
+}
+
+impl StageFrames {
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let (f, h, w) = (self.frames, self.height, self.width);
+        npy::write(&dir.join("depth.npy"), &[f, h, w], &self.depth)?;
+        npy::write(&dir.join("rgb.npy"), &[f, h, w, 3], &self.rgb)?;
+        npy::write(&dir.join("ids.npy"), &[f, h, w], &self.ids)?;
+        let poses: Vec<f32> = self
+            .poses
+            .iter()
+            .flat_map(|m| m.iter().flatten().copied())
+            .collect();
+        npy::write(&dir.join("poses.npy"), &[f, 4, 4], &poses)
+    }
+
+    pub fn read(dir: &Path) -> Result<Self> {
+        let depth = npy::read::<f32>(&dir.join("depth.npy"), 3)?;
+        let (f, h, w) = (depth.shape[0], depth.shape[1], depth.shape[2]);
+        let check = |name: &str, got: &[usize], want: &[usize]| {
+            if got != want {
+                return Err(Error::Format {
+                    path: dir.join(name),
+                    msg: format!("shape {got:?}, expected {want:?} to match depth.npy"),
+                });
+            }
+            Ok(())
+        };
+        let rgb = npy::read::<u8>(&dir.join("rgb.npy"), 4)?;
+        check("rgb.npy", &rgb.shape, &[f, h, w, 3])?;
+        let ids = npy::read::<u32>(&dir.join("ids.npy"), 3)?;
+        check("ids.npy", &ids.shape, &[f, h, w])?;
+        let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
+        check("poses.npy", &poses.shape, &[f, 4, 4])?;
+        Ok(Self {
+            frames: f,
+            height: h,
+            width: w,
+            depth: depth.data,
+            rgb: rgb.data,
+            ids: ids.data,
+            poses: poses
+                .data
+                .chunks(16)
+                .map(|m| std::array::from_fn(|r| std::array::from_fn(|c| m[r * 4 + c])))
+                .collect(),
+        })
+    }
+}
+
+/// The stage's frames of the episode in `dir`: read from `dir/<stage>/` when present, else
+/// rendered from its episode.json.
+pub fn stage_frames(dir: &Path, e: &Episode, stage: Stage) -> Result<StageFrames> {
+    let sub = dir.join(stage.dir_name());
+    if sub.join("depth.npy").exists() {
+        StageFrames::read(&sub)
+    } else {
+        Ok(render_stage(e, stage, 0.0))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::episode::{Intrinsics, Split};
+
+    #[test]
+    fn frames_round_trip_and_fuse_onto_their_objects() {
+        let dir = std::env::temp_dir().join(format!("unshuffle-frames-{}", std::process::id()));
+        let e = Episode::generate(Split::Test, 1, 3, Intrinsics::with_fov(48, 40, 90.0));
+        let f = render_stage(&e, Stage::Unshuffle, 0.0);
+        assert_eq!(f.frames, MAX_FRAMES);
+        f.write(&dir.join("unshuffle")).unwrap();
+        assert_eq!(stage_frames(&dir, &e, Stage::Unshuffle).unwrap(), f);
+        // Absent frames are rendered on demand, identically.
+        assert_eq!(
+            stage_frames(&dir, &e, Stage::Walkthrough).unwrap(),
+            render_stage(&e, Stage::Walkthrough, 0.0)
+        );
+        // Fused points of object k sit on that object's start box (within 2 mm of its bounds).
+        let cloud = crate::perception::fuse::fuse(&f, &e.intrinsics);
+        assert_eq!(cloud.xyz.len() + cloud.skipped, MAX_FRAMES * 48 * 40);
+        for (p, &id) in cloud.xyz.iter().zip(&cloud.ids).filter(|(_, &id)| id > 0) {
+            let b = e.objects[id as usize - 1].start.oriented_box();
+            let (s, c) = b.yaw.to_radians().sin_cos();
+            let r = [
+                p[0] as f64 - b.center[0],
+                p[1] as f64 - b.center[1],
+                p[2] as f64 - b.center[2],
+            ];
+            let l = [r[0] * c - r[2] * s, r[1], r[0] * s + r[2] * c];
+            assert!(
+                (0..3).all(|a| l[a].abs() <= b.size[a] / 2.0 + 2e-3),
+                "point {p:?} off object {id}"
+            );
+        }
+        // Depth noise changes returned depths only, deterministically.
+        let noisy = render_stage(&e, Stage::Unshuffle, 0.01);
+        assert_eq!(noisy, render_stage(&e, Stage::Unshuffle, 0.01));
+        assert!(noisy
+            .depth
+            .iter()
+            .zip(&f.depth)
+            .all(|(a, b)| (*b == 0.0) == (*a == 0.0)));
+        cloud.write_ply(&dir.join("c.ply")).unwrap();
+        let head = std::fs::read(dir.join("c.ply")).unwrap();
+        assert!(head.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
