@@ -139,6 +139,9 @@ enum Command {
     Gen {
         #[arg(long, value_enum)]
         split: Split,
+        /// The multi-room house set (2-4 rooms with doors) instead of single rooms.
+        #[arg(long)]
+        houses: bool,
         /// At most this many episodes (layouts in turn, then episodes within each layout).
         #[arg(long)]
         episodes: Option<usize>,
@@ -146,9 +149,13 @@ enum Command {
         /// depth, rgb, ids and poses .npy): about 70 MB an episode at 224x224.
         #[arg(long)]
         frames: bool,
-        /// Print statistics of the generated episodes.
+        /// Print statistics of the generated episodes. The share of moved objects seen in
+        /// both stages needs their frames: it is measured on every episode with --frames,
+        /// else on the first --visibility-sample episodes (rendered, not written).
         #[arg(long)]
         stats: bool,
+        #[arg(long, default_value_t = 200)]
+        visibility_sample: usize,
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -410,9 +417,11 @@ fn run(cli: Cli) -> CliResult {
         }
         Command::Gen {
             split,
+            houses,
             episodes,
             frames,
             stats,
+            visibility_sample,
             json,
             out,
         } => {
@@ -422,19 +431,30 @@ fn run(cli: Cli) -> CliResult {
             let intrinsics = Intrinsics::with_fov(224, 224, 90.0);
             let t0 = std::time::Instant::now();
             // Layouts in turn first, so a small --episodes still covers many rooms.
+            let mut visible = Vec::new();
             let made: Vec<Episode> = (0..n)
                 .map(|i| {
                     let e = Episode::generate(
                         split,
                         i % split.layouts(),
                         i / split.layouts(),
+                        houses,
                         intrinsics,
                     );
                     let dir = out.join(&e.id);
                     e.write(&dir)?;
-                    if frames {
-                        for stage in [Stage::Walkthrough, Stage::Unshuffle] {
-                            render_stage(&e, stage, 0.0).write(&dir.join(stage.dir_name()))?;
+                    let measure = stats && (frames || i < visibility_sample);
+                    if frames || measure {
+                        let order = [Stage::Walkthrough, Stage::Unshuffle];
+                        let stages = order.map(|stage| render_stage(&e, stage, 0.0));
+                        if measure {
+                            let [w, u] = stages.each_ref().map(|f| f.pixel_counts(e.objects.len()));
+                            visible.push(e.moved_visible_in_both([&w, &u]));
+                        }
+                        if frames {
+                            for (f, stage) in stages.iter().zip(order) {
+                                f.write(&dir.join(stage.dir_name()))?;
+                            }
                         }
                     }
                     bar.inc(1);
@@ -449,13 +469,14 @@ fn run(cli: Cli) -> CliResult {
                 out.display()
             );
             if stats {
-                let s = Stats::of(&made);
+                let s = Stats::of(&made, &visible);
                 if json {
                     println!("{}", serde_json::to_string_pretty(&s)?);
                 } else {
                     println!(
-                        "{} episodes: objects per room {:.1} (min {}, max {}); moves per episode {:.2} (1..5: {:?}); moves on the same receptacle {:.1}%",
-                        s.episodes, s.objects_mean, s.objects_min, s.objects_max, s.moves_mean, s.moves_histogram, 100.0 * s.same_receptacle_share
+                        "{} episodes: objects per room {:.1} (min {}, max {}); moves per episode {:.2} (1..5: {:?}); moves on the same receptacle {:.1}%; moved objects seen in both stages {} (>= {} pixels, {} episodes)",
+                        s.episodes, s.objects_mean, s.objects_min, s.objects_max, s.moves_mean, s.moves_histogram, 100.0 * s.same_receptacle_share,
+                        s.visible_both_share.map_or("not measured".into(), |v| format!("{:.1}%", 100.0 * v)), unshuffle::sim::frames::VISIBLE_PIXELS, s.visibility_episodes
                     );
                 }
             }
@@ -534,7 +555,8 @@ fn run(cli: Cli) -> CliResult {
                     let intr = Intrinsics::with_fov(resolution, resolution, 90.0);
                     let (mut rays, mut secs) = (0usize, 0.0);
                     for i in 0..episodes {
-                        let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, intr);
+                        let e =
+                            Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
                         let cams = unshuffle::sim::explore::trajectory(&e.goal_room(), 64);
                         for stage in [Stage::Walkthrough, Stage::Unshuffle] {
                             let scene = e.stage_scene(stage);

@@ -4,7 +4,7 @@
 
 use super::catalog::{RoomType, Shape};
 use super::geometry::OrientedBox;
-use super::room::{generate, Room, RoomObject};
+use super::room::{generate, generate_house, Room, RoomObject};
 use super::shuffle::shuffle;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -131,6 +131,9 @@ pub struct Episode {
     pub id: String,
     pub split: Split,
     pub layout: usize,
+    /// From the multi-room house set (else a single room).
+    #[serde(default)]
+    pub house: bool,
     pub seed: u64,
     pub room: Room,
     pub intrinsics: Intrinsics,
@@ -142,11 +145,21 @@ pub struct Episode {
 }
 
 impl Episode {
-    /// Episode `index` of room layout `layout` in `split`.
-    pub fn generate(split: Split, layout: usize, index: usize, intrinsics: Intrinsics) -> Self {
-        let layout_seed = split.base_seed() + layout as u64;
-        let kind = RoomType::ALL[layout % 4];
-        let room = generate(kind, layout_seed);
+    /// Episode `index` of room layout `layout` in `split`: a single room (room types in turn)
+    /// or, with `house`, a house of 2-4 rooms.
+    pub fn generate(
+        split: Split,
+        layout: usize,
+        index: usize,
+        house: bool,
+        intrinsics: Intrinsics,
+    ) -> Self {
+        let layout_seed = split.base_seed() + layout as u64 + if house { 500_000 } else { 0 };
+        let room = if house {
+            generate_house(layout_seed)
+        } else {
+            generate(RoomType::ALL[layout % 4], layout_seed)
+        };
         let seed = layout_seed * 1000 + index as u64;
         let s = shuffle(&room, seed);
         let objects = room
@@ -172,9 +185,14 @@ impl Episode {
         };
         Self {
             version: EPISODE_VERSION,
-            id: format!("{}_{layout:03}_{index:02}", split.name()),
+            id: format!(
+                "{}{}_{layout:03}_{index:02}",
+                split.name(),
+                if house { "_house" } else { "" }
+            ),
             split,
             layout,
+            house,
             seed,
             room,
             intrinsics,
@@ -182,6 +200,16 @@ impl Episode {
             moved: s.moved,
             same_receptacle: s.same_receptacle,
         }
+    }
+
+    /// Per moved object: whether it has at least `VISIBLE_PIXELS` pixels in the frames of
+    /// both stages (`counts[stage][k]`: pixels of object k).
+    pub fn moved_visible_in_both(&self, counts: [&[usize]; 2]) -> Vec<bool> {
+        let min = super::frames::VISIBLE_PIXELS;
+        self.moved
+            .iter()
+            .map(|&k| counts[0][k] >= min && counts[1][k] >= min)
+            .collect()
     }
 
     /// The room with its objects in their goal poses.
@@ -260,10 +288,16 @@ pub struct Stats {
     /// Episodes with 1..=5 moves.
     pub moves_histogram: [usize; 5],
     pub same_receptacle_share: f64,
+    /// Moved objects with at least `frames::VISIBLE_PIXELS` pixels in both stages' frames,
+    /// over the episodes whose visibility was measured (`visibility_episodes`).
+    pub visible_both_share: Option<f64>,
+    pub visibility_episodes: usize,
 }
 
 impl Stats {
-    pub fn of(episodes: &[Episode]) -> Self {
+    /// The statistics of `episodes`; `visible[e]`, where given, says per moved object of
+    /// episode e whether it was seen in both stages.
+    pub fn of(episodes: &[Episode], visible: &[Vec<bool>]) -> Self {
         let n = episodes.len().max(1) as f64;
         let counts: Vec<usize> = episodes.iter().map(|e| e.objects.len()).collect();
         let mut hist = [0usize; 5];
@@ -283,6 +317,11 @@ impl Stats {
             moves_mean: moves as f64 / n,
             moves_histogram: hist,
             same_receptacle_share: same as f64 / moves.max(1) as f64,
+            visible_both_share: (!visible.is_empty()).then(|| {
+                let seen = visible.iter().flatten().filter(|&&v| v).count();
+                seen as f64 / visible.iter().map(Vec::len).sum::<usize>().max(1) as f64
+            }),
+            visibility_episodes: visible.len(),
         }
     }
 }
@@ -294,10 +333,22 @@ mod tests {
     #[test]
     fn episodes_round_trip_through_json_and_are_deterministic() {
         let dir = std::env::temp_dir().join(format!("unshuffle-episode-{}", std::process::id()));
-        let e = Episode::generate(Split::Val, 3, 7, Intrinsics::with_fov(224, 224, 90.0));
+        let e = Episode::generate(
+            Split::Val,
+            3,
+            7,
+            false,
+            Intrinsics::with_fov(224, 224, 90.0),
+        );
         assert_eq!(
             e,
-            Episode::generate(Split::Val, 3, 7, Intrinsics::with_fov(224, 224, 90.0))
+            Episode::generate(
+                Split::Val,
+                3,
+                7,
+                false,
+                Intrinsics::with_fov(224, 224, 90.0)
+            )
         );
         assert!((e.intrinsics.fx - 112.0).abs() < 1e-9);
         e.write(&dir).unwrap();

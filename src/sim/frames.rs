@@ -69,7 +69,21 @@ pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames 
     out
 }
 
+/// Pixels an object needs in a stage's frames to count as seen there (`gen --stats`).
+pub const VISIBLE_PIXELS: usize = 20;
+
 impl StageFrames {
+    /// Pixels of each of `objects` objects over all frames (index k for id k + 1).
+    pub fn pixel_counts(&self, objects: usize) -> Vec<usize> {
+        let mut counts = vec![0usize; objects];
+        for &id in &self.ids {
+            if let Some(c) = (id as usize).checked_sub(1).and_then(|k| counts.get_mut(k)) {
+                *c += 1;
+            }
+        }
+        counts
+    }
+
     pub fn write(&self, dir: &Path) -> Result<()> {
         let (f, h, w) = (self.frames, self.height, self.width);
         npy::write(&dir.join("depth.npy"), &[f, h, w], &self.depth)?;
@@ -136,7 +150,7 @@ mod tests {
     #[test]
     fn frames_round_trip_and_fuse_onto_their_objects() {
         let dir = std::env::temp_dir().join(format!("unshuffle-frames-{}", std::process::id()));
-        let e = Episode::generate(Split::Test, 1, 3, Intrinsics::with_fov(48, 40, 90.0));
+        let e = Episode::generate(Split::Test, 1, 3, false, Intrinsics::with_fov(48, 40, 90.0));
         let f = render_stage(&e, Stage::Unshuffle, 0.0);
         assert_eq!(f.frames, MAX_FRAMES);
         f.write(&dir.join("unshuffle")).unwrap();

@@ -51,15 +51,18 @@ impl Draw {
 mod tests {
     use super::catalog::RoomType;
     use super::geometry::iou_box_3d;
-    use super::room::{generate, Room};
+    use super::room::{generate, generate_house, Room};
     use super::shuffle::shuffle;
 
+    /// 60 single rooms and 30 houses.
     fn rooms() -> impl Iterator<Item = (u64, Room)> {
-        (0..60u64).map(|seed| {
-            (
-                seed,
-                generate(RoomType::ALL[seed as usize % 4], 1000 + seed),
-            )
+        (0..90u64).map(|seed| {
+            let room = if seed < 60 {
+                generate(RoomType::ALL[seed as usize % 4], 1000 + seed)
+            } else {
+                generate_house(1000 + seed)
+            };
+            (seed, room)
         })
     }
 
@@ -91,9 +94,12 @@ mod tests {
                     "seed {seed}: {} too tall",
                     o.name
                 );
-                for p in o.pose.footprint() {
-                    assert!(p[0] > 0.0 && p[0] < room.size[0] && p[1] > 0.0 && p[1] < room.size[1]);
-                }
+                let region = &room.regions[room.receptacles[s.receptacle].region];
+                assert!(
+                    o.pose.footprint().iter().all(|&p| region.contains(p, 1e-9)),
+                    "seed {seed}: {} outside its room",
+                    o.name
+                );
                 for (j, other) in room.objects.iter().enumerate().skip(i + 1) {
                     assert!(
                         !o.pose.intersects(&other.pose, 1e-6),
@@ -114,6 +120,20 @@ mod tests {
                 }
             }
             for (i, a) in room.receptacles.iter().enumerate() {
+                let region = &room.regions[a.region];
+                assert!(
+                    a.bounds
+                        .footprint()
+                        .iter()
+                        .all(|&p| region.contains(p, 0.0)),
+                    "seed {seed}: a {:?} outside its room",
+                    a.kind
+                );
+                assert!(
+                    !room.walls.iter().any(|w| w.intersects(&a.bounds, 1e-6)),
+                    "seed {seed}: a {:?} in a wall",
+                    a.kind
+                );
                 for b in &room.receptacles[i + 1..] {
                     assert!(
                         !a.bounds.intersects(&b.bounds, 1e-6),
@@ -121,6 +141,34 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// In a house the agent can walk (0.25 m grid, 4-neighbour steps) within the largest
+    /// connected stretch of free floor into every room, through the doors. (A few cells boxed
+    /// in by furniture may be cut off, in houses as in single rooms.)
+    #[test]
+    fn every_room_of_a_house_is_reachable() {
+        use super::explore::{every_region_reachable, largest_walkable_part};
+        for seed in 0..30u64 {
+            let house = generate_house(5000 + seed);
+            assert!((2..=4).contains(&house.regions.len()));
+            assert!(every_region_reachable(&house), "seed {seed}");
+            // Not by luck: closing the doors (lintels down to the floor) cuts the house apart.
+            let closed = Room {
+                walls: house
+                    .walls
+                    .iter()
+                    .map(|w| super::geometry::OrientedBox {
+                        center: [w.center[0], 1.3, w.center[2]],
+                        size: [w.size[0], 2.6, w.size[2]],
+                        ..*w
+                    })
+                    .collect(),
+                ..house.clone()
+            };
+            assert!(!every_region_reachable(&closed), "seed {seed}");
+            assert!(largest_walkable_part(&closed).len() < largest_walkable_part(&house).len());
         }
     }
 
@@ -162,5 +210,8 @@ mod tests {
         assert_eq!(a, generate(RoomType::Kitchen, 5));
         assert_ne!(a, generate(RoomType::Kitchen, 6));
         assert_eq!(shuffle(&a, 9), shuffle(&a, 9));
+        let h = generate_house(5);
+        assert_eq!(h, generate_house(5));
+        assert_ne!(h, generate_house(6));
     }
 }

@@ -47,11 +47,15 @@ impl CameraPose {
     }
 }
 
-/// One solid of the scene.
+/// One solid of the scene, with its local frame precomputed.
 #[derive(Clone, Debug)]
 struct Primitive {
     shape: Shape,
-    b: OrientedBox,
+    center: [f64; 3],
+    /// sin and cos of the yaw.
+    sin: f64,
+    cos: f64,
+    half: [f64; 3],
     colour: [f32; 3],
     id: u32,
     /// Axis-aligned bounds (min, max).
@@ -61,18 +65,21 @@ struct Primitive {
 
 impl Primitive {
     fn new(shape: Shape, b: OrientedBox, colour: [f32; 3], id: u32) -> Self {
-        let c = b.corners();
         let mut lo = [f64::INFINITY; 3];
         let mut hi = [f64::NEG_INFINITY; 3];
-        for p in c {
+        for p in b.corners() {
             for a in 0..3 {
                 lo[a] = lo[a].min(p[a]);
                 hi[a] = hi[a].max(p[a]);
             }
         }
+        let (sin, cos) = b.yaw.to_radians().sin_cos();
         Self {
             shape,
-            b,
+            center: b.center,
+            sin,
+            cos,
+            half: b.size.map(|v| v / 2.0),
             colour,
             id,
             lo,
@@ -80,23 +87,19 @@ impl Primitive {
         }
     }
 
-    /// The nearest hit distance along the ray (origin o, direction d) above `t_min`, and the
+    /// The nearest hit distance along the ray (origin o, direction d) below `t_max`, and the
     /// world normal there.
     fn hit(&self, o: [f64; 3], d: [f64; 3], t_max: f64) -> Option<(f64, [f64; 3])> {
         // To the local frame: translate, then rotate by -yaw.
-        let (s, c) = self.b.yaw.to_radians().sin_cos();
+        let (s, c) = (self.sin, self.cos);
         let rel = [
-            o[0] - self.b.center[0],
-            o[1] - self.b.center[1],
-            o[2] - self.b.center[2],
+            o[0] - self.center[0],
+            o[1] - self.center[1],
+            o[2] - self.center[2],
         ];
         let inv = |v: [f64; 3]| [v[0] * c - v[2] * s, v[1], v[0] * s + v[2] * c];
         let (lo, ld) = (inv(rel), inv(d));
-        let half = [
-            self.b.size[0] / 2.0,
-            self.b.size[1] / 2.0,
-            self.b.size[2] / 2.0,
-        ];
+        let half = self.half;
         let (t, n) = match self.shape {
             Shape::Box => {
                 let (mut t0, mut t1, mut axis, mut sign) = (1e-9, t_max, 0, 0.0);
@@ -186,11 +189,19 @@ struct Node {
     right: usize,
 }
 
-/// The scene of one stage: the room's shell, its furniture and the objects in given poses.
+/// The scene of one stage: the room's shell (floor, walls, ceiling: the inside of one
+/// axis-aligned box, hit analytically), its interior walls and furniture, and the objects in
+/// given poses, the last three in a bounding-volume hierarchy. Keeping the shell out of the
+/// hierarchy matters: its boxes span the whole room and would make every node's bounds do so.
 pub struct Scene {
+    shell_hi: [f64; 3],
     prims: Vec<Primitive>,
     nodes: Vec<Node>,
 }
+
+const FLOOR: [f32; 3] = [0.6, 0.5, 0.4];
+const CEILING: [f32; 3] = [0.95, 0.95, 0.95];
+const WALL: [f32; 3] = [0.85, 0.83, 0.78];
 
 const LEAF: usize = 4;
 
@@ -257,57 +268,11 @@ impl Scene {
     /// The room's floor, walls and ceiling, its receptacles' parts, and object k (id k + 1) at
     /// `poses[k]`.
     pub fn new(room: &Room, poses: &[OrientedBox]) -> Self {
-        let (w, d, h, th) = (room.size[0], room.size[1], WALL_HEIGHT, 0.1);
-        let slab = |center: [f64; 3], size: [f64; 3]| OrientedBox {
-            center,
-            yaw: 0.0,
-            size,
-        };
-        let wall = [0.85, 0.83, 0.78];
-        let mut prims = vec![
-            Primitive::new(
-                Shape::Box,
-                slab(
-                    [w / 2.0, -th / 2.0, d / 2.0],
-                    [w + 2.0 * th, th, d + 2.0 * th],
-                ),
-                [0.6, 0.5, 0.4],
-                0,
-            ),
-            Primitive::new(
-                Shape::Box,
-                slab(
-                    [w / 2.0, h + th / 2.0, d / 2.0],
-                    [w + 2.0 * th, th, d + 2.0 * th],
-                ),
-                [0.95, 0.95, 0.95],
-                0,
-            ),
-            Primitive::new(
-                Shape::Box,
-                slab([-th / 2.0, h / 2.0, d / 2.0], [th, h, d + 2.0 * th]),
-                wall,
-                0,
-            ),
-            Primitive::new(
-                Shape::Box,
-                slab([w + th / 2.0, h / 2.0, d / 2.0], [th, h, d + 2.0 * th]),
-                wall,
-                0,
-            ),
-            Primitive::new(
-                Shape::Box,
-                slab([w / 2.0, h / 2.0, -th / 2.0], [w, h, th]),
-                wall,
-                0,
-            ),
-            Primitive::new(
-                Shape::Box,
-                slab([w / 2.0, h / 2.0, d + th / 2.0], [w, h, th]),
-                wall,
-                0,
-            ),
-        ];
+        let mut prims: Vec<Primitive> = room
+            .walls
+            .iter()
+            .map(|w| Primitive::new(Shape::Box, *w, WALL, 0))
+            .collect();
         for r in &room.receptacles {
             prims.extend(
                 r.parts
@@ -319,8 +284,14 @@ impl Scene {
             prims.push(Primitive::new(o.shape, *pose, o.colour, k as u32 + 1));
         }
         let mut nodes = Vec::new();
-        build(&mut prims, 0, &mut nodes);
-        Self { prims, nodes }
+        if !prims.is_empty() {
+            build(&mut prims, 0, &mut nodes);
+        }
+        Self {
+            shell_hi: [room.size[0], WALL_HEIGHT, room.size[1]],
+            prims,
+            nodes,
+        }
     }
 
     /// The nearest hit of the ray from `o` along `d`.
@@ -332,8 +303,40 @@ impl Scene {
                 f64::INFINITY.copysign(v)
             }
         });
+        // The shell first: from inside it, the ray leaves through the nearest of the planes
+        // it heads for. Its distance bounds the search of the hierarchy.
         let mut best: Option<Hit> = None;
         let mut t_max = f64::INFINITY;
+        let inside = (0..3).all(|a| o[a] >= 0.0 && o[a] <= self.shell_hi[a]);
+        if inside {
+            let mut axis = 0;
+            for a in 0..3 {
+                let bound = if d[a] > 0.0 { self.shell_hi[a] } else { 0.0 };
+                let t = (bound - o[a]) * inv_d[a];
+                if t < t_max {
+                    t_max = t;
+                    axis = a;
+                }
+            }
+            if t_max.is_finite() {
+                let mut normal = [0.0; 3];
+                normal[axis] = -d[axis].signum();
+                let colour = match (axis, d[1] < 0.0) {
+                    (1, true) => FLOOR,
+                    (1, false) => CEILING,
+                    _ => WALL,
+                };
+                best = Some(Hit {
+                    t: t_max,
+                    normal,
+                    colour,
+                    id: 0,
+                });
+            }
+        }
+        if self.nodes.is_empty() {
+            return best;
+        }
         // Front to back: the nearer child is visited first, so most far boxes are culled by
         // the hit found there.
         let mut stack = [(0usize, 0.0f64); 64];
@@ -484,7 +487,7 @@ mod tests {
 
     #[test]
     fn depth_pixels_back_project_onto_the_object_their_id_names() {
-        let e = Episode::generate(Split::Val, 2, 0, Intrinsics::with_fov(96, 96, 90.0));
+        let e = Episode::generate(Split::Val, 2, 0, false, Intrinsics::with_fov(96, 96, 90.0));
         let room = e.goal_room();
         let poses: Vec<OrientedBox> = room.objects.iter().map(|o| o.pose).collect();
         let scene = Scene::new(&room, &poses);

@@ -3,6 +3,7 @@
 //! interpenetration. Everything is drawn from a seed.
 
 use super::catalog::{category, ReceptacleKind, RoomType, Shape};
+use super::explore::every_region_reachable;
 use super::geometry::OrientedBox;
 use super::Draw;
 use serde::{Deserialize, Serialize};
@@ -50,6 +51,9 @@ impl Surface {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Receptacle {
     pub kind: ReceptacleKind,
+    /// The room of the house it stands in.
+    #[serde(default)]
+    pub region: usize,
     /// The bounding box of the whole piece.
     pub bounds: OrientedBox,
     pub parts: Vec<OrientedBox>,
@@ -68,11 +72,36 @@ pub struct RoomObject {
     pub surface: usize,
 }
 
+/// One room of a house: its type and floor rectangle (x, z) between the wall faces.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Region {
+    pub kind: RoomType,
+    pub lo: [f64; 2],
+    pub hi: [f64; 2],
+}
+
+impl Region {
+    pub fn contains(&self, p: [f64; 2], margin: f64) -> bool {
+        p[0] >= self.lo[0] + margin
+            && p[0] <= self.hi[0] - margin
+            && p[1] >= self.lo[1] + margin
+            && p[1] <= self.hi[1] - margin
+    }
+}
+
+/// A single room, or a house of 2-4 rooms (`regions`) separated by interior walls with doors.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Room {
+    /// The type of a single room; a house's first room.
     pub kind: RoomType,
     /// Floor extent along x and z; the floor spans [0, size[0]] x [0, size[1]].
     pub size: [f64; 2],
+    /// The rooms of the floor: one for a single room.
+    pub regions: Vec<Region>,
+    /// Interior wall segments (a house's; none in a single room), floor to ceiling except
+    /// the lintels above doors.
+    #[serde(default)]
+    pub walls: Vec<OrientedBox>,
     pub receptacles: Vec<Receptacle>,
     pub surfaces: Vec<Surface>,
     /// The objects in their goal poses (in `episode.json` they are the episode's `objects`).
@@ -80,10 +109,8 @@ pub struct Room {
     pub objects: Vec<RoomObject>,
 }
 
-fn within_floor(b: &OrientedBox, size: [f64; 2], margin: f64) -> bool {
-    b.footprint().iter().all(|p| {
-        p[0] >= margin && p[0] <= size[0] - margin && p[1] >= margin && p[1] <= size[1] - margin
-    })
+fn within(b: &OrientedBox, region: &Region) -> bool {
+    b.footprint().iter().all(|&p| region.contains(p, 0.0))
 }
 
 /// The solid parts and surfaces of a receptacle of `kind` with bounds `b`.
@@ -151,113 +178,226 @@ fn build(kind: ReceptacleKind, b: &OrientedBox, index: usize) -> (Vec<OrientedBo
     }
 }
 
-/// Generates the room of `seed`.
+/// Interior wall thickness.
+pub const WALL_THICKNESS: f64 = 0.1;
+/// Door openings: width and height.
+const DOOR: (f64, f64) = (0.9, 2.1);
+
+/// Generates the single room of `seed`.
 pub fn generate(kind: RoomType, seed: u64) -> Room {
     let mut draw = Draw::new(seed, 1);
     let (lo, hi) = kind.floor();
     let size = [draw.range(lo, hi), draw.range(lo, hi)];
-    let mut receptacles: Vec<Receptacle> = Vec::new();
-    let mut surfaces: Vec<Surface> = Vec::new();
-    for &(rkind, min, max) in kind.receptacles() {
-        let count = min + draw.index(max - min + 1);
-        for _ in 0..count {
-            let ((w0, w1), h, (d0, d1), _) = rkind.dims();
-            let (w, d) = (draw.range(w0, w1), draw.range(d0, d1));
-            for _attempt in 0..200 {
-                let b = if rkind.against_wall() {
-                    // Back to one of the four walls, facing into the room.
-                    match draw.index(4) {
-                        0 => OrientedBox {
-                            center: [
-                                draw.range(w / 2.0, size[0] - w / 2.0),
-                                h / 2.0,
-                                d / 2.0 + 0.01,
+    let region = Region {
+        kind,
+        lo: [0.0; 2],
+        hi: size,
+    };
+    furnish(size, vec![region], Vec::new(), &[], &mut draw)
+}
+
+/// Generates the house of `seed`: 2-4 rooms of distinct types side by side (two in a row, one
+/// beside two stacked, or a 2x2 grid), each shared wall with one door.
+pub fn generate_house(seed: u64) -> Room {
+    let mut draw = Draw::new(seed, 1);
+    let count = 2 + draw.index(3);
+    let mut kinds = RoomType::ALL.to_vec();
+    for i in (1..kinds.len()).rev() {
+        kinds.swap(i, draw.index(i + 1));
+    }
+    let t = WALL_THICKNESS;
+    let width = |k: RoomType, draw: &mut Draw| {
+        let (lo, hi) = k.floor();
+        draw.range(lo, hi)
+    };
+    let rect = |kind, x0: f64, z0: f64, x1: f64, z1: f64| Region {
+        kind,
+        lo: [x0, z0],
+        hi: [x1, z1],
+    };
+    // Interior walls as (axis of the wall's normal, its low face, along-wall range); where
+    // walls cross, the vertical one covers the crossing.
+    let mut segments: Vec<(usize, f64, [f64; 2])> = Vec::new();
+    let (size, regions) = match count {
+        2 => {
+            let (a, b) = (width(kinds[0], &mut draw), width(kinds[1], &mut draw));
+            let d = draw.range(3.5, 5.5);
+            segments.push((0, a, [0.0, d]));
+            (
+                [a + t + b, d],
+                vec![
+                    rect(kinds[0], 0.0, 0.0, a, d),
+                    rect(kinds[1], a + t, 0.0, a + t + b, d),
+                ],
+            )
+        }
+        3 => {
+            let (a, b) = (width(kinds[0], &mut draw), width(kinds[1], &mut draw));
+            let d = draw.range(5.5, 7.5);
+            let split = draw.range(0.4, 0.6) * d;
+            segments.push((0, a, [0.0, split + t]));
+            segments.push((0, a, [split + t, d]));
+            segments.push((2, split, [a + t, a + t + b]));
+            (
+                [a + t + b, d],
+                vec![
+                    rect(kinds[0], 0.0, 0.0, a, d),
+                    rect(kinds[1], a + t, 0.0, a + t + b, split),
+                    rect(kinds[2], a + t, split + t, a + t + b, d),
+                ],
+            )
+        }
+        _ => {
+            let (a, b) = (width(kinds[0], &mut draw), width(kinds[1], &mut draw));
+            let d = draw.range(6.0, 8.5);
+            let split = draw.range(0.4, 0.6) * d;
+            segments.push((0, a, [0.0, split + t]));
+            segments.push((0, a, [split + t, d]));
+            segments.push((2, split, [0.0, a]));
+            segments.push((2, split, [a + t, a + t + b]));
+            (
+                [a + t + b, d],
+                vec![
+                    rect(kinds[0], 0.0, 0.0, a, split),
+                    rect(kinds[1], a + t, 0.0, a + t + b, split),
+                    rect(kinds[2], 0.0, split + t, a, d),
+                    rect(kinds[3], a + t, split + t, a + t + b, d),
+                ],
+            )
+        }
+    };
+    // Each segment: a door somewhere along it, wall on either side, a lintel above.
+    let mut walls = Vec::new();
+    let mut doors = Vec::new();
+    for (axis, face, [a, b]) in segments {
+        let centre = draw.range(a + 0.2 + DOOR.0 / 2.0, b - 0.2 - DOOR.0 / 2.0);
+        let (d0, d1) = (centre - DOOR.0 / 2.0, centre + DOOR.0 / 2.0);
+        let piece = |lo: f64, hi: f64, y0: f64, y1: f64| {
+            let (along, across) = ((lo + hi) / 2.0, face + t / 2.0);
+            let (cx, cz, sx, sz) = if axis == 0 {
+                (across, along, t, hi - lo)
+            } else {
+                (along, across, hi - lo, t)
+            };
+            OrientedBox {
+                center: [cx, (y0 + y1) / 2.0, cz],
+                yaw: 0.0,
+                size: [sx, y1 - y0, sz],
+            }
+        };
+        walls.push(piece(a, d0, 0.0, WALL_HEIGHT));
+        walls.push(piece(d1, b, 0.0, WALL_HEIGHT));
+        walls.push(piece(d0, d1, DOOR.1, WALL_HEIGHT));
+        // Furniture keeps 0.8 m clear on both sides of the opening.
+        let mut keep = piece(d0 - 0.1, d1 + 0.1, 0.0, DOOR.1);
+        keep.size[axis] += 1.6;
+        doors.push(keep);
+    }
+    furnish(size, regions, walls, &doors, &mut draw)
+}
+
+/// Places the receptacles of every region, clear of `keep_out`, and 7-24 objects on their
+/// surfaces.
+fn furnish(
+    size: [f64; 2],
+    regions: Vec<Region>,
+    walls: Vec<OrientedBox>,
+    keep_out: &[OrientedBox],
+    draw: &mut Draw,
+) -> Room {
+    let mut room = Room {
+        kind: regions[0].kind,
+        size,
+        regions,
+        walls,
+        receptacles: Vec::new(),
+        surfaces: Vec::new(),
+        objects: Vec::new(),
+    };
+    for ri in 0..room.regions.len() {
+        let region = room.regions[ri];
+        let [x0, z0] = region.lo;
+        let [x1, z1] = region.hi;
+        for &(rkind, min, max) in region.kind.receptacles() {
+            let count = min + draw.index(max - min + 1);
+            for _ in 0..count {
+                let ((w0, w1), h, (d0, d1), _) = rkind.dims();
+                let (w, d) = (draw.range(w0, w1), draw.range(d0, d1));
+                for _attempt in 0..200 {
+                    let (center, yaw) = if rkind.against_wall() {
+                        // Back to one of the region's four walls, facing into the room.
+                        match draw.index(4) {
+                            0 => (
+                                [draw.range(x0 + w / 2.0, x1 - w / 2.0), z0 + d / 2.0 + 0.01],
+                                0.0,
+                            ),
+                            1 => (
+                                [draw.range(x0 + w / 2.0, x1 - w / 2.0), z1 - d / 2.0 - 0.01],
+                                180.0,
+                            ),
+                            2 => (
+                                [x0 + d / 2.0 + 0.01, draw.range(z0 + w / 2.0, z1 - w / 2.0)],
+                                90.0,
+                            ),
+                            _ => (
+                                [x1 - d / 2.0 - 0.01, draw.range(z0 + w / 2.0, z1 - w / 2.0)],
+                                270.0,
+                            ),
+                        }
+                    } else {
+                        let yaw = if draw.index(2) == 0 { 0.0 } else { 90.0 };
+                        (
+                            [
+                                draw.range(x0 + 0.8, x1 - 0.8),
+                                draw.range(z0 + 0.8, z1 - 0.8),
                             ],
-                            yaw: 0.0,
-                            size: [w, h, d],
-                        },
-                        1 => OrientedBox {
-                            center: [
-                                draw.range(w / 2.0, size[0] - w / 2.0),
-                                h / 2.0,
-                                size[1] - d / 2.0 - 0.01,
-                            ],
-                            yaw: 180.0,
-                            size: [w, h, d],
-                        },
-                        2 => OrientedBox {
-                            center: [
-                                d / 2.0 + 0.01,
-                                h / 2.0,
-                                draw.range(w / 2.0, size[1] - w / 2.0),
-                            ],
-                            yaw: 90.0,
-                            size: [w, h, d],
-                        },
-                        _ => OrientedBox {
-                            center: [
-                                size[0] - d / 2.0 - 0.01,
-                                h / 2.0,
-                                draw.range(w / 2.0, size[1] - w / 2.0),
-                            ],
-                            yaw: 270.0,
-                            size: [w, h, d],
-                        },
-                    }
-                } else {
-                    let yaw = if draw.index(2) == 0 { 0.0 } else { 90.0 };
-                    OrientedBox {
-                        center: [
-                            draw.range(0.8, size[0] - 0.8),
-                            h / 2.0,
-                            draw.range(0.8, size[1] - 0.8),
-                        ],
+                            yaw,
+                        )
+                    };
+                    let b = OrientedBox {
+                        center: [center[0], h / 2.0, center[1]],
                         yaw,
                         size: [w, h, d],
+                    };
+                    let spaced = OrientedBox {
+                        size: [w + RECEPTACLE_GAP, h, d + RECEPTACLE_GAP],
+                        ..b
+                    };
+                    if !within(&b, &region)
+                        || room
+                            .receptacles
+                            .iter()
+                            .any(|r| r.bounds.intersects(&spaced, 1e-6))
+                        || keep_out.iter().any(|k| k.intersects(&b, 1e-6))
+                    {
+                        continue;
                     }
-                };
-                let spaced = OrientedBox {
-                    size: [w + RECEPTACLE_GAP, h, d + RECEPTACLE_GAP],
-                    ..b
-                };
-                if !within_floor(&b, size, 0.0)
-                    || receptacles
-                        .iter()
-                        .any(|r| r.bounds.intersects(&spaced, 1e-6))
-                {
-                    continue;
+                    let (parts, surf) = build(rkind, &b, room.receptacles.len());
+                    let shade = draw.range(0.35, 0.75) as f32;
+                    room.receptacles.push(Receptacle {
+                        kind: rkind,
+                        region: ri,
+                        bounds: b,
+                        parts,
+                        colour: [shade, shade * 0.85, shade * 0.7],
+                    });
+                    // In a house, no piece may cut a room off from the others.
+                    if room.regions.len() > 1 && !every_region_reachable(&room) {
+                        room.receptacles.pop();
+                        continue;
+                    }
+                    room.surfaces.extend(surf);
+                    break;
                 }
-                let (parts, surf) = build(rkind, &b, receptacles.len());
-                let shade = draw.range(0.35, 0.75) as f32;
-                receptacles.push(Receptacle {
-                    kind: rkind,
-                    bounds: b,
-                    parts,
-                    colour: [shade, shade * 0.85, shade * 0.7],
-                });
-                surfaces.extend(surf);
-                break;
             }
         }
     }
-    let mut room = Room {
-        kind,
-        size,
-        receptacles,
-        surfaces,
-        objects: Vec::new(),
-    };
     let target = 7 + draw.index(18);
-    let categories = kind.categories();
     let total_area: f64 = room.surfaces.iter().map(Surface::area).sum();
     let mut attempts = 0;
     while room.objects.len() < target && attempts < 2000 {
         attempts += 1;
-        let cat = category(categories[draw.index(categories.len())]);
-        let colour = cat.colours[draw.index(cat.colours.len())];
-        let scale = draw.range(0.95, 1.05);
-        let size = cat.size.map(|v| v * scale);
-        // A surface, weighted by area.
+        // A surface, weighted by area; a category of its room's type.
         let mut pick = draw.range(0.0, total_area);
         let surface = room
             .surfaces
@@ -267,7 +407,13 @@ pub fn generate(kind: RoomType, seed: u64) -> Room {
                 pick <= 0.0
             })
             .unwrap_or(room.surfaces.len() - 1);
-        if let Some(pose) = place(&room, surface, size, draw.range(0.0, 360.0), &mut draw, &[]) {
+        let region = room.receptacles[room.surfaces[surface].receptacle].region;
+        let categories = room.regions[region].kind.categories();
+        let cat = category(categories[draw.index(categories.len())]);
+        let colour = cat.colours[draw.index(cat.colours.len())];
+        let scale = draw.range(0.95, 1.05);
+        let size = cat.size.map(|v| v * scale);
+        if let Some(pose) = place(&room, surface, size, draw.range(0.0, 360.0), draw, &[]) {
             let n = room
                 .objects
                 .iter()

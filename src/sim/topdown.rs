@@ -32,6 +32,16 @@ pub fn draw(episode: &Episode, path: &Path) -> Result<()> {
     .map(px);
     c.fill_convex(&floor, [236, 232, 222]);
     c.outline(&floor, [40, 40, 40]);
+    // Interior walls; the lintels above doors lighter, so the openings show.
+    for w in &room.walls {
+        let lintel = w.y_range().0 > 0.0;
+        let shade = if lintel {
+            [170, 170, 170]
+        } else {
+            [40, 40, 40]
+        };
+        c.fill_convex(&w.footprint().map(px), shade);
+    }
     for r in &room.receptacles {
         let fp = r.bounds.footprint().map(px);
         c.fill_convex(&fp, rgb(r.colour));
