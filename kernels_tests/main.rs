@@ -15,6 +15,7 @@ mod grad;
 mod linear;
 mod model;
 mod norm;
+mod perception;
 mod random;
 mod rows;
 mod shaders;

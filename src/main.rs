@@ -11,6 +11,9 @@ use unshuffle::io::{
     tokens::{TokenBatch, TokenDataset},
 };
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
+use unshuffle::perception::difference::DiffParams;
+use unshuffle::perception::gmm::{EmBatch, EmParams};
+use unshuffle::perception::pipeline::{perceive, tokens, Settings};
 use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stage, Stats, EPISODES_PER_LAYOUT};
 use unshuffle::sim::frames::{render_stage, stage_frames};
 use unshuffle::train::{train, RunFiles, TrainConfig};
@@ -32,6 +35,36 @@ struct Cli {
     adapter: Option<String>,
     #[command(subcommand)]
     command: Command,
+}
+
+/// Perception settings (SPEC section 4 defaults).
+#[derive(clap::Args, Clone, Debug)]
+struct PerceptionArgs {
+    /// Voxel edge for differencing and clustering, metres.
+    #[arg(long, default_value_t = 0.05)]
+    voxel: f32,
+    /// How much farther the other stage must have seen through a point, metres.
+    #[arg(long, default_value_t = 0.05)]
+    margin: f32,
+    /// Components with fewer points are noise.
+    #[arg(long, default_value_t = Settings::default().min_points)]
+    min_points: usize,
+    /// Gaussian depth noise added to the frames, metres (the paper's test uses 0.01).
+    #[arg(long, default_value_t = 0.0)]
+    depth_noise: f64,
+}
+
+impl PerceptionArgs {
+    fn settings(&self) -> Settings {
+        Settings {
+            diff: DiffParams {
+                voxel: self.voxel,
+                margin: self.margin,
+            },
+            min_points: self.min_points,
+            em: EmParams::default(),
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -182,6 +215,39 @@ enum Command {
         stage: Stage,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Perception: fuses, differences and clusters each episode's two stages, fits their
+    /// Gaussian mixtures in batches and writes the token data set of SPEC sections 5 and 9.
+    Perceive {
+        /// A directory of episode directories (`unshuffle gen` output).
+        #[arg(long)]
+        episodes: PathBuf,
+        /// At most this many episodes (in name order).
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        perception: PerceptionArgs,
+        /// Episodes per EM batch.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Batched EM on a directory of points.npy [P,3] f32, scene.npy [P] u32 (sorted),
+    /// labels.npy [P] u32 (initial component within its scene).
+    FitGmm {
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = EmParams::default().reg_covar)]
+        reg_covar: f64,
+        #[arg(long, default_value_t = EmParams::default().tol)]
+        tol: f64,
+        #[arg(long, default_value_t = EmParams::default().max_iter)]
+        max_iter: usize,
     },
     /// Benchmarks.
     Bench {
@@ -518,7 +584,7 @@ fn run(cli: Cli) -> CliResult {
             } else {
                 episode.parent().map(PathBuf::from).unwrap_or_default()
             };
-            let frames = stage_frames(&dir, &e, stage)?;
+            let frames = stage_frames(&dir, &e, stage, 0.0)?;
             let cloud = unshuffle::perception::fuse::fuse(&frames, &e.intrinsics);
             cloud.write_ply(&out)?;
             eprintln!(
@@ -530,6 +596,69 @@ fn run(cli: Cli) -> CliResult {
             );
             Ok(())
         }
+        Command::Perceive {
+            episodes,
+            limit,
+            out,
+            perception,
+            batch,
+            json,
+        } => {
+            let dev = open()?;
+            let mut dirs = Episode::list(&episodes)?;
+            dirs.truncate(limit.unwrap_or(usize::MAX));
+            let bar = progress(dirs.len() as u64, "episodes");
+            let t0 = std::time::Instant::now();
+            let p = perceive(
+                &dev,
+                &dirs,
+                &perception.settings(),
+                perception.depth_noise,
+                batch,
+                &mut || bar.inc(1),
+            )?;
+            bar.finish_and_clear();
+            let secs = t0.elapsed().as_secs_f64();
+            tokens(&p.perceived).write(&out)?;
+            let q = p.quality();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&q)?);
+            } else {
+                println!(
+                    "{} episodes on {} in {secs:.1} s ({:.2} episodes/s); wrote {}",
+                    q.episodes,
+                    dev.describe(),
+                    q.episodes as f64 / secs,
+                    out.display()
+                );
+                println!(
+                    "components per episode: goal side {:.2}, shuffled side {:.2}; noise components {:.2}, components without a token {:.2}",
+                    q.components[0], q.components[1], q.noise_components_per_episode, q.dropped_per_episode
+                );
+                println!(
+                    "moved objects found: goal side {:.1}%, shuffled side {:.1}%, both {:.1}% (of {}); spurious components per episode {:.2}; mean error of component means {:.3} m / {:.3} m",
+                    100.0 * q.recall[0], 100.0 * q.recall[1], 100.0 * q.recall_both, q.moved_objects,
+                    q.spurious_per_episode, q.mean_error[0], q.mean_error[1]
+                );
+            }
+            Ok(())
+        }
+        Command::FitGmm {
+            input,
+            out,
+            reg_covar,
+            tol,
+            max_iter,
+        } => fit_gmm(
+            &open()?,
+            &input,
+            &out,
+            EmParams {
+                reg_covar,
+                tol,
+                max_iter,
+            },
+        ),
         Command::Bench { what } => {
             let dev = open()?;
             match what {
@@ -627,6 +756,98 @@ fn print_report<T: serde::Serialize>(json: bool, report: &T, table: String) -> C
 }
 
 /// A progress bar on stderr with rate and ETA.
+/// `unshuffle fit-gmm`: the arrays of a batch in, the mixtures out (SPEC's file names).
+fn fit_gmm(dev: &Device, input: &std::path::Path, out: &std::path::Path, p: EmParams) -> CliResult {
+    let points = npy::read_f32(&input.join("points.npy"), 2)?;
+    let scene = npy::read::<u32>(&input.join("scene.npy"), 1)?;
+    let labels = npy::read::<u32>(&input.join("labels.npy"), 1)?;
+    let bad = |name: &str, msg: String| unshuffle::Error::Format {
+        path: input.join(name),
+        msg,
+    };
+    if points.shape.len() != 2 || points.shape[1] != 3 {
+        Err(bad(
+            "points.npy",
+            format!("shape {:?}, expected [P, 3]", points.shape),
+        ))?;
+    }
+    let n = points.shape[0];
+    for (name, len) in [
+        ("scene.npy", scene.data.len()),
+        ("labels.npy", labels.data.len()),
+    ] {
+        if len != n {
+            Err(bad(
+                name,
+                format!("{len} entries for the {n} points of points.npy"),
+            ))?;
+        }
+    }
+    if let Some(i) = scene.data.windows(2).position(|w| w[0] > w[1]) {
+        Err(bad(
+            "scene.npy",
+            format!(
+                "not sorted: entry {} is {} after {}",
+                i + 1,
+                scene.data[i + 1],
+                scene.data[i]
+            ),
+        ))?;
+    }
+    let b = scene.data.last().map_or(0, |&s| s as usize + 1);
+    let k = labels.data.iter().max().map_or(1, |&l| l as usize + 1);
+    let mut offsets = vec![0usize; b + 1];
+    for &s in &scene.data {
+        offsets[s as usize + 1] += 1;
+    }
+    for s in 0..b {
+        offsets[s + 1] += offsets[s];
+    }
+    let pts: Vec<[f32; 3]> = points.data.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let batch = EmBatch {
+        points: &pts,
+        offsets: &offsets,
+        labels: &labels.data,
+        k,
+    };
+    let t0 = std::time::Instant::now();
+    let m = unshuffle::perception::gmm::fit(dev, &batch, &p)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let f32s = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x as f32).collect::<Vec<f32>>();
+    npy::write(
+        &out.join("weights.npy"),
+        &[b, k],
+        &f32s(&mut m.weights.iter().copied()),
+    )?;
+    npy::write(
+        &out.join("means.npy"),
+        &[b, k, 3],
+        &f32s(&mut m.means.iter().flatten().copied()),
+    )?;
+    npy::write(
+        &out.join("covariances.npy"),
+        &[b, k, 3, 3],
+        &f32s(&mut m.covariances.iter().flatten().flatten().copied()),
+    )?;
+    npy::write(
+        &out.join("loglik.npy"),
+        &[b],
+        &f32s(&mut m.loglik.iter().copied()),
+    )?;
+    npy::write(&out.join("iterations.npy"), &[b], &m.iterations)?;
+    let empty: Vec<u8> = m.empty.iter().map(|&e| e as u8).collect();
+    npy::write(&out.join("empty.npy"), &[b, k], &empty)?;
+    let its: u64 = m.iterations.iter().map(|&i| i as u64).sum();
+    eprintln!(
+        "{b} scenes, {n} points, K = {k} on {}: {:.1} iterations per scene ({} converged) in {secs:.3} s; wrote {}",
+        dev.describe(),
+        its as f64 / b.max(1) as f64,
+        m.converged.iter().filter(|&&c| c).count(),
+        out.display()
+    );
+    Ok(())
+}
+
 fn progress(len: u64, unit: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);
     bar.set_style(

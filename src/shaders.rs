@@ -25,6 +25,9 @@ pub static RANDOM: Shader = shader!("random", "philox");
 pub static BRIDGE: Shader = shader!("bridge", "philox");
 pub static TOKENS: Shader = shader!("tokens");
 pub static POINTER: Shader = shader!("pointer");
+pub static FUSE: Shader = shader!("fuse");
+pub static VOXEL: Shader = shader!("voxel");
+pub static GMM: Shader = shader!("gmm");
 
 /// Every program the engine compiles.
 pub static ALL: &[&Shader] = &[
@@ -38,6 +41,9 @@ pub static ALL: &[&Shader] = &[
     &BRIDGE,
     &TOKENS,
     &POINTER,
+    &FUSE,
+    &VOXEL,
+    &GMM,
 ];
 
 /// Files in `shaders/` that are only prepended to others (not programs of their own).

@@ -1,12 +1,220 @@
-//! Fusion: back-projecting every depth pixel with its camera pose and intrinsics into world
-//! xyz with its colour and object id (SPEC section 4). This is the native implementation; its
-//! WGSL twin is the perception issue's.
+//! Fusion (SPEC section 4): every depth pixel back-projected with its camera pose and
+//! intrinsics into a world point (`shaders/fuse.wgsl` and its native twin). Points stay dense,
+//! one per pixel with a validity flag, so a point's index is its pixel's and the differencing
+//! that follows needs no compaction; [`fuse`] compacts them with colour and id for export.
 
-use crate::error::Result;
+use crate::backend::Device;
+use crate::error::{Error, Result};
+use crate::gpu::{Access, Kernel};
+use crate::ops::device_rows;
+use crate::shaders;
 use crate::sim::episode::Intrinsics;
 use crate::sim::frames::StageFrames;
+use crate::tensor::Tensor;
+use rayon::prelude::*;
 use std::io::Write;
 use std::path::Path;
+
+static FUSE: Kernel = Kernel {
+    shader: &shaders::FUSE,
+    entry: "fuse",
+    bindings: &[
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+    ],
+};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    frames: u32,
+    width: u32,
+    height: u32,
+    _pad: u32,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+}
+
+/// Axis-aligned bounds (min, max) of a cloud's valid points.
+pub type Bounds = [[f32; 3]; 2];
+
+/// A stage fused on a device: `points [F*H*W, 4]` (x, y, z, 1 for a valid depth; zeros
+/// otherwise), and what differencing needs of its frames: `depth [F, H*W]` and the
+/// world-to-camera rows `world_to_cam [F*3, 4]`.
+pub struct Fused {
+    pub points: Tensor,
+    pub depth: Tensor,
+    pub world_to_cam: Tensor,
+    /// `None` when no pixel had a valid depth.
+    pub bounds: Option<Bounds>,
+    pub frames: usize,
+    pub width: usize,
+    pub height: usize,
+    pub intrinsics: Intrinsics,
+}
+
+/// The valid-depth test of SPEC section 4 (0, NaN and inf are skipped).
+pub fn valid_depth(d: f32) -> bool {
+    d.is_finite() && d > 0.0
+}
+
+/// The camera point of pixel (u, v) at z-depth d, in f32 as the kernel computes it.
+fn camera_point(u: usize, v: usize, d: f32, k: &[f32; 4]) -> [f32; 4] {
+    let x = (u as f32 + 0.5 - k[2]) / k[0] * d;
+    let y = -((v as f32 + 0.5 - k[3]) / k[1]) * d;
+    [x, y, d, 1.0]
+}
+
+fn dot4(a: &[f32; 4], b: &[f32; 4]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+}
+
+/// Rows 0..2 of each camera-to-world pose, and of its inverse (R^T, -R^T t).
+fn pose_rows(frames: &StageFrames) -> (Vec<[f32; 4]>, Vec<[f32; 4]>) {
+    let mut to_world = Vec::with_capacity(frames.frames * 3);
+    let mut to_cam = Vec::with_capacity(frames.frames * 3);
+    for m in &frames.poses {
+        for r in 0..3 {
+            to_world.push(m[r]);
+        }
+        for r in 0..3 {
+            let t: f32 = -(0..3).map(|c| m[c][r] * m[c][3]).sum::<f32>();
+            to_cam.push([m[0][r], m[1][r], m[2][r], t]);
+        }
+    }
+    (to_world, to_cam)
+}
+
+/// Fuses one stage's frames on `dev`.
+pub fn fuse_dense(dev: &Device, frames: &StageFrames, intr: &Intrinsics) -> Result<Fused> {
+    let (f, h, w) = (frames.frames, frames.height, frames.width);
+    if (w, h) != (intr.width as usize, intr.height as usize) || frames.poses.len() != f {
+        return Err(Error::Shape {
+            op: "fuse",
+            msg: format!(
+                "frames are {f} x {h} x {w} with {} poses; intrinsics say {} x {}",
+                frames.poses.len(),
+                intr.height,
+                intr.width
+            ),
+        });
+    }
+    let k = [
+        intr.fx as f32,
+        intr.fy as f32,
+        intr.cx as f32,
+        intr.cy as f32,
+    ];
+    let (to_world, to_cam) = pose_rows(frames);
+    let depth = dev.upload(&frames.depth, &[f, h * w])?;
+    let world_to_cam = dev.upload(bytemuck::cast_slice::<_, f32>(&to_cam), &[f * 3, 4])?;
+    let (points, bounds) = match dev {
+        Device::Cpu(_) => {
+            let mut pts = vec![[0.0f32; 4]; f * h * w];
+            pts.par_chunks_mut(w.max(1))
+                .enumerate()
+                .for_each(|(row, out)| {
+                    let (fi, v) = (row / h, row % h);
+                    let m = &to_world[fi * 3..fi * 3 + 3];
+                    for (u, o) in out.iter_mut().enumerate() {
+                        let d = frames.depth[row * w + u];
+                        if valid_depth(d) {
+                            let c = camera_point(u, v, d, &k);
+                            *o = [dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c), 1.0];
+                        }
+                    }
+                });
+            let bounds = bounds_of(&pts);
+            let flat: Vec<f32> = bytemuck::cast_slice(&pts).to_vec();
+            (dev.upload(&flat, &[f * h * w, 4])?, bounds)
+        }
+        Device::Gpu(ctx) => {
+            let points = Device::output_gpu::<f32>(ctx, &[f * h * w, 4]);
+            let poses = dev.upload(bytemuck::cast_slice::<_, f32>(&to_world), &[f, 12])?;
+            let keys = dev.upload::<u32>(&[u32::MAX, u32::MAX, u32::MAX, 0, 0, 0], &[6])?;
+            let points_by_frame = points.reshape(&[f, h * w * 4]).expect("same length");
+            let hw = (h * w) as u64;
+            for chunk in ctx.row_chunks(f, &[hw * 4, 48, hw * 16], usize::MAX) {
+                let params = Params {
+                    frames: chunk.len() as u32,
+                    width: w as u32,
+                    height: h as u32,
+                    _pad: 0,
+                    fx: k[0],
+                    fy: k[1],
+                    cx: k[2],
+                    cy: k[3],
+                };
+                let buffers = [
+                    device_rows("fuse", &depth, chunk.clone())?,
+                    device_rows("fuse", &poses, chunk.clone())?,
+                    device_rows("fuse", &points_by_frame, chunk.clone())?,
+                    keys.gpu_range().expect("gpu tensor"),
+                ];
+                let groups = ctx.grid(((chunk.len() as u64 * hw) as u32).div_ceil(256));
+                ctx.dispatch(&FUSE, &params, &buffers, groups);
+            }
+            let keys = dev.to_vec(&keys)?;
+            let bounds = (keys[0] <= keys[3]).then(|| {
+                [
+                    std::array::from_fn(|a| from_order_key(keys[a])),
+                    std::array::from_fn(|a| from_order_key(keys[3 + a])),
+                ]
+            });
+            (points, bounds)
+        }
+    };
+    Ok(Fused {
+        points,
+        depth,
+        world_to_cam,
+        bounds,
+        frames: f,
+        width: w,
+        height: h,
+        intrinsics: *intr,
+    })
+}
+
+/// The inverse of the kernel's order-preserving key.
+fn from_order_key(k: u32) -> f32 {
+    f32::from_bits(if k & 0x8000_0000 != 0 {
+        k & 0x7fff_ffff
+    } else {
+        !k
+    })
+}
+
+/// Bounds of the valid points of a dense cloud.
+pub fn bounds_of(points: &[[f32; 4]]) -> Option<Bounds> {
+    points
+        .par_iter()
+        .filter(|p| p[3] != 0.0)
+        .fold(
+            || None,
+            |acc: Option<Bounds>, p| {
+                let [lo, hi] = acc.unwrap_or([[f32::INFINITY; 3], [f32::NEG_INFINITY; 3]]);
+                Some([
+                    std::array::from_fn(|a| lo[a].min(p[a])),
+                    std::array::from_fn(|a| hi[a].max(p[a])),
+                ])
+            },
+        )
+        .reduce(
+            || None,
+            |a, b| match (a, b) {
+                (Some([l0, h0]), Some([l1, h1])) => Some([
+                    std::array::from_fn(|i| l0[i].min(l1[i])),
+                    std::array::from_fn(|i| h0[i].max(h1[i])),
+                ]),
+                (x, None) | (None, x) => x,
+            },
+        )
+}
 
 /// A world point cloud.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -18,34 +226,24 @@ pub struct Cloud {
     pub skipped: usize,
 }
 
-/// Back-projects every valid depth pixel: camera point ((u + 1/2 - cx)/fx z, -(v + 1/2 - cy)/fy
-/// z, z), then the camera-to-world pose.
+/// The valid points of a stage with their colours and ids, fused natively.
 pub fn fuse(frames: &StageFrames, intr: &Intrinsics) -> Cloud {
-    let (w, h) = (frames.width, frames.height);
+    let fused =
+        fuse_dense(&Device::cpu(), frames, intr).expect("native fusion of consistent frames");
+    let pts: &[[f32; 4]] = bytemuck::cast_slice(fused.points.host().expect("host tensor"));
     let mut cloud = Cloud::default();
-    for f in 0..frames.frames {
-        let m = &frames.poses[f];
-        for v in 0..h {
-            for u in 0..w {
-                let i = (f * h + v) * w + u;
-                let z = frames.depth[i];
-                if !(z.is_finite() && z > 0.0) {
-                    cloud.skipped += 1;
-                    continue;
-                }
-                let x = ((u as f64 + 0.5 - intr.cx) / intr.fx) as f32 * z;
-                let y = -((v as f64 + 0.5 - intr.cy) / intr.fy) as f32 * z;
-                let p: [f32; 3] =
-                    std::array::from_fn(|r| m[r][0] * x + m[r][1] * y + m[r][2] * z + m[r][3]);
-                cloud.xyz.push(p);
-                cloud.rgb.push([
-                    frames.rgb[i * 3],
-                    frames.rgb[i * 3 + 1],
-                    frames.rgb[i * 3 + 2],
-                ]);
-                cloud.ids.push(frames.ids[i]);
-            }
+    for (i, p) in pts.iter().enumerate() {
+        if p[3] == 0.0 {
+            cloud.skipped += 1;
+            continue;
         }
+        cloud.xyz.push([p[0], p[1], p[2]]);
+        cloud.rgb.push([
+            frames.rgb[i * 3],
+            frames.rgb[i * 3 + 1],
+            frames.rgb[i * 3 + 2],
+        ]);
+        cloud.ids.push(frames.ids[i]);
     }
     cloud
 }

@@ -1,4 +1,8 @@
-//! Perception (SPEC section 4): from frames to point clouds (and, later, differencing,
-//! clustering and EM).
+//! Perception (SPEC section 4): frames to fused clouds, voxel differencing, connected
+//! components, batched EM for Gaussian mixtures, and the tokens of SPEC section 5.
 
+pub mod cluster;
+pub mod difference;
 pub mod fuse;
+pub mod gmm;
+pub mod pipeline;

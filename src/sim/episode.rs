@@ -249,6 +249,29 @@ impl Episode {
         crate::io::write_atomic(&dir.join("episode.json"), text.as_bytes())
     }
 
+    /// The episode directories in `dir` (those holding an episode.json), sorted by name.
+    pub fn list(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
+        let io = |source| Error::Io {
+            path: dir.to_path_buf(),
+            source,
+        };
+        let mut dirs = Vec::new();
+        for entry in std::fs::read_dir(dir).map_err(io)? {
+            let path = entry.map_err(io)?.path();
+            if path.join("episode.json").is_file() {
+                dirs.push(path);
+            }
+        }
+        dirs.sort();
+        if dirs.is_empty() {
+            return Err(Error::Format {
+                path: dir.to_path_buf(),
+                msg: "no episode directories (with an episode.json) in it".into(),
+            });
+        }
+        Ok(dirs)
+    }
+
     /// Reads `episode.json` from an episode directory (or the file itself).
     pub fn read(path: &Path) -> Result<Self> {
         let file = if path.is_dir() {

@@ -51,22 +51,31 @@ pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames 
         ids: Vec::with_capacity(cams.len() * w * h),
         poses: cams.iter().map(|c| c.matrix()).collect(),
     };
-    let key = key_of(e.seed);
-    for (f, cam) in cams.iter().enumerate() {
-        let mut frame = render(&scene, &e.intrinsics, cam);
-        if depth_noise > 0.0 {
-            frame.depth.par_iter_mut().enumerate().for_each(|(i, d)| {
-                if *d > 0.0 {
-                    let z = normal([i as u32, f as u32, stage as u32, 11], key);
-                    *d = (*d + depth_noise as f32 * z).max(1e-3);
-                }
-            });
-        }
+    for cam in &cams {
+        let frame = render(&scene, &e.intrinsics, cam);
         out.depth.extend(frame.depth);
         out.rgb.extend(frame.rgb);
         out.ids.extend(frame.ids);
     }
+    add_depth_noise(&mut out, e, stage, depth_noise);
     out
+}
+
+/// Adds N(0, sigma^2) metres to every returned depth (kept above 1 mm), drawn from Philox
+/// keyed by the episode's seed: the same noise for rendered and for stored frames.
+pub fn add_depth_noise(frames: &mut StageFrames, e: &Episode, stage: Stage, sigma: f64) {
+    if sigma <= 0.0 {
+        return;
+    }
+    let key = key_of(e.seed);
+    let hw = frames.height * frames.width;
+    frames.depth.par_iter_mut().enumerate().for_each(|(i, d)| {
+        if *d > 0.0 {
+            let (f, px) = ((i / hw.max(1)) as u32, (i % hw.max(1)) as u32);
+            let z = normal([px, f, stage as u32, 11], key);
+            *d = (*d + sigma as f32 * z).max(1e-3);
+        }
+    });
 }
 
 /// Pixels an object needs in a stage's frames to count as seen there (`gen --stats`).
@@ -132,13 +141,20 @@ impl StageFrames {
 }
 
 /// The stage's frames of the episode in `dir`: read from `dir/<stage>/` when present, else
-/// rendered from its episode.json.
-pub fn stage_frames(dir: &Path, e: &Episode, stage: Stage) -> Result<StageFrames> {
+/// rendered from its episode.json; `depth_noise` as [`render_stage`]'s, either way.
+pub fn stage_frames(
+    dir: &Path,
+    e: &Episode,
+    stage: Stage,
+    depth_noise: f64,
+) -> Result<StageFrames> {
     let sub = dir.join(stage.dir_name());
     if sub.join("depth.npy").exists() {
-        StageFrames::read(&sub)
+        let mut f = StageFrames::read(&sub)?;
+        add_depth_noise(&mut f, e, stage, depth_noise);
+        Ok(f)
     } else {
-        Ok(render_stage(e, stage, 0.0))
+        Ok(render_stage(e, stage, depth_noise))
     }
 }
 
@@ -154,10 +170,10 @@ mod tests {
         let f = render_stage(&e, Stage::Unshuffle, 0.0);
         assert_eq!(f.frames, MAX_FRAMES);
         f.write(&dir.join("unshuffle")).unwrap();
-        assert_eq!(stage_frames(&dir, &e, Stage::Unshuffle).unwrap(), f);
+        assert_eq!(stage_frames(&dir, &e, Stage::Unshuffle, 0.0).unwrap(), f);
         // Absent frames are rendered on demand, identically.
         assert_eq!(
-            stage_frames(&dir, &e, Stage::Walkthrough).unwrap(),
+            stage_frames(&dir, &e, Stage::Walkthrough, 0.0).unwrap(),
             render_stage(&e, Stage::Walkthrough, 0.0)
         );
         // Fused points of object k sit on that object's start box (within 2 mm of its bounds).

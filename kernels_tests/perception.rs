@@ -1,0 +1,543 @@
+//! Perception: fusion, voxel differencing and batched EM, the WGSL on the software adapter
+//! against the native twin and f64 references, and the behaviour SPEC section 4 asks for.
+
+use crate::common::*;
+use rand::Rng;
+use unshuffle::perception::difference::{difference, near_occupied, occupancy, DiffParams, Grid};
+use unshuffle::perception::fuse::{fuse_dense, Fused};
+use unshuffle::perception::gmm::{fit, fit_native, EmBatch, EmParams, Mixtures};
+use unshuffle::perception::pipeline::{observe, Settings};
+use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stage};
+use unshuffle::sim::frames::{render_stage, StageFrames};
+use unshuffle::sim::render::CameraPose;
+use unshuffle::Device;
+
+/// Random frames of odd sizes: depths in 0.3..6 m with some 0, NaN and inf, random poses.
+fn random_frames(rng: &mut rand::rngs::StdRng, f: usize, h: usize, w: usize) -> StageFrames {
+    let depth = (0..f * h * w)
+        .map(|_| match rng.random_range(0..40) {
+            0 => 0.0,
+            1 => f32::NAN,
+            2 => f32::INFINITY,
+            _ => rng.random_range(0.3..6.0),
+        })
+        .collect();
+    let poses = (0..f)
+        .map(|_| {
+            CameraPose {
+                position: [
+                    rng.random_range(0.0..5.0),
+                    1.576,
+                    rng.random_range(0.0..5.0),
+                ],
+                yaw: rng.random_range(0.0..360.0),
+                horizon: rng.random_range(-30.0..60.0),
+            }
+            .matrix()
+        })
+        .collect();
+    StageFrames {
+        frames: f,
+        height: h,
+        width: w,
+        depth,
+        rgb: vec![0; f * h * w * 3],
+        ids: vec![0; f * h * w],
+        poses,
+    }
+}
+
+/// The f64 back-projection of SPEC section 4, (x, y, z, valid) per pixel.
+fn fuse_reference(fr: &StageFrames, k: &Intrinsics) -> Vec<f64> {
+    let mut out = Vec::new();
+    for f in 0..fr.frames {
+        let m = fr.poses[f];
+        for v in 0..fr.height {
+            for u in 0..fr.width {
+                let d = fr.depth[(f * fr.height + v) * fr.width + u] as f64;
+                if !(d.is_finite() && d > 0.0) {
+                    out.extend([0.0; 4]);
+                    continue;
+                }
+                let c = [
+                    (u as f64 + 0.5 - k.cx) / k.fx * d,
+                    -(v as f64 + 0.5 - k.cy) / k.fy * d,
+                    d,
+                    1.0,
+                ];
+                for r in 0..3 {
+                    out.push((0..4).map(|j| m[r][j] as f64 * c[j]).sum());
+                }
+                out.push(1.0);
+            }
+        }
+    }
+    out
+}
+
+fn check_fuse(dev: &Device, name: &str) {
+    for (f, h, w) in [(1, 1, 1), (3, 13, 17), (5, 31, 9)] {
+        let (mut rng, seed) = rng(&format!("fuse {name} {f}x{h}x{w}"));
+        let fr = random_frames(&mut rng, f, h, w);
+        let k = Intrinsics::with_fov(w as u32, h as u32, rng.random_range(60.0..100.0));
+        let fused = fuse_dense(dev, &fr, &k).unwrap();
+        let got = dev.to_vec(&fused.points).unwrap();
+        let want = fuse_reference(&fr, &k);
+        // Each coordinate is a 4-term dot product of values up to ~10 m: f32 rounding is a few
+        // ulp of 10, so 1e-6 relative to the cloud's magnitude, with margin.
+        assert_close(&format!("fuse {name}"), seed, &got, &want, 1e-5);
+        let valid: Vec<bool> = want.chunks(4).map(|p| p[3] == 1.0).collect();
+        assert!(got.chunks(4).zip(&valid).all(|(p, &v)| (p[3] == 1.0) == v));
+        // Bounds: exactly the extremes of the points this device computed.
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in got.chunks(4).filter(|p| p[3] != 0.0) {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let any = valid.iter().any(|&v| v);
+        assert_eq!(
+            fused.bounds,
+            any.then_some([lo, hi]),
+            "fuse {name} bounds (seed {seed})"
+        );
+    }
+}
+
+#[test]
+fn fusion_matches_the_f64_back_projection() {
+    check_fuse(&cpu(), "cpu");
+    if let Some(dev) = fallback() {
+        check_fuse(&dev, "fallback");
+    }
+    // Frames chunked under a 2 KiB binding.
+    if let Some(dev) = fresh_fallback() {
+        dev.gpu().unwrap().set_max_binding(2048);
+        check_fuse(&dev, "fallback chunked");
+    }
+}
+
+/// A validation episode at a small resolution with only its first moved object at least
+/// `min_width` wide and 0.2 m tall (so the default 5 cm voxels keep it) left moved.
+fn one_move_episode(w: u32, h: u32, min_width: f64) -> (Episode, usize) {
+    for layout in 0..20 {
+        for index in 0..10 {
+            let mut e = Episode::generate(
+                Split::Val,
+                layout,
+                index,
+                false,
+                Intrinsics::with_fov(w, h, 90.0),
+            );
+            let Some(&k) = e.moved.iter().find(|&&k| {
+                let size = e.objects[k].goal.size;
+                size[1] >= 0.2 && size[0] >= min_width
+            }) else {
+                continue;
+            };
+            for (i, o) in e.objects.iter_mut().enumerate() {
+                if i != k {
+                    o.start = o.goal.clone();
+                }
+            }
+            e.moved = vec![k];
+            return (e, k);
+        }
+    }
+    unreachable!("no validation episode moves a tall object")
+}
+
+/// Frame `f` of a stage alone.
+fn one_frame(fr: &StageFrames, f: usize) -> StageFrames {
+    let px = fr.height * fr.width;
+    StageFrames {
+        frames: 1,
+        depth: fr.depth[f * px..][..px].to_vec(),
+        rgb: fr.rgb[f * px * 3..][..px * 3].to_vec(),
+        ids: fr.ids[f * px..][..px].to_vec(),
+        poses: vec![fr.poses[f]],
+        ..*fr
+    }
+}
+
+fn stages(e: &Episode) -> [StageFrames; 2] {
+    [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(e, s, 0.0))
+}
+
+#[test]
+fn identical_stages_give_no_change() {
+    let (e, _) = one_move_episode(64, 48, 0.0);
+    let w = render_stage(&e, Stage::Walkthrough, 0.0);
+    let mut devs = vec![("cpu", cpu())];
+    devs.extend(fallback().map(|d| ("fallback", d)));
+    for (name, dev) in devs {
+        let fused = fuse_dense(&dev, &w, &e.intrinsics).unwrap();
+        let change = difference(&dev, [&fused, &fused], &DiffParams::default()).unwrap();
+        assert!(
+            change.index[0].is_empty() && change.index[1].is_empty(),
+            "{name}: {} / {} changed points between identical stages",
+            change.index[0].len(),
+            change.index[1].len()
+        );
+    }
+}
+
+/// Points of a stage with no point of the other nearby: the neighbour test alone.
+fn unexplained(dev: &Device, fused: [&Fused; 2], grid: &Grid) -> [Vec<usize>; 2] {
+    let pts = fused.map(|f| -> Vec<[f32; 4]> {
+        bytemuck::cast_slice(&dev.to_vec(&f.points).unwrap()).to_vec()
+    });
+    let bits = [occupancy(grid, &pts[0]), occupancy(grid, &pts[1])];
+    [0, 1].map(|s| {
+        (0..pts[s].len())
+            .filter(|&i| pts[s][i][3] != 0.0 && !near_occupied(grid, &bits[1 - s], &pts[s][i]))
+            .collect()
+    })
+}
+
+#[test]
+fn moving_one_object_changes_exactly_its_two_footprints() {
+    // A coarse camera: 64 x 48 pixels sample the room sparsely, so surfaces the object now
+    // hides from some views are not covered by the other views' points either.
+    let (e, k) = one_move_episode(64, 48, 0.2);
+    let id = k as u32 + 1;
+    let frames = stages(&e);
+    let dev = cpu();
+    let fused = frames
+        .each_ref()
+        .map(|f| fuse_dense(&dev, f, &e.intrinsics).unwrap());
+    let change = difference(&dev, [&fused[0], &fused[1]], &DiffParams::default()).unwrap();
+    for side in 0..2 {
+        let ids: Vec<u32> = change.index[side]
+            .iter()
+            .map(|&i| frames[side].ids[i as usize])
+            .collect();
+        assert!(
+            ids.len() > 20,
+            "side {side}: only {} changed points",
+            ids.len()
+        );
+        assert!(
+            ids.iter().all(|&i| i == id),
+            "side {side}: changed points of ids {:?}, only {id} ({}) moved",
+            ids.iter()
+                .filter(|&&i| i != id)
+                .collect::<std::collections::BTreeSet<_>>(),
+            e.objects[k].name
+        );
+    }
+    // The surfaces the object now hides: in one frame alone (no other view to cover them), the
+    // room points behind the object's new place have no unshuffle point near them; only the
+    // free-space condition keeps them out of the change set.
+    let f = (0..frames[1].frames)
+        .max_by_key(|&f| {
+            frames[1].ids[f * 64 * 48..][..64 * 48]
+                .iter()
+                .filter(|&&i| i == id)
+                .count()
+        })
+        .unwrap();
+    let single = frames.each_ref().map(|fr| one_frame(fr, f));
+    let fused1 = single
+        .each_ref()
+        .map(|fr| fuse_dense(&dev, fr, &e.intrinsics).unwrap());
+    let change1 = difference(&dev, [&fused1[0], &fused1[1]], &DiffParams::default()).unwrap();
+    let hidden = unexplained(&dev, [&fused1[0], &fused1[1]], &change1.grid);
+    let background = hidden[0].iter().filter(|&&i| single[0].ids[i] == 0).count();
+    assert!(
+        background > 10,
+        "the object hides only {background} room points"
+    );
+    for side in 0..2 {
+        assert!(
+            change1.index[side]
+                .iter()
+                .all(|&i| single[side].ids[i as usize] == id),
+            "side {side}: room points changed in the single frame"
+        );
+    }
+    // One component a side.
+    let o = observe(&dev, &e, [&frames[0], &frames[1]], &Settings::default()).unwrap();
+    assert_eq!([o.sides[0].components, o.sides[1].components], [1, 1]);
+}
+
+#[test]
+fn differencing_on_the_fallback_adapter_matches_native() {
+    let Some(gpu) = fallback() else { return };
+    let (e, _) = one_move_episode(48, 40, 0.0);
+    // A full shuffle this time: several objects moved.
+    let e = Episode::generate(Split::Val, e.layout, 0, false, e.intrinsics);
+    let frames = stages(&e);
+    let p = DiffParams {
+        voxel: 0.03,
+        margin: 0.05,
+    };
+    let run = |dev: &Device| {
+        let fused = frames
+            .each_ref()
+            .map(|f| fuse_dense(dev, f, &e.intrinsics).unwrap());
+        difference(dev, [&fused[0], &fused[1]], &p).unwrap()
+    };
+    let (a, b) = (run(&cpu()), run(&gpu));
+    assert_eq!(a.grid, b.grid);
+    for side in 0..2 {
+        // The same f32 operations on both sides; a contraction to FMA by the shader compiler
+        // could move a point across a voxel face, so a few differing points are allowed.
+        let (x, y): (
+            std::collections::BTreeSet<u32>,
+            std::collections::BTreeSet<u32>,
+        ) = (
+            a.index[side].iter().copied().collect(),
+            b.index[side].iter().copied().collect(),
+        );
+        let differ = x.symmetric_difference(&y).count();
+        assert!(x.len() > 20, "side {side}: {} changed points", x.len());
+        assert!(
+            differ * 1000 <= x.len(),
+            "side {side}: {differ} of {} changed points differ between cpu and fallback",
+            x.len()
+        );
+    }
+}
+
+/// `scenes` scenes of `k`-component mixtures with ragged point counts (one scene with three
+/// points, one without any), labels from the true components.
+fn random_batch(
+    rng: &mut rand::rngs::StdRng,
+    scenes: usize,
+    k: usize,
+) -> (Vec<[f32; 3]>, Vec<usize>, Vec<u32>) {
+    let (mut points, mut offsets, mut labels) = (Vec::new(), vec![0], Vec::new());
+    for s in 0..scenes {
+        let n = match s {
+            1 => 3,
+            2 => 0,
+            _ => rng.random_range(20..400),
+        };
+        let ks = if n == 3 { 1 } else { rng.random_range(1..=k) };
+        let centres: Vec<[f32; 3]> = (0..ks)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-3.0..3.0)))
+            .collect();
+        let spread: Vec<[f32; 3]> = (0..ks)
+            .map(|_| std::array::from_fn(|_| rng.random_range(0.02..0.3)))
+            .collect();
+        for i in 0..n {
+            let c = i % ks;
+            let z = normal(rng, 3, 1.0);
+            points.push(std::array::from_fn(|a| {
+                centres[c][a] + spread[c][a] * z[a] + 10.0
+            }));
+            labels.push(c as u32);
+        }
+        offsets.push(points.len());
+    }
+    (points, offsets, labels)
+}
+
+fn flat(m: &Mixtures) -> (Vec<f32>, Vec<f64>) {
+    let mut v: Vec<f64> = m.weights.clone();
+    v.extend(m.means.iter().flatten());
+    v.extend(m.covariances.iter().flatten().flatten());
+    v.extend(&m.loglik);
+    (v.iter().map(|&x| x as f32).collect(), v)
+}
+
+#[test]
+fn em_kernels_match_the_f64_reference() {
+    let mut devs = vec![("cpu", cpu())];
+    devs.extend(fallback().map(|d| ("fallback", d)));
+    for (name, dev) in devs {
+        let (mut rng, seed) = rng(&format!("em {name}"));
+        let (points, offsets, labels) = random_batch(&mut rng, 7, 4);
+        let batch = EmBatch {
+            points: &points,
+            offsets: &offsets,
+            labels: &labels,
+            k: 5,
+        };
+        let p = EmParams::default();
+        let got = fit(&dev, &batch, &p).unwrap();
+        let want = fit_native::<f64>(&batch, &p);
+        assert_eq!(got.empty, want.empty, "{name} (seed {seed}): empty flags");
+        assert_eq!(
+            got.iterations, want.iterations,
+            "{name} (seed {seed}): iterations"
+        );
+        // Well-separated clusters seeded with their true labels: EM moves the responsibilities
+        // little, so f32 stays within ~1e-5 of f64 over the iterations (sums of a few hundred
+        // terms, a covariance's relative rounding ~1e-6); 1e-4 leaves margin.
+        let (g, _) = flat(&got);
+        let (_, w) = flat(&want);
+        assert_close(&format!("em {name}"), seed, &g, &w, 1e-4);
+        assert!(
+            got.empty[2 * 5..3 * 5].iter().all(|&e| e),
+            "a scene without points has no components"
+        );
+    }
+}
+
+#[test]
+fn em_recovers_a_known_mixture() {
+    let (mut rng, seed) = rng("em recovery");
+    let means = [[0.0f32, 0.0, 0.0], [1.0, 0.5, 0.0], [0.0, 1.2, 0.8]];
+    let sd = [[0.1f32, 0.2, 0.05], [0.15, 0.1, 0.1], [0.05, 0.05, 0.25]];
+    let weights = [0.5, 0.3, 0.2];
+    let n = 6000;
+    let (mut points, mut labels) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        let c = if i < 3000 {
+            0
+        } else if i < 4800 {
+            1
+        } else {
+            2
+        };
+        let z = normal(&mut rng, 3, 1.0);
+        points.push(std::array::from_fn(|a| means[c][a] + sd[c][a] * z[a]));
+        // Seeds: the true component, except a fifth relabelled at random.
+        labels.push(if rng.random_range(0..5) == 0 {
+            rng.random_range(0..3)
+        } else {
+            c as u32
+        });
+    }
+    let batch = EmBatch {
+        points: &points,
+        offsets: &[0, n],
+        labels: &labels,
+        k: 3,
+    };
+    let mut devs = vec![("cpu", cpu())];
+    devs.extend(fallback().map(|d| ("fallback", d)));
+    for (name, dev) in devs {
+        let m = fit(&dev, &batch, &EmParams::default()).unwrap();
+        assert!(
+            m.converged[0],
+            "{name}: not converged in {} iterations",
+            m.iterations[0]
+        );
+        // Sampling error with 1200-3000 points a component: a mean within 3 sd / sqrt(n) ~
+        // 0.02 of the truth, a variance within ~10%, a weight within 0.02.
+        for c in 0..3 {
+            assert!(
+                (m.weights[c] - weights[c]).abs() < 0.02,
+                "{name} (seed {seed}): weight {c} {}",
+                m.weights[c]
+            );
+            for a in 0..3 {
+                assert!(
+                    (m.means[c][a] - means[c][a] as f64).abs() < 0.02,
+                    "{name} (seed {seed}): mean {c} {:?}",
+                    m.means[c]
+                );
+                let var = (sd[c][a] as f64).powi(2);
+                assert!(
+                    (m.covariances[c][a][a] - var).abs() < 0.1 * var + 1e-5,
+                    "{name} (seed {seed}): variance {c},{a} {} vs {var}",
+                    m.covariances[c][a][a]
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn em_never_lowers_the_likelihood_without_regularisation() {
+    // Overlapping clusters of 300-800 points seeded with random labels, so EM has work to do
+    // and no component is left with the handful of points whose covariance would collapse
+    // (a singular covariance turns the comparison into one of rounding errors).
+    let (mut rng, seed) = rng("em monotone");
+    let (mut points, mut offsets, mut labels) = (Vec::new(), vec![0], Vec::new());
+    for _ in 0..24 {
+        let ks = rng.random_range(1..=3u32);
+        let centres: Vec<[f32; 3]> = (0..ks)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-0.3..0.3)))
+            .collect();
+        for _ in 0..rng.random_range(300..800) {
+            let c = rng.random_range(0..ks) as usize;
+            let z = normal(&mut rng, 3, 0.2);
+            points.push(std::array::from_fn(|a| centres[c][a] + z[a]));
+            labels.push(rng.random_range(0..ks));
+        }
+        offsets.push(points.len());
+    }
+    let batch = EmBatch {
+        points: &points,
+        offsets: &offsets,
+        labels: &labels,
+        k: 3,
+    };
+    let p = EmParams {
+        reg_covar: 1e-12,
+        tol: 1e-10,
+        max_iter: 60,
+    };
+    let m = fit_native::<f64>(&batch, &p);
+    let mut steps = 0;
+    for (s, trace) in m.trace.iter().enumerate() {
+        for (i, w) in trace.windows(2).enumerate() {
+            assert!(
+                w[1] >= w[0] - 1e-9,
+                "seed {seed}, scene {s}: iteration {} lowers the mean log-likelihood {} -> {}",
+                i + 2,
+                w[0],
+                w[1]
+            );
+            steps += 1;
+        }
+    }
+    assert!(steps > 200, "only {steps} iterations checked");
+}
+
+#[test]
+fn degenerate_clusters_stay_finite_and_empty_components_are_flagged() {
+    // A flat lid (all points in one plane), a thin book, 3 points, and label 1 unused.
+    let mut points = Vec::new();
+    let mut labels = Vec::new();
+    for i in 0..200 {
+        let (u, v) = ((i % 20) as f32 * 0.01, (i / 20) as f32 * 0.01);
+        points.push([u, 0.9, v]);
+        labels.push(0);
+    }
+    for i in 0..100 {
+        points.push([
+            2.0 + (i % 10) as f32 * 0.02,
+            0.9 + (i % 3) as f32 * 1e-4,
+            1.0 + (i / 10) as f32 * 0.03,
+        ]);
+        labels.push(2);
+    }
+    for x in [[4.0, 1.0, 4.0], [4.01, 1.0, 4.0], [4.0, 1.01, 4.0]] {
+        points.push(x);
+        labels.push(3);
+    }
+    let batch = EmBatch {
+        points: &points,
+        offsets: &[0, points.len()],
+        labels: &labels,
+        k: 4,
+    };
+    let mut devs = vec![("cpu", cpu())];
+    devs.extend(fallback().map(|d| ("fallback", d)));
+    for (name, dev) in devs {
+        let m = fit(&dev, &batch, &EmParams::default()).unwrap();
+        let (v, _) = flat(&m);
+        assert!(
+            v.iter().all(|x| x.is_finite()),
+            "{name}: non-finite parameters"
+        );
+        assert_eq!(m.empty, vec![false, true, false, false], "{name}");
+        assert_eq!(m.weights[1], 0.0);
+        let reg = EmParams::default().reg_covar;
+        assert!((m.covariances[1][0][0] - reg).abs() < 1e-9 && m.covariances[1][0][1] == 0.0);
+        // The lid's normal direction keeps exactly reg_covar of variance.
+        assert!(
+            (m.covariances[0][1][1] - reg).abs() < 1e-7,
+            "{name}: {}",
+            m.covariances[0][1][1]
+        );
+        assert!(m.loglik[0].is_finite());
+    }
+}

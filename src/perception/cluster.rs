@@ -1,0 +1,134 @@
+//! Connected components over the changed voxels (SPEC section 4): 26-connectivity, components
+//! under a minimum point count dropped as noise, the rest ordered by their smallest voxel
+//! index, so the order never depends on thread scheduling.
+
+use super::difference::Grid;
+
+/// Components of one side's changed points.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Components {
+    /// Per point: its component, or `None` for noise.
+    pub label: Vec<Option<u32>>,
+    /// Points per component.
+    pub sizes: Vec<usize>,
+    /// Points in components dropped as noise.
+    pub noise_points: usize,
+    /// Components dropped as noise.
+    pub noise_components: usize,
+}
+
+impl Components {
+    pub fn count(&self) -> usize {
+        self.sizes.len()
+    }
+}
+
+fn find(parent: &mut [u32], mut i: u32) -> u32 {
+    while parent[i as usize] != i {
+        parent[i as usize] = parent[parent[i as usize] as usize];
+        i = parent[i as usize];
+    }
+    i
+}
+
+/// Labels the changed points `xyz` (on `grid`) by 26-connected component of their voxels.
+pub fn components(grid: &Grid, xyz: &[[f32; 3]], min_points: usize) -> Components {
+    // The occupied voxels, sorted, with their point counts.
+    let keys: Vec<u32> = xyz.iter().map(|x| grid.linear(grid.voxel_of(x))).collect();
+    let mut voxels = keys.clone();
+    voxels.sort_unstable();
+    voxels.dedup();
+    let slot = |key: u32| voxels.binary_search(&key).ok();
+    let mut parent: Vec<u32> = (0..voxels.len() as u32).collect();
+    let [nx, ny, nz] = grid.dims.map(|d| d as i64);
+    for (i, &key) in voxels.iter().enumerate() {
+        let key = key as i64;
+        let (x, y, z) = (key / (ny * nz), key / nz % ny, key % nz);
+        for dx in -1..=1i64 {
+            for dy in -1..=1i64 {
+                for dz in -1..=1i64 {
+                    let (a, b, c) = (x + dx, y + dy, z + dz);
+                    if (dx, dy, dz) == (0, 0, 0)
+                        || !(0..nx).contains(&a)
+                        || !(0..ny).contains(&b)
+                        || !(0..nz).contains(&c)
+                    {
+                        continue;
+                    }
+                    if let Some(j) = slot(((a * ny + b) * nz + c) as u32) {
+                        let (ri, rj) = (find(&mut parent, i as u32), find(&mut parent, j as u32));
+                        // The smaller index is the root: a root is its set's smallest voxel.
+                        if ri != rj {
+                            parent[ri.max(rj) as usize] = ri.min(rj);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let roots: Vec<u32> = (0..voxels.len() as u32)
+        .map(|i| find(&mut parent, i))
+        .collect();
+    let mut counts = vec![0usize; voxels.len()];
+    let point_root: Vec<u32> = keys
+        .iter()
+        .map(|&k| roots[slot(k).expect("own voxel")])
+        .collect();
+    for &r in &point_root {
+        counts[r as usize] += 1;
+    }
+    // Roots in ascending voxel order are the components in the order of their smallest voxel.
+    let mut id = vec![None; voxels.len()];
+    let (mut sizes, mut noise_points, mut noise_components) = (Vec::new(), 0, 0);
+    for r in 0..voxels.len() {
+        if roots[r] as usize != r {
+            continue;
+        }
+        if counts[r] >= min_points {
+            id[r] = Some(sizes.len() as u32);
+            sizes.push(counts[r]);
+        } else {
+            noise_points += counts[r];
+            noise_components += 1;
+        }
+    }
+    Components {
+        label: point_root.iter().map(|&r| id[r as usize]).collect(),
+        sizes,
+        noise_points,
+        noise_components,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn components_join_diagonal_neighbours_and_drop_small_ones() {
+        let grid = Grid::covering(&[[[0.0; 3], [1.0; 3]]], 0.1).unwrap();
+        let c = |v: [f32; 3]| v.map(|x| x * 0.1 + 0.05);
+        let mut pts = vec![c([1.0, 1.0, 1.0]), c([2.0, 2.0, 2.0]), c([2.0, 2.0, 2.0])];
+        // A separate pair two voxels away, and a lone point (noise at min_points 2).
+        pts.extend([c([5.0, 2.0, 2.0]), c([6.0, 3.0, 2.0]), c([9.0, 9.0, 9.0])]);
+        // Listed after the others but with the smallest voxel: it must come first.
+        pts.push(c([0.0, 5.0, 0.0]));
+        pts.push(c([0.0, 5.0, 1.0]));
+        let got = components(&grid, &pts, 2);
+        assert_eq!(got.sizes, vec![2, 3, 2]);
+        assert_eq!(
+            got.label,
+            vec![
+                Some(1),
+                Some(1),
+                Some(1),
+                Some(2),
+                Some(2),
+                None,
+                Some(0),
+                Some(0)
+            ]
+        );
+        assert_eq!((got.noise_points, got.noise_components), (1, 1));
+    }
+}

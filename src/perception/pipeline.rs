@@ -1,0 +1,473 @@
+//! The perception pipeline as one API: episodes' frames in, Gaussian mixtures of what changed
+//! and the tokens of SPEC section 5 out, batched over episodes.
+
+use super::cluster::components;
+use super::difference::{difference, DiffParams};
+use super::fuse::{fuse_dense, Bounds};
+use super::gmm::{fit, EmBatch, EmParams, Mixtures};
+use crate::backend::Device;
+use crate::error::Result;
+use crate::io::tokens::{BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, TOKEN};
+use crate::sim::episode::{Episode, Stage};
+use crate::sim::frames::{stage_frames, StageFrames};
+use std::path::PathBuf;
+
+/// Token format version written to `meta.json`.
+pub const TOKENS_VERSION: u32 = 1;
+/// SPEC section 5's position scale s_p, metres per token unit.
+pub const POSITION_SCALE: f64 = 2.0;
+
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Settings {
+    pub diff: DiffParams,
+    /// Components with fewer points are noise.
+    pub min_points: usize,
+    pub em: EmParams,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            diff: DiffParams::default(),
+            min_points: 25,
+            em: EmParams::default(),
+        }
+    }
+}
+
+/// One side's changed points that belong to a component (noise removed).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Side {
+    pub xyz: Vec<[f32; 3]>,
+    pub rgb: Vec<[u8; 3]>,
+    /// Object ids of the points (simulator ground truth; 0 = room and furniture).
+    pub ids: Vec<u32>,
+    pub label: Vec<u32>,
+    pub components: usize,
+    pub noise_components: usize,
+}
+
+/// An episode's changes: side 0 the walkthrough's D_w (goal side), side 1 the unshuffle
+/// stage's D_u (shuffled side).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Observed {
+    pub id: String,
+    /// The episode centre c: the midpoint of the fused walkthrough cloud's bounds.
+    pub centre: [f64; 3],
+    pub sides: [Side; 2],
+}
+
+/// Fuses, differences and clusters one episode's two stages on `dev`.
+pub fn observe(
+    dev: &Device,
+    e: &Episode,
+    frames: [&StageFrames; 2],
+    s: &Settings,
+) -> Result<Observed> {
+    let fused = [
+        fuse_dense(dev, frames[0], &e.intrinsics)?,
+        fuse_dense(dev, frames[1], &e.intrinsics)?,
+    ];
+    let change = difference(dev, [&fused[0], &fused[1]], &s.diff)?;
+    let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {
+        std::array::from_fn(|a| 0.5 * (b[0][a] as f64 + b[1][a] as f64))
+    });
+    let sides = [0, 1].map(|side| {
+        let c = components(&change.grid, &change.xyz[side], s.min_points);
+        let mut out = Side {
+            components: c.count(),
+            noise_components: c.noise_components,
+            ..Side::default()
+        };
+        for (i, label) in c.label.iter().enumerate() {
+            if let Some(l) = label {
+                let px = change.index[side][i] as usize;
+                let f = frames[side];
+                out.xyz.push(change.xyz[side][i]);
+                out.rgb
+                    .push([f.rgb[px * 3], f.rgb[px * 3 + 1], f.rgb[px * 3 + 2]]);
+                out.ids.push(f.ids[px]);
+                out.label.push(*l);
+            }
+        }
+        out
+    });
+    Ok(Observed {
+        id: e.id.clone(),
+        centre,
+        sides,
+    })
+}
+
+/// A fitted component with what its tokens and diagnostics need.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gaussian {
+    pub weight: f64,
+    pub mean: [f64; 3],
+    pub covariance: [[f64; 3]; 3],
+    /// Responsibility-weighted mean colour, 0..1.
+    pub rgb: [f64; 3],
+    /// Points whose most likely component this is.
+    pub hard_count: usize,
+    /// Object ids of those points with their counts, ascending by id.
+    pub ids: Vec<(u32, usize)>,
+}
+
+impl Gaussian {
+    /// The most frequent object id of its points (the lower id on ties); 0 without points.
+    pub fn majority_id(&self) -> u32 {
+        self.ids
+            .iter()
+            .fold(
+                (0, 0),
+                |best, &(id, n)| if n > best.1 { (id, n) } else { best },
+            )
+            .0
+    }
+
+    pub fn count_of(&self, id: u32) -> usize {
+        self.ids
+            .iter()
+            .find(|(i, _)| *i == id)
+            .map_or(0, |(_, n)| *n)
+    }
+}
+
+/// An episode's mixtures: the components that get a token (weight > 0 and a hard point).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Perceived {
+    pub id: String,
+    pub centre: [f64; 3],
+    pub sides: [Vec<Gaussian>; 2],
+    /// Components that emptied or kept no hard point (no token), both sides.
+    pub dropped: usize,
+    pub iterations: [u32; 2],
+}
+
+/// Fits the mixtures of every side of `observed` in one EM batch (scene 2e + side).
+pub fn fit_mixtures(dev: &Device, observed: &[Observed], em: &EmParams) -> Result<Vec<Perceived>> {
+    let sides: Vec<&Side> = observed.iter().flat_map(|o| o.sides.iter()).collect();
+    let mut offsets = vec![0];
+    let (mut points, mut labels) = (Vec::new(), Vec::new());
+    for s in &sides {
+        points.extend_from_slice(&s.xyz);
+        labels.extend_from_slice(&s.label);
+        offsets.push(points.len());
+    }
+    let k = sides.iter().map(|s| s.components).max().unwrap_or(0).max(1);
+    let batch = EmBatch {
+        points: &points,
+        offsets: &offsets,
+        labels: &labels,
+        k,
+    };
+    let m = fit(dev, &batch, em)?;
+    let hard = m.hard_labels();
+    Ok(observed
+        .iter()
+        .enumerate()
+        .map(|(e, o)| {
+            let mut dropped = 0;
+            let sides = [0, 1].map(|side| {
+                let scene = 2 * e + side;
+                let g = gaussians(&m, &hard, scene, offsets[scene], sides[scene]);
+                let kept: Vec<Gaussian> = g
+                    .into_iter()
+                    .filter(|g| g.weight > 0.0 && g.hard_count > 0)
+                    .collect();
+                dropped += sides[scene].components - kept.len();
+                kept
+            });
+            Perceived {
+                id: o.id.clone(),
+                centre: o.centre,
+                sides,
+                dropped,
+                iterations: [m.iterations[2 * e], m.iterations[2 * e + 1]],
+            }
+        })
+        .collect())
+}
+
+/// Scene `scene`'s components (its own, not the padding) with colours, hard counts and ids.
+fn gaussians(m: &Mixtures, hard: &[u32], scene: usize, first: usize, side: &Side) -> Vec<Gaussian> {
+    let k = m.k;
+    (0..side.components)
+        .map(|j| {
+            let c = scene * k + j;
+            let (mut mass, mut rgb) = (0.0, [0.0; 3]);
+            let mut ids = std::collections::BTreeMap::new();
+            let mut hard_count = 0;
+            for i in 0..side.xyz.len() {
+                let r = m.resp[(first + i) * k + j] as f64;
+                mass += r;
+                for a in 0..3 {
+                    rgb[a] += r * side.rgb[i][a] as f64 / 255.0;
+                }
+                if hard[first + i] as usize == j {
+                    hard_count += 1;
+                    *ids.entry(side.ids[i]).or_insert(0) += 1;
+                }
+            }
+            Gaussian {
+                weight: if m.empty[c] { 0.0 } else { m.weights[c] },
+                mean: m.means[c],
+                covariance: m.covariances[c],
+                rgb: rgb.map(|v| if mass > 0.0 { v / mass } else { 0.0 }),
+                hard_count,
+                ids: ids.into_iter().collect(),
+            }
+        })
+        .collect()
+}
+
+/// SPEC section 5's state of a component: (mu - c) / s_p, log L00, log L11, log L22, L10, L20,
+/// L21 of the Cholesky factor of Sigma / s_p^2, log pi.
+pub fn state(g: &Gaussian, centre: [f64; 3], s_p: f64) -> [f32; 10] {
+    let s = g.covariance.map(|row| row.map(|v| v / (s_p * s_p)));
+    let l00 = s[0][0].max(1e-30).sqrt();
+    let l10 = s[1][0] / l00;
+    let l20 = s[2][0] / l00;
+    let l11 = (s[1][1] - l10 * l10).max(1e-30).sqrt();
+    let l21 = (s[2][1] - l20 * l10) / l11;
+    let l22 = (s[2][2] - l20 * l20 - l21 * l21).max(1e-30).sqrt();
+    let m = std::array::from_fn::<f64, 3, _>(|a| (g.mean[a] - centre[a]) / s_p);
+    [
+        m[0],
+        m[1],
+        m[2],
+        l00.ln(),
+        l11.ln(),
+        l22.ln(),
+        l10,
+        l20,
+        l21,
+        g.weight.ln(),
+    ]
+    .map(|v| v as f32)
+}
+
+/// Mean colour and ln(max(hard count, 1)) / 10.
+pub fn features(g: &Gaussian) -> [f32; 4] {
+    [
+        g.rgb[0] as f32,
+        g.rgb[1] as f32,
+        g.rgb[2] as f32,
+        ((g.hard_count.max(1) as f64).ln() / 10.0) as f32,
+    ]
+}
+
+/// The training partner of query (shuffled-side) component `u`: the goal-side component
+/// holding the most points of u's majority object id (the lower index on ties), or `None`
+/// (u pairs with itself) for background or an object the goal side does not hold.
+pub fn partner(u: &Gaussian, goal: &[Gaussian]) -> Option<usize> {
+    let id = u.majority_id();
+    if id == 0 {
+        return None;
+    }
+    goal.iter()
+        .enumerate()
+        .fold(None, |best: Option<(usize, usize)>, (j, w)| {
+            let n = w.count_of(id);
+            match best {
+                Some((_, b)) if b >= n => best,
+                _ if n > 0 => Some((j, n)),
+                _ => best,
+            }
+        })
+        .map(|(j, _)| j)
+}
+
+/// The token data set of SPEC sections 5 and 9 for `episodes`.
+pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
+    let s_p = POSITION_SCALE;
+    let b = episodes.len();
+    let nq = episodes
+        .iter()
+        .map(|e| e.sides[1].len())
+        .max()
+        .unwrap_or(0)
+        .max(1);
+    let nc = episodes
+        .iter()
+        .map(|e| e.sides[0].len())
+        .max()
+        .unwrap_or(0)
+        .max(1);
+    let mut batch = TokenBatch {
+        episodes: b,
+        query_tokens: nq,
+        context_tokens: nc,
+        query: vec![0.0; b * nq * TOKEN],
+        context: vec![0.0; b * nc * TOKEN],
+        query_mask: vec![0; b * nq],
+        context_mask: vec![0; b * nc],
+        meta: Some(BatchMeta {
+            version: TOKENS_VERSION,
+            position_scale: s_p,
+            episodes: episodes
+                .iter()
+                .map(|e| EpisodeMeta {
+                    id: e.id.clone(),
+                    centre: e.centre,
+                })
+                .collect(),
+        }),
+    };
+    let mut target = vec![0.0; b * nq * 10];
+    let mut pair = vec![-1; b * nq];
+    for (e, ep) in episodes.iter().enumerate() {
+        let goal: Vec<[f32; 10]> = ep.sides[0]
+            .iter()
+            .map(|g| state(g, ep.centre, s_p))
+            .collect();
+        for (j, g) in ep.sides[0].iter().enumerate() {
+            let t = &mut batch.context[(e * nc + j) * TOKEN..][..TOKEN];
+            t[..10].copy_from_slice(&goal[j]);
+            t[10..20].copy_from_slice(&goal[j]);
+            t[20..].copy_from_slice(&features(g));
+            batch.context_mask[e * nc + j] = 1;
+        }
+        for (i, g) in ep.sides[1].iter().enumerate() {
+            let u = state(g, ep.centre, s_p);
+            let t = &mut batch.query[(e * nq + i) * TOKEN..][..TOKEN];
+            t[..10].copy_from_slice(&u);
+            t[10..20].copy_from_slice(&u);
+            t[20..].copy_from_slice(&features(g));
+            batch.query_mask[e * nq + i] = 1;
+            let p = partner(g, &ep.sides[0]);
+            pair[e * nq + i] = p.map_or(-1, |j| j as i32);
+            target[(e * nq + i) * 10..][..10].copy_from_slice(&p.map_or(u, |j| goal[j]));
+        }
+    }
+    TokenDataset {
+        batch,
+        target,
+        pair,
+    }
+}
+
+/// Perception quality against the simulator's ground truth (`perceive`'s summary).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Quality {
+    pub episodes: usize,
+    pub moved_objects: usize,
+    /// Mean token-bearing components per episode, goal side and shuffled side.
+    pub components: [f64; 2],
+    /// Share of moved objects with a component (majority id) on each side, and on both.
+    pub recall: [f64; 2],
+    pub recall_both: f64,
+    /// Components whose majority id is not a moved object, per episode.
+    pub spurious_per_episode: f64,
+    /// Mean distance from a found moved object's component mean to its true centre (goal pose
+    /// on the goal side, start pose on the shuffled side), metres.
+    pub mean_error: [f64; 2],
+    /// Components without a token (emptied or no hard point), per episode.
+    pub dropped_per_episode: f64,
+    pub noise_components_per_episode: f64,
+}
+
+impl Quality {
+    pub fn of(episodes: &[Episode], perceived: &[Perceived], observed_noise: usize) -> Self {
+        let n = episodes.len().max(1) as f64;
+        let (mut found, mut both, mut spurious, mut moved) = ([0usize; 2], 0, 0, 0);
+        let (mut err, mut comps, mut dropped) = ([0.0f64; 2], [0usize; 2], 0);
+        for (e, p) in episodes.iter().zip(perceived) {
+            dropped += p.dropped;
+            for side in 0..2 {
+                comps[side] += p.sides[side].len();
+                spurious += p.sides[side]
+                    .iter()
+                    .filter(|g| {
+                        let id = g.majority_id();
+                        id == 0 || !e.moved.contains(&(id as usize - 1))
+                    })
+                    .count();
+            }
+            for &k in &e.moved {
+                moved += 1;
+                let id = k as u32 + 1;
+                let mut on = [false; 2];
+                for side in 0..2 {
+                    let best = p.sides[side]
+                        .iter()
+                        .filter(|g| g.majority_id() == id)
+                        .max_by_key(|g| g.count_of(id));
+                    if let Some(g) = best {
+                        on[side] = true;
+                        found[side] += 1;
+                        let truth = if side == 0 {
+                            &e.objects[k].goal
+                        } else {
+                            &e.objects[k].start
+                        };
+                        err[side] += (0..3)
+                            .map(|a| (g.mean[a] - truth.center[a]).powi(2))
+                            .sum::<f64>()
+                            .sqrt();
+                    }
+                }
+                both += (on[0] && on[1]) as usize;
+            }
+        }
+        let m = moved.max(1) as f64;
+        Self {
+            episodes: episodes.len(),
+            moved_objects: moved,
+            components: comps.map(|c| c as f64 / n),
+            recall: found.map(|f| f as f64 / m),
+            recall_both: both as f64 / m,
+            spurious_per_episode: spurious as f64 / n,
+            mean_error: [0, 1].map(|s| err[s] / found[s].max(1) as f64),
+            dropped_per_episode: dropped as f64 / n,
+            noise_components_per_episode: observed_noise as f64 / n,
+        }
+    }
+}
+
+/// Everything `perceive` produces for a set of episodes.
+pub struct Perception {
+    pub episodes: Vec<Episode>,
+    pub perceived: Vec<Perceived>,
+    /// Noise components (under the minimum size), both sides, all episodes.
+    pub noise_components: usize,
+}
+
+impl Perception {
+    pub fn quality(&self) -> Quality {
+        Quality::of(&self.episodes, &self.perceived, self.noise_components)
+    }
+}
+
+/// Perceives the episodes in `dirs` (frames from disk or rendered with `depth_noise`), fitting
+/// the mixtures of `batch` episodes at a time; `tick` is called after each episode.
+pub fn perceive(
+    dev: &Device,
+    dirs: &[PathBuf],
+    s: &Settings,
+    depth_noise: f64,
+    batch: usize,
+    tick: &mut dyn FnMut(),
+) -> Result<Perception> {
+    let mut out = Perception {
+        episodes: Vec::with_capacity(dirs.len()),
+        perceived: Vec::with_capacity(dirs.len()),
+        noise_components: 0,
+    };
+    for chunk in dirs.chunks(batch.max(1)) {
+        let mut observed = Vec::with_capacity(chunk.len());
+        for dir in chunk {
+            let e = Episode::read(dir)?;
+            let frames = [Stage::Walkthrough, Stage::Unshuffle]
+                .map(|stage| stage_frames(dir, &e, stage, depth_noise));
+            let [w, u] = frames;
+            let o = observe(dev, &e, [&w?, &u?], s)?;
+            out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
+            observed.push(o);
+            out.episodes.push(e);
+            tick();
+        }
+        out.perceived.extend(fit_mixtures(dev, &observed, &s.em)?);
+    }
+    Ok(out)
+}
