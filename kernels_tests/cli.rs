@@ -188,3 +188,93 @@ fn schedule_prints_the_step_list_as_json() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("3..=1000"));
 }
+
+#[test]
+fn gen_perceive_and_fit_gmm_write_their_files() {
+    let dir = std::env::temp_dir().join(format!("unshuffle-cli-perceive-{}", std::process::id()));
+    let p = |name: &str| dir.join(name).to_string_lossy().to_string();
+    ok(&[
+        "gen",
+        "--split",
+        "val",
+        "--episodes",
+        "2",
+        "--out",
+        &p("episodes"),
+    ]);
+    let summary = ok(&[
+        "perceive",
+        "--episodes",
+        &p("episodes"),
+        "--out",
+        &p("tokens"),
+        "--json",
+    ]);
+    let q: serde_json::Value = serde_json::from_str(&summary).unwrap();
+    assert_eq!(q["episodes"], 2);
+    let data = unshuffle::io::tokens::TokenDataset::read(&dir.join("tokens")).unwrap();
+    assert_eq!(data.batch.episodes, 2);
+    assert!(data
+        .batch
+        .query
+        .iter()
+        .chain(&data.target)
+        .all(|v| v.is_finite()));
+
+    // fit-gmm: two scenes, the second with two components.
+    let pts: Vec<f32> = (0..60)
+        .flat_map(|i| {
+            let c = if i < 40 { 0.0 } else { 3.0 };
+            [
+                c + (i % 7) as f32 * 0.01,
+                (i % 5) as f32 * 0.02,
+                (i % 3) as f32 * 0.03,
+            ]
+        })
+        .collect();
+    let scene: Vec<u32> = (0..60).map(|i| (i >= 20) as u32).collect();
+    let labels: Vec<u32> = (0..60).map(|i| (i >= 40) as u32).collect();
+    let input = dir.join("gmm_in");
+    npy::write(&input.join("points.npy"), &[60, 3], &pts).unwrap();
+    npy::write(&input.join("scene.npy"), &[60], &scene).unwrap();
+    npy::write(&input.join("labels.npy"), &[60], &labels).unwrap();
+    ok(&[
+        "fit-gmm",
+        "--input",
+        &p("gmm_in"),
+        "--out",
+        &p("gmm_out"),
+        "--max-iter",
+        "50",
+    ]);
+    let w = npy::read_f32(&dir.join("gmm_out/weights.npy"), 2).unwrap();
+    assert_eq!(w.shape, [2, 2]);
+    assert!((w.data[0] - 1.0).abs() < 1e-6 && w.data[1] == 0.0);
+    assert!((w.data[2] - 0.5).abs() < 1e-6 && (w.data[3] - 0.5).abs() < 1e-6);
+    let empty = npy::read::<u8>(&dir.join("gmm_out/empty.npy"), 2).unwrap();
+    assert_eq!(empty.data, vec![0, 1, 0, 0]);
+    assert_eq!(
+        npy::read_f32(&dir.join("gmm_out/covariances.npy"), 4)
+            .unwrap()
+            .shape,
+        [2, 2, 3, 3]
+    );
+    assert_eq!(
+        npy::read::<u32>(&dir.join("gmm_out/iterations.npy"), 1)
+            .unwrap()
+            .shape,
+        [2]
+    );
+
+    // Unsorted scenes are refused, naming the file.
+    let mut bad = scene.clone();
+    bad.swap(0, 59);
+    npy::write(&input.join("scene.npy"), &[60], &bad).unwrap();
+    let out = unshuffle(&["fit-gmm", "--input", &p("gmm_in"), "--out", &p("gmm_out")]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("scene.npy") && err.contains("not sorted"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -284,6 +284,18 @@ enum Bench {
         #[arg(long)]
         json: bool,
     },
+    /// Perception: fusion and differencing points/s over whole episodes, EM point-iterations/s
+    /// for batches of scenes.
+    Perception {
+        /// Episodes to time differencing over (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        episodes: usize,
+        /// EM batch sizes in scenes (repeatable); default 1, 64, 1024.
+        #[arg(long = "scenes")]
+        scenes: Vec<usize>,
+        #[arg(long)]
+        json: bool,
+    },
     /// The renderer: rays per second over whole exploration trajectories of validation episodes.
     Render {
         /// Episodes to render (both stages, the whole trajectory each).
@@ -722,6 +734,19 @@ fn run(cli: Cli) -> CliResult {
                         .map(|n| Ok((n.as_str(), ModelConfig::preset(n)?)))
                         .collect::<Result<Vec<_>, unshuffle::Error>>()?;
                     let report = unshuffle::bench::train::run(&presets, batch, min_seconds)?;
+                    print_report(json, &report, report.to_table())
+                }
+                Bench::Perception {
+                    episodes,
+                    scenes,
+                    json,
+                } => {
+                    let scenes = if scenes.is_empty() {
+                        vec![1, 64, 1024]
+                    } else {
+                        scenes
+                    };
+                    let report = unshuffle::bench::perception::run(&dev, episodes, &scenes)?;
                     print_report(json, &report, report.to_table())
                 }
                 Bench::Chains {

@@ -4,6 +4,7 @@
 pub mod chains;
 pub mod kernels;
 pub mod machine;
+pub mod perception;
 pub mod train;
 
 /// Median of a non-empty sample.

@@ -78,9 +78,7 @@ fn pose_rows(frames: &StageFrames) -> (Vec<[f32; 4]>, Vec<[f32; 4]>) {
     let mut to_world = Vec::with_capacity(frames.frames * 3);
     let mut to_cam = Vec::with_capacity(frames.frames * 3);
     for m in &frames.poses {
-        for r in 0..3 {
-            to_world.push(m[r]);
-        }
+        to_world.extend_from_slice(&m[..3]);
         for r in 0..3 {
             let t: f32 = -(0..3).map(|c| m[c][r] * m[c][3]).sum::<f32>();
             to_cam.push([m[0][r], m[1][r], m[2][r], t]);

@@ -1,6 +1,9 @@
 //! Perception (SPEC section 4): frames to fused clouds, voxel differencing, connected
 //! components, batched EM for Gaussian mixtures, and the tokens of SPEC section 5.
 
+// Sides, scenes and axes index several parallel arrays by one loop variable.
+#![allow(clippy::needless_range_loop)]
+
 pub mod cluster;
 pub mod difference;
 pub mod fuse;

@@ -1,0 +1,147 @@
+//! `unshuffle bench perception`: fusion and voxel differencing in points per second over whole
+//! episodes, and batched EM in point-iterations per second for batches of 1, 64 and 1024
+//! scenes. Wall-clock times, uploads and readbacks included (what a caller of the API waits).
+
+use super::{median, table};
+use crate::backend::Device;
+use crate::error::Result;
+use crate::perception::difference::{difference, DiffParams};
+use crate::perception::fuse::fuse_dense;
+use crate::perception::gmm::{fit, EmBatch, EmParams};
+use crate::sim::episode::{Episode, Intrinsics, Split, Stage};
+use crate::sim::frames::render_stage;
+use std::time::Instant;
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Report {
+    pub backend: String,
+    /// Points of both stages of one episode (224 x 224, 64 frames a stage).
+    pub episode_points: usize,
+    pub fuse_points_per_s: f64,
+    pub difference_points_per_s: f64,
+    pub em: Vec<EmRow>,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EmRow {
+    pub scenes: usize,
+    pub points: usize,
+    pub mean_iterations: f64,
+    pub seconds: f64,
+    /// Sum over scenes of iterations x points, per second.
+    pub point_iterations_per_s: f64,
+}
+
+/// Scenes of three components of 300 points each (an episode side's changed objects, here
+/// close enough to overlap), seeded one-hot from their true components with a fifth of the
+/// labels wrong, so EM iterates.
+fn em_scenes(scenes: usize) -> (Vec<[f32; 3]>, Vec<usize>, Vec<u32>) {
+    let (mut points, mut offsets, mut labels) = (Vec::new(), vec![0], Vec::new());
+    let mut draw = crate::sim::Draw::new(7, 9);
+    for _ in 0..scenes {
+        for c in 0..3u32 {
+            let centre = [
+                draw.range(2.0, 2.4),
+                draw.range(0.8, 1.0),
+                draw.range(2.0, 2.4),
+            ];
+            for _ in 0..300 {
+                points.push(std::array::from_fn(|a| {
+                    (centre[a] + draw.range(-0.08, 0.08) + draw.range(-0.08, 0.08)) as f32
+                }));
+                labels.push(if draw.index(5) == 0 {
+                    draw.index(3) as u32
+                } else {
+                    c
+                });
+            }
+        }
+        offsets.push(points.len());
+    }
+    (points, offsets, labels)
+}
+
+pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report> {
+    let intr = Intrinsics::with_fov(224, 224, 90.0);
+    let (mut fuse_s, mut diff_s, mut points) = (Vec::new(), Vec::new(), 0);
+    for i in 0..episodes.max(1) {
+        let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
+        let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
+        dev.synchronize();
+        let t = Instant::now();
+        let a = fuse_dense(dev, &frames[0], &intr)?;
+        let b = fuse_dense(dev, &frames[1], &intr)?;
+        dev.synchronize();
+        fuse_s.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        difference(dev, [&a, &b], &DiffParams::default())?;
+        diff_s.push(t.elapsed().as_secs_f64());
+        points = a.points.rows() + b.points.rows();
+    }
+    let mut em = Vec::new();
+    for &scenes in em_batches {
+        let (pts, offsets, labels) = em_scenes(scenes);
+        let batch = EmBatch {
+            points: &pts,
+            offsets: &offsets,
+            labels: &labels,
+            k: 3,
+        };
+        let t = Instant::now();
+        let m = fit(dev, &batch, &EmParams::default())?;
+        let seconds = t.elapsed().as_secs_f64();
+        let work: f64 = (0..scenes)
+            .map(|s| m.iterations[s] as f64 * (offsets[s + 1] - offsets[s]) as f64)
+            .sum();
+        em.push(EmRow {
+            scenes,
+            points: pts.len(),
+            mean_iterations: m.iterations.iter().map(|&i| i as f64).sum::<f64>() / scenes as f64,
+            seconds,
+            point_iterations_per_s: work / seconds,
+        });
+    }
+    Ok(Report {
+        backend: dev.describe(),
+        episode_points: points,
+        fuse_points_per_s: points as f64 / median(&mut fuse_s),
+        difference_points_per_s: points as f64 / median(&mut diff_s),
+        em,
+    })
+}
+
+impl Report {
+    pub fn to_table(&self) -> String {
+        let mut out = format!(
+            "{}: an episode's {} points (2 stages x 64 frames x 224^2): fusion {:.1} M points/s, differencing {:.1} M points/s\n",
+            self.backend,
+            self.episode_points,
+            self.fuse_points_per_s / 1e6,
+            self.difference_points_per_s / 1e6
+        );
+        let rows: Vec<Vec<String>> = self
+            .em
+            .iter()
+            .map(|r| {
+                vec![
+                    r.scenes.to_string(),
+                    r.points.to_string(),
+                    format!("{:.1}", r.mean_iterations),
+                    format!("{:.3}", r.seconds),
+                    format!("{:.1}", r.point_iterations_per_s / 1e6),
+                ]
+            })
+            .collect();
+        out.push_str(&table(
+            &[
+                "EM scenes",
+                "points",
+                "iterations",
+                "seconds",
+                "M point-iterations/s",
+            ],
+            &rows,
+        ));
+        out
+    }
+}
