@@ -16,6 +16,7 @@ mod linear;
 mod model;
 mod norm;
 mod perception;
+mod pipeline;
 mod random;
 mod rows;
 mod shaders;

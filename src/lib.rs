@@ -8,6 +8,7 @@ pub mod backend;
 pub mod bench;
 pub mod bridge;
 pub mod error;
+pub mod eval;
 pub mod gpu;
 pub mod io;
 pub mod model;

@@ -6,9 +6,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use unshuffle::bench::{chains, kernels};
 use unshuffle::bridge::{MtType, Objective, SamplerConfig, Schedule, ScheduleConfig};
+use unshuffle::eval::plan::PlanParams;
 use unshuffle::io::{
     npy,
-    tokens::{TokenBatch, TokenDataset},
+    tokens::{TokenBatch, TokenDataset, TOKEN},
 };
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::perception::difference::DiffParams;
@@ -65,6 +66,48 @@ impl PerceptionArgs {
             em: EmParams::default(),
         }
     }
+}
+
+#[derive(clap::Args, Clone, Debug)]
+struct EvalArgs {
+    /// A directory of episode directories.
+    #[arg(long)]
+    episodes: PathBuf,
+    /// Diffusion models (one table row each); the first also serves the embedding and oracle
+    /// rows.
+    #[arg(long = "weights")]
+    weights: Vec<PathBuf>,
+    /// Methods (repeatable); default all.
+    #[arg(long = "method", value_enum)]
+    methods: Vec<unshuffle::eval::run::Method>,
+    #[arg(long, default_value_t = 200)]
+    sample_steps: usize,
+    #[arg(long, default_value_t = 16)]
+    chains: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// At most this many episodes (in name order).
+    #[arg(long)]
+    limit: Option<usize>,
+    #[command(flatten)]
+    perception: PerceptionArgs,
+    /// Moves shorter than this are not made, metres (repeatable: a sweep, one row each).
+    #[arg(long = "move-threshold", default_values_t = [PlanParams::default().move_threshold])]
+    move_threshold: Vec<f64>,
+    /// Predictions less confident than this (share of chains agreeing) are not acted on
+    /// (repeatable: a sweep).
+    #[arg(long = "min-confidence", default_values_t = [PlanParams::default().min_confidence])]
+    min_confidence: Vec<f64>,
+    #[arg(long, default_value_t = PlanParams::default().pick_radius)]
+    pick_radius: f64,
+    /// Episodes per perception batch.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Write one JSON per episode and method here.
+    #[arg(long)]
+    dump: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Subcommand)]
@@ -166,6 +209,10 @@ enum Command {
         /// Continue the run in --out from its last checkpoint, bit for bit.
         #[arg(long)]
         resume: bool,
+        /// The coordinate-only ablation: anchors and features keep only the 3 mean
+        /// coordinates (the token mask, recorded in the weights' metadata).
+        #[arg(long)]
+        coordinates_only: bool,
     },
     /// Generates a split of the synthetic rearrangement benchmark: one directory per episode
     /// with its episode.json (frames are rendered on demand from it).
@@ -248,6 +295,18 @@ enum Command {
         tol: f64,
         #[arg(long, default_value_t = EmParams::default().max_iter)]
         max_iter: usize,
+    },
+    /// Rearranges every episode with each method and prints the RoomR metrics table.
+    Eval {
+        #[command(flatten)]
+        eval: EvalArgs,
+    },
+    /// The main job: `eval` on the shipped test subset (data/episodes) with the shipped models.
+    Run {
+        #[arg(long, default_value = "data")]
+        data: PathBuf,
+        #[arg(long)]
+        json: bool,
     },
     /// Benchmarks.
     Bench {
@@ -444,14 +503,20 @@ fn run(cli: Cli) -> CliResult {
             val_every,
             out,
             resume,
+            coordinates_only,
         } => {
             let data = TokenDataset::read(&data)?;
             let val = TokenDataset::read(&val)?;
-            let model = ModelConfig {
+            let mut model = ModelConfig {
                 decoder,
                 objective,
                 ..ModelConfig::preset(&config)?
             };
+            if coordinates_only {
+                model.token_mask = (0..TOKEN)
+                    .map(|s| matches!(s, 0..=2 | 10..=12) as u8)
+                    .collect();
+            }
             let cfg = TrainConfig {
                 steps,
                 batch,
@@ -655,6 +720,34 @@ fn run(cli: Cli) -> CliResult {
             }
             Ok(())
         }
+        Command::Eval { eval } => eval_table(&open()?, &eval),
+        Command::Run { data, json } => {
+            let args = EvalArgs {
+                episodes: data.join("episodes"),
+                weights: vec![
+                    data.join("pointer.safetensors"),
+                    data.join("coordinates.safetensors"),
+                ],
+                methods: Vec::new(),
+                sample_steps: 200,
+                chains: 16,
+                seed: 0,
+                limit: None,
+                perception: PerceptionArgs {
+                    voxel: 0.02,
+                    margin: 0.05,
+                    min_points: Settings::default().min_points,
+                    depth_noise: 0.0,
+                },
+                move_threshold: vec![PlanParams::default().move_threshold],
+                min_confidence: vec![PlanParams::default().min_confidence],
+                pick_radius: PlanParams::default().pick_radius,
+                batch: 64,
+                dump: None,
+                json,
+            };
+            eval_table(&open()?, &args)
+        }
         Command::FitGmm {
             input,
             out,
@@ -781,6 +874,117 @@ fn print_report<T: serde::Serialize>(json: bool, report: &T, table: String) -> C
 }
 
 /// A progress bar on stderr with rate and ETA.
+/// `unshuffle eval`: the comparison table of SPEC section 8.
+fn eval_table(dev: &Device, a: &EvalArgs) -> CliResult {
+    use unshuffle::eval::run::{evaluate, EvalConfig, Method};
+    let mut dirs = Episode::list(&a.episodes)?;
+    dirs.truncate(a.limit.unwrap_or(usize::MAX));
+    let models = a
+        .weights
+        .iter()
+        .map(|p| {
+            let name = p
+                .file_stem()
+                .map_or("model".into(), |s| s.to_string_lossy().to_string());
+            Ok((name, Weights::load(p)?))
+        })
+        .collect::<Result<Vec<_>, unshuffle::Error>>()?;
+    let methods = if a.methods.is_empty() {
+        vec![
+            Method::Diffusion,
+            Method::Direct,
+            Method::KmEmbedding,
+            Method::KmGeometry,
+            Method::Oracle,
+        ]
+    } else {
+        a.methods.clone()
+    };
+    let cfg = EvalConfig {
+        sampler: SamplerConfig {
+            sample_steps: a.sample_steps,
+            eta: 1.0,
+            chains: a.chains,
+            seed: a.seed,
+        },
+        plans: a
+            .move_threshold
+            .iter()
+            .flat_map(|&move_threshold| {
+                a.min_confidence
+                    .iter()
+                    .map(move |&min_confidence| PlanParams {
+                        move_threshold,
+                        min_confidence,
+                        pick_radius: a.pick_radius,
+                    })
+            })
+            .collect(),
+        perception: a.perception.settings(),
+        depth_noise: a.perception.depth_noise,
+        batch: a.batch,
+    };
+    let bar = progress(dirs.len() as u64, "episodes perceived");
+    let rows = evaluate(dev, &dirs, &models, &methods, &cfg, &mut || bar.inc(1))?;
+    bar.finish_and_clear();
+    if let Some(dump) = &a.dump {
+        for r in &rows {
+            let sub = dump.join(r.method.replace([' ', '(', ')', '+', ','], "_"));
+            for e in &r.episodes {
+                let text = serde_json::to_string_pretty(e)?;
+                unshuffle::io::write_atomic(&sub.join(format!("{}.json", e.id)), text.as_bytes())?;
+            }
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!(
+        "{} episodes on {}, {} chains x {} steps",
+        dirs.len(),
+        dev.describe(),
+        a.chains,
+        a.sample_steps
+    );
+    let ci = |e: &unshuffle::eval::metrics::Estimate, pct: f64| {
+        format!("{:.1} [{:.1}, {:.1}]", pct * e.mean, pct * e.lo, pct * e.hi)
+    };
+    let ci3 = |e: &unshuffle::eval::metrics::Estimate| {
+        format!("{:.3} [{:.3}, {:.3}]", e.mean, e.lo, e.hi)
+    };
+    let table: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.method.clone(),
+                ci(&r.summary.success, 100.0),
+                ci(&r.summary.fixed_strict, 100.0),
+                ci3(&r.summary.misplaced),
+                ci3(&r.summary.energy),
+                format!("{:.2}", r.episodes_per_s),
+                format!("{:.0}", r.latency_ms),
+            ]
+        })
+        .collect();
+    println!(
+        "{}",
+        unshuffle::bench::table(
+            &[
+                "method",
+                "Success %",
+                "Fixed Strict %",
+                "Misplaced",
+                "Energy",
+                "episodes/s",
+                "latency ms"
+            ],
+            &table
+        )
+    );
+    Ok(())
+}
+
 /// `unshuffle fit-gmm`: the arrays of a batch in, the mixtures out (SPEC's file names).
 fn fit_gmm(dev: &Device, input: &std::path::Path, out: &std::path::Path, p: EmParams) -> CliResult {
     let points = npy::read_f32(&input.join("points.npy"), 2)?;

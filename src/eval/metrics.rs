@@ -1,0 +1,201 @@
+//! The RoomR metrics of SPEC section 8 (the AI2-THOR Rearrangement Challenge's
+//! `rearrange/utils.py` and `tasks.py`): per-object pose-difference energy, and per episode
+//! Success, Fixed Strict, Misplaced and Energy Remaining; means with 95% bootstrap intervals.
+
+use crate::sim::geometry::{iou_box_3d, OrientedBox};
+use serde::{Deserialize, Serialize};
+
+/// IoU below which a pose counts as fully wrong, and the corner distance at which the position
+/// energy saturates (the challenge's min_iou and pos_barrier).
+const MIN_IOU: f64 = 0.5;
+const POS_BARRIER: f64 = 2.0;
+
+/// D(goal, cur) of a pickupable object: 0.5 max(1 - IoU / 0.5, 0) + 0.5 e_pos, e_pos = 0 when
+/// the boxes overlap, else the smallest distance between a goal and a current corner over 2 m
+/// (at most 1).
+pub fn energy(goal: &OrientedBox, cur: &OrientedBox) -> f64 {
+    let iou = iou_box_3d(goal, cur);
+    let iou_energy = (1.0 - iou / MIN_IOU).max(0.0);
+    let pos = if iou > 0.0 {
+        0.0
+    } else {
+        let (g, c) = (goal.corners(), cur.corners());
+        let min = g
+            .iter()
+            .flat_map(|a| {
+                c.iter()
+                    .map(move |b| (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>())
+            })
+            .fold(f64::INFINITY, f64::min)
+            .sqrt();
+        (min / POS_BARRIER).min(1.0)
+    };
+    0.5 * iou_energy + 0.5 * pos
+}
+
+/// One episode's metrics; Misplaced and Energy are `None` where the official code leaves them
+/// out (nothing displaced: n0 = 0, or sum S = 0).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMetrics {
+    pub success: f64,
+    pub fixed_strict: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub misplaced: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub energy: Option<f64>,
+}
+
+/// Scores an episode from every object's goal, start and end poses (all objects here are
+/// pickupable; the simulator has no openables).
+pub fn score(goal: &[OrientedBox], start: &[OrientedBox], end: &[OrientedBox]) -> EpisodeMetrics {
+    let s: Vec<f64> = goal.iter().zip(start).map(|(g, c)| energy(g, c)).collect();
+    let e: Vec<f64> = goal.iter().zip(end).map(|(g, c)| energy(g, c)).collect();
+    let n0 = s.iter().filter(|&&v| v > 0.0).count();
+    let still = s
+        .iter()
+        .zip(&e)
+        .filter(|(&a, &b)| a > 0.0 && b > 0.0)
+        .count();
+    let new = s
+        .iter()
+        .zip(&e)
+        .filter(|(&a, &b)| a == 0.0 && b > 0.0)
+        .count();
+    let (sum_s, sum_e): (f64, f64) = (s.iter().sum(), e.iter().sum());
+    let fixed = n0 - still;
+    EpisodeMetrics {
+        success: (sum_e == 0.0) as u8 as f64,
+        fixed_strict: if new > 0 {
+            0.0
+        } else if n0 == 0 {
+            1.0
+        } else {
+            fixed as f64 / n0 as f64
+        },
+        misplaced: (n0 > 0).then(|| e.iter().filter(|&&v| v > 0.0).count() as f64 / n0 as f64),
+        energy: (sum_s > 0.0).then(|| sum_e / sum_s),
+    }
+}
+
+/// A mean with its 95% bootstrap interval.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Estimate {
+    pub mean: f64,
+    pub lo: f64,
+    pub hi: f64,
+    pub n: usize,
+}
+
+/// Mean of `values` and the 2.5% / 97.5% quantiles of 2000 resampled means (seeded: the same
+/// values give the same interval).
+pub fn bootstrap(values: &[f64], seed: u64) -> Estimate {
+    let n = values.len();
+    if n == 0 {
+        return Estimate {
+            mean: f64::NAN,
+            lo: f64::NAN,
+            hi: f64::NAN,
+            n,
+        };
+    }
+    let mean = values.iter().sum::<f64>() / n as f64;
+    let mut draw = crate::sim::Draw::new(seed, 5);
+    let mut means: Vec<f64> = (0..2000)
+        .map(|_| (0..n).map(|_| values[draw.index(n)]).sum::<f64>() / n as f64)
+        .collect();
+    means.sort_by(f64::total_cmp);
+    Estimate {
+        mean,
+        lo: means[50],
+        hi: means[1949],
+        n,
+    }
+}
+
+/// Means over episodes of the four metrics (episodes without Misplaced or Energy left out of
+/// those two).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Summary {
+    pub success: Estimate,
+    pub fixed_strict: Estimate,
+    pub misplaced: Estimate,
+    pub energy: Estimate,
+}
+
+impl Summary {
+    pub fn of(m: &[EpisodeMetrics]) -> Self {
+        let pick = |f: &dyn Fn(&EpisodeMetrics) -> Option<f64>| -> Vec<f64> {
+            m.iter().filter_map(f).collect()
+        };
+        Self {
+            success: bootstrap(&pick(&|e| Some(e.success)), 1),
+            fixed_strict: bootstrap(&pick(&|e| Some(e.fixed_strict)), 2),
+            misplaced: bootstrap(&pick(&|e| e.misplaced), 3),
+            energy: bootstrap(&pick(&|e| e.energy), 4),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cube(x: f64, z: f64) -> OrientedBox {
+        OrientedBox {
+            center: [x, 0.05, z],
+            yaw: 0.0,
+            size: [0.1, 0.1, 0.1],
+        }
+    }
+
+    #[test]
+    fn metrics_of_hand_made_episodes() {
+        let goal = [cube(0.0, 0.0), cube(1.0, 0.0), cube(2.0, 0.0)];
+        // Nothing displaced: success, fixed strict 1, misplaced and energy omitted.
+        let m = score(&goal, &goal, &goal);
+        assert_eq!(
+            m,
+            EpisodeMetrics {
+                success: 1.0,
+                fixed_strict: 1.0,
+                misplaced: None,
+                energy: None
+            }
+        );
+        // Two displaced.
+        let start = [cube(0.5, 0.5), cube(1.0, 0.0), cube(2.0, 1.5)];
+        // A perfect plan.
+        let m = score(&goal, &start, &goal);
+        assert_eq!(
+            (m.success, m.fixed_strict, m.misplaced, m.energy),
+            (1.0, 1.0, Some(0.0), Some(0.0))
+        );
+        // Leaving everything: misplaced 1, energy 1.
+        let m = score(&goal, &start, &start);
+        assert_eq!(
+            (m.success, m.fixed_strict, m.misplaced, m.energy),
+            (0.0, 0.0, Some(1.0), Some(1.0))
+        );
+        // Fixing one of the two but moving an object that was not shuffled: fixed strict 0.
+        let end = [cube(0.0, 0.0), cube(1.3, 0.4), cube(2.0, 1.5)];
+        let m = score(&goal, &start, &end);
+        assert_eq!((m.success, m.fixed_strict), (0.0, 0.0));
+        assert_eq!(m.misplaced, Some(1.0));
+        // Fixing one of two, touching nothing else: fixed strict 1/2.
+        let end = [cube(0.0, 0.0), cube(1.0, 0.0), cube(2.0, 1.5)];
+        assert_eq!(score(&goal, &start, &end).fixed_strict, 0.5);
+        // Energy: a 0.5 m corner gap is 0.5 + 0.5 * 0.4 / 2 (boxes 0.1 wide).
+        let d = energy(&cube(0.0, 0.0), &cube(0.5, 0.0));
+        assert!((d - (0.5 + 0.5 * 0.4 / 2.0)).abs() < 1e-12, "{d}");
+        assert!(energy(&cube(0.0, 0.0), &cube(0.0, 0.005)) == 0.0);
+    }
+
+    #[test]
+    fn bootstrap_intervals_cover_the_mean() {
+        let v: Vec<f64> = (0..100).map(|i| (i % 3 == 0) as u8 as f64).collect();
+        let e = bootstrap(&v, 7);
+        assert!((e.mean - 0.34).abs() < 1e-12 && e.lo < e.mean && e.mean < e.hi);
+        assert!(e.hi - e.lo > 0.1 && e.hi - e.lo < 0.25, "{e:?}");
+        assert_eq!(e, bootstrap(&v, 7));
+    }
+}

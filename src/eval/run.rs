@@ -1,0 +1,439 @@
+//! One evaluation run over a set of episodes: perception once, then every method's
+//! predictions, plans, execution and metrics (SPEC section 8's comparison table).
+
+use super::assign::assign_with_stay;
+use super::metrics::{score, EpisodeMetrics, Summary};
+use super::plan::{execute, plan, Move, PlanParams, Prediction};
+use crate::backend::Device;
+use crate::bridge::SamplerConfig;
+use crate::error::Result;
+use crate::io::tokens::{TokenBatch, TOKEN};
+use crate::model::{sample_batch, Transformer, Weights};
+use crate::perception::pipeline::{
+    fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
+};
+use crate::sim::episode::{Episode, Pose, Stage};
+use crate::sim::frames::{stage_frames, VISIBLE_PIXELS};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// The methods of SPEC section 8.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The diffusion model of every weights file given (one row each).
+    Diffusion,
+    /// Both sides sorted by weight, paired in that order.
+    Direct,
+    /// Kuhn-Munkres on 1 - cosine similarity of the first model's token-encoder outputs.
+    KmEmbedding,
+    /// Kuhn-Munkres on a colour + shape + size cost.
+    KmGeometry,
+    /// The first model on oracle perception (true centres of the moved, visible objects).
+    Oracle,
+}
+
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    pub sampler: SamplerConfig,
+    /// Every method is scored under each of these (one row each: a threshold sweep on the
+    /// validation split reuses one perception and sampling pass).
+    pub plans: Vec<PlanParams>,
+    pub perception: Settings,
+    pub depth_noise: f64,
+    /// Episodes per perception / EM batch.
+    pub batch: usize,
+}
+
+/// One row of the table.
+#[derive(Clone, Debug, Serialize)]
+pub struct MethodResult {
+    pub method: String,
+    pub summary: Summary,
+    pub episodes_per_s: f64,
+    /// Perception (shared) plus this method's time, per episode, milliseconds.
+    pub latency_ms: f64,
+    #[serde(skip)]
+    pub episodes: Vec<EpisodeResult>,
+}
+
+/// What `--dump` writes for one episode and method.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpisodeResult {
+    pub id: String,
+    pub objects: Vec<DumpObject>,
+    pub moves: Vec<Move>,
+    pub metrics: EpisodeMetrics,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct DumpObject {
+    pub name: String,
+    pub pickupable: bool,
+    pub goal: Pose,
+    pub start: Pose,
+    pub end: Pose,
+}
+
+/// A state of SPEC section 5 back to a mean and covariance in metres.
+pub fn gaussian_of(state: &[f32], centre: [f64; 3], s_p: f64) -> ([f64; 3], [[f64; 3]; 3]) {
+    let s = |i: usize| state[i] as f64;
+    let mean = [0, 1, 2].map(|a| s(a) * s_p + centre[a]);
+    let l = [
+        [s(3).exp(), 0.0, 0.0],
+        [s(6), s(4).exp(), 0.0],
+        [s(7), s(8), s(5).exp()],
+    ];
+    let cov = std::array::from_fn(|r| {
+        std::array::from_fn(|c| (0..3).map(|k| l[r][k] * l[c][k]).sum::<f64>() * s_p * s_p)
+    });
+    (mean, cov)
+}
+
+/// Chains within this distance of their mean prediction agree (the confidence of a diffusion
+/// prediction is the share that do).
+const AGREE_RADIUS: f64 = 0.1;
+
+fn token_gaussians(batch: &TokenBatch, e: usize, side: usize) -> Vec<([f64; 3], [[f64; 3]; 3])> {
+    let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
+    let (centre, s_p) = (meta.episodes[e].centre, meta.position_scale);
+    let (n, toks, mask) = if side == 0 {
+        (batch.context_tokens, &batch.context, &batch.context_mask)
+    } else {
+        (batch.query_tokens, &batch.query, &batch.query_mask)
+    };
+    (0..n)
+        .filter(|&i| mask[e * n + i] == 1)
+        .map(|i| gaussian_of(&toks[(e * n + i) * TOKEN + 10..][..10], centre, s_p))
+        .collect()
+}
+
+/// Predictions from a pairing of queries with contexts (`None`: stay).
+fn paired(batch: &TokenBatch, e: usize, pairs: &[Option<usize>]) -> Vec<Prediction> {
+    let (goal, now) = (token_gaussians(batch, e, 0), token_gaussians(batch, e, 1));
+    now.iter()
+        .zip(pairs)
+        .map(|(u, p)| {
+            let (to, cov) = p.map_or(*u, |j| goal[j]);
+            Prediction {
+                from: u.0,
+                to,
+                to_covariance: cov,
+                confidence: 1.0,
+            }
+        })
+        .collect()
+}
+
+fn direct(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
+    let order = |toks: &[f32], mask: &[u8], n: usize| {
+        let mut idx: Vec<usize> = (0..n).filter(|&i| mask[e * n + i] == 1).collect();
+        // Descending weight (log pi, slot 9), ties by index.
+        idx.sort_by(|&a, &b| {
+            toks[(e * n + b) * TOKEN + 9].total_cmp(&toks[(e * n + a) * TOKEN + 9])
+        });
+        idx
+    };
+    let q = order(&batch.query, &batch.query_mask, batch.query_tokens);
+    let c = order(&batch.context, &batch.context_mask, batch.context_tokens);
+    let mut pairs = vec![None; q.len()];
+    for (qi, cj) in q.iter().zip(&c) {
+        pairs[*qi] = Some(*cj);
+    }
+    pairs
+}
+
+/// The first model's token encoder, Linear(24, d) -> GELU -> Linear(d, d), on the host.
+fn encode(w: &Weights, token: &[f32]) -> Vec<f64> {
+    let keep = &w.config.token_mask;
+    let x: Vec<f64> = token
+        .iter()
+        .enumerate()
+        .map(|(s, &v)| {
+            if s < 10 || keep[s] != 0 {
+                v as f64
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let lin = |name: &str, x: &[f64]| -> Vec<f64> {
+        let (wt, b) = (
+            w.get(&format!("{name}.weight")),
+            w.get(&format!("{name}.bias")),
+        );
+        let (n, k) = (wt.shape[0], wt.shape[1]);
+        (0..n)
+            .map(|r| {
+                b.data[r] as f64
+                    + (0..k)
+                        .map(|c| wt.data[r * k + c] as f64 * x[c])
+                        .sum::<f64>()
+            })
+            .collect()
+    };
+    let h: Vec<f64> = lin("encoder.0", &x)
+        .into_iter()
+        .map(|v| 0.5 * v * (1.0 + libm::erf(v / std::f64::consts::SQRT_2)))
+        .collect();
+    lin("encoder.2", &h)
+}
+
+fn km_embedding(w: &Weights, batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
+    let real = |toks: &[f32], mask: &[u8], n: usize| -> Vec<Vec<f64>> {
+        (0..n)
+            .filter(|&i| mask[e * n + i] == 1)
+            .map(|i| encode(w, &toks[(e * n + i) * TOKEN..][..TOKEN]))
+            .collect()
+    };
+    let q = real(&batch.query, &batch.query_mask, batch.query_tokens);
+    let c = real(&batch.context, &batch.context_mask, batch.context_tokens);
+    let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+    let cost: Vec<f64> = q
+        .iter()
+        .flat_map(|a| {
+            c.iter().map(move |b| {
+                1.0 - a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>() / (norm(a) * norm(b))
+            })
+        })
+        .collect();
+    assign_with_stay(&cost, q.len(), c.len(), &vec![1.0; q.len()])
+}
+
+fn km_geometry(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
+    let real = |toks: &[f32], mask: &[u8], n: usize| -> Vec<Vec<f32>> {
+        (0..n)
+            .filter(|&i| mask[e * n + i] == 1)
+            .map(|i| toks[(e * n + i) * TOKEN..][..TOKEN].to_vec())
+            .collect()
+    };
+    let q = real(&batch.query, &batch.query_mask, batch.query_tokens);
+    let c = real(&batch.context, &batch.context_mask, batch.context_tokens);
+    let cost: Vec<f64> = q
+        .iter()
+        .flat_map(|a| {
+            c.iter().map(move |b| {
+                let d = |s: usize| (a[s] - b[s]) as f64;
+                let rgb = (d(20).powi(2) + d(21).powi(2) + d(22).powi(2)).sqrt();
+                // Slot 23 is ln(count) / 10.
+                5.0 * rgb + (3..6).map(|s| d(s).abs()).sum::<f64>() + 3.0 * (10.0 * d(23)).abs()
+            })
+        })
+        .collect();
+    assign_with_stay(&cost, q.len(), c.len(), &vec![2.0; q.len()])
+}
+
+/// Oracle perception: one component per moved object seen (>= VISIBLE_PIXELS) on each side at
+/// its true centre, Sigma from its box, its true colour, pi its share of the side's pixels.
+fn oracle(e: &Episode, pixels: &[Vec<usize>; 2], centre: [f64; 3]) -> Perceived {
+    let sides = [0, 1].map(|side| {
+        let seen: Vec<usize> = e
+            .moved
+            .iter()
+            .copied()
+            .filter(|&k| pixels[side][k] >= VISIBLE_PIXELS)
+            .collect();
+        let total: usize = seen.iter().map(|&k| pixels[side][k]).sum();
+        seen.iter()
+            .map(|&k| {
+                let o = &e.objects[k];
+                let pose = if side == 0 { &o.goal } else { &o.start };
+                let (s, c) = pose.yaw.to_radians().sin_cos();
+                // R diag(size^2 / 12) R^T with R the yaw rotation of OrientedBox::rotate.
+                let r = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]];
+                let v = pose.size.map(|x| x * x / 12.0);
+                let cov = std::array::from_fn(|i| {
+                    std::array::from_fn(|j| (0..3).map(|a| r[i][a] * v[a] * r[j][a]).sum::<f64>())
+                });
+                Gaussian {
+                    weight: pixels[side][k] as f64 / total as f64,
+                    mean: pose.center,
+                    covariance: cov,
+                    rgb: o.colour.map(f64::from),
+                    hard_count: pixels[side][k],
+                    ids: vec![(k as u32 + 1, pixels[side][k])],
+                }
+            })
+            .collect()
+    });
+    Perceived {
+        id: e.id.clone(),
+        centre,
+        sides,
+        dropped: 0,
+        iterations: [0, 0],
+    }
+}
+
+fn diffusion(
+    dev: &Device,
+    w: &Weights,
+    batch: &TokenBatch,
+    cfg: &SamplerConfig,
+) -> Result<Vec<Vec<Prediction>>> {
+    let model = Transformer::new(dev, w)?;
+    let out = sample_batch(dev, &model, batch, *cfg, 0, &mut |_| {})?;
+    let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
+    let (nq, c) = (batch.query_tokens, cfg.chains);
+    Ok((0..batch.episodes)
+        .map(|e| {
+            let (centre, s_p) = (meta.episodes[e].centre, meta.position_scale);
+            let now = token_gaussians(batch, e, 1);
+            let real: Vec<usize> = (0..nq)
+                .filter(|&i| batch.query_mask[e * nq + i] == 1)
+                .collect();
+            real.iter()
+                .zip(&now)
+                .map(|(&i, u)| {
+                    let (to, cov) = gaussian_of(&out.mean[(e * nq + i) * 10..][..10], centre, s_p);
+                    let agree = (0..c)
+                        .filter(|&ch| {
+                            let x = &out.x0[((e * c + ch) * nq + i) * 10..][..3];
+                            let d2: f64 = (0..3)
+                                .map(|a| (x[a] as f64 * s_p + centre[a] - to[a]).powi(2))
+                                .sum();
+                            d2.sqrt() <= AGREE_RADIUS
+                        })
+                        .count();
+                    Prediction {
+                        from: u.0,
+                        to,
+                        to_covariance: cov,
+                        confidence: agree as f64 / c as f64,
+                    }
+                })
+                .collect()
+        })
+        .collect())
+}
+
+/// Evaluates `methods` (diffusion once per model) on the episodes in `dirs`.
+pub fn evaluate(
+    dev: &Device,
+    dirs: &[PathBuf],
+    models: &[(String, Weights)],
+    methods: &[Method],
+    cfg: &EvalConfig,
+    tick: &mut dyn FnMut(),
+) -> Result<Vec<MethodResult>> {
+    let t0 = Instant::now();
+    let (mut episodes, mut perceived, mut oracles) = (Vec::new(), Vec::new(), Vec::new());
+    for chunk in dirs.chunks(cfg.batch.max(1)) {
+        let mut observed: Vec<Observed> = Vec::new();
+        for dir in chunk {
+            let e = Episode::read(dir)?;
+            let [w, u] = [Stage::Walkthrough, Stage::Unshuffle]
+                .map(|s| stage_frames(dir, &e, s, cfg.depth_noise));
+            let (w, u) = (w?, u?);
+            let o = observe(dev, &e, [&w, &u], &cfg.perception)?;
+            let pixels = [
+                w.pixel_counts(e.objects.len()),
+                u.pixel_counts(e.objects.len()),
+            ];
+            oracles.push(oracle(&e, &pixels, o.centre));
+            observed.push(o);
+            episodes.push(e);
+            tick();
+        }
+        perceived.extend(fit_mixtures(dev, &observed, &cfg.perception.em)?);
+    }
+    let perception_s = t0.elapsed().as_secs_f64();
+    let batch = tokens(&perceived).batch;
+    let n = episodes.len();
+    let mut rows = Vec::new();
+    let sweep = cfg.plans.len() > 1;
+    let mut add = |name: String, preds: Vec<Vec<Prediction>>, secs: f64| {
+        for pp in &cfg.plans {
+            let results: Vec<EpisodeResult> = episodes
+                .iter()
+                .zip(&preds)
+                .map(|(e, p)| {
+                    let (end, moves) = execute(e, &plan(p, pp), pp);
+                    let goal: Vec<_> = e.objects.iter().map(|o| o.goal.oriented_box()).collect();
+                    let start: Vec<_> = e.objects.iter().map(|o| o.start.oriented_box()).collect();
+                    EpisodeResult {
+                        id: e.id.clone(),
+                        metrics: score(&goal, &start, &end),
+                        objects: e
+                            .objects
+                            .iter()
+                            .zip(&end)
+                            .map(|(o, b)| DumpObject {
+                                name: o.name.clone(),
+                                pickupable: o.pickupable,
+                                goal: o.goal.clone(),
+                                start: o.start.clone(),
+                                end: Pose::from(b),
+                            })
+                            .collect(),
+                        moves,
+                    }
+                })
+                .collect();
+            let metrics: Vec<EpisodeMetrics> = results.iter().map(|r| r.metrics).collect();
+            rows.push(MethodResult {
+                method: if sweep {
+                    format!(
+                        "{name} (move > {} m, confidence >= {})",
+                        pp.move_threshold, pp.min_confidence
+                    )
+                } else {
+                    name.clone()
+                },
+                summary: Summary::of(&metrics),
+                episodes_per_s: n as f64 / (perception_s + secs),
+                latency_ms: 1e3 * (perception_s + secs) / n.max(1) as f64,
+                episodes: results,
+            });
+        }
+    };
+    for &m in methods {
+        let t = Instant::now();
+        match m {
+            Method::Diffusion => {
+                for (name, w) in models {
+                    let t = Instant::now();
+                    let p = diffusion(dev, w, &batch, &cfg.sampler)?;
+                    add(format!("diffusion {name}"), p, t.elapsed().as_secs_f64());
+                }
+            }
+            Method::Direct => {
+                let p = (0..n)
+                    .map(|e| paired(&batch, e, &direct(&batch, e)))
+                    .collect();
+                add("direct".into(), p, t.elapsed().as_secs_f64());
+            }
+            Method::KmGeometry => {
+                let p = (0..n)
+                    .map(|e| paired(&batch, e, &km_geometry(&batch, e)))
+                    .collect();
+                add("km geometry+colour".into(), p, t.elapsed().as_secs_f64());
+            }
+            Method::KmEmbedding => {
+                if let Some((name, w)) = models.first() {
+                    let p = (0..n)
+                        .map(|e| paired(&batch, e, &km_embedding(w, &batch, e)))
+                        .collect();
+                    add(
+                        format!("km embedding ({name})"),
+                        p,
+                        t.elapsed().as_secs_f64(),
+                    );
+                }
+            }
+            Method::Oracle => {
+                if let Some((name, w)) = models.first() {
+                    let ob = tokens(&oracles).batch;
+                    let p = diffusion(dev, w, &ob, &cfg.sampler)?;
+                    add(
+                        format!("oracle perception, diffusion {name}"),
+                        p,
+                        t.elapsed().as_secs_f64(),
+                    );
+                }
+            }
+        }
+    }
+    Ok(rows)
+}
