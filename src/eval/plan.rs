@@ -28,11 +28,14 @@ pub struct PlanParams {
     pub pick_radius: f64,
 }
 
+/// Chosen on 100 validation episodes (README, "Results"): of move thresholds 0.05 / 0.1 / 0.2 m
+/// and confidences 0.1 / 0.3 / 0.5, the smallest of each gave the shipped model the highest
+/// Success and Fixed Strict.
 impl Default for PlanParams {
     fn default() -> Self {
         Self {
-            move_threshold: 0.1,
-            min_confidence: 0.5,
+            move_threshold: 0.05,
+            min_confidence: 0.1,
             pick_radius: 0.3,
         }
     }

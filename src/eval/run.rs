@@ -275,14 +275,42 @@ fn diffusion(
     let model = Transformer::new(dev, w)?;
     let out = sample_batch(dev, &model, batch, *cfg, 0, &mut |_| {})?;
     let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
-    let (nq, c) = (batch.query_tokens, cfg.chains);
+    let (nq, nc, c) = (batch.query_tokens, batch.context_tokens, cfg.chains);
     Ok((0..batch.episodes)
         .map(|e| {
             let (centre, s_p) = (meta.episodes[e].centre, meta.position_scale);
-            let now = token_gaussians(batch, e, 1);
+            let (goal, now) = (token_gaussians(batch, e, 0), token_gaussians(batch, e, 1));
             let real: Vec<usize> = (0..nq)
                 .filter(|&i| batch.query_mask[e * nq + i] == 1)
                 .collect();
+            if let Some(p) = &out.assignment {
+                // The pointer decoder: the chain-averaged assignment probabilities of the last
+                // step give each move's partner, one to one by Kuhn-Munkres on -ln p (a stay
+                // column per query), and its confidence.
+                let prob = |i: usize, j: usize| p[(e * nq + i) * (nc + 1) + j].max(1e-12) as f64;
+                let cost: Vec<f64> = real
+                    .iter()
+                    .flat_map(|&i| (0..goal.len()).map(move |j| -prob(i, j).ln()))
+                    .collect();
+                let stay: Vec<f64> = real.iter().map(|&i| -prob(i, nc).ln()).collect();
+                let pairs = assign_with_stay(&cost, real.len(), goal.len(), &stay);
+                return real
+                    .iter()
+                    .zip(&now)
+                    .zip(pairs)
+                    .map(|((&i, u), pair)| {
+                        let (to, cov) = pair.map_or(*u, |j| goal[j]);
+                        Prediction {
+                            from: u.0,
+                            to,
+                            to_covariance: cov,
+                            confidence: prob(i, pair.unwrap_or(nc)),
+                        }
+                    })
+                    .collect();
+            }
+            // The regress decoder: the chains' mean state, confidence the share of chains
+            // that agree with it.
             real.iter()
                 .zip(&now)
                 .map(|(&i, u)| {
