@@ -3,7 +3,7 @@
 //! a grid covering both stages' bounds (one bit a voxel: a house at 5 cm is a few hundred KB, so
 //! the grid never needs chunking); the dense points are chunked under the binding limit.
 
-use super::fuse::{valid_depth, Bounds, Fused};
+use super::fuse::{dot4, valid_depth, Bounds, Fused};
 use crate::backend::Device;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, BufferRange, GpuContext, Kernel};
@@ -324,10 +324,6 @@ pub fn near_occupied(grid: &Grid, bits: &[u32], x: &[f32; 4]) -> bool {
             })
         })
     })
-}
-
-fn dot4(a: &[f32; 4], b: &[f32; 4]) -> f32 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
 }
 
 /// Whether some frame of the other stage saw through `x`: it projects inside the image, and the

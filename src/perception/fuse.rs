@@ -69,7 +69,8 @@ fn camera_point(u: usize, v: usize, d: f32, k: &[f32; 4]) -> [f32; 4] {
     [x, y, d, 1.0]
 }
 
-fn dot4(a: &[f32; 4], b: &[f32; 4]) -> f32 {
+/// a . b in the kernels' order (no FMA), shared with differencing.
+pub(crate) fn dot4(a: &[f32; 4], b: &[f32; 4]) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
 }
 
