@@ -383,9 +383,8 @@ fn em_recovers_a_known_mixture() {
     let (mut rng, seed) = rng("em recovery");
     let means = [[0.0f32, 0.0, 0.0], [1.0, 0.5, 0.0], [0.0, 1.2, 0.8]];
     let sd = [[0.1f32, 0.2, 0.05], [0.15, 0.1, 0.1], [0.05, 0.05, 0.25]];
-    let weights = [0.5, 0.3, 0.2];
     let n = 6000;
-    let (mut points, mut labels) = (Vec::new(), Vec::new());
+    let (mut points, mut labels, mut truth) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..n {
         let c = if i < 3000 {
             0
@@ -394,6 +393,7 @@ fn em_recovers_a_known_mixture() {
         } else {
             2
         };
+        truth.push(c);
         let z = normal(&mut rng, 3, 1.0);
         points.push(std::array::from_fn(|a| means[c][a] + sd[c][a] * z[a]));
         // Seeds: the true component, except a fifth relabelled at random.
@@ -418,24 +418,40 @@ fn em_recovers_a_known_mixture() {
             "{name}: not converged in {} iterations",
             m.iterations[0]
         );
-        // Sampling error with 1200-3000 points a component: a mean within 3 sd / sqrt(n) ~
-        // 0.02 of the truth, a variance within ~10%, a weight within 0.02.
+        // EM is judged against the sample moments of the points each component actually drew,
+        // not the generating parameters: those differ by sampling error (a variance by
+        // sqrt(2/n) ~ 4% with 1200 points), which says nothing about EM and made a 10% bound
+        // fail for some seeds. What separates EM from the sample moments is the far tails that
+        // the neighbouring component claims, the 1e-3 stopping tolerance and the 1e-5 added to
+        // each variance: bounds of 1e-4 on a weight and 0.1% on the moments failed for 9 of 60
+        // seeds (by up to 0.2%), those used here (1e-3, 1% of an sd or a variance, 4x below the
+        // sampling error) held for 200 of 200.
         for c in 0..3 {
+            let own: Vec<[f64; 3]> = (0..n)
+                .filter(|&i| truth[i] == c)
+                .map(|i| points[i].map(f64::from))
+                .collect();
+            let count = own.len() as f64;
+            let mean: [f64; 3] =
+                std::array::from_fn(|a| own.iter().map(|p| p[a]).sum::<f64>() / count);
             assert!(
-                (m.weights[c] - weights[c]).abs() < 0.02,
-                "{name} (seed {seed}): weight {c} {}",
-                m.weights[c]
+                (m.weights[c] - count / n as f64).abs() < 1e-3,
+                "{name} (seed {seed}): weight {c} {} vs {}",
+                m.weights[c],
+                count / n as f64
             );
             for a in 0..3 {
+                let var = own.iter().map(|p| (p[a] - mean[a]).powi(2)).sum::<f64>() / count;
+                let sd = var.sqrt();
                 assert!(
-                    (m.means[c][a] - means[c][a] as f64).abs() < 0.02,
-                    "{name} (seed {seed}): mean {c} {:?}",
+                    (m.means[c][a] - mean[a]).abs() < 1e-2 * sd,
+                    "{name} (seed {seed}): mean {c} {:?} vs {mean:?}",
                     m.means[c]
                 );
-                let var = (sd[c][a] as f64).powi(2);
+                let reg = EmParams::default().reg_covar;
                 assert!(
-                    (m.covariances[c][a][a] - var).abs() < 0.1 * var + 1e-5,
-                    "{name} (seed {seed}): variance {c},{a} {} vs {var}",
+                    (m.covariances[c][a][a] - var - reg).abs() < 1e-2 * var,
+                    "{name} (seed {seed}): variance {c},{a} {} vs {var} + {reg}",
                     m.covariances[c][a][a]
                 );
             }
