@@ -1,5 +1,6 @@
 //! The whole pipeline on one shipped episode (data/): perception, the shipped model's
-//! diffusion, planning and execution, on the native backend and on the software adapter.
+//! diffusion, planning and execution, on the native backend and on the software adapter; and
+//! `eval --tokens` (perception read back) against perceiving again.
 
 use crate::common::*;
 use std::path::PathBuf;
@@ -11,23 +12,16 @@ use unshuffle::perception::difference::DiffParams;
 use unshuffle::perception::pipeline::Settings;
 use unshuffle::sim::episode::Episode;
 
-#[test]
-fn one_shipped_episode_gives_the_same_moves_on_cpu_and_fallback() {
-    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data");
-    let dirs: Vec<PathBuf> = Episode::list(&data.join("episodes"))
-        .unwrap()
-        .into_iter()
-        .take(1)
-        .collect();
-    let weights = Weights::load(&data.join("pointer.safetensors")).unwrap();
-    let cfg = EvalConfig {
-        // Few chains and steps: lavapipe runs the transformer at ~1 GFLOP/s.
-        sampler: SamplerConfig {
+/// Few chains and steps (lavapipe runs the transformer at ~1 GFLOP/s) and the shipped tokens'
+/// perception settings.
+fn small_run() -> EvalConfig {
+    EvalConfig {
+        samplers: vec![SamplerConfig {
             sample_steps: 20,
             eta: 1.0,
             chains: 4,
             seed: 3,
-        },
+        }],
         plans: vec![PlanParams::default()],
         perception: Settings {
             diff: DiffParams {
@@ -38,7 +32,20 @@ fn one_shipped_episode_gives_the_same_moves_on_cpu_and_fallback() {
         },
         depth_noise: 0.0,
         batch: 1,
-    };
+        tokens: None,
+    }
+}
+
+#[test]
+fn one_shipped_episode_gives_the_same_moves_on_cpu_and_fallback() {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data");
+    let dirs: Vec<PathBuf> = Episode::list(&data.join("episodes"))
+        .unwrap()
+        .into_iter()
+        .take(1)
+        .collect();
+    let weights = Weights::load(&data.join("pointer.safetensors")).unwrap();
+    let cfg = small_run();
     let run = |dev: &unshuffle::Device| {
         let rows = evaluate(
             dev,
@@ -80,4 +87,55 @@ fn one_shipped_episode_gives_the_same_moves_on_cpu_and_fallback() {
     );
     // Energy sums corner distances of poses placed from f32 positions: equal to ~1e-7.
     assert!((x.energy.unwrap_or(0.0) - y.energy.unwrap_or(0.0)).abs() < 1e-4);
+}
+
+#[test]
+fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
+    // `eval --tokens` reads perception's output instead of recomputing it: every method must
+    // then score exactly as with perception on the fly (the tokens were made by the same code;
+    // EM and the sampler are batch- and padding-invariant). The tokens hold 20 episodes, two
+    // are evaluated (the prefix rule); two samplers exercise the step sweep.
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data");
+    let dirs: Vec<PathBuf> = Episode::list(&data.join("episodes"))
+        .unwrap()
+        .into_iter()
+        .take(2)
+        .collect();
+    let weights = Weights::load(&data.join("pointer.safetensors")).unwrap();
+    let mut cfg = small_run();
+    cfg.samplers.push(SamplerConfig {
+        sample_steps: 10,
+        ..cfg.samplers[0]
+    });
+    let methods = [
+        Method::Diffusion,
+        Method::Direct,
+        Method::KmEmbedding,
+        Method::KmGeometry,
+        Method::Oracle,
+    ];
+    let models = [("pointer".to_string(), weights)];
+    let table = |cfg: &EvalConfig| {
+        evaluate(&cpu(), &dirs, &models, &methods, cfg, &mut || {})
+            .unwrap()
+            .into_iter()
+            .map(|r| {
+                let moves: Vec<_> = r.episodes.iter().map(|e| format!("{:?}", e.moves)).collect();
+                (r.method, format!("{:?}", r.summary), moves)
+            })
+            .collect::<Vec<_>>()
+    };
+    let again = table(&cfg);
+    cfg.tokens = Some(data.join("tokens"));
+    let read = table(&cfg);
+    assert_eq!(again.len(), 6, "2 diffusion rows and 4 others");
+    assert_eq!(again, read);
+    // The tokens are really read: episodes that are not their prefix are refused by name.
+    let shifted: Vec<PathBuf> = Episode::list(&data.join("episodes")).unwrap()[1..3].to_vec();
+    let err = evaluate(&cpu(), &shifted, &models, &methods, &cfg, &mut || {}).unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("meta.json") && msg.contains("test_000_00"),
+        "{msg}"
+    );
 }

@@ -80,8 +80,10 @@ struct EvalArgs {
     /// Methods (repeatable); default all.
     #[arg(long = "method", value_enum)]
     methods: Vec<unshuffle::eval::run::Method>,
-    #[arg(long, default_value_t = 200)]
-    sample_steps: usize,
+    /// Sampling steps S (repeatable: the step sweep, a diffusion row each; the oracle row uses
+    /// the first).
+    #[arg(long = "sample-steps", default_values_t = [200])]
+    sample_steps: Vec<usize>,
     #[arg(long, default_value_t = 16)]
     chains: usize,
     #[arg(long, default_value_t = 0)]
@@ -103,6 +105,10 @@ struct EvalArgs {
     /// Episodes per perception batch.
     #[arg(long, default_value_t = 64)]
     batch: usize,
+    /// Read perception's tokens for these episodes from here (`unshuffle perceive` output)
+    /// instead of perceiving again; the perception options are then ignored.
+    #[arg(long)]
+    tokens: Option<PathBuf>,
     /// Write one JSON per episode and method here.
     #[arg(long)]
     dump: Option<PathBuf>,
@@ -729,7 +735,7 @@ fn run(cli: Cli) -> CliResult {
                     data.join("coordinates.safetensors"),
                 ],
                 methods: Vec::new(),
-                sample_steps: 200,
+                sample_steps: vec![200],
                 chains: 16,
                 seed: 0,
                 limit: None,
@@ -743,6 +749,7 @@ fn run(cli: Cli) -> CliResult {
                 min_confidence: vec![PlanParams::default().min_confidence],
                 pick_radius: PlanParams::default().pick_radius,
                 batch: 64,
+                tokens: None,
                 dump: None,
                 json,
             };
@@ -901,12 +908,16 @@ fn eval_table(dev: &Device, a: &EvalArgs) -> CliResult {
         a.methods.clone()
     };
     let cfg = EvalConfig {
-        sampler: SamplerConfig {
-            sample_steps: a.sample_steps,
-            eta: 1.0,
-            chains: a.chains,
-            seed: a.seed,
-        },
+        samplers: a
+            .sample_steps
+            .iter()
+            .map(|&sample_steps| SamplerConfig {
+                sample_steps,
+                eta: 1.0,
+                chains: a.chains,
+                seed: a.seed,
+            })
+            .collect(),
         plans: a
             .move_threshold
             .iter()
@@ -923,6 +934,7 @@ fn eval_table(dev: &Device, a: &EvalArgs) -> CliResult {
         perception: a.perception.settings(),
         depth_noise: a.perception.depth_noise,
         batch: a.batch,
+        tokens: a.tokens.clone(),
     };
     let bar = progress(dirs.len() as u64, "episodes perceived");
     let rows = evaluate(dev, &dirs, &models, &methods, &cfg, &mut || bar.inc(1))?;
@@ -940,12 +952,16 @@ fn eval_table(dev: &Device, a: &EvalArgs) -> CliResult {
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
+    let steps: Vec<String> = a.sample_steps.iter().map(|s| s.to_string()).collect();
     println!(
-        "{} episodes on {}, {} chains x {} steps",
+        "{} episodes on {}, {} chains x {} steps{}",
         dirs.len(),
         dev.describe(),
         a.chains,
-        a.sample_steps
+        steps.join("/"),
+        a.tokens
+            .as_ref()
+            .map_or(String::new(), |t| format!(", tokens from {}", t.display()))
     );
     let ci = |e: &unshuffle::eval::metrics::Estimate, pct: f64| {
         format!("{:.1} [{:.1}, {:.1}]", pct * e.mean, pct * e.lo, pct * e.hi)

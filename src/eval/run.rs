@@ -6,7 +6,7 @@ use super::metrics::{score, EpisodeMetrics, Summary};
 use super::plan::{execute, plan, Move, PlanParams, Prediction};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::io::tokens::{TokenBatch, TOKEN};
 use crate::model::{sample_batch, Transformer, Weights};
 use crate::perception::pipeline::{
@@ -36,7 +36,9 @@ pub enum Method {
 
 #[derive(Clone, Debug)]
 pub struct EvalConfig {
-    pub sampler: SamplerConfig,
+    /// Every diffusion model samples under each of these (one row each: the sampling-step
+    /// sweep); the oracle row uses the first.
+    pub samplers: Vec<SamplerConfig>,
     /// Every method is scored under each of these (one row each: a threshold sweep on the
     /// validation split reuses one perception and sampling pass).
     pub plans: Vec<PlanParams>,
@@ -44,6 +46,10 @@ pub struct EvalConfig {
     pub depth_noise: f64,
     /// Episodes per perception / EM batch.
     pub batch: usize,
+    /// A token data set of these episodes (`unshuffle perceive` output, the same episodes in
+    /// the same order, possibly more) read instead of perceiving again; `perception` and
+    /// `depth_noise` are then the ones it was made with.
+    pub tokens: Option<PathBuf>,
 }
 
 /// One row of the table.
@@ -336,7 +342,96 @@ fn diffusion(
         .collect())
 }
 
-/// Evaluates `methods` (diffusion once per model) on the episodes in `dirs`.
+/// The episodes, what perception made of them and, where asked for, oracle perception.
+struct Perceptions {
+    episodes: Vec<Episode>,
+    tokens: TokenBatch,
+    oracle: Option<TokenBatch>,
+    seconds: f64,
+}
+
+/// Renders, fuses, differences and clusters every episode and fits its mixtures, or reads the
+/// tokens of `cfg.tokens`; oracle perception needs the frames' pixel counts, so with tokens
+/// the frames are rendered for it alone.
+fn perceive_all(
+    dev: &Device,
+    dirs: &[PathBuf],
+    cfg: &EvalConfig,
+    with_oracle: bool,
+    tick: &mut dyn FnMut(),
+) -> Result<Perceptions> {
+    let t0 = Instant::now();
+    let pixels = |dir: &PathBuf, e: &Episode| -> Result<[Vec<usize>; 2]> {
+        let [w, u] = [Stage::Walkthrough, Stage::Unshuffle].map(|s| stage_frames(dir, e, s, 0.0));
+        Ok([w?, u?].map(|f| f.pixel_counts(e.objects.len())))
+    };
+    let mut episodes = Vec::with_capacity(dirs.len());
+    let mut oracles = Vec::new();
+    let batch = match &cfg.tokens {
+        Some(path) => {
+            let all = TokenBatch::read(path)?;
+            let meta = all.meta.as_ref().ok_or_else(|| Error::Format {
+                path: path.join("meta.json"),
+                msg: "missing: the episode ids and centres are needed".into(),
+            })?;
+            if meta.episodes.len() < dirs.len() {
+                return Err(Error::Format {
+                    path: path.into(),
+                    msg: format!(
+                        "holds {} episodes, {} are evaluated",
+                        meta.episodes.len(),
+                        dirs.len()
+                    ),
+                });
+            }
+            for (dir, m) in dirs.iter().zip(&meta.episodes) {
+                let e = Episode::read(dir)?;
+                if e.id != m.id {
+                    return Err(Error::Format {
+                        path: path.join("meta.json"),
+                        msg: format!("lists episode {} where {} is evaluated", m.id, e.id),
+                    });
+                }
+                if with_oracle {
+                    oracles.push(oracle(&e, &pixels(dir, &e)?, m.centre));
+                }
+                episodes.push(e);
+                tick();
+            }
+            all.slice(0..dirs.len())
+        }
+        None => {
+            let mut perceived = Vec::with_capacity(dirs.len());
+            for chunk in dirs.chunks(cfg.batch.max(1)) {
+                let mut observed: Vec<Observed> = Vec::new();
+                for dir in chunk {
+                    let e = Episode::read(dir)?;
+                    let [w, u] = [Stage::Walkthrough, Stage::Unshuffle]
+                        .map(|s| stage_frames(dir, &e, s, cfg.depth_noise));
+                    let (w, u) = (w?, u?);
+                    let o = observe(dev, &e, [&w, &u], &cfg.perception)?;
+                    if with_oracle {
+                        let counts = [w, u].map(|f| f.pixel_counts(e.objects.len()));
+                        oracles.push(oracle(&e, &counts, o.centre));
+                    }
+                    observed.push(o);
+                    episodes.push(e);
+                    tick();
+                }
+                perceived.extend(fit_mixtures(dev, &observed, &cfg.perception.em)?);
+            }
+            tokens(&perceived).batch
+        }
+    };
+    Ok(Perceptions {
+        episodes,
+        tokens: batch,
+        oracle: with_oracle.then(|| tokens(&oracles).batch),
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Evaluates `methods` (diffusion once per model and sampler) on the episodes in `dirs`.
 pub fn evaluate(
     dev: &Device,
     dirs: &[PathBuf],
@@ -345,29 +440,13 @@ pub fn evaluate(
     cfg: &EvalConfig,
     tick: &mut dyn FnMut(),
 ) -> Result<Vec<MethodResult>> {
-    let t0 = Instant::now();
-    let (mut episodes, mut perceived, mut oracles) = (Vec::new(), Vec::new(), Vec::new());
-    for chunk in dirs.chunks(cfg.batch.max(1)) {
-        let mut observed: Vec<Observed> = Vec::new();
-        for dir in chunk {
-            let e = Episode::read(dir)?;
-            let [w, u] = [Stage::Walkthrough, Stage::Unshuffle]
-                .map(|s| stage_frames(dir, &e, s, cfg.depth_noise));
-            let (w, u) = (w?, u?);
-            let o = observe(dev, &e, [&w, &u], &cfg.perception)?;
-            let pixels = [
-                w.pixel_counts(e.objects.len()),
-                u.pixel_counts(e.objects.len()),
-            ];
-            oracles.push(oracle(&e, &pixels, o.centre));
-            observed.push(o);
-            episodes.push(e);
-            tick();
-        }
-        perceived.extend(fit_mixtures(dev, &observed, &cfg.perception.em)?);
-    }
-    let perception_s = t0.elapsed().as_secs_f64();
-    let batch = tokens(&perceived).batch;
+    let with_oracle = methods.contains(&Method::Oracle) && !models.is_empty();
+    let Perceptions {
+        episodes,
+        tokens: batch,
+        oracle: oracle_batch,
+        seconds: perception_s,
+    } = perceive_all(dev, dirs, cfg, with_oracle, tick)?;
     let n = episodes.len();
     let mut rows = Vec::new();
     let sweep = cfg.plans.len() > 1;
@@ -421,9 +500,16 @@ pub fn evaluate(
         match m {
             Method::Diffusion => {
                 for (name, w) in models {
-                    let t = Instant::now();
-                    let p = diffusion(dev, w, &batch, &cfg.sampler)?;
-                    add(format!("diffusion {name}"), p, t.elapsed().as_secs_f64());
+                    for sampler in &cfg.samplers {
+                        let t = Instant::now();
+                        let p = diffusion(dev, w, &batch, sampler)?;
+                        let name = if cfg.samplers.len() > 1 {
+                            format!("diffusion {name}, {} steps", sampler.sample_steps)
+                        } else {
+                            format!("diffusion {name}")
+                        };
+                        add(name, p, t.elapsed().as_secs_f64());
+                    }
                 }
             }
             Method::Direct => {
@@ -451,9 +537,10 @@ pub fn evaluate(
                 }
             }
             Method::Oracle => {
-                if let Some((name, w)) = models.first() {
-                    let ob = tokens(&oracles).batch;
-                    let p = diffusion(dev, w, &ob, &cfg.sampler)?;
+                if let (Some((name, w)), Some(ob), Some(sampler)) =
+                    (models.first(), &oracle_batch, cfg.samplers.first())
+                {
+                    let p = diffusion(dev, w, ob, sampler)?;
                     add(
                         format!("oracle perception, diffusion {name}"),
                         p,
