@@ -94,11 +94,12 @@ fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
     // `eval --tokens` reads perception's output instead of recomputing it: every method must
     // then score exactly as with perception on the fly (the tokens were made by the same code;
     // EM and the sampler are batch- and padding-invariant). The tokens hold 20 episodes, two
-    // are evaluated (the prefix rule); two samplers exercise the step sweep.
+    // are evaluated, the second and third (found by id); two samplers exercise the step sweep.
     let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data");
     let dirs: Vec<PathBuf> = Episode::list(&data.join("episodes"))
         .unwrap()
         .into_iter()
+        .skip(1)
         .take(2)
         .collect();
     let weights = Weights::load(&data.join("pointer.safetensors")).unwrap();
@@ -130,12 +131,17 @@ fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
     let read = table(&cfg);
     assert_eq!(again.len(), 6, "2 diffusion rows and 4 others");
     assert_eq!(again, read);
-    // The tokens are really read: episodes that are not their prefix are refused by name.
-    let shifted: Vec<PathBuf> = Episode::list(&data.join("episodes")).unwrap()[1..3].to_vec();
-    let err = evaluate(&cpu(), &shifted, &models, &methods, &cfg, &mut || {}).unwrap_err();
+    // The tokens are really read: an episode they do not hold is refused by name.
+    let other = std::env::temp_dir().join(format!("unshuffle-tokens-{}", std::process::id()));
+    let mut e = Episode::read(&dirs[0]).unwrap();
+    e.id = "test_999_99".into();
+    std::fs::create_dir_all(&other).unwrap();
+    e.write(&other).unwrap();
+    let err = evaluate(&cpu(), &[other.clone()], &models, &methods, &cfg, &mut || {}).unwrap_err();
+    std::fs::remove_dir_all(&other).unwrap();
     let msg = err.to_string();
     assert!(
-        msg.contains("meta.json") && msg.contains("test_000_00"),
+        msg.contains("meta.json") && msg.contains("test_999_99"),
         "{msg}"
     );
 }

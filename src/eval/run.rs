@@ -15,6 +15,7 @@ use crate::perception::pipeline::{
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::frames::{stage_frames, VISIBLE_PIXELS};
 use serde::Serialize;
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -46,9 +47,9 @@ pub struct EvalConfig {
     pub depth_noise: f64,
     /// Episodes per perception / EM batch.
     pub batch: usize,
-    /// A token data set of these episodes (`unshuffle perceive` output, the same episodes in
-    /// the same order, possibly more) read instead of perceiving again; `perception` and
-    /// `depth_noise` are then the ones it was made with.
+    /// A token data set holding these episodes (`unshuffle perceive` output; found by id, it
+    /// may hold more) read instead of perceiving again; `perception` and `depth_noise` are then
+    /// the ones it was made with.
     pub tokens: Option<PathBuf>,
 }
 
@@ -374,31 +375,27 @@ fn perceive_all(
                 path: path.join("meta.json"),
                 msg: "missing: the episode ids and centres are needed".into(),
             })?;
-            if meta.episodes.len() < dirs.len() {
-                return Err(Error::Format {
-                    path: path.into(),
-                    msg: format!(
-                        "holds {} episodes, {} are evaluated",
-                        meta.episodes.len(),
-                        dirs.len()
-                    ),
-                });
-            }
-            for (dir, m) in dirs.iter().zip(&meta.episodes) {
+            let index: HashMap<&str, usize> = meta
+                .episodes
+                .iter()
+                .enumerate()
+                .map(|(i, m)| (m.id.as_str(), i))
+                .collect();
+            let mut picked = Vec::with_capacity(dirs.len());
+            for dir in dirs {
                 let e = Episode::read(dir)?;
-                if e.id != m.id {
-                    return Err(Error::Format {
-                        path: path.join("meta.json"),
-                        msg: format!("lists episode {} where {} is evaluated", m.id, e.id),
-                    });
-                }
+                let &i = index.get(e.id.as_str()).ok_or_else(|| Error::Format {
+                    path: path.join("meta.json"),
+                    msg: format!("has no episode {} (from {})", e.id, dir.display()),
+                })?;
                 if with_oracle {
-                    oracles.push(oracle(&e, &pixels(dir, &e)?, m.centre));
+                    oracles.push(oracle(&e, &pixels(dir, &e)?, meta.episodes[i].centre));
                 }
+                picked.push(i);
                 episodes.push(e);
                 tick();
             }
-            all.slice(0..dirs.len())
+            all.select(&picked)
         }
         None => {
             let mut perceived = Vec::with_capacity(dirs.len());

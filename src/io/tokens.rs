@@ -132,17 +132,36 @@ impl TokenBatch {
 
     /// Episodes `range` as a batch of their own.
     pub fn slice(&self, range: std::ops::Range<usize>) -> Self {
+        self.select(&range.collect::<Vec<_>>())
+    }
+
+    /// Episodes `picked` (indices, in that order) as a batch of their own.
+    pub fn select(&self, picked: &[usize]) -> Self {
         let (nq, nc) = (self.query_tokens, self.context_tokens);
+        let rows = |data: &[f32], n: usize| -> Vec<f32> {
+            picked
+                .iter()
+                .flat_map(|&e| &data[e * n * TOKEN..][..n * TOKEN])
+                .copied()
+                .collect()
+        };
+        let masks = |data: &[u8], n: usize| -> Vec<u8> {
+            picked
+                .iter()
+                .flat_map(|&e| &data[e * n..][..n])
+                .copied()
+                .collect()
+        };
         Self {
-            episodes: range.len(),
+            episodes: picked.len(),
             query_tokens: nq,
             context_tokens: nc,
-            query: self.query[range.start * nq * TOKEN..range.end * nq * TOKEN].to_vec(),
-            context: self.context[range.start * nc * TOKEN..range.end * nc * TOKEN].to_vec(),
-            query_mask: self.query_mask[range.start * nq..range.end * nq].to_vec(),
-            context_mask: self.context_mask[range.start * nc..range.end * nc].to_vec(),
+            query: rows(&self.query, nq),
+            context: rows(&self.context, nc),
+            query_mask: masks(&self.query_mask, nq),
+            context_mask: masks(&self.context_mask, nc),
             meta: self.meta.as_ref().map(|m| BatchMeta {
-                episodes: m.episodes[range.clone()].to_vec(),
+                episodes: picked.iter().map(|&e| m.episodes[e].clone()).collect(),
                 ..m.clone()
             }),
         }
