@@ -6,7 +6,7 @@ use crate::common::*;
 use std::path::PathBuf;
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::plan::PlanParams;
-use unshuffle::eval::run::{evaluate, EvalConfig, Method};
+use unshuffle::eval::run::{evaluate, EvalConfig, GeometryCost, Method};
 use unshuffle::model::Weights;
 use unshuffle::perception::difference::DiffParams;
 use unshuffle::perception::pipeline::Settings;
@@ -23,6 +23,7 @@ fn small_run() -> EvalConfig {
             seed: 3,
         }],
         plans: vec![PlanParams::default()],
+        geometry: vec![GeometryCost::default()],
         perception: Settings {
             diff: DiffParams {
                 voxel: 0.02,

@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use unshuffle::bench::{chains, kernels};
 use unshuffle::bridge::{MtType, Objective, SamplerConfig, Schedule, ScheduleConfig};
 use unshuffle::eval::plan::PlanParams;
+use unshuffle::eval::run::GeometryCost;
 use unshuffle::io::{
     npy,
     tokens::{TokenBatch, TokenDataset, TOKEN},
@@ -102,6 +103,9 @@ struct EvalArgs {
     min_confidence: Vec<f64>,
     #[arg(long, default_value_t = PlanParams::default().pick_radius)]
     pick_radius: f64,
+    /// The geometry + colour baseline's cost weights RGB,SHAPE,COUNT,STAY (repeatable: a sweep).
+    #[arg(long = "geometry-cost", default_values_t = [GeometryCost::default()])]
+    geometry_cost: Vec<GeometryCost>,
     /// Episodes per perception batch.
     #[arg(long, default_value_t = 64)]
     batch: usize,
@@ -748,6 +752,7 @@ fn run(cli: Cli) -> CliResult {
                 move_threshold: vec![PlanParams::default().move_threshold],
                 min_confidence: vec![PlanParams::default().min_confidence],
                 pick_radius: PlanParams::default().pick_radius,
+                geometry_cost: vec![GeometryCost::default()],
                 batch: 64,
                 tokens: None,
                 dump: None,
@@ -931,6 +936,7 @@ fn eval_table(dev: &Device, a: &EvalArgs) -> CliResult {
                     })
             })
             .collect(),
+        geometry: a.geometry_cost.clone(),
         perception: a.perception.settings(),
         depth_noise: a.perception.depth_noise,
         batch: a.batch,

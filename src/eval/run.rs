@@ -43,6 +43,8 @@ pub struct EvalConfig {
     /// Every method is scored under each of these (one row each: a threshold sweep on the
     /// validation split reuses one perception and sampling pass).
     pub plans: Vec<PlanParams>,
+    /// The geometry + colour baseline's cost weights (one row each: a sweep on val).
+    pub geometry: Vec<GeometryCost>,
     pub perception: Settings,
     pub depth_noise: f64,
     /// Episodes per perception / EM batch.
@@ -208,7 +210,63 @@ fn km_embedding(w: &Weights, batch: &TokenBatch, e: usize) -> Vec<Option<usize>>
     assign_with_stay(&cost, q.len(), c.len(), &vec![1.0; q.len()])
 }
 
-fn km_geometry(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
+/// The geometry + colour baseline's cost (SPEC section 8): `rgb` ||rgb_i - rgb_j||_2 + `shape`
+/// sum |token slots 3..5 difference| + `count` |ln count_i - ln count_j|, and `stay` for
+/// leaving a query where it is. SPEC's starting point is 5, 1, 3, 2; the default was chosen on
+/// 200 validation episodes from a 320-point grid (README, Results): a higher stay cost matters
+/// most (8.5% Success at stay 2, 33% at 6).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct GeometryCost {
+    pub rgb: f64,
+    pub shape: f64,
+    pub count: f64,
+    pub stay: f64,
+}
+
+impl Default for GeometryCost {
+    fn default() -> Self {
+        Self {
+            rgb: 10.0,
+            shape: 1.0,
+            count: 1.0,
+            stay: 6.0,
+        }
+    }
+}
+
+impl std::fmt::Display for GeometryCost {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(f, "{},{},{},{}", self.rgb, self.shape, self.count, self.stay)
+    }
+}
+
+impl std::str::FromStr for GeometryCost {
+    type Err = String;
+
+    /// `RGB,SHAPE,COUNT,STAY`, four finite non-negative weights.
+    fn from_str(text: &str) -> std::result::Result<Self, String> {
+        let w: Vec<f64> = text
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| format!("{text:?}: {e}"))?;
+        match w[..] {
+            [rgb, shape, count, stay] if w.iter().all(|x| x.is_finite() && *x >= 0.0) => {
+                Ok(Self {
+                    rgb,
+                    shape,
+                    count,
+                    stay,
+                })
+            }
+            _ => Err(format!(
+                "{text:?}: expected RGB,SHAPE,COUNT,STAY, four non-negative numbers"
+            )),
+        }
+    }
+}
+
+fn km_geometry(batch: &TokenBatch, e: usize, w: &GeometryCost) -> Vec<Option<usize>> {
     let real = |toks: &[f32], mask: &[u8], n: usize| -> Vec<Vec<f32>> {
         (0..n)
             .filter(|&i| mask[e * n + i] == 1)
@@ -223,12 +281,13 @@ fn km_geometry(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
             c.iter().map(move |b| {
                 let d = |s: usize| (a[s] - b[s]) as f64;
                 let rgb = (d(20).powi(2) + d(21).powi(2) + d(22).powi(2)).sqrt();
+                let shape: f64 = (3..6).map(|s| d(s).abs()).sum();
                 // Slot 23 is ln(count) / 10.
-                5.0 * rgb + (3..6).map(|s| d(s).abs()).sum::<f64>() + 3.0 * (10.0 * d(23)).abs()
+                w.rgb * rgb + w.shape * shape + w.count * (10.0 * d(23)).abs()
             })
         })
         .collect();
-    assign_with_stay(&cost, q.len(), c.len(), &vec![2.0; q.len()])
+    assign_with_stay(&cost, q.len(), c.len(), &vec![w.stay; q.len()])
 }
 
 /// Oracle perception: one component per moved object seen (>= VISIBLE_PIXELS) on each side at
@@ -516,10 +575,18 @@ pub fn evaluate(
                 add("direct".into(), p, t.elapsed().as_secs_f64());
             }
             Method::KmGeometry => {
-                let p = (0..n)
-                    .map(|e| paired(&batch, e, &km_geometry(&batch, e)))
-                    .collect();
-                add("km geometry+colour".into(), p, t.elapsed().as_secs_f64());
+                for w in &cfg.geometry {
+                    let t = Instant::now();
+                    let p = (0..n)
+                        .map(|e| paired(&batch, e, &km_geometry(&batch, e, w)))
+                        .collect();
+                    let name = if cfg.geometry.len() > 1 {
+                        format!("km geometry+colour (cost {w})")
+                    } else {
+                        "km geometry+colour".into()
+                    };
+                    add(name, p, t.elapsed().as_secs_f64());
+                }
             }
             Method::KmEmbedding => {
                 if let Some((name, w)) = models.first() {
