@@ -213,8 +213,8 @@ fn km_embedding(w: &Weights, batch: &TokenBatch, e: usize) -> Vec<Option<usize>>
 /// The geometry + colour baseline's cost (SPEC section 8): `rgb` ||rgb_i - rgb_j||_2 + `shape`
 /// sum |token slots 3..5 difference| + `count` |ln count_i - ln count_j|, and `stay` for
 /// leaving a query where it is. SPEC's starting point is 5, 1, 3, 2; the default was chosen on
-/// 200 validation episodes from a 320-point grid (README, Results): a higher stay cost matters
-/// most (8.5% Success at stay 2, 33% at 6).
+/// 200 validation episodes from a 320-point grid (README, Results): 33.0% Success there against
+/// 8.5% for the starting point, most of it from the higher stay cost.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct GeometryCost {
     pub rgb: f64,
