@@ -1004,6 +1004,31 @@ fn eval_table(dev: &Device, a: &EvalArgs) -> CliResult {
             &table
         )
     );
+    if let Some((first, others)) = rows.split_first().filter(|(_, o)| !o.is_empty()) {
+        let metrics = |r: &unshuffle::eval::run::MethodResult| -> Vec<_> {
+            r.episodes.iter().map(|e| e.metrics).collect()
+        };
+        let ci_pts = |e: &unshuffle::eval::metrics::Estimate| {
+            format!(
+                "{:+.1} [{:+.1}, {:+.1}]",
+                100.0 * e.mean,
+                100.0 * e.lo,
+                100.0 * e.hi
+            )
+        };
+        let table: Vec<Vec<String>> = others
+            .iter()
+            .map(|r| {
+                let [s, f] = unshuffle::eval::metrics::paired(&metrics(first), &metrics(r));
+                vec![r.method.clone(), ci_pts(&s), ci_pts(&f)]
+            })
+            .collect();
+        println!(
+            "\npaired differences, {} minus each row, points (same episodes):\n{}",
+            first.method,
+            unshuffle::bench::table(&["method", "Success", "Fixed Strict"], &table)
+        );
+    }
     Ok(())
 }
 

@@ -136,9 +136,45 @@ impl Summary {
     }
 }
 
+/// The paired differences `a - b` of Success and Fixed Strict over the same episodes (in the
+/// same order), with bootstrap intervals of the per-episode differences: tighter than comparing
+/// two rows' intervals, since both methods face the same hard and easy episodes.
+pub fn paired(a: &[EpisodeMetrics], b: &[EpisodeMetrics]) -> [Estimate; 2] {
+    assert_eq!(a.len(), b.len(), "paired metrics need the same episodes");
+    let diff = |f: fn(&EpisodeMetrics) -> f64| -> Vec<f64> {
+        a.iter().zip(b).map(|(x, y)| f(x) - f(y)).collect()
+    };
+    [
+        bootstrap(&diff(|e| e.success), 6),
+        bootstrap(&diff(|e| e.fixed_strict), 7),
+    ]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn paired_differences_of_equal_and_shifted_methods() {
+        let m = |success: f64, fixed_strict: f64| EpisodeMetrics {
+            success,
+            fixed_strict,
+            misplaced: None,
+            energy: None,
+        };
+        let a: Vec<_> = (0..50).map(|i| m((i % 3 == 0) as u8 as f64, 0.5)).collect();
+        let same = paired(&a, &a);
+        assert!(same.iter().all(|e| e.mean == 0.0 && e.lo == 0.0 && e.hi == 0.0));
+        // b fails 5 of a's successes: Success -0.1 exactly, and the interval must contain it
+        // and exclude zero (every resample's difference is >= 0, most > 0).
+        let mut b = a.clone();
+        for e in b.iter_mut().filter(|e| e.success == 1.0).take(5) {
+            e.success = 0.0;
+        }
+        let [s, f] = paired(&a, &b);
+        assert!((s.mean - 0.1).abs() < 1e-12 && s.lo <= 0.1 && s.hi >= 0.1 && s.lo > 0.0);
+        assert_eq!((f.mean, f.lo, f.hi), (0.0, 0.0, 0.0));
+    }
 
     fn cube(x: f64, z: f64) -> OrientedBox {
         OrientedBox {
