@@ -1,5 +1,5 @@
-//! The command line end to end on the native backend: init, eps, sample, schedule, and errors
-//! that name the bad file.
+//! The command line end to end on the native backend: init, eps, sample, schedule, eval (table,
+//! paired differences, dumps), and errors that name the bad file.
 
 use crate::common::*;
 use crate::model::random_batch;
@@ -277,4 +277,58 @@ fn gen_perceive_and_fit_gmm_write_their_files() {
         "{err}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_prints_the_table_and_dumps_every_episode() {
+    // Two shipped episodes from their shipped tokens, few chains and steps: the table, the
+    // paired differences, and one dump per episode and method with SPEC's fields.
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("data");
+    let dump = std::env::temp_dir().join(format!("unshuffle-cli-eval-{}", std::process::id()));
+    let d = |name: &str| data.join(name).to_string_lossy().to_string();
+    let out = ok(&[
+        "eval",
+        "--episodes",
+        &d("episodes"),
+        "--tokens",
+        &d("tokens"),
+        "--limit",
+        "2",
+        "--weights",
+        &d("pointer.safetensors"),
+        "--method",
+        "diffusion",
+        "--method",
+        "direct",
+        "--chains",
+        "2",
+        "--sample-steps",
+        "5",
+        "--dump",
+        &dump.to_string_lossy(),
+    ]);
+    assert!(out.contains("diffusion pointer") && out.contains("direct"), "{out}");
+    assert!(out.contains("paired differences, diffusion pointer minus each row"), "{out}");
+    for method in ["diffusion_pointer", "direct"] {
+        for id in ["test_000_00", "test_001_00"] {
+            let path = dump.join(method).join(format!("{id}.json"));
+            let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path:?}: {e}"));
+            let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+            assert_eq!(v["id"], id);
+            for key in ["success", "fixed_strict"] {
+                assert!(v["metrics"][key].is_number(), "{path:?}: metrics.{key}");
+            }
+            assert!(v["moves"].is_array());
+            let objects = v["objects"].as_array().unwrap();
+            assert!(!objects.is_empty());
+            for o in objects {
+                assert!(o["name"].is_string() && o["pickupable"].is_boolean());
+                for pose in ["goal", "start", "end"] {
+                    assert_eq!(o[pose]["corners"].as_array().unwrap().len(), 8, "{pose}");
+                    assert_eq!(o[pose]["center"].as_array().unwrap().len(), 3, "{pose}");
+                }
+            }
+        }
+    }
+    std::fs::remove_dir_all(&dump).unwrap();
 }
