@@ -70,6 +70,17 @@ fn training_resumes_bit_for_bit() {
         std::fs::read_to_string(&resumed.log).unwrap()
     );
     assert!(resumed.plot.exists());
+    // The best-validation weights: the same in both runs, and the weights of the step whose
+    // logged validation loss is lowest (validating them again gives that loss).
+    let best = Weights::load(&straight.best).unwrap();
+    assert_eq!(best, Weights::load(&resumed.best).unwrap());
+    let lowest = std::fs::read_to_string(&straight.log)
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["val_loss"].as_f64())
+        .fold(f64::INFINITY, f64::min);
+    let (v, _) = unshuffle::train::validate(&best, &val, &cfg).unwrap();
+    assert_eq!(v, lowest, "the best file is not the lowest validation loss's weights");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -566,6 +566,12 @@ fn run(cli: Cli) -> CliResult {
                 report.val_zero_loss,
                 out.display()
             );
+            if let Some((step, v)) = report.best_val {
+                eprintln!(
+                    "lowest val loss {v:.4} at step {step}: {}",
+                    RunFiles::beside(&out).best.display()
+                );
+            }
             Ok(())
         }
         Command::Gen {

@@ -47,9 +47,11 @@ impl Default for TrainConfig {
     }
 }
 
-/// Where a run writes: the weights, the optimiser checkpoint, the loss curve (JSONL and PNG).
+/// Where a run writes: the weights, the weights of the lowest validation loss so far, the
+/// optimiser checkpoint, the loss curve (JSONL and PNG).
 pub struct RunFiles {
     pub weights: PathBuf,
+    pub best: PathBuf,
     pub optimizer: PathBuf,
     pub log: PathBuf,
     pub plot: PathBuf,
@@ -59,6 +61,7 @@ impl RunFiles {
     pub fn beside(weights: &Path) -> Self {
         Self {
             weights: weights.to_path_buf(),
+            best: weights.with_extension("best.safetensors"),
             optimizer: weights.with_extension("opt.safetensors"),
             log: weights.with_extension("loss.jsonl"),
             plot: weights.with_extension("loss.png"),
@@ -83,6 +86,8 @@ pub struct TrainReport {
     pub val_loss: f64,
     /// The validation loss of predicting zero, the bar to beat.
     pub val_zero_loss: f64,
+    /// The lowest validation loss of the run and its step (the weights in `RunFiles::best`).
+    pub best_val: Option<(u64, f64)>,
     pub seconds: f64,
 }
 
@@ -342,6 +347,12 @@ pub fn train(
     } else {
         Vec::new()
     };
+    // A resumed run's best so far is in its log (the best file was written at that step; steps
+    // after the checkpoint are replayed bit for bit, so they write it again where they beat it).
+    let mut best = log
+        .iter()
+        .filter_map(|l| l.val_loss.map(|v| (l.step, v)))
+        .min_by(|a, b| a.1.total_cmp(&b.1));
     let schedule = Schedule::new(weights.config.schedule)?;
     let key = key_of(cfg.seed);
     let n_data = data.batch.episodes;
@@ -389,6 +400,10 @@ pub fn train(
             let (v, z) = validate(&weights, val, cfg)?;
             line.val_loss = Some(v);
             line.val_zero_loss = Some(z);
+            if best.is_none_or(|(_, b)| v < b) {
+                best = Some((done, v));
+                weights.save(&files.best)?;
+            }
         }
         log.push(line);
         if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
@@ -404,6 +419,7 @@ pub fn train(
         final_loss: last,
         val_loss,
         val_zero_loss,
+        best_val: best,
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
