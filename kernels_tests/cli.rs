@@ -307,8 +307,14 @@ fn eval_prints_the_table_and_dumps_every_episode() {
         "--dump",
         &dump.to_string_lossy(),
     ]);
-    assert!(out.contains("diffusion pointer") && out.contains("direct"), "{out}");
-    assert!(out.contains("paired differences, diffusion pointer minus each row"), "{out}");
+    assert!(
+        out.contains("diffusion pointer") && out.contains("direct"),
+        "{out}"
+    );
+    assert!(
+        out.contains("paired differences, diffusion pointer minus each row"),
+        "{out}"
+    );
     for method in ["diffusion_pointer", "direct"] {
         for id in ["test_000_00", "test_001_00"] {
             let path = dump.join(method).join(format!("{id}.json"));

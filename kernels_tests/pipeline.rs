@@ -122,7 +122,11 @@ fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
             .unwrap()
             .into_iter()
             .map(|r| {
-                let moves: Vec<_> = r.episodes.iter().map(|e| format!("{:?}", e.moves)).collect();
+                let moves: Vec<_> = r
+                    .episodes
+                    .iter()
+                    .map(|e| format!("{:?}", e.moves))
+                    .collect();
                 (r.method, format!("{:?}", r.summary), moves)
             })
             .collect::<Vec<_>>()
@@ -138,7 +142,15 @@ fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
     e.id = "test_999_99".into();
     std::fs::create_dir_all(&other).unwrap();
     e.write(&other).unwrap();
-    let err = evaluate(&cpu(), &[other.clone()], &models, &methods, &cfg, &mut || {}).unwrap_err();
+    let err = evaluate(
+        &cpu(),
+        &[other.clone()],
+        &models,
+        &methods,
+        &cfg,
+        &mut || {},
+    )
+    .unwrap_err();
     std::fs::remove_dir_all(&other).unwrap();
     let msg = err.to_string();
     assert!(

@@ -80,7 +80,10 @@ fn training_resumes_bit_for_bit() {
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["val_loss"].as_f64())
         .fold(f64::INFINITY, f64::min);
     let (v, _) = unshuffle::train::validate(&best, &val, &cfg).unwrap();
-    assert_eq!(v, lowest, "the best file is not the lowest validation loss's weights");
+    assert_eq!(
+        v, lowest,
+        "the best file is not the lowest validation loss's weights"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -164,7 +164,9 @@ mod tests {
         };
         let a: Vec<_> = (0..50).map(|i| m((i % 3 == 0) as u8 as f64, 0.5)).collect();
         let same = paired(&a, &a);
-        assert!(same.iter().all(|e| e.mean == 0.0 && e.lo == 0.0 && e.hi == 0.0));
+        assert!(same
+            .iter()
+            .all(|e| e.mean == 0.0 && e.lo == 0.0 && e.hi == 0.0));
         // b fails 5 of a's successes: Success -0.1 exactly, and the interval must contain it
         // and exclude zero (every resample's difference is >= 0, most > 0).
         let mut b = a.clone();

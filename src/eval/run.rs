@@ -236,7 +236,11 @@ impl Default for GeometryCost {
 
 impl std::fmt::Display for GeometryCost {
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-        write!(f, "{},{},{},{}", self.rgb, self.shape, self.count, self.stay)
+        write!(
+            f,
+            "{},{},{},{}",
+            self.rgb, self.shape, self.count, self.stay
+        )
     }
 }
 
@@ -251,14 +255,12 @@ impl std::str::FromStr for GeometryCost {
             .collect::<std::result::Result<_, _>>()
             .map_err(|e| format!("{text:?}: {e}"))?;
         match w[..] {
-            [rgb, shape, count, stay] if w.iter().all(|x| x.is_finite() && *x >= 0.0) => {
-                Ok(Self {
-                    rgb,
-                    shape,
-                    count,
-                    stay,
-                })
-            }
+            [rgb, shape, count, stay] if w.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok(Self {
+                rgb,
+                shape,
+                count,
+                stay,
+            }),
             _ => Err(format!(
                 "{text:?}: expected RGB,SHAPE,COUNT,STAY, four non-negative numbers"
             )),
