@@ -37,15 +37,17 @@ fn small_run() -> EvalConfig {
     }
 }
 
+/// data/, its shipped episodes `skip..skip + take` and the shipped model.
+fn shipped(skip: usize, take: usize) -> (PathBuf, Vec<PathBuf>, Weights) {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data");
+    let dirs = Episode::list(&data.join("episodes")).unwrap()[skip..skip + take].to_vec();
+    let weights = Weights::load(&data.join("pointer.safetensors")).unwrap();
+    (data, dirs, weights)
+}
+
 #[test]
 fn one_shipped_episode_gives_the_same_moves_on_cpu_and_fallback() {
-    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data");
-    let dirs: Vec<PathBuf> = Episode::list(&data.join("episodes"))
-        .unwrap()
-        .into_iter()
-        .take(1)
-        .collect();
-    let weights = Weights::load(&data.join("pointer.safetensors")).unwrap();
+    let (_, dirs, weights) = shipped(0, 1);
     let cfg = small_run();
     let run = |dev: &unshuffle::Device| {
         let rows = evaluate(
@@ -96,14 +98,7 @@ fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
     // then score exactly as with perception on the fly (the tokens were made by the same code;
     // EM and the sampler are batch- and padding-invariant). The tokens hold 20 episodes, two
     // are evaluated, the second and third (found by id); two samplers exercise the step sweep.
-    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data");
-    let dirs: Vec<PathBuf> = Episode::list(&data.join("episodes"))
-        .unwrap()
-        .into_iter()
-        .skip(1)
-        .take(2)
-        .collect();
-    let weights = Weights::load(&data.join("pointer.safetensors")).unwrap();
+    let (data, dirs, weights) = shipped(1, 2);
     let mut cfg = small_run();
     cfg.samplers.push(SamplerConfig {
         sample_steps: 10,

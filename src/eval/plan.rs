@@ -28,7 +28,7 @@ pub struct PlanParams {
     pub pick_radius: f64,
 }
 
-/// Chosen on 100 validation episodes (README, "Results"): of move thresholds 0.05 / 0.1 / 0.2 m
+/// Chosen on 200 validation episodes (README, "Results"): of move thresholds 0.05 / 0.1 / 0.2 m
 /// and confidences 0.1 / 0.3 / 0.5, the smallest of each gave the shipped model the highest
 /// Success and Fixed Strict.
 impl Default for PlanParams {

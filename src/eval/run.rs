@@ -9,6 +9,7 @@ use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
 use crate::io::tokens::{TokenBatch, TOKEN};
 use crate::model::{sample_batch, Transformer, Weights};
+use crate::ops::elementwise::gelu_f64;
 use crate::perception::pipeline::{
     fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
 };
@@ -104,9 +105,9 @@ pub fn gaussian_of(state: &[f32], centre: [f64; 3], s_p: f64) -> ([f64; 3], [[f6
 /// prediction is the share that do).
 const AGREE_RADIUS: f64 = 0.1;
 
-fn token_gaussians(batch: &TokenBatch, e: usize, side: usize) -> Vec<([f64; 3], [[f64; 3]; 3])> {
-    let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
-    let (centre, s_p) = (meta.episodes[e].centre, meta.position_scale);
+/// The real (unpadded) tokens of episode `e` on one side: 0 the goal side (context), 1 the
+/// shuffled side (query).
+fn side_tokens(batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
     let (n, toks, mask) = if side == 0 {
         (batch.context_tokens, &batch.context, &batch.context_mask)
     } else {
@@ -114,7 +115,16 @@ fn token_gaussians(batch: &TokenBatch, e: usize, side: usize) -> Vec<([f64; 3], 
     };
     (0..n)
         .filter(|&i| mask[e * n + i] == 1)
-        .map(|i| gaussian_of(&toks[(e * n + i) * TOKEN + 10..][..10], centre, s_p))
+        .map(|i| &toks[(e * n + i) * TOKEN..][..TOKEN])
+        .collect()
+}
+
+fn token_gaussians(batch: &TokenBatch, e: usize, side: usize) -> Vec<([f64; 3], [[f64; 3]; 3])> {
+    let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
+    let (centre, s_p) = (meta.episodes[e].centre, meta.position_scale);
+    side_tokens(batch, e, side)
+        .into_iter()
+        .map(|tok| gaussian_of(&tok[10..20], centre, s_p))
         .collect()
 }
 
@@ -153,19 +163,14 @@ fn direct(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
     pairs
 }
 
-/// The first model's token encoder, Linear(24, d) -> GELU -> Linear(d, d), on the host.
+/// The first model's token encoder, Linear(24, d) -> GELU -> Linear(d, d), on the host, on the
+/// token as the network sees it (the token mask applied to every slot, as token assembly does).
 fn encode(w: &Weights, token: &[f32]) -> Vec<f64> {
     let keep = &w.config.token_mask;
     let x: Vec<f64> = token
         .iter()
-        .enumerate()
-        .map(|(s, &v)| {
-            if s < 10 || keep[s] != 0 {
-                v as f64
-            } else {
-                0.0
-            }
-        })
+        .zip(keep)
+        .map(|(&v, &k)| if k != 0 { v as f64 } else { 0.0 })
         .collect();
     let lin = |name: &str, x: &[f64]| -> Vec<f64> {
         let (wt, b) = (
@@ -182,22 +187,17 @@ fn encode(w: &Weights, token: &[f32]) -> Vec<f64> {
             })
             .collect()
     };
-    let h: Vec<f64> = lin("encoder.0", &x)
-        .into_iter()
-        .map(|v| 0.5 * v * (1.0 + libm::erf(v / std::f64::consts::SQRT_2)))
-        .collect();
+    let h: Vec<f64> = lin("encoder.0", &x).into_iter().map(gelu_f64).collect();
     lin("encoder.2", &h)
 }
 
 fn km_embedding(w: &Weights, batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
-    let real = |toks: &[f32], mask: &[u8], n: usize| -> Vec<Vec<f64>> {
-        (0..n)
-            .filter(|&i| mask[e * n + i] == 1)
-            .map(|i| encode(w, &toks[(e * n + i) * TOKEN..][..TOKEN]))
+    let [c, q] = [0, 1].map(|side| -> Vec<Vec<f64>> {
+        side_tokens(batch, e, side)
+            .into_iter()
+            .map(|tok| encode(w, tok))
             .collect()
-    };
-    let q = real(&batch.query, &batch.query_mask, batch.query_tokens);
-    let c = real(&batch.context, &batch.context_mask, batch.context_tokens);
+    });
     let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
     let cost: Vec<f64> = q
         .iter()
@@ -269,14 +269,7 @@ impl std::str::FromStr for GeometryCost {
 }
 
 fn km_geometry(batch: &TokenBatch, e: usize, w: &GeometryCost) -> Vec<Option<usize>> {
-    let real = |toks: &[f32], mask: &[u8], n: usize| -> Vec<Vec<f32>> {
-        (0..n)
-            .filter(|&i| mask[e * n + i] == 1)
-            .map(|i| toks[(e * n + i) * TOKEN..][..TOKEN].to_vec())
-            .collect()
-    };
-    let q = real(&batch.query, &batch.query_mask, batch.query_tokens);
-    let c = real(&batch.context, &batch.context_mask, batch.context_tokens);
+    let (q, c) = (side_tokens(batch, e, 1), side_tokens(batch, e, 0));
     let cost: Vec<f64> = q
         .iter()
         .flat_map(|a| {
@@ -336,12 +329,11 @@ fn oracle(e: &Episode, pixels: &[Vec<usize>; 2], centre: [f64; 3]) -> Perceived 
 
 fn diffusion(
     dev: &Device,
-    w: &Weights,
+    model: &Transformer,
     batch: &TokenBatch,
     cfg: &SamplerConfig,
 ) -> Result<Vec<Vec<Prediction>>> {
-    let model = Transformer::new(dev, w)?;
-    let out = sample_batch(dev, &model, batch, *cfg, 0, &mut |_| {})?;
+    let out = sample_batch(dev, model, batch, *cfg, 0, &mut |_| {})?;
     let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
     let (nq, nc, c) = (batch.query_tokens, batch.context_tokens, cfg.chains);
     Ok((0..batch.episodes)
@@ -558,9 +550,11 @@ pub fn evaluate(
         match m {
             Method::Diffusion => {
                 for (name, w) in models {
+                    // Uploaded once for every sampler of the sweep.
+                    let model = Transformer::new(dev, w)?;
                     for sampler in &cfg.samplers {
                         let t = Instant::now();
-                        let p = diffusion(dev, w, &batch, sampler)?;
+                        let p = diffusion(dev, &model, &batch, sampler)?;
                         let name = if cfg.samplers.len() > 1 {
                             format!("diffusion {name}, {} steps", sampler.sample_steps)
                         } else {
@@ -606,7 +600,7 @@ pub fn evaluate(
                 if let (Some((name, w)), Some(ob), Some(sampler)) =
                     (models.first(), &oracle_batch, cfg.samplers.first())
                 {
-                    let p = diffusion(dev, w, ob, sampler)?;
+                    let p = diffusion(dev, &Transformer::new(dev, w)?, ob, sampler)?;
                     add(
                         format!("oracle perception, diffusion {name}"),
                         p,
