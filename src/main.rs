@@ -16,7 +16,9 @@ use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, W
 use unshuffle::perception::difference::DiffParams;
 use unshuffle::perception::gmm::{EmBatch, EmParams};
 use unshuffle::perception::pipeline::{perceive, tokens, Settings};
-use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stage, Stats, EPISODES_PER_LAYOUT};
+use unshuffle::sim::episode::{
+    Episode, Intrinsics, Observation, PoseNoise, Split, Stage, Stats, EPISODES_PER_LAYOUT,
+};
 use unshuffle::sim::frames::{render_stage, stage_frames};
 use unshuffle::train::{train, RunFiles, TrainConfig};
 use unshuffle::{gpu, BackendKind, Device};
@@ -246,6 +248,14 @@ enum Command {
         stats: bool,
         #[arg(long, default_value_t = 200)]
         visibility_sample: usize,
+        /// An exploration budget: the first N frames of each stage's coverage trajectory
+        /// (recorded in episode.json; at most 64, the default).
+        #[arg(long, default_value_t = unshuffle::sim::frames::MAX_FRAMES)]
+        frames_per_stage: usize,
+        /// Camera pose noise given to perception (not to the renderer), recorded in
+        /// episode.json: standard deviations POSITION_M,YAW_DEG,HORIZON_DEG.
+        #[arg(long, value_name = "POS,YAW,HORIZON")]
+        pose_noise: Option<PoseNoise>,
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -581,9 +591,22 @@ fn run(cli: Cli) -> CliResult {
             frames,
             stats,
             visibility_sample,
+            frames_per_stage,
+            pose_noise,
             json,
             out,
         } => {
+            if !(1..=unshuffle::sim::frames::MAX_FRAMES).contains(&frames_per_stage) {
+                return Err(unshuffle::Error::InvalidConfig(format!(
+                    "--frames-per-stage {frames_per_stage}: must be 1 to {}",
+                    unshuffle::sim::frames::MAX_FRAMES
+                ))
+                .into());
+            }
+            let observation = Observation {
+                frames_per_stage,
+                pose_noise: pose_noise.unwrap_or_default(),
+            };
             let total = split.layouts() * EPISODES_PER_LAYOUT;
             let n = episodes.unwrap_or(total).min(total);
             let bar = progress(n as u64, "episodes");
@@ -593,13 +616,14 @@ fn run(cli: Cli) -> CliResult {
             let mut visible = Vec::new();
             let made: Vec<Episode> = (0..n)
                 .map(|i| {
-                    let e = Episode::generate(
+                    let mut e = Episode::generate(
                         split,
                         i % split.layouts(),
                         i / split.layouts(),
                         houses,
                         intrinsics,
                     );
+                    e.observation = observation;
                     let dir = out.join(&e.id);
                     e.write(&dir)?;
                     let measure = stats && (frames || i < visibility_sample);
@@ -608,7 +632,8 @@ fn run(cli: Cli) -> CliResult {
                         let stages = order.map(|stage| render_stage(&e, stage, 0.0));
                         if measure {
                             let [w, u] = stages.each_ref().map(|f| f.pixel_counts(e.objects.len()));
-                            visible.push(e.moved_visible_in_both([&w, &u]));
+                            let changed: Vec<usize> = e.changed().collect();
+                            visible.push(e.seen_in_both(&changed, [&w, &u]));
                         }
                         if frames {
                             for (f, stage) in stages.iter().zip(order) {
@@ -629,14 +654,36 @@ fn run(cli: Cli) -> CliResult {
             );
             if stats {
                 let s = Stats::of(&made, &visible);
+                let rows = s.rows(houses);
                 if json {
-                    println!("{}", serde_json::to_string_pretty(&s)?);
+                    let out = serde_json::json!({ "stats": s, "rows": rows });
+                    println!("{}", serde_json::to_string_pretty(&out)?);
                 } else {
                     println!(
-                        "{} episodes: objects per room {:.1} (min {}, max {}); moves per episode {:.2} (1..5: {:?}); moves on the same receptacle {:.1}%; moved objects seen in both stages {} (>= {} pixels, {} episodes)",
-                        s.episodes, s.objects_mean, s.objects_min, s.objects_max, s.moves_mean, s.moves_histogram, 100.0 * s.same_receptacle_share,
-                        s.visible_both_share.map_or("not measured".into(), |v| format!("{:.1}%", 100.0 * v)), unshuffle::sim::frames::VISIBLE_PIXELS, s.visibility_episodes
+                        "{} episodes; changes per episode 1..5: {:?}; openables per room {:.1}; moves on the same receptacle {:.1}%; visibility measured on {} episodes (>= {} pixels in each stage)",
+                        s.episodes,
+                        s.changes_histogram,
+                        s.openables_mean,
+                        100.0 * s.same_receptacle_share,
+                        s.visibility_episodes,
+                        unshuffle::sim::frames::VISIBLE_PIXELS
                     );
+                    println!(
+                        "{:<48} {:>8}  {:<20} {:<14}",
+                        "statistic", "ours", "RoomR val / test", "band"
+                    );
+                    for r in rows {
+                        let band = match (r.band, r.within) {
+                            (Some([lo, hi]), Some(ok)) => {
+                                format!("{lo}-{hi} {}", if ok { "ok" } else { "OUT" })
+                            }
+                            _ => "-".into(),
+                        };
+                        println!(
+                            "{:<48} {:>8.3}  {:<20} {:<14}",
+                            r.statistic, r.ours, r.roomr, band
+                        );
+                    }
                 }
             }
             Ok(())

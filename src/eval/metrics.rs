@@ -2,6 +2,7 @@
 //! `rearrange/utils.py` and `tasks.py`): per-object pose-difference energy, and per episode
 //! Success, Fixed Strict, Misplaced and Energy Remaining; means with 95% bootstrap intervals.
 
+use crate::sim::episode::Pose;
 use crate::sim::geometry::{iou_box_3d, OrientedBox};
 use serde::{Deserialize, Serialize};
 
@@ -9,6 +10,8 @@ use serde::{Deserialize, Serialize};
 /// energy saturates (the challenge's min_iou and pos_barrier).
 const MIN_IOU: f64 = 0.5;
 const POS_BARRIER: f64 = 2.0;
+/// An openable counts as misplaced when its openness is off by more than this (open_tol).
+const OPEN_TOLERANCE: f64 = 0.2;
 
 /// D(goal, cur) of a pickupable object: 0.5 max(1 - IoU / 0.5, 0) + 0.5 e_pos, e_pos = 0 when
 /// the boxes overlap, else the smallest distance between a goal and a current corner over 2 m
@@ -33,6 +36,15 @@ pub fn energy(goal: &OrientedBox, cur: &OrientedBox) -> f64 {
     0.5 * iou_energy + 0.5 * pos
 }
 
+/// D(goal, cur) of any object: an openable's (a pose with openness) is 1 when its openness is
+/// off by more than 0.2, else 0; a pickupable's is `energy` of its boxes.
+pub fn object_energy(goal: &Pose, cur: &Pose) -> f64 {
+    match (goal.openness, cur.openness) {
+        (Some(a), Some(b)) => ((a - b).abs() > OPEN_TOLERANCE) as u8 as f64,
+        _ => energy(&goal.oriented_box(), &cur.oriented_box()),
+    }
+}
+
 /// One episode's metrics; Misplaced and Energy are `None` where the official code leaves them
 /// out (nothing displaced: n0 = 0, or sum S = 0).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -45,11 +57,19 @@ pub struct EpisodeMetrics {
     pub energy: Option<f64>,
 }
 
-/// Scores an episode from every object's goal, start and end poses (all objects here are
-/// pickupable; the simulator has no openables).
-pub fn score(goal: &[OrientedBox], start: &[OrientedBox], end: &[OrientedBox]) -> EpisodeMetrics {
-    let s: Vec<f64> = goal.iter().zip(start).map(|(g, c)| energy(g, c)).collect();
-    let e: Vec<f64> = goal.iter().zip(end).map(|(g, c)| energy(g, c)).collect();
+/// Scores an episode from every object's goal, start and end poses, pickupables and
+/// openables alike (RoomR counts both in every metric).
+pub fn score(goal: &[Pose], start: &[Pose], end: &[Pose]) -> EpisodeMetrics {
+    let s: Vec<f64> = goal
+        .iter()
+        .zip(start)
+        .map(|(g, c)| object_energy(g, c))
+        .collect();
+    let e: Vec<f64> = goal
+        .iter()
+        .zip(end)
+        .map(|(g, c)| object_energy(g, c))
+        .collect();
     let n0 = s.iter().filter(|&&v| v > 0.0).count();
     let still = s
         .iter()
@@ -178,12 +198,51 @@ mod tests {
         assert_eq!((f.mean, f.lo, f.hi), (0.0, 0.0, 0.0));
     }
 
-    fn cube(x: f64, z: f64) -> OrientedBox {
+    fn cube_box(x: f64, z: f64) -> OrientedBox {
         OrientedBox {
             center: [x, 0.05, z],
             yaw: 0.0,
             size: [0.1, 0.1, 0.1],
         }
+    }
+
+    fn cube(x: f64, z: f64) -> Pose {
+        Pose::from(&cube_box(x, z))
+    }
+
+    /// A drawer left open (0.8 vs goal 0) is misplaced; 0.15 off is within tolerance; it
+    /// counts in every metric beside the pickupables.
+    #[test]
+    fn openables_count_by_their_openness() {
+        let drawer = |o: f64| Pose::openable(&cube_box(5.0, 0.0), o);
+        assert_eq!(object_energy(&drawer(0.0), &drawer(0.8)), 1.0);
+        assert_eq!(object_energy(&drawer(0.0), &drawer(0.15)), 0.0);
+        assert_eq!(object_energy(&drawer(0.6), &drawer(0.35)), 1.0);
+        let goal = [cube(0.0, 0.0), drawer(0.0)];
+        let start = [cube(1.0, 0.0), drawer(0.8)];
+        // The object put back, the drawer left open: not a success, fixed 1 of 2.
+        let m = score(&goal, &start, &[cube(0.0, 0.0), drawer(0.8)]);
+        assert_eq!(
+            (m.success, m.fixed_strict, m.misplaced),
+            (0.0, 0.5, Some(0.5))
+        );
+        // Both restored (the drawer within 0.2): success.
+        let m = score(&goal, &start, &[cube(0.0, 0.0), drawer(0.1)]);
+        assert_eq!(
+            (m.success, m.fixed_strict, m.misplaced),
+            (1.0, 1.0, Some(0.0))
+        );
+        // Opening a drawer that was fine is a new misplacement: fixed strict 0.
+        let m = score(
+            &goal,
+            &[cube(1.0, 0.0), drawer(0.0)],
+            &[cube(0.0, 0.0), drawer(0.9)],
+        );
+        assert_eq!(m.fixed_strict, 0.0);
+        // Energy remaining counts the openable's 1 against the pickupable's start energy.
+        let m = score(&goal, &start, &[cube(1.0, 0.0), drawer(0.0)]);
+        let s0 = object_energy(&goal[0], &start[0]);
+        assert!((m.energy.unwrap() - s0 / (s0 + 1.0)).abs() < 1e-12);
     }
 
     #[test]
@@ -223,9 +282,9 @@ mod tests {
         let end = [cube(0.0, 0.0), cube(1.0, 0.0), cube(2.0, 1.5)];
         assert_eq!(score(&goal, &start, &end).fixed_strict, 0.5);
         // Energy: a 0.5 m corner gap is 0.5 + 0.5 * 0.4 / 2 (boxes 0.1 wide).
-        let d = energy(&cube(0.0, 0.0), &cube(0.5, 0.0));
+        let d = energy(&cube_box(0.0, 0.0), &cube_box(0.5, 0.0));
         assert!((d - (0.5 + 0.5 * 0.4 / 2.0)).abs() < 1e-12, "{d}");
-        assert!(energy(&cube(0.0, 0.0), &cube(0.0, 0.005)) == 0.0);
+        assert!(energy(&cube_box(0.0, 0.0), &cube_box(0.0, 0.005)) == 0.0);
     }
 
     #[test]

@@ -1,8 +1,9 @@
-//! Plans and their execution in the simulator (SPEC section 8).
+//! Plans and their execution in the simulator (SPEC section 8): openness actions first, then
+//! the moves.
 
-use crate::sim::episode::Episode;
+use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::geometry::{angle_between_yaws, OrientedBox};
-use crate::sim::room::Surface;
+use crate::sim::room::{Motion, Surface};
 use serde::{Deserialize, Serialize};
 
 /// Where a method says one shuffled-side component belongs.
@@ -55,6 +56,46 @@ pub struct Move {
     pub placed: Option<OrientedBox>,
 }
 
+/// "Set the openness of the openable part at `at` to `openness`" (plan.json's `openness`,
+/// SPEC section 9); `at` is where the part is in the goal state, world metres.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OpennessAction {
+    pub at: [f64; 3],
+    pub openness: f64,
+}
+
+/// An openness action and what execution made of it: the openable acted on (index into the
+/// episode's objects), `None` when no openable part was within `OPENABLE_RADIUS`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Opened {
+    pub at: [f64; 3],
+    pub openness: f64,
+    pub object: Option<usize>,
+}
+
+/// How far from an action's point an openable part may be (at any openness), metres.
+pub const OPENABLE_RADIUS: f64 = 0.5;
+
+/// An executed plan: every object's end pose (openables with their openness) and the actions
+/// as executed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Execution {
+    pub end: Vec<Pose>,
+    pub moves: Vec<Move>,
+    pub opened: Vec<Opened>,
+}
+
+/// Distance from point `p` to box `b` (0 inside).
+fn distance_to_box(p: [f64; 3], b: &OrientedBox) -> f64 {
+    let (s, c) = b.yaw.to_radians().sin_cos();
+    let r = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
+    let local = [r[0] * c - r[2] * s, r[1], r[0] * s + r[2] * c];
+    (0..3)
+        .map(|a| (local[a].abs() - 0.5 * b.size[a]).max(0.0).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
 /// The planned moves of an episode: predictions far enough and confident enough, in order of
 /// descending confidence (then query order).
 pub fn plan(predictions: &[Prediction], p: &PlanParams) -> Vec<Prediction> {
@@ -105,18 +146,71 @@ fn contains_point(s: &Surface, x: f64, z: f64) -> bool {
     lx.abs() <= 0.5 * s.rect.size[0] && lz.abs() <= 0.5 * s.rect.size[2]
 }
 
-/// Executes `moves` (already in order) on the episode's shuffled state; returns every object's
-/// end pose and the moves as executed.
-pub fn execute(e: &Episode, moves: &[Prediction], p: &PlanParams) -> (Vec<OrientedBox>, Vec<Move>) {
+/// Executes a plan on the episode's shuffled state: each openness action sets the openable
+/// whose part passes nearest its point (anywhere on its sweep, within `OPENABLE_RADIUS`) to
+/// its openness, carrying a drawer's contents along; then the `moves` (already in order).
+pub fn execute(
+    e: &Episode,
+    moves: &[Prediction],
+    openness_actions: &[OpennessAction],
+    p: &PlanParams,
+) -> Execution {
     let room = &e.room;
     let mut poses: Vec<OrientedBox> = e.objects.iter().map(|o| o.start.oriented_box()).collect();
-    let mut moved = vec![false; poses.len()];
-    let solids: Vec<OrientedBox> = room
-        .receptacles
-        .iter()
-        .flat_map(|r| r.parts.iter().copied())
-        .chain(room.walls.iter().copied())
+    let mut openness = e.openness(Stage::Unshuffle);
+    let openable_object: Vec<usize> = (0..e.objects.len())
+        .filter(|&k| e.objects[k].openable.is_some())
         .collect();
+    let mut opened = Vec::with_capacity(openness_actions.len());
+    for a in openness_actions {
+        let sweep = [0.0, 0.25, 0.5, 0.75, 1.0];
+        let near = |j: usize| {
+            sweep
+                .iter()
+                .map(|&o| distance_to_box(a.at, &room.openables[j].outline_at(o)))
+                .fold(f64::INFINITY, f64::min)
+        };
+        let target = (0..room.openables.len())
+            .map(|j| (j, near(j)))
+            .filter(|&(_, d)| d <= OPENABLE_RADIUS)
+            .min_by(|x, y| x.1.total_cmp(&y.1))
+            .map(|(j, _)| j);
+        if let Some(j) = target {
+            let op = &room.openables[j];
+            let new = a.openness.clamp(0.0, 1.0);
+            if let Motion::Slide { direction, travel } = op.motion {
+                // What rests in the drawer moves with it.
+                let tray = op.outline_at(openness[j]);
+                let (lo, hi) = tray.y_range();
+                let shift = (new - openness[j]) * travel;
+                let inside = |b: &OrientedBox| {
+                    let bottom = b.y_range().0;
+                    let over = [b.center[0], tray.center[1], b.center[2]];
+                    bottom >= lo - 1e-6 && bottom < hi && distance_to_box(over, &tray) == 0.0
+                };
+                for k in e.pickupables() {
+                    if inside(&poses[k]) {
+                        for ax in 0..3 {
+                            poses[k].center[ax] += shift * direction[ax];
+                        }
+                    }
+                }
+            }
+            openness[j] = new;
+            poses[openable_object[j]] = op.outline_at(new);
+        }
+        opened.push(Opened {
+            at: a.at,
+            openness: a.openness,
+            object: target.map(|j| openable_object[j]),
+        });
+    }
+    let solids = room.solids_at(&openness);
+    let surfaces: Vec<Surface> = (0..room.surfaces.len())
+        .filter_map(|i| room.surface_at(i, &openness))
+        .collect();
+    let pickupable: Vec<bool> = e.objects.iter().map(|o| o.pickupable).collect();
+    let mut moved = vec![false; poses.len()];
     let mut done = Vec::with_capacity(moves.len());
     for m in moves {
         let dist = |b: &OrientedBox| {
@@ -126,7 +220,7 @@ pub fn execute(e: &Episode, moves: &[Prediction], p: &PlanParams) -> (Vec<Orient
                 .sqrt()
         };
         let pick = (0..poses.len())
-            .filter(|&k| !moved[k] && dist(&poses[k]) <= p.pick_radius)
+            .filter(|&k| pickupable[k] && !moved[k] && dist(&poses[k]) <= p.pick_radius)
             .min_by(|&a, &b| dist(&poses[a]).total_cmp(&dist(&poses[b])));
         let mut record = Move {
             from: m.from,
@@ -144,8 +238,7 @@ pub fn execute(e: &Episode, moves: &[Prediction], p: &PlanParams) -> (Vec<Orient
             // The highest surface under mu~ whose top is not above mu~'s bottom + 5 cm; the
             // floor when none is.
             let limit = m.to[1] - 0.5 * h + 0.05;
-            let surface = room
-                .surfaces
+            let surface = surfaces
                 .iter()
                 .filter(|s| {
                     s.y() <= limit && s.clearance >= h && contains_point(s, m.to[0], m.to[2])
@@ -161,7 +254,7 @@ pub fn execute(e: &Episode, moves: &[Prediction], p: &PlanParams) -> (Vec<Orient
                     && !poses
                         .iter()
                         .enumerate()
-                        .any(|(j, o)| j != k && o.intersects(b, 1e-6))
+                        .any(|(j, o)| j != k && pickupable[j] && o.intersects(b, 1e-6))
             };
             // Nudged to the nearest free spot: rings of 2 cm out to 30 cm, 16 directions each.
             let spot = (0..=15).find_map(|ring| {
@@ -188,7 +281,20 @@ pub fn execute(e: &Episode, moves: &[Prediction], p: &PlanParams) -> (Vec<Orient
         }
         done.push(record);
     }
-    (poses, done)
+    let end = e
+        .objects
+        .iter()
+        .zip(&poses)
+        .map(|(o, b)| match o.openable {
+            Some(j) => Pose::openable(b, openness[j]),
+            None => Pose::from(b),
+        })
+        .collect();
+    Execution {
+        end,
+        moves: done,
+        opened,
+    }
 }
 
 #[cfg(test)]
@@ -240,10 +346,10 @@ mod tests {
             })
             .collect();
         let p = PlanParams::default();
-        let (end, moves) = execute(&e, &plan(&preds, &p), &p);
+        let Execution { end, moves, .. } = execute(&e, &plan(&preds, &p), &[], &p);
         assert!(moves.iter().all(|m| m.object.is_some()), "{moves:?}");
-        let goal: Vec<OrientedBox> = e.objects.iter().map(|o| o.goal.oriented_box()).collect();
-        let start: Vec<OrientedBox> = e.objects.iter().map(|o| o.start.oriented_box()).collect();
+        let goal: Vec<Pose> = e.objects.iter().map(|o| o.goal.clone()).collect();
+        let start: Vec<Pose> = e.objects.iter().map(|o| o.start.clone()).collect();
         // Round covariances keep the shuffled yaw, so a turned object is not fully fixed;
         // every moved object is at its goal position on its goal surface.
         for &k in &e.moved {
@@ -260,8 +366,8 @@ mod tests {
             from: [-5.0, 0.0, -5.0],
             ..preds[0]
         }];
-        let (end2, moves2) = execute(&e, &far, &p);
-        assert_eq!(end2, start);
-        assert_eq!(moves2[0].object, None);
+        let x = execute(&e, &far, &[], &p);
+        assert_eq!(x.end, start);
+        assert_eq!(x.moves[0].object, None);
     }
 }

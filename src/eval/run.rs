@@ -3,7 +3,7 @@
 
 use super::assign::assign_with_stay;
 use super::metrics::{score, EpisodeMetrics, Summary};
-use super::plan::{execute, plan, Move, PlanParams, Prediction};
+use super::plan::{execute, plan, Execution, Move, Opened, PlanParams, Prediction};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
@@ -74,6 +74,7 @@ pub struct EpisodeResult {
     pub id: String,
     pub objects: Vec<DumpObject>,
     pub moves: Vec<Move>,
+    pub openness: Vec<Opened>,
     pub metrics: EpisodeMetrics,
 }
 
@@ -506,9 +507,10 @@ pub fn evaluate(
                 .iter()
                 .zip(&preds)
                 .map(|(e, p)| {
-                    let (end, moves) = execute(e, &plan(p, pp), pp);
-                    let goal: Vec<_> = e.objects.iter().map(|o| o.goal.oriented_box()).collect();
-                    let start: Vec<_> = e.objects.iter().map(|o| o.start.oriented_box()).collect();
+                    // Perception does not detect openness changes yet: no openness actions.
+                    let Execution { end, moves, opened } = execute(e, &plan(p, pp), &[], pp);
+                    let goal: Vec<_> = e.objects.iter().map(|o| o.goal.clone()).collect();
+                    let start: Vec<_> = e.objects.iter().map(|o| o.start.clone()).collect();
                     EpisodeResult {
                         id: e.id.clone(),
                         metrics: score(&goal, &start, &end),
@@ -521,10 +523,11 @@ pub fn evaluate(
                                 pickupable: o.pickupable,
                                 goal: o.goal.clone(),
                                 start: o.start.clone(),
-                                end: Pose::from(b),
+                                end: b.clone(),
                             })
                             .collect(),
                         moves,
+                        openness: opened,
                     }
                 })
                 .collect();

@@ -37,48 +37,100 @@ impl RoomType {
         match self {
             RoomType::Kitchen => &[
                 (Counter, 2, 3),
+                (Fridge, 1, 1),
                 (Table, 1, 1),
                 (Shelf, 0, 1),
                 (Cabinet, 1, 2),
             ],
-            RoomType::LivingRoom => &[(Sofa, 1, 2), (Table, 1, 2), (Shelf, 1, 2), (Cabinet, 0, 1)],
-            RoomType::Bedroom => &[(Bed, 1, 1), (Table, 1, 2), (Shelf, 1, 1), (Cabinet, 1, 1)],
+            RoomType::LivingRoom => &[
+                (Sofa, 1, 2),
+                (Table, 1, 2),
+                (Shelf, 1, 2),
+                (Cabinet, 1, 2),
+                (Desk, 0, 1),
+            ],
+            RoomType::Bedroom => &[
+                (Bed, 1, 1),
+                (Dresser, 1, 1),
+                (Desk, 0, 1),
+                (Table, 0, 1),
+                (Shelf, 1, 1),
+                (Cabinet, 0, 1),
+            ],
             RoomType::Bathroom => &[(Counter, 1, 1), (Shelf, 1, 1), (Cabinet, 1, 1)],
         }
     }
 
-    /// Categories of pickupables found here.
-    pub fn categories(self) -> &'static [&'static str] {
+    /// Categories of pickupables found here: (upright and bulky ones, flat ones). RoomR's
+    /// flat and small objects (smallest side under 3 cm) are about 40% of what it moves.
+    pub fn categories(self) -> (&'static [&'static str], &'static [&'static str]) {
         match self {
-            RoomType::Kitchen => &[
-                "apple", "mug", "bowl", "plate", "bottle", "pot", "cup", "bread", "spatula",
-                "kettle",
-            ],
-            RoomType::LivingRoom => &[
-                "book", "remote", "vase", "laptop", "pillow", "candle", "box", "statue", "mug",
-            ],
-            RoomType::Bedroom => &[
-                "book",
-                "pillow",
-                "alarm_clock",
-                "laptop",
-                "cellphone",
-                "teddy_bear",
-                "box",
-                "candle",
-            ],
-            RoomType::Bathroom => &[
-                "soap_bar",
-                "towel",
-                "toilet_paper",
-                "spray_bottle",
-                "candle",
-                "cup",
-                "soap_bottle",
-            ],
+            RoomType::Kitchen => (
+                &[
+                    "apple", "mug", "bowl", "bottle", "pot", "cup", "bread", "kettle",
+                ],
+                &[
+                    "plate",
+                    "spatula",
+                    "knife",
+                    "butter_knife",
+                    "fork",
+                    "spoon",
+                    "credit_card",
+                    "cellphone",
+                ],
+            ),
+            RoomType::LivingRoom => (
+                &["book", "vase", "pillow", "candle", "box", "statue", "mug"],
+                &[
+                    "remote",
+                    "laptop",
+                    "newspaper",
+                    "credit_card",
+                    "key_chain",
+                    "cd",
+                    "pen",
+                    "cellphone",
+                ],
+            ),
+            RoomType::Bedroom => (
+                &[
+                    "book",
+                    "pillow",
+                    "alarm_clock",
+                    "teddy_bear",
+                    "box",
+                    "candle",
+                ],
+                &[
+                    "laptop",
+                    "cellphone",
+                    "cd",
+                    "pencil",
+                    "pen",
+                    "watch",
+                    "key_chain",
+                    "credit_card",
+                ],
+            ),
+            RoomType::Bathroom => (
+                &[
+                    "soap_bar",
+                    "towel",
+                    "toilet_paper",
+                    "spray_bottle",
+                    "candle",
+                    "cup",
+                    "soap_bottle",
+                ],
+                &["cellphone", "watch", "key_chain", "credit_card"],
+            ),
         }
     }
 }
+
+/// Smallest side (metres) below which an object counts as flat (RoomR's hard cases).
+pub const FLAT: f64 = 0.03;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -88,7 +140,14 @@ pub enum ReceptacleKind {
     Shelf,
     Bed,
     Sofa,
+    /// Doors in front of a hollow inside (objects may rest behind them).
     Cabinet,
+    /// Rows of drawers.
+    Dresser,
+    /// A table top on legs and a pedestal of drawers.
+    Desk,
+    /// A tall hollow box with shelves behind one door.
+    Fridge,
 }
 
 impl ReceptacleKind {
@@ -102,6 +161,9 @@ impl ReceptacleKind {
             ReceptacleKind::Bed => ((1.4, 1.8), 0.55, (1.9, 2.1), &[]),
             ReceptacleKind::Sofa => ((1.6, 2.2), 0.45, (0.8, 0.9), &[]),
             ReceptacleKind::Cabinet => ((0.5, 1.0), 0.8, (0.4, 0.5), &[]),
+            ReceptacleKind::Dresser => ((0.8, 1.4), 0.85, (0.45, 0.55), &[]),
+            ReceptacleKind::Desk => ((1.0, 1.5), 0.75, (0.55, 0.7), &[]),
+            ReceptacleKind::Fridge => ((0.65, 0.8), 1.8, (0.65, 0.75), &[1.0 / 3.0, 2.0 / 3.0]),
         }
     }
 
@@ -220,7 +282,7 @@ pub static CATEGORIES: &[Category] = &[
     },
     Category {
         name: "laptop",
-        size: [0.33, 0.025, 0.23],
+        size: [0.33, 0.02, 0.23],
         shape: Shape::Box,
         colours: &[GREY, BLACK],
     },
@@ -295,6 +357,72 @@ pub static CATEGORIES: &[Category] = &[
         size: [0.07, 0.18, 0.07],
         shape: Shape::Cylinder,
         colours: &[PINK, WHITE],
+    },
+    Category {
+        name: "credit_card",
+        size: [0.085, 0.001, 0.054],
+        shape: Shape::Box,
+        colours: &[BLUE, RED, GREY, WHITE],
+    },
+    Category {
+        name: "pen",
+        size: [0.012, 0.012, 0.14],
+        shape: Shape::Box,
+        colours: &[BLUE, BLACK, RED],
+    },
+    Category {
+        name: "pencil",
+        size: [0.008, 0.008, 0.18],
+        shape: Shape::Box,
+        colours: &[YELLOW, GREEN],
+    },
+    Category {
+        name: "cd",
+        size: [0.12, 0.0012, 0.12],
+        shape: Shape::Cylinder,
+        colours: &[GREY, WHITE],
+    },
+    Category {
+        name: "key_chain",
+        size: [0.06, 0.015, 0.04],
+        shape: Shape::Box,
+        colours: &[GREY, YELLOW],
+    },
+    Category {
+        name: "watch",
+        size: [0.045, 0.012, 0.22],
+        shape: Shape::Box,
+        colours: &[BLACK, BROWN, GREY],
+    },
+    Category {
+        name: "newspaper",
+        size: [0.3, 0.01, 0.42],
+        shape: Shape::Box,
+        colours: &[GREY, WHITE],
+    },
+    Category {
+        name: "knife",
+        size: [0.025, 0.02, 0.3],
+        shape: Shape::Box,
+        colours: &[GREY, BLACK],
+    },
+    Category {
+        name: "butter_knife",
+        size: [0.02, 0.008, 0.2],
+        shape: Shape::Box,
+        colours: &[GREY],
+    },
+    Category {
+        name: "fork",
+        size: [0.025, 0.012, 0.19],
+        shape: Shape::Box,
+        colours: &[GREY],
+    },
+    Category {
+        name: "spoon",
+        size: [0.04, 0.014, 0.18],
+        shape: Shape::Box,
+        colours: &[GREY, WHITE],
     },
 ];
 

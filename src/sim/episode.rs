@@ -1,6 +1,10 @@
 //! Episodes (SPEC sections 3 and 9): a room, its shuffle and the camera intrinsics, stored as
 //! `episode.json`, which determines the episode's frames completely. Splits have fixed seeds:
 //! train 80, val 20, test 20 room layouts (room types in turn), 50 episodes each.
+//!
+//! Version 2 adds openables (listed after the pickupables in `objects`, with openness in
+//! their poses), openness changes, and the observation knobs; version 1 files are still read
+//! (they have none of these).
 
 use super::catalog::{RoomType, Shape};
 use super::geometry::OrientedBox;
@@ -10,7 +14,9 @@ use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-pub const EPISODE_VERSION: u32 = 1;
+pub const EPISODE_VERSION: u32 = 2;
+/// The versions this build reads.
+const READS: [u32; 2] = [1, 2];
 /// Episodes per room layout (RoomR's).
 pub const EPISODES_PER_LAYOUT: usize = 50;
 
@@ -89,6 +95,9 @@ pub struct Pose {
     pub yaw: f64,
     pub size: [f64; 3],
     pub corners: [[f64; 3]; 8],
+    /// An openable's openness in [0, 1] (its box is the moving part's at that openness).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub openness: Option<f64>,
 }
 
 impl From<&OrientedBox> for Pose {
@@ -98,11 +107,20 @@ impl From<&OrientedBox> for Pose {
             yaw: b.yaw,
             size: b.size,
             corners: b.corners(),
+            openness: None,
         }
     }
 }
 
 impl Pose {
+    /// An openable's pose: its part's box at `openness`.
+    pub fn openable(b: &OrientedBox, openness: f64) -> Self {
+        Self {
+            openness: Some(openness),
+            ..Self::from(b)
+        }
+    }
+
     pub fn oriented_box(&self) -> OrientedBox {
         OrientedBox {
             center: self.center,
@@ -119,10 +137,69 @@ pub struct EpisodeObject {
     pub pickupable: bool,
     pub shape: Shape,
     pub colour: [f32; 3],
-    /// Index of the room surface it rests on in the goal state.
-    pub surface: usize,
+    /// A pickupable's room surface in the goal state.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface: Option<usize>,
+    /// An openable's index in the room's `openables`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub openable: Option<usize>,
     pub goal: Pose,
     pub start: Pose,
+}
+
+/// Standard deviations of the camera pose noise that perception is given (the renderer uses
+/// the true poses): position in metres (each axis), yaw and horizon in degrees.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PoseNoise {
+    pub position: f64,
+    pub yaw: f64,
+    pub horizon: f64,
+}
+
+impl PoseNoise {
+    pub fn is_zero(&self) -> bool {
+        self.position == 0.0 && self.yaw == 0.0 && self.horizon == 0.0
+    }
+}
+
+/// `POSITION,YAW,HORIZON`: three finite standard deviations >= 0 (metres, degrees, degrees).
+impl std::str::FromStr for PoseNoise {
+    type Err = String;
+
+    fn from_str(text: &str) -> std::result::Result<Self, String> {
+        let v: Vec<f64> = text
+            .split(',')
+            .map(|p| p.trim().parse::<f64>().map_err(|e| format!("{p:?}: {e}")))
+            .collect::<std::result::Result<_, _>>()?;
+        match v[..] {
+            [position, yaw, horizon] if v.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok(Self {
+                position,
+                yaw,
+                horizon,
+            }),
+            _ => Err(format!(
+                "{text:?}: expected three finite standard deviations >= 0, POSITION_M,YAW_DEG,HORIZON_DEG"
+            )),
+        }
+    }
+}
+
+/// Robustness knobs of the observations (SPEC section 3), off by default and recorded in
+/// episode.json, so that every command rendering the episode makes the same frames.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    /// Frames per stage: the first N of the coverage trajectory (an exploration budget).
+    pub frames_per_stage: usize,
+    pub pose_noise: PoseNoise,
+}
+
+impl Default for Observation {
+    fn default() -> Self {
+        Self {
+            frames_per_stage: super::frames::MAX_FRAMES,
+            pose_noise: PoseNoise::default(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -142,6 +219,11 @@ pub struct Episode {
     pub moved: Vec<usize>,
     /// Per moved object: whether it stayed on the same receptacle.
     pub same_receptacle: Vec<bool>,
+    /// Indices (into `objects`) of the openables whose openness the shuffle changed.
+    #[serde(default)]
+    pub opened: Vec<usize>,
+    #[serde(default)]
+    pub observation: Observation,
 }
 
 impl Episode {
@@ -162,7 +244,7 @@ impl Episode {
         };
         let seed = layout_seed * 1000 + index as u64;
         let s = shuffle(&room, seed);
-        let objects = room
+        let mut objects: Vec<EpisodeObject> = room
             .objects
             .iter()
             .zip(&s.start)
@@ -172,17 +254,38 @@ impl Episode {
                 pickupable: true,
                 shape: o.shape,
                 colour: o.colour,
-                surface: o.surface,
+                surface: Some(o.surface),
+                openable: None,
                 goal: Pose::from(&o.pose),
                 start: Pose::from(start),
             })
             .collect();
-        // The objects live in the episode's `objects` (goal and start poses); the stored room
-        // is the geometry alone.
-        let room = Room {
+        let first_openable = objects.len();
+        let mut per_category = std::collections::HashMap::new();
+        for (j, (op, &start)) in room.openables.iter().zip(&s.openness).enumerate() {
+            let n = per_category.entry(op.category.as_str()).or_insert(0usize);
+            objects.push(EpisodeObject {
+                name: format!("{}_{n}", op.category),
+                category: op.category.clone(),
+                pickupable: false,
+                shape: Shape::Box,
+                colour: op.colour,
+                surface: None,
+                openable: Some(j),
+                goal: Pose::openable(&op.outline_at(op.openness), op.openness),
+                start: Pose::openable(&op.outline_at(start), start),
+            });
+            *n += 1;
+        }
+        // The objects live in the episode's `objects` (goal and start poses, openness); the
+        // stored room is the geometry alone (`goal_room` puts them back).
+        let mut room = Room {
             objects: Vec::new(),
             ..room
         };
+        for o in &mut room.openables {
+            o.openness = 0.0;
+        }
         Self {
             version: EPISODE_VERSION,
             id: format!(
@@ -199,49 +302,93 @@ impl Episode {
             objects,
             moved: s.moved,
             same_receptacle: s.same_receptacle,
+            opened: s.opened.iter().map(|j| first_openable + j).collect(),
+            observation: Observation::default(),
         }
+    }
+
+    /// The pickupable objects' indices (all but the openables).
+    pub fn pickupables(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.objects.len()).filter(|&k| self.objects[k].pickupable)
+    }
+
+    /// Every openable's openness in `stage` (index: the room's openables).
+    pub fn openness(&self, stage: Stage) -> Vec<f64> {
+        let mut out = vec![0.0; self.room.openables.len()];
+        for o in &self.objects {
+            if let Some(j) = o.openable {
+                let pose = match stage {
+                    Stage::Walkthrough => &o.goal,
+                    Stage::Unshuffle => &o.start,
+                };
+                if let Some(v) = out.get_mut(j) {
+                    *v = pose.openness.unwrap_or(0.0);
+                }
+            }
+        }
+        out
+    }
+
+    /// Every change of the shuffle: the moved objects, then the openables it opened or closed.
+    pub fn changed(&self) -> impl Iterator<Item = usize> + '_ {
+        self.moved.iter().chain(&self.opened).copied()
     }
 
     /// Per moved object: whether it has at least `VISIBLE_PIXELS` pixels in the frames of
     /// both stages (`counts[stage][k]`: pixels of object k).
     pub fn moved_visible_in_both(&self, counts: [&[usize]; 2]) -> Vec<bool> {
+        self.seen_in_both(&self.moved, counts)
+    }
+
+    /// Per object of `which`: whether it has at least `VISIBLE_PIXELS` pixels in both stages.
+    pub fn seen_in_both(&self, which: &[usize], counts: [&[usize]; 2]) -> Vec<bool> {
         let min = super::frames::VISIBLE_PIXELS;
-        self.moved
+        which
             .iter()
             .map(|&k| counts[0][k] >= min && counts[1][k] >= min)
             .collect()
     }
 
-    /// The room with its objects in their goal poses.
+    /// The room with its pickupables in their goal poses and its openables at their goal
+    /// openness.
     pub fn goal_room(&self) -> Room {
         let mut room = self.room.clone();
         room.objects = self
             .objects
             .iter()
+            .filter(|o| o.pickupable)
             .map(|o| RoomObject {
                 name: o.name.clone(),
                 category: o.category.clone(),
                 shape: o.shape,
                 colour: o.colour,
                 pose: o.goal.oriented_box(),
-                surface: o.surface,
+                surface: o.surface.unwrap_or(0),
             })
             .collect();
+        for (o, v) in room
+            .openables
+            .iter_mut()
+            .zip(self.openness(Stage::Walkthrough))
+        {
+            o.openness = v;
+        }
         room
     }
 
-    /// The room with its objects in the poses of `stage`, and the stage's poses.
+    /// The scene of `stage`: its pickupables' poses and openables' openness.
     pub fn stage_scene(&self, stage: Stage) -> super::render::Scene {
         let room = self.goal_room();
         let poses: Vec<OrientedBox> = self
             .objects
             .iter()
+            .filter(|o| o.pickupable)
             .map(|o| match stage {
                 Stage::Walkthrough => o.goal.oriented_box(),
                 Stage::Unshuffle => o.start.oriented_box(),
             })
             .collect();
-        super::render::Scene::new(&room, &poses)
+        super::render::Scene::new(&room, &poses, &self.openness(stage))
     }
 
     pub fn write(&self, dir: &Path) -> Result<()> {
@@ -287,12 +434,30 @@ impl Episode {
             path: file.clone(),
             msg: format!("invalid episode: {err}"),
         })?;
-        if e.version != EPISODE_VERSION {
+        if !READS.contains(&e.version) {
             return Err(Error::Format {
                 path: file,
                 msg: format!(
-                    "episode version {} (this build reads {EPISODE_VERSION})",
+                    "episode version {} (this build reads versions {READS:?})",
                     e.version
+                ),
+            });
+        }
+        // Openables follow the pickupables, in the room's order: ids and scoring rely on it.
+        let first = e.objects.iter().take_while(|o| o.pickupable).count();
+        let openables_ok = e.objects[first..].iter().enumerate().all(|(j, o)| {
+            !o.pickupable
+                && o.openable == Some(j)
+                && o.goal.openness.is_some()
+                && o.start.openness.is_some()
+        }) && e.objects.len() - first == e.room.openables.len();
+        if !openables_ok {
+            return Err(Error::Format {
+                path: file,
+                msg: format!(
+                    "objects must list the {} pickupables first, then the room's {} openables in order, each with goal and start openness",
+                    first,
+                    e.room.openables.len()
                 ),
             });
         }
@@ -300,52 +465,235 @@ impl Episode {
     }
 }
 
-/// Statistics of a set of episodes (`unshuffle gen --stats`).
+/// Statistics of a set of episodes (`unshuffle gen --stats`), the figures benchmark v2 holds
+/// against RoomR's own episodes (`Stats::rows`).
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct Stats {
     pub episodes: usize,
+    /// Pickupable objects per room.
     pub objects_mean: f64,
     pub objects_min: usize,
     pub objects_max: usize,
+    pub openables_mean: f64,
+    /// Changes (moves and openness changes) per episode, and episodes with 1..=5 of them.
+    pub changes_mean: f64,
+    pub changes_histogram: [usize; 5],
     pub moves_mean: f64,
-    /// Episodes with 1..=5 moves.
-    pub moves_histogram: [usize; 5],
+    pub openness_changes_per_episode: f64,
+    pub episodes_with_openness_change: f64,
+    /// Moved objects whose smallest side is under `catalog::FLAT`.
+    pub flat_moved_share: f64,
+    /// Median distance between a moved object's goal and start centres, metres.
+    pub displacement_median: f64,
+    pub moves_under_half_metre: f64,
+    /// Moved objects whose yaw changed by more than 10 degrees.
+    pub yaw_changed_share: f64,
     pub same_receptacle_share: f64,
-    /// Moved objects with at least `frames::VISIBLE_PIXELS` pixels in both stages' frames,
-    /// over the episodes whose visibility was measured (`visibility_episodes`).
+    /// Flat objects (goal state) coloured within 0.15 (rgb distance) of their surface.
+    pub flat_low_contrast_share: f64,
+    /// Moved objects, and changed openables, with at least `frames::VISIBLE_PIXELS` pixels in
+    /// both stages' frames, over the episodes whose visibility was measured.
     pub visible_both_share: Option<f64>,
+    pub opened_visible_both_share: Option<f64>,
     pub visibility_episodes: usize,
 }
 
+/// One line of `gen --stats`: our figure beside RoomR's (data/2022 val / test) and the band
+/// benchmark v2 must keep.
+#[derive(Clone, Debug, Serialize)]
+pub struct StatRow {
+    pub statistic: &'static str,
+    pub ours: f64,
+    pub roomr: &'static str,
+    pub band: Option<[f64; 2]>,
+    pub within: Option<bool>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
+
 impl Stats {
-    /// The statistics of `episodes`; `visible[e]`, where given, says per moved object of
-    /// episode e whether it was seen in both stages.
+    /// The statistics of `episodes`; `visible[e]`, where given, says per changed object of
+    /// episode e (`Episode::changed`: moves, then openables) whether it was seen in both stages.
     pub fn of(episodes: &[Episode], visible: &[Vec<bool>]) -> Self {
+        use super::catalog::FLAT;
+        use super::geometry::angle_between_yaws;
         let n = episodes.len().max(1) as f64;
-        let counts: Vec<usize> = episodes.iter().map(|e| e.objects.len()).collect();
+        let share = |a: usize, b: usize| a as f64 / b.max(1) as f64;
+        let counts: Vec<usize> = episodes.iter().map(|e| e.pickupables().count()).collect();
         let mut hist = [0usize; 5];
+        let (mut moves, mut same, mut flat, mut under, mut turned) = (0, 0, 0, 0, 0);
+        let (mut openables, mut opened, mut with_opened) = (0, 0, 0);
+        let (mut flat_objects, mut low_contrast) = (0, 0);
+        let mut distances = Vec::new();
         for e in episodes {
-            hist[e.moved.len().clamp(1, 5) - 1] += 1;
+            let changes = e.moved.len() + e.opened.len();
+            hist[changes.clamp(1, 5) - 1] += 1;
+            moves += e.moved.len();
+            same += e.same_receptacle.iter().filter(|&&s| s).count();
+            openables += e.room.openables.len();
+            opened += e.opened.len();
+            with_opened += !e.opened.is_empty() as usize;
+            for &k in &e.moved {
+                let o = &e.objects[k];
+                let d = (0..3)
+                    .map(|a| (o.goal.center[a] - o.start.center[a]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                distances.push(d);
+                under += (d < 0.5) as usize;
+                flat += (o.goal.size.iter().copied().fold(f64::INFINITY, f64::min) < FLAT) as usize;
+                turned += (angle_between_yaws(o.goal.yaw, o.start.yaw) > 10.0) as usize;
+            }
+            for o in e.objects.iter().filter(|o| o.pickupable) {
+                let is_flat = o.goal.size.iter().copied().fold(f64::INFINITY, f64::min) < FLAT;
+                let Some(s) = o.surface.filter(|&s| is_flat && s < e.room.surfaces.len()) else {
+                    continue;
+                };
+                let c = e.room.surface_colour(s);
+                let dist = (0..3)
+                    .map(|a| (o.colour[a] - c[a]).powi(2))
+                    .sum::<f32>()
+                    .sqrt();
+                flat_objects += 1;
+                low_contrast += (dist <= 0.15) as usize;
+            }
         }
-        let moves: usize = episodes.iter().map(|e| e.moved.len()).sum();
-        let same: usize = episodes
-            .iter()
-            .map(|e| e.same_receptacle.iter().filter(|&&s| s).count())
-            .sum();
+        let changes: usize = hist.iter().enumerate().map(|(i, c)| (i + 1) * c).sum();
+        let seen = |part: &dyn Fn(&Episode) -> std::ops::Range<usize>| {
+            let (mut yes, mut all) = (0, 0);
+            for (e, v) in episodes.iter().zip(visible) {
+                for &b in &v[part(e)] {
+                    yes += b as usize;
+                    all += 1;
+                }
+            }
+            (!visible.is_empty() && all > 0).then(|| share(yes, all))
+        };
         Self {
             episodes: episodes.len(),
             objects_mean: counts.iter().sum::<usize>() as f64 / n,
             objects_min: counts.iter().copied().min().unwrap_or(0),
             objects_max: counts.iter().copied().max().unwrap_or(0),
+            openables_mean: openables as f64 / n,
+            changes_mean: changes as f64 / n,
+            changes_histogram: hist,
             moves_mean: moves as f64 / n,
-            moves_histogram: hist,
-            same_receptacle_share: same as f64 / moves.max(1) as f64,
-            visible_both_share: (!visible.is_empty()).then(|| {
-                let seen = visible.iter().flatten().filter(|&&v| v).count();
-                seen as f64 / visible.iter().map(Vec::len).sum::<usize>().max(1) as f64
-            }),
+            openness_changes_per_episode: opened as f64 / n,
+            episodes_with_openness_change: with_opened as f64 / n,
+            flat_moved_share: share(flat, moves),
+            displacement_median: median(distances),
+            moves_under_half_metre: share(under, moves),
+            yaw_changed_share: share(turned, moves),
+            same_receptacle_share: share(same, moves),
+            flat_low_contrast_share: share(low_contrast, flat_objects),
+            visible_both_share: seen(&|e| 0..e.moved.len()),
+            opened_visible_both_share: seen(&|e| e.moved.len()..e.moved.len() + e.opened.len()),
             visibility_episodes: visible.len(),
         }
+    }
+
+    /// The figures beside RoomR's (benchmark issue's table); bands for rooms, or for houses
+    /// only those that houses keep (objects and distances differ there by design).
+    pub fn rows(&self, houses: bool) -> Vec<StatRow> {
+        let row = |statistic, ours: f64, roomr, band: Option<[f64; 2]>| StatRow {
+            statistic,
+            ours,
+            roomr,
+            band,
+            within: band.map(|[lo, hi]| ours >= lo && ours <= hi),
+        };
+        let rooms = |band| (!houses).then_some(band);
+        let mut rows = vec![
+            row(
+                "pickupable objects per room, mean",
+                self.objects_mean,
+                "11.4 / 12.8 (7-20)",
+                rooms([11.0, 13.0]),
+            ),
+            row(
+                "pickupable objects per room, min",
+                self.objects_min as f64,
+                "7",
+                rooms([7.0, 20.0]),
+            ),
+            row(
+                "pickupable objects per room, max",
+                self.objects_max as f64,
+                "20",
+                rooms([7.0, 20.0]),
+            ),
+            row(
+                "openness changes per episode",
+                self.openness_changes_per_episode,
+                "0.475",
+                Some([0.4, 0.55]),
+            ),
+            row(
+                "episodes with an openness change",
+                self.episodes_with_openness_change,
+                "0.475",
+                Some([0.4, 0.55]),
+            ),
+            row(
+                "moved objects with smallest side < 3 cm",
+                self.flat_moved_share,
+                "0.41 / 0.37",
+                Some([0.35, 0.45]),
+            ),
+            row(
+                "displacement of a moved object, median (m)",
+                self.displacement_median,
+                "1.91 / 2.07",
+                rooms([1.8, 2.2]),
+            ),
+            row(
+                "moves under 0.5 m",
+                self.moves_under_half_metre,
+                "0.18 / 0.16",
+                rooms([0.13, 0.20]),
+            ),
+            row(
+                "moved objects turned by > 10 deg",
+                self.yaw_changed_share,
+                "0.53 / 0.65",
+                Some([0.5, 0.65]),
+            ),
+            row(
+                "flat objects within 0.15 rgb of their surface",
+                self.flat_low_contrast_share,
+                "-",
+                Some([0.25, 1.0]),
+            ),
+            row(
+                "changes per episode, mean (uniform 1-5)",
+                self.changes_mean,
+                "3.0",
+                Some([2.8, 3.2]),
+            ),
+        ];
+        if let Some(v) = self.visible_both_share {
+            rows.push(row(
+                "moved objects seen in both stages",
+                v,
+                "-",
+                Some([0.97, 1.0]),
+            ));
+        }
+        if let Some(v) = self.opened_visible_both_share {
+            rows.push(row("changed openables seen in both stages", v, "-", None));
+        }
+        rows
     }
 }
 
@@ -377,7 +725,11 @@ mod tests {
         e.write(&dir).unwrap();
         let back = Episode::read(&dir).unwrap();
         assert_eq!(back, e);
-        assert_eq!(back.goal_room().objects.len(), e.objects.len());
+        assert_eq!(back.goal_room().objects.len(), e.pickupables().count());
+        assert_eq!(
+            back.goal_room().goal_openness(),
+            e.openness(Stage::Walkthrough)
+        );
         std::fs::write(dir.join("episode.json"), "{}").unwrap();
         let err = Episode::read(&dir).unwrap_err().to_string();
         assert!(

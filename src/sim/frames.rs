@@ -4,8 +4,8 @@
 
 use super::episode::{Episode, Stage};
 use super::explore::trajectory;
-use super::render::render;
-use crate::bridge::random::{key_of, normal};
+use super::render::{render, CameraPose};
+use crate::bridge::random::{key_of, normal, normal_f64};
 use crate::error::{Error, Result};
 use crate::io::npy;
 use rayon::prelude::*;
@@ -36,10 +36,13 @@ impl Stage {
     }
 }
 
-/// Renders a stage; `depth_noise` adds N(0, sigma^2) metres to every returned depth (the
-/// paper's robustness test uses 0.01), drawn from Philox keyed by the episode's seed.
+/// Renders a stage: the first `observation.frames_per_stage` frames of the trajectory, with
+/// the observation's pose noise on the poses given out (not on the rendering); `depth_noise`
+/// adds N(0, sigma^2) metres to every returned depth (the paper's robustness test uses 0.01).
+/// Both noises are drawn from Philox keyed by the episode's seed.
 pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames {
-    let cams = trajectory(&e.goal_room(), MAX_FRAMES);
+    let mut cams = trajectory(&e.goal_room(), MAX_FRAMES);
+    cams.truncate(e.observation.frames_per_stage);
     let scene = e.stage_scene(stage);
     let (w, h) = (e.intrinsics.width as usize, e.intrinsics.height as usize);
     let mut out = StageFrames {
@@ -49,7 +52,11 @@ pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames 
         depth: Vec::with_capacity(cams.len() * w * h),
         rgb: Vec::with_capacity(cams.len() * w * h * 3),
         ids: Vec::with_capacity(cams.len() * w * h),
-        poses: cams.iter().map(|c| c.matrix()).collect(),
+        poses: cams
+            .iter()
+            .enumerate()
+            .map(|(f, c)| noisy_pose(e, stage, f, c).matrix())
+            .collect(),
     };
     for cam in &cams {
         let frame = render(&scene, &e.intrinsics, cam);
@@ -59,6 +66,22 @@ pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames 
     }
     add_depth_noise(&mut out, e, stage, depth_noise);
     out
+}
+
+/// Camera pose `cam` (frame `f` of `stage`) as perception is told it: with the episode's pose
+/// noise, Gaussian on position (metres), yaw and horizon (degrees).
+pub fn noisy_pose(e: &Episode, stage: Stage, f: usize, cam: &CameraPose) -> CameraPose {
+    let n = e.observation.pose_noise;
+    if n.is_zero() {
+        return *cam;
+    }
+    let key = key_of(e.seed);
+    let z = |c: u32| normal_f64([f as u32, stage as u32, c, 13], key);
+    CameraPose {
+        position: std::array::from_fn(|a| cam.position[a] + n.position * z(a as u32)),
+        yaw: cam.yaw + n.yaw * z(3),
+        horizon: cam.horizon + n.horizon * z(4),
+    }
 }
 
 /// Adds N(0, sigma^2) metres to every returned depth (kept above 1 mm), drawn from Philox

@@ -93,35 +93,57 @@ fn rectangles_overlap(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4], margin: f64) -> bool
     true
 }
 
-/// The angle between two yaw-only rotations in degrees, in [0, 180]: allenact's
-/// `angle_between_rotations`, 2 acos(|q1 . q2|), which for yaws is the wrapped yaw difference.
+/// The wrapped difference of two yaws in degrees, in [0, 180]: how far an object turned.
 pub fn angle_between_yaws(a: f64, b: f64) -> f64 {
     let half = ((a - b).to_radians() * 0.5).cos().abs().min(1.0);
     2.0 * half.acos().to_degrees()
 }
 
+/// allenact's `angle_between_rotations` for two yaw-only rotations, in "degrees" as that code
+/// computes them: (180 / (2 pi)) * |rotvec of the relative rotation|, which is half the
+/// wrapped yaw difference. The challenge's scoring uses this value, so we do.
+pub fn challenge_rotation_difference(a: f64, b: f64) -> f64 {
+    0.5 * angle_between_yaws(a, b)
+}
+
 /// Points per axis of the IoU's sampling grid.
 const GRID: usize = 13;
+/// Tolerance of "inside the goal box", metres, in goal's orthonormal frame (rearrange/utils.py).
+const INSIDE_TOLERANCE: f64 = 1e-3;
 
 /// The Rearrangement Challenge's approximate, asymmetric 3D IoU (rearrange/utils.py): sample a
 /// 13^3 grid at linspace(1/26, 25/26, 13) inside `cur`, count the fraction inside `goal` (in
-/// goal's corner-0 basis, tolerance 1e-3), I = vol(cur) fraction, IoU = I / (vol(goal) +
-/// vol(cur) - I). Centres within 1 cm and rotations within 10 degrees count as IoU 1.
+/// goal's corner-0 orthonormal frame: every coordinate > -1 mm and <= the edge length + 1 mm),
+/// I = vol(cur) fraction, IoU = I / (vol(goal) + vol(cur) - I). Centres within 1 cm and a
+/// rotation difference (allenact's, see `challenge_rotation_difference`) under 10 count as
+/// IoU 1.
 pub fn iou_box_3d(goal: &OrientedBox, cur: &OrientedBox) -> f64 {
     let dist = (0..3)
         .map(|i| (goal.center[i] - cur.center[i]).powi(2))
         .sum::<f64>()
         .sqrt();
-    if dist < 0.01 && angle_between_yaws(goal.yaw, cur.yaw) < 10.0 && goal.size == cur.size {
+    if dist < 0.01
+        && challenge_rotation_difference(goal.yaw, cur.yaw) < 10.0
+        && goal.size == cur.size
+    {
         return 1.0;
     }
     let (g, c) = (goal.corners(), cur.corners());
     let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
     let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let g_axes = [sub(g[1], g[0]), sub(g[2], g[0]), sub(g[4], g[0])];
+    // Goal's edges from corner 0: unit directions and lengths.
+    let g_axes: [([f64; 3], f64); 3] = [g[1], g[2], g[4]].map(|p| {
+        let e = sub(p, g[0]);
+        let len = dot(e, e).sqrt();
+        let unit = if len > 0.0 {
+            e.map(|v| v / len)
+        } else {
+            [0.0; 3]
+        };
+        (unit, len)
+    });
     let c_axes = [sub(c[1], c[0]), sub(c[2], c[0]), sub(c[4], c[0])];
     let at = |i: usize| (2 * i + 1) as f64 / (2 * GRID) as f64;
-    let tol = 1e-3;
     let mut inside = 0usize;
     for i in 0..GRID {
         for j in 0..GRID {
@@ -131,14 +153,9 @@ pub fn iou_box_3d(goal: &OrientedBox, cur: &OrientedBox) -> f64 {
                     c[0][d] + a * c_axes[0][d] + b * c_axes[1][d] + cc * c_axes[2][d]
                 });
                 let rel = sub(p, g[0]);
-                let within = g_axes.iter().all(|ax| {
-                    let len2 = dot(*ax, *ax);
-                    let u = if len2 > 0.0 {
-                        dot(rel, *ax) / len2
-                    } else {
-                        0.0
-                    };
-                    (-tol..=1.0 + tol).contains(&u)
+                let within = g_axes.iter().all(|&(unit, len)| {
+                    let u = dot(rel, unit);
+                    u > -INSIDE_TOLERANCE && u <= len + INSIDE_TOLERANCE
                 });
                 inside += within as usize;
             }
@@ -184,6 +201,62 @@ mod tests {
                 }
             ),
             1.0
+        );
+    }
+
+    /// The challenge's tolerance is 1 mm in metres, not a share of each edge (which would be
+    /// 0.06 mm for a 6 cm cube): a shift that puts a grid column of cur 0.9 mm past goal's face
+    /// keeps that column inside, 1.2 mm past does not.
+    #[test]
+    fn the_inside_tolerance_is_a_millimetre() {
+        let edge = 0.06;
+        let cube = |x: f64| OrientedBox {
+            center: [x, 0.03, 0.0],
+            yaw: 0.0,
+            size: [edge; 3],
+        };
+        // Column k of cur's grid lies (2k + 1) / 26 of an edge from cur's corner 0, so with
+        // cur shifted by s it is s + (2k + 1) / 26 edge from goal's corner 0.
+        let shift = |k: f64, past: f64| edge + past - (2.0 * k + 1.0) / 26.0 * edge;
+        let iou = |columns: f64| {
+            let i = columns / 13.0 * edge.powi(3);
+            i / (2.0 * edge.powi(3) - i)
+        };
+        // Columns 0..=9 inside; the shift (17 mm) is past the 1 cm shortcut.
+        let s1 = shift(9.0, 0.9e-3);
+        assert!(s1 > 0.01);
+        assert!((iou_box_3d(&cube(0.0), &cube(s1)) - iou(10.0)).abs() < 1e-12);
+        let s2 = shift(9.0, 1.2e-3);
+        assert!((iou_box_3d(&cube(0.0), &cube(s2)) - iou(9.0)).abs() < 1e-12);
+    }
+
+    /// allenact's rotation difference is half the yaw difference: 15 degrees of yaw with the
+    /// centres 5 mm apart counts as IoU 1 (7.5 < 10), 25 degrees does not.
+    #[test]
+    fn a_fifteen_degree_turn_within_a_centimetre_is_iou_one() {
+        let goal = OrientedBox {
+            center: [0.0, 0.05, 0.0],
+            yaw: 0.0,
+            size: [0.3, 0.1, 0.05],
+        };
+        let turned = |yaw: f64| OrientedBox {
+            center: [0.005, 0.05, 0.0],
+            yaw,
+            ..goal
+        };
+        assert!((challenge_rotation_difference(0.0, 15.0) - 7.5).abs() < 1e-9);
+        assert_eq!(iou_box_3d(&goal, &turned(15.0)), 1.0);
+        assert_eq!(iou_box_3d(&goal, &turned(-15.0)), 1.0);
+        assert!(iou_box_3d(&goal, &turned(25.0)) < 1.0);
+        // The turned box loses grid points at its ends, so without the shortcut it is < 1.
+        assert!(
+            iou_box_3d(
+                &goal,
+                &OrientedBox {
+                    center: [0.02, 0.05, 0.0],
+                    ..turned(15.0)
+                }
+            ) < 1.0
         );
     }
 

@@ -66,18 +66,25 @@ mod tests {
         })
     }
 
-    /// No object intersects another or a receptacle part, none floats (its bottom is its
-    /// surface's height and its footprint lies on the surface), all within the room.
+    /// No object intersects another, a receptacle part or an openable's parts (goal openness),
+    /// none floats (its bottom is its surface's height and its footprint lies on the surface as
+    /// that surface is at the goal openness), all within the room; openables sweep clear of
+    /// other pieces at every openness.
     #[test]
     fn every_generated_room_is_valid() {
         for (seed, room) in rooms() {
+            let max = if room.regions.len() > 1 { 24 } else { 20 };
             assert!(
-                (7..=24).contains(&room.objects.len()),
+                (7..=max).contains(&room.objects.len()),
                 "seed {seed}: {} objects",
                 room.objects.len()
             );
+            let openness = room.goal_openness();
+            let solids = room.solids_at(&openness);
             for (i, o) in room.objects.iter().enumerate() {
-                let s = &room.surfaces[o.surface];
+                let s = room
+                    .surface_at(o.surface, &openness)
+                    .unwrap_or_else(|| panic!("seed {seed}: {} on a closed surface", o.name));
                 let bottom = o.pose.y_range().0;
                 assert!(
                     (bottom - s.y()).abs() < 1e-9,
@@ -108,21 +115,16 @@ mod tests {
                         room.objects[j].name
                     );
                 }
-                for r in &room.receptacles {
-                    for part in &r.parts {
-                        assert!(
-                            !o.pose.intersects(part, 1e-6),
-                            "seed {seed}: {} inside a {:?}",
-                            o.name,
-                            r.kind
-                        );
-                    }
-                }
+                assert!(
+                    !solids.iter().any(|part| o.pose.intersects(part, 1e-6)),
+                    "seed {seed}: {} inside furniture",
+                    o.name
+                );
             }
             for (i, a) in room.receptacles.iter().enumerate() {
                 let region = &room.regions[a.region];
                 assert!(
-                    a.bounds
+                    a.swept()
                         .footprint()
                         .iter()
                         .all(|&p| region.contains(p, 0.0)),
@@ -130,15 +132,52 @@ mod tests {
                     a.kind
                 );
                 assert!(
-                    !room.walls.iter().any(|w| w.intersects(&a.bounds, 1e-6)),
+                    !room.walls.iter().any(|w| w.intersects(&a.swept(), 1e-6)),
                     "seed {seed}: a {:?} in a wall",
                     a.kind
                 );
                 for b in &room.receptacles[i + 1..] {
                     assert!(
-                        !a.bounds.intersects(&b.bounds, 1e-6),
+                        !a.swept().intersects(&b.swept(), 1e-6),
                         "seed {seed}: receptacles overlap"
                     );
+                }
+            }
+            // Every moving part, at every openness, stays inside its receptacle's sweep and
+            // clear of every other receptacle and of the objects that are not inside it.
+            for (j, op) in room.openables.iter().enumerate() {
+                let own = &room.receptacles[op.receptacle];
+                for o in [0.0, 0.5, 1.0] {
+                    for part in op.parts_at(o) {
+                        for (r, other) in room.receptacles.iter().enumerate() {
+                            if r != op.receptacle {
+                                assert!(
+                                    !other.parts.iter().any(|p| p.intersects(&part, 1e-6)),
+                                    "seed {seed}: openable {j} hits a {:?}",
+                                    other.kind
+                                );
+                            }
+                        }
+                        assert!(
+                            part.footprint().iter().all(|&p| {
+                                let s = own.swept();
+                                let (sn, cs) = s.yaw.to_radians().sin_cos();
+                                let (dx, dz) = (p[0] - s.center[0], p[1] - s.center[2]);
+                                let (lx, lz) = (dx * cs - dz * sn, dx * sn + dz * cs);
+                                lx.abs() <= 0.5 * s.size[0] + 0.03
+                                    && lz.abs() <= 0.5 * s.size[2] + 0.03
+                            }),
+                            "seed {seed}: openable {j} leaves its sweep at {o}"
+                        );
+                        for ob in &room.objects {
+                            let inside = room.surfaces[ob.surface].openable == Some(j);
+                            assert!(
+                                inside || !ob.pose.intersects(&part, 1e-6),
+                                "seed {seed}: openable {j} at {o} hits {}",
+                                ob.name
+                            );
+                        }
+                    }
                 }
             }
         }
@@ -172,36 +211,71 @@ mod tests {
         }
     }
 
+    /// 1-5 changes, uniform; at most one openness change, flipping an empty openable between
+    /// closed and at least half open; moves with IoU < 0.5 onto surfaces open in the start
+    /// state, interpenetrating nothing there.
     #[test]
-    fn every_accepted_shuffle_moves_1_to_5_objects_with_iou_below_half() {
+    fn every_accepted_shuffle_makes_1_to_5_changes_with_iou_below_half() {
+        use super::room::OPEN_ENOUGH;
         let mut counts = [0usize; 6];
+        let (mut opened, mut episodes) = (0usize, 0usize);
         for (seed, room) in rooms() {
-            let s = shuffle(&room, 77 + seed);
-            assert!(
-                (1..=5).contains(&s.moved.len()),
-                "seed {seed}: {} moves",
-                s.moved.len()
-            );
-            counts[s.moved.len()] += 1;
-            for (i, o) in room.objects.iter().enumerate() {
-                if s.moved.contains(&i) {
-                    assert!(
-                        iou_box_3d(&o.pose, &s.start[i]) < 0.5,
-                        "seed {seed}: move of {} too small",
-                        o.name
-                    );
-                } else {
-                    assert_eq!(o.pose, s.start[i]);
+            for k in 0..8u64 {
+                let s = shuffle(&room, 77 + 100 * seed + k);
+                let changes = s.moved.len() + s.opened.len();
+                assert!((1..=5).contains(&changes), "seed {seed}: {changes} changes");
+                counts[changes] += 1;
+                episodes += 1;
+                opened += s.opened.len();
+                assert!(s.opened.len() <= 1);
+                let goal = room.goal_openness();
+                for j in 0..goal.len() {
+                    if s.opened.contains(&j) {
+                        assert!((s.openness[j] - goal[j]).abs() >= OPEN_ENOUGH);
+                        assert!(s.openness[j] == 0.0 || s.openness[j] >= OPEN_ENOUGH);
+                        assert!(!room
+                            .objects
+                            .iter()
+                            .any(|o| room.surfaces[o.surface].openable == Some(j)));
+                    } else {
+                        assert_eq!(s.openness[j], goal[j]);
+                    }
                 }
-                for j in i + 1..room.objects.len() {
-                    assert!(
-                        !s.start[i].intersects(&s.start[j], 1e-6),
-                        "seed {seed}: shuffled objects intersect"
-                    );
+                let solids = room.solids_at(&s.openness);
+                for (i, o) in room.objects.iter().enumerate() {
+                    if s.moved.contains(&i) {
+                        assert!(
+                            iou_box_3d(&o.pose, &s.start[i]) < 0.5,
+                            "seed {seed}: move of {} too small",
+                            o.name
+                        );
+                        assert!(
+                            !solids.iter().any(|p| p.intersects(&s.start[i], 1e-6)),
+                            "seed {seed}: {} moved into furniture",
+                            o.name
+                        );
+                    } else {
+                        assert_eq!(o.pose, s.start[i]);
+                    }
+                    for j in i + 1..room.objects.len() {
+                        assert!(
+                            !s.start[i].intersects(&s.start[j], 1e-6),
+                            "seed {seed}: shuffled objects intersect"
+                        );
+                    }
                 }
             }
         }
-        assert!(counts[1..].iter().all(|&c| c > 0), "move counts {counts:?}");
+        assert!(
+            counts[1..].iter().all(|&c| c > episodes / 8),
+            "change counts {counts:?}"
+        );
+        // RoomR: 0.475 per episode (720 episodes here: +-0.04 at two sigma).
+        let rate = opened as f64 / episodes as f64;
+        assert!(
+            (0.4..=0.55).contains(&rate),
+            "openness changes per episode {rate}"
+        );
     }
 
     #[test]

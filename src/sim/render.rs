@@ -1,7 +1,8 @@
 //! The depth / rgb / object-id renderer (SPEC section 3): rays from a pinhole camera against
 //! the room's boxes and upright cylinders through a bounding-volume hierarchy, all cores.
 //! Depth is z-depth in metres (distance along the optical axis, as AI2-THOR's depth frames);
-//! ids are 0 for the room and its furniture, k for `objects[k-1]`.
+//! ids are 0 for the room and its furniture, k for `objects[k-1]`: the pickupables first, then
+//! the openables' moving parts (an episode's `objects` order).
 //!
 //! Camera frame: x right, y up, looking along +z. A camera pose is a position, a yaw (about +y,
 //! clockwise from above, as objects) and a horizon (degrees, positive looks down, as
@@ -265,9 +266,9 @@ pub struct Hit {
 }
 
 impl Scene {
-    /// The room's floor, walls and ceiling, its receptacles' parts, and object k (id k + 1) at
-    /// `poses[k]`.
-    pub fn new(room: &Room, poses: &[OrientedBox]) -> Self {
+    /// The room's floor, walls and ceiling, its receptacles' parts, pickupable k (id k + 1) at
+    /// `poses[k]`, and openable j (id poses.len() + j + 1) at `openness[j]`.
+    pub fn new(room: &Room, poses: &[OrientedBox], openness: &[f64]) -> Self {
         let mut prims: Vec<Primitive> = room
             .walls
             .iter()
@@ -282,6 +283,14 @@ impl Scene {
         }
         for (k, (o, pose)) in room.objects.iter().zip(poses).enumerate() {
             prims.push(Primitive::new(o.shape, *pose, o.colour, k as u32 + 1));
+        }
+        for (j, o) in room.openables.iter().enumerate() {
+            let id = (poses.len() + j) as u32 + 1;
+            let open = openness.get(j).copied().unwrap_or(0.0);
+            prims.extend(
+                o.parts_at(open)
+                    .map(|p| Primitive::new(Shape::Box, p, o.colour, id)),
+            );
         }
         let mut nodes = Vec::new();
         if !prims.is_empty() {
@@ -485,57 +494,87 @@ mod tests {
         }
     }
 
+    /// Every pixel with an id back-projects onto that id's solid: a pickupable, or one of an
+    /// openable's moving parts where that openness puts them; with every openable closed, half
+    /// open and fully open (the parts really move: depth and ids change between them).
     #[test]
     fn depth_pixels_back_project_onto_the_object_their_id_names() {
-        let e = Episode::generate(Split::Val, 2, 0, false, Intrinsics::with_fov(96, 96, 90.0));
+        // A kitchen: counters with drawers and doors, a fridge, a microwave.
+        let e = Episode::generate(Split::Val, 0, 0, false, Intrinsics::with_fov(96, 96, 90.0));
         let room = e.goal_room();
-        let poses: Vec<OrientedBox> = room.objects.iter().map(|o| o.pose).collect();
-        let scene = Scene::new(&room, &poses);
-        let intr = e.intrinsics;
-        let (mut checked, mut seen) = (0usize, std::collections::BTreeSet::new());
-        for cam in trajectory(&room, 64) {
-            let f = render(&scene, &intr, &cam);
-            assert_eq!(
-                f,
-                render(&scene, &intr, &cam),
-                "rendering is not deterministic"
-            );
-            for v in 0..intr.height as usize {
-                for u in 0..intr.width as usize {
-                    let i = v * intr.width as usize + u;
-                    let id = f.ids[i];
-                    if id == 0 {
-                        continue;
-                    }
-                    let dc = [
-                        (u as f64 + 0.5 - intr.cx) / intr.fx,
-                        -(v as f64 + 0.5 - intr.cy) / intr.fy,
-                        1.0,
-                    ];
-                    let d = cam.to_world(dc);
-                    let z = f.depth[i] as f64;
-                    let p = [
-                        cam.position[0] + z * d[0],
-                        cam.position[1] + z * d[1],
-                        cam.position[2] + z * d[2],
-                    ];
-                    let o = &room.objects[id as usize - 1];
-                    // f32 depth at ~3 m is good to 0.2 um; 2 mm is the geometry's own slack.
-                    assert!(
-                        on_surface(o.shape, &o.pose, p, 2e-3),
-                        "pixel ({u},{v}) of id {id} ({}) lands off its surface at {p:?}",
-                        o.name
-                    );
-                    checked += 1;
-                    seen.insert(id);
-                }
-            }
-        }
         assert!(
-            checked > 100 && seen.len() >= 3,
-            "only {checked} object pixels of {} objects seen",
-            seen.len()
+            room.openables.len() >= 6,
+            "{} openables",
+            room.openables.len()
         );
+        let poses: Vec<OrientedBox> = room.objects.iter().map(|o| o.pose).collect();
+        let n = poses.len();
+        let intr = e.intrinsics;
+        let cams = trajectory(&room, 64);
+        let mut frames_at = Vec::new();
+        for open in [0.0, 0.5, 1.0] {
+            let openness = vec![open; room.openables.len()];
+            let scene = Scene::new(&room, &poses, &openness);
+            let (mut checked, mut seen, mut openable_pixels) =
+                (0usize, std::collections::BTreeSet::new(), 0usize);
+            let mut frames = Vec::new();
+            for cam in &cams {
+                let f = render(&scene, &intr, cam);
+                assert_eq!(
+                    f,
+                    render(&scene, &intr, cam),
+                    "rendering is not deterministic"
+                );
+                for v in 0..intr.height as usize {
+                    for u in 0..intr.width as usize {
+                        let i = v * intr.width as usize + u;
+                        let id = f.ids[i] as usize;
+                        if id == 0 {
+                            continue;
+                        }
+                        let dc = [
+                            (u as f64 + 0.5 - intr.cx) / intr.fx,
+                            -(v as f64 + 0.5 - intr.cy) / intr.fy,
+                            1.0,
+                        ];
+                        let d = cam.to_world(dc);
+                        let z = f.depth[i] as f64;
+                        let p: [f64; 3] = std::array::from_fn(|a| cam.position[a] + z * d[a]);
+                        // f32 depth at ~3 m is good to 0.2 um; 2 mm is the geometry's slack.
+                        let on = if id <= n {
+                            let o = &room.objects[id - 1];
+                            on_surface(o.shape, &o.pose, p, 2e-3)
+                        } else {
+                            openable_pixels += 1;
+                            room.openables[id - n - 1]
+                                .parts_at(open)
+                                .any(|b| on_surface(Shape::Box, &b, p, 2e-3))
+                        };
+                        assert!(
+                            on,
+                            "open {open}: pixel ({u},{v}) of id {id} lands off it at {p:?}"
+                        );
+                        checked += 1;
+                        seen.insert(id);
+                    }
+                }
+                frames.push(f);
+            }
+            assert!(
+                checked > 100 && seen.len() >= 3 && openable_pixels > 100,
+                "open {open}: only {checked} object pixels ({openable_pixels} of openables) of {} objects seen",
+                seen.len()
+            );
+            frames_at.push(frames);
+        }
+        for k in 1..3 {
+            let changed = frames_at[0]
+                .iter()
+                .zip(&frames_at[k])
+                .map(|(a, b)| a.depth.iter().zip(&b.depth).filter(|(x, y)| x != y).count())
+                .sum::<usize>();
+            assert!(changed > 500, "opening changed only {changed} depth pixels");
+        }
     }
 
     #[test]

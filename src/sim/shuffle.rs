@@ -1,24 +1,73 @@
-//! Shuffles (SPEC section 3): 1-5 objects moved, uniform count; a move changes position and may
-//! change yaw, is accepted only if iou_box_3d(goal, new) < 0.5 and the new pose interpenetrates
-//! nothing; targets may be on the same receptacle or another one.
+//! Shuffles (SPEC section 3, version 2): 1-5 changes per episode, uniform count, each a move
+//! or an openness change, as RoomR's. About 47.5% of RoomR episodes hold one openness change
+//! and none holds two, so an episode gets one with that probability. A move changes position
+//! and may change yaw, is accepted only if iou_box_3d(goal, new) < 0.5 and the new pose
+//! interpenetrates nothing; most moves go to another receptacle anywhere in the room.
 
 use super::geometry::{iou_box_3d, OrientedBox};
-use super::room::{place_among, Room};
+use super::room::{place_among, Room, Surface, OPEN_ENOUGH};
 use super::Draw;
 
-/// The start pose of every object, and which objects moved (ascending).
+/// Probability of an openness change in an episode (RoomR: 0.475 per episode).
+const OPENNESS_CHANGE: f64 = 0.475;
+/// Probability that a move stays on its receptacle (RoomR: 16-18% of moves under 0.5 m; a
+/// move within a receptacle is often longer than that).
+const SAME_RECEPTACLE: f64 = 0.28;
+/// Probability that a move keeps the yaw (RoomR turns 53-65% of moved objects by > 10 deg).
+const KEEP_YAW: f64 = 0.4;
+
+/// The start state: every object's pose and every openable's openness, and what changed.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Shuffle {
     pub start: Vec<OrientedBox>,
+    /// Objects moved (ascending).
     pub moved: Vec<usize>,
     /// For each moved object, whether its new surface belongs to the same receptacle.
     pub same_receptacle: Vec<bool>,
+    /// Start openness of every openable.
+    pub openness: Vec<f64>,
+    /// Openables whose openness changed (ascending).
+    pub opened: Vec<usize>,
 }
 
 pub fn shuffle(room: &Room, seed: u64) -> Shuffle {
     let mut draw = Draw::new(seed, 2);
     let n = room.objects.len();
-    let count = (1 + draw.index(5)).min(n);
+    let changes = 1 + draw.index(5);
+    let mut openness = room.goal_openness();
+    let mut opened = Vec::new();
+    if draw.unit() < OPENNESS_CHANGE {
+        // A drawer or door holding nothing (its contents would ride along) flips between
+        // closed and open.
+        let empty: Vec<usize> = (0..room.openables.len())
+            .filter(|&j| {
+                !room
+                    .objects
+                    .iter()
+                    .any(|o| room.surfaces[o.surface].openable == Some(j))
+            })
+            .collect();
+        if !empty.is_empty() {
+            let j = empty[draw.index(empty.len())];
+            openness[j] = if openness[j] >= OPEN_ENOUGH {
+                0.0
+            } else {
+                draw.range(OPEN_ENOUGH, 1.0)
+            };
+            opened.push(j);
+        }
+    }
+    let count = (changes - opened.len()).min(n);
+    // Where a moved object may go: surfaces open in the start state, none inside the
+    // openable that changed (undoing that change would carry the object off).
+    let targets: Vec<Surface> = (0..room.surfaces.len())
+        .filter(|&i| {
+            room.surfaces[i]
+                .openable
+                .is_none_or(|j| !opened.contains(&j))
+        })
+        .filter_map(|i| room.surface_at(i, &openness))
+        .collect();
     let mut start: Vec<OrientedBox> = room.objects.iter().map(|o| o.pose).collect();
     let mut moved = Vec::new();
     let mut same = Vec::new();
@@ -31,33 +80,35 @@ pub fn shuffle(room: &Room, seed: u64) -> Shuffle {
         }
         let obj = &room.objects[i];
         let own = room.surfaces[obj.surface].receptacle;
-        let same_receptacle = draw.index(2) == 0;
-        let candidates: Vec<usize> = (0..room.surfaces.len())
-            .filter(|&s| (room.surfaces[s].receptacle == own) == same_receptacle)
+        let same_receptacle = draw.unit() < SAME_RECEPTACLE;
+        let candidates: Vec<&Surface> = targets
+            .iter()
+            .filter(|s| (s.receptacle == own) == same_receptacle)
             .collect();
         if candidates.is_empty() {
             continue;
         }
-        let surface = candidates[draw.index(candidates.len())];
-        let yaw = if draw.index(2) == 0 {
+        // Of two surfaces drawn, the nearer: moves are room-wide, but uniform targets in our
+        // largest rooms would go further than RoomR's (median 1.9-2.1 m).
+        let dist = |s: &Surface| {
+            (s.rect.center[0] - obj.pose.center[0]).hypot(s.rect.center[2] - obj.pose.center[2])
+        };
+        let (a, b) = (
+            candidates[draw.index(candidates.len())],
+            candidates[draw.index(candidates.len())],
+        );
+        let surface = if dist(a) <= dist(b) { a } else { b };
+        let yaw = if draw.unit() < KEEP_YAW {
             obj.pose.yaw
         } else {
             draw.range(0.0, 360.0)
         };
-        let others: Vec<OrientedBox> = start
+        let others = start
             .iter()
             .enumerate()
             .filter(|&(j, _)| j != i)
-            .map(|(_, p)| *p)
-            .collect();
-        if let Some(pose) = place_among(
-            room,
-            surface,
-            obj.pose.size,
-            yaw,
-            &mut draw,
-            &mut others.into_iter(),
-        ) {
+            .map(|(_, p)| *p);
+        if let Some(pose) = place_among(surface, obj.pose.size, yaw, &mut draw, others) {
             if iou_box_3d(&obj.pose, &pose) < 0.5 {
                 start[i] = pose;
                 moved.push(i);
@@ -71,5 +122,7 @@ pub fn shuffle(room: &Room, seed: u64) -> Shuffle {
         start,
         moved: order.iter().map(|&k| moved[k]).collect(),
         same_receptacle: order.iter().map(|&k| same[k]).collect(),
+        openness,
+        opened,
     }
 }
