@@ -143,6 +143,7 @@ fn one_move_episode(w: u32, h: u32, min_width: f64) -> (Episode, usize) {
                 }
             }
             e.moved = vec![k];
+            e.opened.clear();
             return (e, k);
         }
     }
@@ -267,8 +268,15 @@ fn moving_one_object_changes_exactly_its_two_footprints() {
 fn differencing_on_the_fallback_adapter_matches_native() {
     let Some(gpu) = fallback() else { return };
     let (e, _) = one_move_episode(48, 40, 0.0);
-    // A full shuffle this time: several objects moved.
-    let e = Episode::generate(Split::Val, e.layout, 0, false, e.intrinsics);
+    // A full shuffle this time: several objects moved, two of them at least 5 cm in every
+    // direction (flat ones are invisible to version 1's differencing).
+    let e = (0..50)
+        .map(|i| Episode::generate(Split::Val, e.layout, i, false, e.intrinsics))
+        .find(|e| {
+            let bulky = |k: &&usize| e.objects[**k].goal.size.iter().all(|&v| v >= 0.05);
+            e.moved.len() >= 3 && e.moved.iter().filter(bulky).count() >= 2
+        })
+        .expect("an episode of that layout moving two bulky objects");
     let frames = stages(&e);
     let p = DiffParams {
         voxel: 0.03,

@@ -370,4 +370,96 @@ mod tests {
         assert_eq!(x.end, start);
         assert_eq!(x.moves[0].object, None);
     }
+
+    /// An openness action restores the openable the shuffle changed (found from a point of
+    /// its goal-state part), after which the episode scores as if nothing of it changed; an
+    /// action far from every openable does nothing; closing a drawer carries its contents.
+    #[test]
+    fn openness_actions_are_executed_and_scored() {
+        use crate::sim::room::Motion;
+        let intr = Intrinsics::with_fov(64, 64, 90.0);
+        let e = (0..50)
+            .map(|i| Episode::generate(Split::Val, 0, i, false, intr))
+            .find(|e| !e.opened.is_empty() && !e.moved.is_empty())
+            .expect("an episode with a move and an openness change");
+        let k = e.opened[0];
+        let goal: Vec<Pose> = e.objects.iter().map(|o| o.goal.clone()).collect();
+        let start: Vec<Pose> = e.objects.iter().map(|o| o.start.clone()).collect();
+        let p = PlanParams::default();
+        let restore = OpennessAction {
+            at: e.objects[k].goal.center,
+            openness: e.objects[k].goal.openness.unwrap(),
+        };
+        let x = execute(&e, &[], &[restore], &p);
+        assert_eq!(x.opened[0].object, Some(k));
+        assert_eq!(x.end[k].openness, e.objects[k].goal.openness);
+        assert!((x.end[k].center[0] - goal[k].center[0]).abs() < 1e-9);
+        let left = score(&goal, &start, &start);
+        let fixed = score(&goal, &start, &x.end);
+        let n0 = (e.moved.len() + 1) as f64;
+        assert_eq!(left.misplaced, Some(1.0));
+        assert!(
+            (fixed.misplaced.unwrap() - (n0 - 1.0) / n0).abs() < 1e-12,
+            "{fixed:?}"
+        );
+        assert!((fixed.fixed_strict - 1.0 / n0).abs() < 1e-12);
+        // Nothing near: nothing happens.
+        let far = OpennessAction {
+            at: [-5.0, 0.0, -5.0],
+            openness: 1.0,
+        };
+        let x = execute(&e, &[], &[far], &p);
+        assert_eq!((x.opened[0].object, &x.end), (None, &start));
+        // A drawer holding an object, closed: the object rides in with it.
+        let (e, j, obj) = (0..20)
+            .flat_map(|layout| (0..3).map(move |i| (layout, i)))
+            .map(|(layout, i)| Episode::generate(Split::Train, layout, i, false, intr))
+            .find_map(|e| {
+                let room = e.goal_room();
+                room.objects
+                    .iter()
+                    .enumerate()
+                    .find_map(|(k, o)| {
+                        let j = room.surfaces[o.surface].openable?;
+                        matches!(room.openables[j].motion, Motion::Slide { .. })
+                            .then_some(j)
+                            .map(|j| (k, j))
+                    })
+                    .filter(|(k, _)| !e.moved.contains(k))
+                    .map(|(k, j)| (e.clone(), j, k))
+            })
+            .expect("an object resting in an open drawer");
+        let room = e.goal_room();
+        let Motion::Slide { direction, travel } = room.openables[j].motion else {
+            unreachable!()
+        };
+        let before = e.objects[obj].start.center;
+        let opened_to = room.openables[j].openness;
+        let close = OpennessAction {
+            at: room.openables[j].outline_at(opened_to).center,
+            openness: 0.0,
+        };
+        let x = execute(&e, &[], &[close], &p);
+        let d = e.pickupables().count() + j;
+        assert_eq!(x.opened[0].object, Some(d));
+        for a in 0..3 {
+            let want = before[a] - opened_to * travel * direction[a];
+            assert!(
+                (x.end[obj].center[a] - want).abs() < 1e-9,
+                "{a}: {} vs {want}",
+                x.end[obj].center[a]
+            );
+        }
+        // Closed away, it now counts as misplaced, and so does the drawer.
+        let m = score(&goal_of(&e), &start_of(&e), &x.end);
+        assert!(m.success == 0.0);
+    }
+
+    fn goal_of(e: &Episode) -> Vec<Pose> {
+        e.objects.iter().map(|o| o.goal.clone()).collect()
+    }
+
+    fn start_of(e: &Episode) -> Vec<Pose> {
+        e.objects.iter().map(|o| o.start.clone()).collect()
+    }
 }

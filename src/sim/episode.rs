@@ -738,4 +738,85 @@ mod tests {
         );
         std::fs::remove_dir_all(&dir).unwrap();
     }
+
+    /// The whole val and test splits of rooms (generation only: 4000 episodes a second) keep
+    /// every figure benchmark v2 holds against RoomR within its band; houses keep theirs.
+    #[test]
+    fn splits_keep_the_roomr_bands() {
+        let intr = Intrinsics::with_fov(32, 32, 90.0);
+        for (split, houses) in [
+            (Split::Val, false),
+            (Split::Test, false),
+            (Split::Val, true),
+        ] {
+            let episodes: Vec<Episode> = (0..split.layouts() * EPISODES_PER_LAYOUT)
+                .map(|i| {
+                    Episode::generate(
+                        split,
+                        i % split.layouts(),
+                        i / split.layouts(),
+                        houses,
+                        intr,
+                    )
+                })
+                .collect();
+            let stats = Stats::of(&episodes, &[]);
+            for r in stats.rows(houses) {
+                assert!(
+                    r.within != Some(false),
+                    "{split:?} houses {houses}: {} = {} outside {:?}",
+                    r.statistic,
+                    r.ours,
+                    r.band
+                );
+            }
+            // Uniform 1-5 changes: each count within 25% of a fifth.
+            for c in stats.changes_histogram {
+                assert!(
+                    (150..=250).contains(&c),
+                    "{split:?}: {:?}",
+                    stats.changes_histogram
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn pose_noise_parses_and_refuses_bad_values() {
+        let n: PoseNoise = "0.05,2,1.5".parse().unwrap();
+        assert_eq!((n.position, n.yaw, n.horizon), (0.05, 2.0, 1.5));
+        for bad in ["0.05,2", "a,1,1", "-1,0,0", "inf,0,0", "1,2,3,4"] {
+            assert!(bad.parse::<PoseNoise>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn unknown_versions_are_refused_and_version_1_is_read() {
+        let dir = std::env::temp_dir().join(format!("unshuffle-version-{}", std::process::id()));
+        let mut e = Episode::generate(Split::Val, 1, 0, false, Intrinsics::with_fov(32, 32, 90.0));
+        e.version = 3;
+        e.write(&dir).unwrap();
+        let err = Episode::read(&dir).unwrap_err().to_string();
+        assert!(
+            err.contains("episode version 3") && err.contains("episode.json"),
+            "{err}"
+        );
+        // A version 1 file: no openables, no observation knobs, every object pickupable.
+        let mut v1 = e.clone();
+        v1.version = 1;
+        v1.objects.retain(|o| o.pickupable);
+        v1.room.openables.clear();
+        for s in &mut v1.room.surfaces {
+            s.openable = None;
+        }
+        v1.opened.clear();
+        let mut json = serde_json::to_value(&v1).unwrap();
+        json.as_object_mut().unwrap().remove("observation");
+        json.as_object_mut().unwrap().remove("opened");
+        std::fs::write(dir.join("episode.json"), json.to_string()).unwrap();
+        let back = Episode::read(&dir).unwrap();
+        assert_eq!(back.observation, Observation::default());
+        assert!(back.room.openables.is_empty() && back.opened.is_empty());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -229,4 +229,41 @@ mod tests {
         assert!(head.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
+
+    /// The exploration budget keeps the trajectory's first N frames; pose noise changes the
+    /// poses given out (deterministically) and nothing that was rendered.
+    #[test]
+    fn observation_knobs_cut_frames_and_perturb_only_the_poses() {
+        use crate::sim::episode::{Observation, PoseNoise};
+        let mut e = Episode::generate(Split::Val, 2, 1, false, Intrinsics::with_fov(32, 24, 90.0));
+        let full = render_stage(&e, Stage::Walkthrough, 0.0);
+        e.observation = Observation {
+            frames_per_stage: 16,
+            pose_noise: PoseNoise::default(),
+        };
+        let cut = render_stage(&e, Stage::Walkthrough, 0.0);
+        assert_eq!(cut.frames, 16);
+        let px = 32 * 24;
+        assert_eq!(cut.depth[..], full.depth[..16 * px]);
+        assert_eq!(cut.poses[..], full.poses[..16]);
+        e.observation.pose_noise = "0.05,2,1".parse().unwrap();
+        let noisy = render_stage(&e, Stage::Walkthrough, 0.0);
+        assert_eq!(noisy, render_stage(&e, Stage::Walkthrough, 0.0));
+        assert_eq!(
+            (noisy.depth.clone(), noisy.ids.clone()),
+            (cut.depth.clone(), cut.ids.clone())
+        );
+        let moved: Vec<f32> = noisy
+            .poses
+            .iter()
+            .zip(&cut.poses)
+            .map(|(a, b)| ((a[0][3] - b[0][3]).powi(2) + (a[2][3] - b[2][3]).powi(2)).sqrt())
+            .collect();
+        let mean = moved.iter().sum::<f32>() / moved.len() as f32;
+        // Two axes of sigma 5 cm: a mean offset of sigma sqrt(pi / 2) = 6.3 cm.
+        assert!((0.03..0.1).contains(&mean), "mean offset {mean}");
+        // The other stage's noise is its own.
+        let other = render_stage(&e, Stage::Unshuffle, 0.0);
+        assert_ne!(other.poses, noisy.poses);
+    }
 }

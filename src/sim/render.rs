@@ -204,9 +204,21 @@ const FLOOR: [f32; 3] = [0.6, 0.5, 0.4];
 const CEILING: [f32; 3] = [0.95, 0.95, 0.95];
 const WALL: [f32; 3] = [0.85, 0.83, 0.78];
 
+/// Largest leaf the hierarchy keeps, and the cost of visiting a node relative to testing one
+/// primitive (surface-area heuristic).
 const LEAF: usize = 4;
+const TRAVERSAL_COST: f64 = 1.0;
 
-fn build(prims: &mut [Primitive], offset: usize, nodes: &mut Vec<Node>) -> usize {
+fn half_area(lo: &[f64; 3], hi: &[f64; 3]) -> f64 {
+    let e = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
+}
+
+/// Builds the subtree over `prims` (placed from `offset`) and returns its node index. Splits
+/// where the surface-area heuristic is cheapest, over the primitives sorted by centre along
+/// each axis: a room's furniture is many small boxes (drawer trays, doors) beside a few large
+/// ones, which a median split handles poorly.
+fn build(prims: &mut [Primitive], offset: usize, depth: usize, nodes: &mut Vec<Node>) -> usize {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in prims.iter() {
@@ -223,19 +235,52 @@ fn build(prims: &mut [Primitive], offset: usize, nodes: &mut Vec<Node>) -> usize
         count: prims.len(),
         right: 0,
     });
-    if prims.len() > LEAF {
-        let axis = (0..3)
-            .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
-            .unwrap_or(0);
-        prims.sort_by(|p, q| (p.lo[axis] + p.hi[axis]).total_cmp(&(q.lo[axis] + q.hi[axis])));
-        let mid = prims.len() / 2;
-        let (left, right) = prims.split_at_mut(mid);
-        let l = build(left, offset, nodes);
-        let r = build(right, offset + mid, nodes);
-        nodes[index].start = l;
-        nodes[index].right = r;
-        nodes[index].count = 0;
+    let n = prims.len();
+    if n <= 2 {
+        return index;
     }
+    let centre = |p: &Primitive, axis: usize| p.lo[axis] + p.hi[axis];
+    // The cheapest (cost, axis, split) over the three axes.
+    let mut best: Option<(f64, usize, usize)> = None;
+    let mut right_area = vec![0.0; n];
+    for axis in 0..3 {
+        prims.sort_by(|p, q| centre(p, axis).total_cmp(&centre(q, axis)));
+        let (mut rlo, mut rhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for i in (1..n).rev() {
+            for a in 0..3 {
+                rlo[a] = rlo[a].min(prims[i].lo[a]);
+                rhi[a] = rhi[a].max(prims[i].hi[a]);
+            }
+            right_area[i] = half_area(&rlo, &rhi);
+        }
+        let (mut llo, mut lhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for i in 1..n {
+            for a in 0..3 {
+                llo[a] = llo[a].min(prims[i - 1].lo[a]);
+                lhi[a] = lhi[a].max(prims[i - 1].hi[a]);
+            }
+            let cost = half_area(&llo, &lhi) * i as f64 + right_area[i] * (n - i) as f64;
+            if best.is_none_or(|(c, _, _)| cost < c) {
+                best = Some((cost, axis, i));
+            }
+        }
+    }
+    let area = half_area(&lo, &hi).max(1e-12);
+    let Some((cost, axis, mid)) = best else {
+        return index;
+    };
+    if n <= LEAF && TRAVERSAL_COST + cost / area >= n as f64 {
+        return index;
+    }
+    // Deep down (the traversal stack holds 64), halve instead.
+    let mid = if depth >= 40 { n / 2 } else { mid };
+    prims.sort_by(|p, q| centre(p, axis).total_cmp(&centre(q, axis)));
+    let (left, right) = prims.split_at_mut(mid);
+    let l = build(left, offset, depth + 1, nodes);
+    let r = build(right, offset + mid, depth + 1, nodes);
+    nodes[index].start = l;
+    nodes[index].right = r;
+    nodes[index].count = 0;
     index
 }
 
@@ -294,7 +339,7 @@ impl Scene {
         }
         let mut nodes = Vec::new();
         if !prims.is_empty() {
-            build(&mut prims, 0, &mut nodes);
+            build(&mut prims, 0, 0, &mut nodes);
         }
         Self {
             shell_hi: [room.size[0], WALL_HEIGHT, room.size[1]],

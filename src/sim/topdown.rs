@@ -1,5 +1,7 @@
 //! `unshuffle show`: a room seen from above, with the goal and shuffled poses of the moved
-//! objects and arrows from where each object is now to where it belongs.
+//! objects and arrows from where each object is now to where it belongs; openables drawn
+//! where their parts are in the shuffled state, those the shuffle opened or closed outlined
+//! in red (start) and green (goal).
 
 use super::episode::Episode;
 use crate::error::Result;
@@ -48,6 +50,21 @@ pub fn draw(episode: &Episode, path: &Path) -> Result<()> {
         c.outline(&fp, [90, 90, 90]);
     }
     for (i, o) in episode.objects.iter().enumerate() {
+        if o.openable.is_none() {
+            continue;
+        }
+        let changed = episode.opened.contains(&i);
+        let start = o.start.oriented_box().footprint().map(px);
+        c.fill_convex(&start, rgb(o.colour));
+        c.outline(&start, if changed { [220, 0, 0] } else { [90, 90, 90] });
+        if changed {
+            c.outline(&o.goal.oriented_box().footprint().map(px), [0, 160, 0]);
+        }
+    }
+    for (i, o) in episode.objects.iter().enumerate() {
+        if o.openable.is_some() {
+            continue;
+        }
         let moved = episode.moved.contains(&i);
         let goal = o.goal.oriented_box().footprint().map(px);
         c.fill_convex(&goal, rgb(o.colour));
