@@ -72,7 +72,18 @@ mod tests {
     /// other pieces at every openness.
     #[test]
     fn every_generated_room_is_valid() {
+        let (mut flat, mut in_openables) = (0usize, 0usize);
         for (seed, room) in rooms() {
+            flat += room
+                .objects
+                .iter()
+                .filter(|o| super::room::is_flat(o.pose.size))
+                .count();
+            in_openables += room
+                .objects
+                .iter()
+                .filter(|o| room.surfaces[o.surface].openable.is_some())
+                .count();
             let max = if room.regions.len() > 1 { 24 } else { 20 };
             assert!(
                 (7..=max).contains(&room.objects.len()),
@@ -181,6 +192,12 @@ mod tests {
                 }
             }
         }
+        // The checks above covered many flat objects (cards, pens, cutlery) and objects
+        // inside drawers, cabinets and fridges.
+        assert!(
+            flat > 200 && in_openables > 20,
+            "{flat} flat, {in_openables} inside openables"
+        );
     }
 
     /// In a house the agent can walk (0.25 m grid, 4-neighbour steps) within the largest

@@ -83,7 +83,7 @@ pub fn shuffle(room: &Room, seed: u64) -> Shuffle {
         let same_receptacle = draw.unit() < SAME_RECEPTACLE;
         let candidates: Vec<&Surface> = targets
             .iter()
-            .filter(|s| (s.receptacle == own) == same_receptacle)
+            .filter(|s| (s.receptacle == own) == same_receptacle && room.in_view(s, obj.pose.size))
             .collect();
         if candidates.is_empty() {
             continue;
