@@ -687,7 +687,7 @@ impl Stats {
                 "moved objects seen in both stages",
                 v,
                 "-",
-                Some([0.97, 1.0]),
+                rooms([0.97, 1.0]),
             ));
         }
         if let Some(v) = self.opened_visible_both_share {

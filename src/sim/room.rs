@@ -257,8 +257,9 @@ impl Room {
     /// Whether an object of `size` resting on `s` stays in the agent's view (the camera looks
     /// 30 degrees down from 1.58 m): nothing on a door compartment's floor under 30 cm (deep
     /// in the dark under a counter); nothing flat behind a door, under a shelf board, below
-    /// 30 cm or above 1 m (all seen edge-on or hidden by a tray's walls); nothing under 8 cm tall above 1.3 m. Goal placements and
-    /// shuffle targets keep to these, so that 97% of moved objects are seen in both stages.
+    /// 30 cm or above 1 m (all seen edge-on or hidden by a tray's walls); nothing under 8 cm
+    /// tall above 1.3 m. Goal placements and shuffle targets keep to these, so that 97% of
+    /// moved objects are seen in both stages.
     pub fn in_view(&self, s: &Surface, size: [f64; 3]) -> bool {
         let behind_door = s
             .openable
