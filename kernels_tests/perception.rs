@@ -281,6 +281,7 @@ fn differencing_on_the_fallback_adapter_matches_native() {
     let p = DiffParams {
         voxel: 0.03,
         margin: 0.05,
+        ..DiffParams::default()
     };
     let run = |dev: &Device| {
         let fused = frames

@@ -28,6 +28,7 @@ fn small_run() -> EvalConfig {
             diff: DiffParams {
                 voxel: 0.02,
                 margin: 0.05,
+                ..DiffParams::default()
             },
             ..Settings::default()
         },

@@ -13,7 +13,7 @@ use unshuffle::io::{
     tokens::{TokenBatch, TokenDataset, TOKEN},
 };
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
-use unshuffle::perception::difference::DiffParams;
+use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{EmBatch, EmParams};
 use unshuffle::perception::pipeline::{perceive, tokens, Settings};
 use unshuffle::sim::episode::{
@@ -50,10 +50,21 @@ struct PerceptionArgs {
     /// How much farther the other stage must have seen through a point, metres.
     #[arg(long, default_value_t = 0.05)]
     margin: f32,
+    /// Differencing rule: v1 (voxel neighbourhood and free space) or v2 (projection into the
+    /// other stage's frames: free space, or the same place in another colour).
+    #[arg(long, value_enum, default_value_t = Rule::V1)]
+    rule: Rule,
+    /// v2: the margin grows by this much per metre of range.
+    #[arg(long, default_value_t = 0.0)]
+    margin_per_metre: f32,
+    /// v2: rgb distance (0..1 a channel) from which the same place counts as changed.
+    #[arg(long, default_value_t = DiffParams::default().colour)]
+    colour: f32,
     /// Components with fewer points are noise.
     #[arg(long, default_value_t = Settings::default().min_points)]
     min_points: usize,
-    /// Gaussian depth noise added to the frames, metres (the paper's test uses 0.01).
+    /// Gaussian depth noise added to the frames, metres (the paper's test uses 0.01); v2's
+    /// margins grow by three of it.
     #[arg(long, default_value_t = 0.0)]
     depth_noise: f64,
 }
@@ -64,6 +75,10 @@ impl PerceptionArgs {
             diff: DiffParams {
                 voxel: self.voxel,
                 margin: self.margin,
+                rule: self.rule,
+                margin_per_metre: self.margin_per_metre,
+                depth_noise: self.depth_noise as f32,
+                colour: self.colour,
             },
             min_points: self.min_points,
             em: EmParams::default(),
@@ -799,6 +814,9 @@ fn run(cli: Cli) -> CliResult {
                 perception: PerceptionArgs {
                     voxel: 0.02,
                     margin: 0.05,
+                    rule: Rule::V1,
+                    margin_per_metre: 0.0,
+                    colour: DiffParams::default().colour,
                     min_points: Settings::default().min_points,
                     depth_noise: 0.0,
                 },

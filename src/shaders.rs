@@ -27,6 +27,7 @@ pub static TOKENS: Shader = shader!("tokens");
 pub static POINTER: Shader = shader!("pointer");
 pub static FUSE: Shader = shader!("fuse");
 pub static VOXEL: Shader = shader!("voxel");
+pub static PROJECT: Shader = shader!("project");
 pub static GMM: Shader = shader!("gmm");
 
 /// Every program the engine compiles.
@@ -43,6 +44,7 @@ pub static ALL: &[&Shader] = &[
     &POINTER,
     &FUSE,
     &VOXEL,
+    &PROJECT,
     &GMM,
 ];
 

@@ -86,7 +86,8 @@ pub fn normal(counter: [u32; 4], key: [u32; 2]) -> f32 {
     (-2.0 * ln_poly(uniform01(r[0]))).sqrt() * cos_2pi_poly(uniform01(r[1]))
 }
 
-/// The same normal from the same two words in f64 with libm's ln and cos (tests' reference).
+/// The same normal from the same two words in f64 with libm's ln and cos (the tests' reference,
+/// and the host's draws where f32 is not needed, e.g. camera pose noise).
 pub fn normal_f64(counter: [u32; 4], key: [u32; 2]) -> f64 {
     let r = philox4x32_10(counter, key);
     let (u0, u1) = (uniform01(r[0]) as f64, uniform01(r[1]) as f64);

@@ -36,12 +36,14 @@ pub fn energy(goal: &OrientedBox, cur: &OrientedBox) -> f64 {
     0.5 * iou_energy + 0.5 * pos
 }
 
-/// D(goal, cur) of any object: an openable's (a pose with openness) is 1 when its openness is
-/// off by more than 0.2, else 0; a pickupable's is `energy` of its boxes.
+/// D(goal, cur) of any object: an openable's (poses with openness) is 1 when its openness is
+/// off by more than 0.2, else 0; a pickupable's is `energy` of its boxes; a pose that is one
+/// kind in the goal and the other now is a broken object, 1.
 pub fn object_energy(goal: &Pose, cur: &Pose) -> f64 {
     match (goal.openness, cur.openness) {
         (Some(a), Some(b)) => ((a - b).abs() > OPEN_TOLERANCE) as u8 as f64,
-        _ => energy(&goal.oriented_box(), &cur.oriented_box()),
+        (None, None) => energy(&goal.oriented_box(), &cur.oriented_box()),
+        _ => 1.0,
     }
 }
 
@@ -60,6 +62,10 @@ pub struct EpisodeMetrics {
 /// Scores an episode from every object's goal, start and end poses, pickupables and
 /// openables alike (RoomR counts both in every metric).
 pub fn score(goal: &[Pose], start: &[Pose], end: &[Pose]) -> EpisodeMetrics {
+    assert!(
+        goal.len() == start.len() && goal.len() == end.len(),
+        "every object needs a goal, start and end pose"
+    );
     let s: Vec<f64> = goal
         .iter()
         .zip(start)

@@ -190,8 +190,8 @@ pub fn execute(
                 };
                 for k in e.pickupables() {
                     if inside(&poses[k]) {
-                        for ax in 0..3 {
-                            poses[k].center[ax] += shift * direction[ax];
+                        for (c, d) in poses[k].center.iter_mut().zip(direction) {
+                            *c += shift * d;
                         }
                     }
                 }

@@ -1,7 +1,16 @@
-//! Voxel differencing (SPEC section 4; `shaders/voxel.wgsl` and its native twin): the points of
-//! each stage that the other stage does not explain. One dense occupancy bitset per stage over
-//! a grid covering both stages' bounds (one bit a voxel: a house at 5 cm is a few hundred KB, so
-//! the grid never needs chunking); the dense points are chunked under the binding limit.
+//! Differencing (SPEC section 4): the points of each stage that the other stage does not
+//! explain, with a native twin for each kernel.
+//! - Version 1 (`shaders/voxel.wgsl`): one dense occupancy bitset per stage over a grid covering
+//!   both stages' bounds (one bit a voxel: a house at 5 cm is a few hundred KB, so the grid
+//!   never needs chunking); a point is changed when the other stage has no point near it and
+//!   saw through it. It loses whatever lies within a voxel or two of the surface under it.
+//! - Version 2 (`shaders/project.wgsl`): every point is projected into the other stage's
+//!   frames; changed when a frame saw through it, or when the nearest-pose frame saw the same
+//!   place at the same depth in another colour (a credit card on a table), with margins that
+//!   grow with range and depth noise. Colour changes carry the depth gap that tells an object
+//!   lying on a surface from the surface it revealed (`perception::pipeline` drops the latter).
+//!
+//! The dense points are chunked under the binding limit.
 
 use super::fuse::{dot4, valid_depth, Bounds, Fused};
 use crate::backend::Device;
@@ -17,6 +26,20 @@ static OCCUPY: Kernel = Kernel {
     entry: "occupy",
     bindings: &[Access::Read, Access::ReadWrite],
 };
+static PROJECT: Kernel = Kernel {
+    shader: &shaders::PROJECT,
+    entry: "project",
+    bindings: &[
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+    ],
+};
 static DIFFERENCE: Kernel = Kernel {
     shader: &shaders::VOXEL,
     entry: "difference",
@@ -30,13 +53,51 @@ static DIFFERENCE: Kernel = Kernel {
     ],
 };
 
-/// Differencing parameters (SPEC section 4 defaults).
+/// Which rule decides that a point changed.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Rule {
+    /// Version 1: no point of the other stage in the 27 voxels around, and seen through.
+    #[default]
+    V1,
+    /// Version 2: projected into the other stage's frames, seen through or recoloured.
+    V2,
+}
+
+/// Differencing parameters (SPEC section 4 defaults). Fields after `margin` are version 2's
+/// (absent from the settings of token sets made before it: serde defaults).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DiffParams {
-    /// Voxel edge, metres.
+    /// Voxel edge, metres (version 1's occupancy; components use it in both).
     pub voxel: f32,
-    /// How much farther the other stage must have seen through a point, metres.
+    /// How much farther the other stage must have seen through a point, metres (version 2:
+    /// at zero range; also the half-width of "the same place").
     pub margin: f32,
+    #[serde(default)]
+    pub rule: Rule,
+    /// Version 2: the margin grows by this much per metre of camera depth.
+    #[serde(default)]
+    pub margin_per_metre: f32,
+    /// Version 2: the standard deviation of the depth noise; three of it join the margin.
+    #[serde(default)]
+    pub depth_noise: f32,
+    /// Version 2: rgb distance (0..1 a channel) above which the same place counts as changed.
+    #[serde(default = "default_colour")]
+    pub colour: f32,
+}
+
+fn default_colour() -> f32 {
+    0.02
 }
 
 impl Default for DiffParams {
@@ -44,8 +105,50 @@ impl Default for DiffParams {
         Self {
             voxel: 0.05,
             margin: 0.05,
+            rule: Rule::V1,
+            margin_per_metre: 0.0,
+            depth_noise: 0.0,
+            colour: default_colour(),
         }
     }
+}
+
+impl DiffParams {
+    /// Version 2's margin at zero range: the base plus three standard deviations of noise.
+    pub fn base_margin(&self) -> f32 {
+        self.margin + 3.0 * self.depth_noise
+    }
+}
+
+/// How close (metres, and cosine of the angle between viewing directions) the other stage's
+/// camera must be to a frame's for version 2's colour test to compare the two.
+const SAME_VIEW_DISTANCE: f32 = 0.3;
+const SAME_VIEW_COS: f32 = 0.966;
+/// `nearest` of a frame without a frame of the other stage close enough.
+const NO_FRAME: u32 = u32::MAX;
+
+/// For each camera of `a`, the camera of `b` nearest in position that looks the same way
+/// (within `SAME_VIEW_DISTANCE` and about 15 degrees), or `NO_FRAME`.
+pub fn nearest_views(a: &[super::fuse::Camera], b: &[super::fuse::Camera]) -> Vec<u32> {
+    a.iter()
+        .map(|ca| {
+            let dist = |cb: &super::fuse::Camera| {
+                (0..3)
+                    .map(|k| (ca.centre[k] - cb.centre[k]).powi(2))
+                    .sum::<f32>()
+                    .sqrt()
+            };
+            b.iter()
+                .enumerate()
+                .filter(|(_, cb)| {
+                    dist(cb) <= SAME_VIEW_DISTANCE
+                        && (0..3).map(|k| ca.forward[k] * cb.forward[k]).sum::<f32>()
+                            >= SAME_VIEW_COS
+                })
+                .min_by(|x, y| dist(x.1).total_cmp(&dist(y.1)))
+                .map_or(NO_FRAME, |(i, _)| i as u32)
+        })
+        .collect()
 }
 
 /// The voxel grid: voxel of x is floor(x * inv_voxel) - origin, linear index (x * ny + y) * nz
@@ -122,7 +225,13 @@ pub struct Change {
     pub grid: Grid,
     pub index: [Vec<u32>; 2],
     pub xyz: [Vec<[f32; 3]>; 2],
+    /// Per changed point: `SEEN_THROUGH` when the other stage saw through it, else (version 2's
+    /// colour changes) the other stage's depth at the same place minus the point's.
+    pub gap: [Vec<f32>; 2],
 }
+
+/// The gap of a point that the other stage saw through.
+pub const SEEN_THROUGH: f32 = 1e30;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -171,6 +280,9 @@ fn params(grid: &Grid, p: &DiffParams, other: &Fused) -> Params {
 pub fn difference(dev: &Device, stages: [&Fused; 2], p: &DiffParams) -> Result<Change> {
     let bounds: Vec<Bounds> = stages.iter().filter_map(|s| s.bounds).collect();
     let grid = Grid::covering(&bounds, p.voxel)?;
+    if p.rule == Rule::V2 {
+        return project(dev, grid, stages, p);
+    }
     let mut index: [Vec<u32>; 2] = Default::default();
     let mut xyz: [Vec<[f32; 3]>; 2] = Default::default();
     match dev {
@@ -236,7 +348,13 @@ pub fn difference(dev: &Device, stages: [&Fused; 2], p: &DiffParams) -> Result<C
             }
         }
     }
-    Ok(Change { grid, index, xyz })
+    let gap = index.each_ref().map(|i| vec![SEEN_THROUGH; i.len()]);
+    Ok(Change {
+        grid,
+        index,
+        xyz,
+        gap,
+    })
 }
 
 fn difference_gpu(
@@ -299,6 +417,257 @@ fn difference_gpu(
         .iter()
         .map(|r| (r[3].to_bits(), [r[0], r[1], r[2]]))
         .unzip())
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ProjectParams {
+    points: u32,
+    first: u32,
+    frames: u32,
+    capacity: u32,
+    width: u32,
+    height: u32,
+    pixels_a: u32,
+    _pad: u32,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    margin: f32,
+    margin_per_metre: f32,
+    colour: f32,
+    _pad1: f32,
+}
+
+/// Version 2 on both sides.
+fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Result<Change> {
+    let mut index: [Vec<u32>; 2] = Default::default();
+    let mut xyz: [Vec<[f32; 3]>; 2] = Default::default();
+    let mut gap: [Vec<f32>; 2] = Default::default();
+    for side in 0..2 {
+        let (this, other) = (stages[side], stages[1 - side]);
+        let nearest = nearest_views(&this.cameras, &other.cameras);
+        let k = &other.intrinsics;
+        let prm = ProjectParams {
+            points: 0,
+            first: 0,
+            frames: other.frames as u32,
+            capacity: 0,
+            width: other.width as u32,
+            height: other.height as u32,
+            pixels_a: (this.width * this.height).max(1) as u32,
+            _pad: 0,
+            fx: k.fx as f32,
+            fy: k.fy as f32,
+            cx: k.cx as f32,
+            cy: k.cy as f32,
+            margin: p.base_margin(),
+            margin_per_metre: p.margin_per_metre,
+            colour: p.colour,
+            _pad1: 0.0,
+        };
+        let mut rows = match dev {
+            Device::Cpu(_) => {
+                fn host(t: &crate::tensor::Tensor) -> &[f32] {
+                    t.host().expect("native tensors")
+                }
+                let points: &[[f32; 4]] = bytemuck::cast_slice(host(&this.points));
+                let view = View {
+                    p: &prm,
+                    depth: host(&other.depth),
+                    rgb: other.rgb.host().expect("native tensors"),
+                    to_cam: bytemuck::cast_slice(host(&other.world_to_cam)),
+                };
+                let rgb_a = this.rgb.host().expect("native tensors");
+                points
+                    .par_iter()
+                    .enumerate()
+                    .filter_map(|(i, x)| {
+                        let near = nearest[i / prm.pixels_a as usize];
+                        view.judge(x, unpack(rgb_a[i]), near)
+                            .map(|g| (i as u32, [x[0], x[1], x[2]], g))
+                    })
+                    .collect::<Vec<_>>()
+            }
+            Device::Gpu(ctx) => project_gpu(ctx, &prm, this, other, &nearest)?,
+        };
+        rows.sort_unstable_by_key(|r| r.0);
+        for (i, x, g) in rows {
+            index[side].push(i);
+            xyz[side].push(x);
+            gap[side].push(g);
+        }
+    }
+    Ok(Change {
+        grid,
+        index,
+        xyz,
+        gap,
+    })
+}
+
+fn project_gpu(
+    ctx: &GpuContext,
+    prm: &ProjectParams,
+    this: &Fused,
+    other: &Fused,
+    nearest: &[u32],
+) -> Result<Vec<(u32, [f32; 3], f32)>> {
+    for (what, t) in [
+        ("depth", &other.depth),
+        ("camera rows", &other.world_to_cam),
+    ] {
+        check_binding("difference", ctx, what, t)?;
+    }
+    for (what, t) in [
+        ("this stage's colours", &this.rgb),
+        ("the other's colours", &other.rgb),
+    ] {
+        check_binding("difference", ctx, what, t)?;
+    }
+    let n = this.points.rows();
+    let capacity = n.min((ctx.max_binding() / 32) as usize).max(1);
+    let changed = ctx.lease((capacity * 32) as u64);
+    let counter = ctx.upload(&[0u8; 4]);
+    let nearest_bytes = (nearest.len() * 4) as u64;
+    let nearest = ctx.upload(bytemuck::cast_slice(nearest));
+    for chunk in ctx.row_chunks(n, &[16], usize::MAX) {
+        let buffers = [
+            device_rows("difference", &this.points, chunk.clone())?,
+            this.rgb.gpu_range().expect("gpu tensor"),
+            device_range("difference", &other.depth)?,
+            other.rgb.gpu_range().expect("gpu tensor"),
+            device_range("difference", &other.world_to_cam)?,
+            BufferRange::whole(nearest.buffer(), nearest_bytes.max(4)),
+            BufferRange::whole(changed.buffer(), (capacity * 32) as u64),
+            BufferRange::whole(counter.buffer(), 4),
+        ];
+        let prm = ProjectParams {
+            points: chunk.len() as u32,
+            first: chunk.start as u32,
+            capacity: capacity as u32,
+            ..*prm
+        };
+        ctx.dispatch(
+            &PROJECT,
+            &prm,
+            &buffers,
+            ctx.grid((chunk.len() as u32).div_ceil(256)),
+        );
+    }
+    let count = u32::from_le_bytes(
+        ctx.read(&BufferRange::whole(counter.buffer(), 4))[..4]
+            .try_into()
+            .expect("4 bytes"),
+    ) as usize;
+    if count > capacity {
+        return Err(shape_err!(
+            "difference",
+            "{count} changed points, over the {capacity} one binding holds"
+        ));
+    }
+    if count == 0 {
+        return Ok(Vec::new());
+    }
+    let rows: Vec<[f32; 4]> = bytemuck::pod_collect_to_vec(&ctx.read(&BufferRange {
+        buffer: changed.buffer().clone(),
+        offset: 0,
+        size: (count * 32) as u64,
+    }));
+    Ok(rows
+        .chunks_exact(2)
+        .map(|r| (r[0][3].to_bits(), [r[0][0], r[0][1], r[0][2]], r[1][0]))
+        .collect())
+}
+
+/// An rgb word (r | g << 8 | b << 16) as 0..1 channels, as `shaders/project.wgsl` unpacks it.
+fn unpack(c: u32) -> [f32; 3] {
+    [
+        (c & 255) as f32 / 255.0,
+        ((c >> 8) & 255) as f32 / 255.0,
+        ((c >> 16) & 255) as f32 / 255.0,
+    ]
+}
+
+/// What the other stage observed (version 2's native twin of `shaders/project.wgsl`).
+struct View<'a> {
+    p: &'a ProjectParams,
+    depth: &'a [f32],
+    rgb: &'a [u32],
+    to_cam: &'a [[f32; 4]],
+}
+
+/// What one frame shows around a point's projection (`look` in the shader).
+#[derive(Default)]
+struct Look {
+    through: bool,
+    same: bool,
+    band: u32,
+    gap: f32,
+}
+
+impl View<'_> {
+    fn look(&self, f: usize, c: &[f32; 4], colour: [f32; 3]) -> Look {
+        let p = self.p;
+        let mut out = Look::default();
+        let z = dot4(&self.to_cam[f * 3 + 2], c);
+        if z <= 0.0 {
+            return out;
+        }
+        let u = p.fx * dot4(&self.to_cam[f * 3], c) / z + p.cx;
+        let v = p.cy - p.fy * dot4(&self.to_cam[f * 3 + 1], c) / z;
+        if u < 0.0 || v < 0.0 || u >= p.width as f32 || v >= p.height as f32 {
+            return out;
+        }
+        let m = p.margin + p.margin_per_metre * z;
+        let (iu, iv) = (u as i32, v as i32);
+        let mut through = true;
+        for dv in -1..=1 {
+            for du in -1..=1 {
+                let pu = (iu + du).clamp(0, p.width as i32 - 1) as usize;
+                let pv = (iv + dv).clamp(0, p.height as i32 - 1) as usize;
+                let px = (f * p.height as usize + pv) * p.width as usize + pu;
+                let d = self.depth[px];
+                let valid = valid_depth(d);
+                through = through && valid && d > z + m;
+                if valid && (d - z).abs() <= m {
+                    out.band += 1;
+                    out.gap += d - z;
+                    let b = unpack(self.rgb[px]);
+                    let (dr, dg, db) = (b[0] - colour[0], b[1] - colour[1], b[2] - colour[2]);
+                    if (dr * dr + dg * dg + db * db).sqrt() <= p.colour {
+                        out.same = true;
+                    }
+                }
+            }
+        }
+        out.through = through;
+        out
+    }
+
+    /// The point's gap if it changed (`SEEN_THROUGH`, or a colour change's depth gap).
+    fn judge(&self, x: &[f32; 4], colour: [f32; 3], near: u32) -> Option<f32> {
+        if x[3] == 0.0 {
+            return None;
+        }
+        let c = [x[0], x[1], x[2], 1.0];
+        if near < self.p.frames {
+            let l = self.look(near as usize, &c, colour);
+            if l.through {
+                return Some(SEEN_THROUGH);
+            }
+            if l.same {
+                return None;
+            }
+            if l.band > 0 {
+                return Some(l.gap / l.band as f32);
+            }
+        }
+        (0..self.p.frames as usize)
+            .any(|f| f as u32 != near && self.look(f, &c, colour).through)
+            .then_some(SEEN_THROUGH)
+    }
 }
 
 /// The occupancy bitset of a dense cloud.

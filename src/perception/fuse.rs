@@ -43,18 +43,35 @@ struct Params {
 pub type Bounds = [[f32; 3]; 2];
 
 /// A stage fused on a device: `points [F*H*W, 4]` (x, y, z, 1 for a valid depth; zeros
-/// otherwise), and what differencing needs of its frames: `depth [F, H*W]` and the
-/// world-to-camera rows `world_to_cam [F*3, 4]`.
+/// otherwise), and what differencing needs of its frames: `depth [F, H*W]`, the
+/// world-to-camera rows `world_to_cam [F*3, 4]`, the colours `rgb [F*H*W]` packed as
+/// r | g << 8 | b << 16, and each camera's centre and viewing direction (host side).
 pub struct Fused {
     pub points: Tensor,
     pub depth: Tensor,
     pub world_to_cam: Tensor,
+    pub rgb: Tensor<u32>,
+    pub cameras: Vec<Camera>,
     /// `None` when no pixel had a valid depth.
     pub bounds: Option<Bounds>,
     pub frames: usize,
     pub width: usize,
     pub height: usize,
     pub intrinsics: Intrinsics,
+}
+
+/// Where a frame's camera was and where it looked (unit vector), world frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Camera {
+    pub centre: [f32; 3],
+    pub forward: [f32; 3],
+}
+
+/// A frame's rgb packed into one word a pixel (r | g << 8 | b << 16), as the kernels read it.
+pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
+    rgb.chunks_exact(3)
+        .map(|c| c[0] as u32 | (c[1] as u32) << 8 | (c[2] as u32) << 16)
+        .collect()
 }
 
 /// The valid-depth test of SPEC section 4 (0, NaN and inf are skipped).
@@ -110,6 +127,15 @@ pub fn fuse_dense(dev: &Device, frames: &StageFrames, intr: &Intrinsics) -> Resu
     ];
     let (to_world, to_cam) = pose_rows(frames);
     let depth = dev.upload(&frames.depth, &[f, h * w])?;
+    let rgb = dev.upload(&pack_rgb(&frames.rgb), &[f * h * w])?;
+    let cameras = frames
+        .poses
+        .iter()
+        .map(|m| Camera {
+            centre: [m[0][3], m[1][3], m[2][3]],
+            forward: [m[0][2], m[1][2], m[2][2]],
+        })
+        .collect();
     let world_to_cam = dev.upload(bytemuck::cast_slice::<_, f32>(&to_cam), &[f * 3, 4])?;
     let (points, bounds) = match dev {
         Device::Cpu(_) => {
@@ -171,6 +197,8 @@ pub fn fuse_dense(dev: &Device, frames: &StageFrames, intr: &Intrinsics) -> Resu
         points,
         depth,
         world_to_cam,
+        rgb,
+        cameras,
         bounds,
         frames: f,
         width: w,

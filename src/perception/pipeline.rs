@@ -73,7 +73,26 @@ pub fn observe(
         std::array::from_fn(|a| 0.5 * (b[0][a] as f64 + b[1][a] as f64))
     });
     let sides = [0, 1].map(|side| {
-        let c = components(&change.grid, &change.xyz[side], s.min_points);
+        let keep = not_revealed(&change, side, s.min_points);
+        let mut c = components(&change.grid, &change.xyz[side], s.min_points);
+        if keep.iter().any(|k| !k) {
+            // Cluster again without the revealed surfaces (their components may have held
+            // an object too, which keeps its own points).
+            let kept: Vec<[f32; 3]> = (0..keep.len())
+                .filter(|&i| keep[i])
+                .map(|i| change.xyz[side][i])
+                .collect();
+            let again = components(&change.grid, &kept, s.min_points);
+            let mut label = vec![None; keep.len()];
+            let mut j = 0;
+            for (i, &k) in keep.iter().enumerate() {
+                if k {
+                    label[i] = again.label[j];
+                    j += 1;
+                }
+            }
+            c = super::cluster::Components { label, ..again };
+        }
         let mut out = Side {
             components: c.count(),
             noise_components: c.noise_components,
@@ -97,6 +116,41 @@ pub fn observe(
         centre,
         sides,
     })
+}
+
+/// Which changed points of `side` to keep: all but the colour changes of components whose
+/// colour-changed points lie, by their median depth gap, behind what the other stage saw there
+/// (gap < 0: the table a moved card revealed, not the card). A median over the component
+/// keeps the call robust to depth noise, which flips single points' 1 mm gaps.
+fn not_revealed(change: &super::difference::Change, side: usize, min_points: usize) -> Vec<bool> {
+    use super::difference::SEEN_THROUGH;
+    let gap = &change.gap[side];
+    let mut keep = vec![true; gap.len()];
+    if gap.iter().all(|&g| g == SEEN_THROUGH) {
+        return keep;
+    }
+    let c = components(&change.grid, &change.xyz[side], min_points);
+    let mut gaps: Vec<Vec<f32>> = vec![Vec::new(); c.count()];
+    for (i, l) in c.label.iter().enumerate() {
+        if let Some(l) = l {
+            if gap[i] != SEEN_THROUGH {
+                gaps[*l as usize].push(gap[i]);
+            }
+        }
+    }
+    let revealed: Vec<bool> = gaps
+        .iter_mut()
+        .map(|g| {
+            g.sort_by(f32::total_cmp);
+            !g.is_empty() && g[g.len() / 2] < 0.0
+        })
+        .collect();
+    for (i, l) in c.label.iter().enumerate() {
+        if let Some(l) = l {
+            keep[i] = !(revealed[*l as usize] && gap[i] != SEEN_THROUGH);
+        }
+    }
+    keep
 }
 
 /// A fitted component with what its tokens and diagnostics need.

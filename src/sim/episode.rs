@@ -307,6 +307,93 @@ impl Episode {
         }
     }
 
+    /// Checks what the simulator indexes by: objects list the pickupables first and then the
+    /// room's openables in order (ids and scoring rely on it); every index in range; the
+    /// observation knobs in their domains.
+    fn validate(&self) -> std::result::Result<(), String> {
+        let room = &self.room;
+        let first = self.objects.iter().take_while(|o| o.pickupable).count();
+        let openables_ok = self.objects.len() - first == room.openables.len()
+            && self.objects[first..].iter().enumerate().all(|(j, o)| {
+                !o.pickupable
+                    && o.openable == Some(j)
+                    && o.goal.openness.is_some_and(|v| (0.0..=1.0).contains(&v))
+                    && o.start.openness.is_some_and(|v| (0.0..=1.0).contains(&v))
+            });
+        if !openables_ok {
+            return Err(format!(
+                "objects must list the {first} pickupables first, then the room's {} openables in order, each with goal and start openness in [0, 1]",
+                room.openables.len()
+            ));
+        }
+        let (nr, ns, no) = (
+            room.receptacles.len(),
+            room.surfaces.len(),
+            room.openables.len(),
+        );
+        for (i, sf) in room.surfaces.iter().enumerate() {
+            if sf.receptacle >= nr || sf.openable.is_some_and(|j| j >= no) {
+                return Err(format!("room.surfaces[{i}]: receptacle {} or openable {:?} out of range ({nr} receptacles, {no} openables)", sf.receptacle, sf.openable));
+            }
+        }
+        for (j, op) in room.openables.iter().enumerate() {
+            if op.receptacle >= nr {
+                return Err(format!(
+                    "room.openables[{j}].receptacle {} of {nr}",
+                    op.receptacle
+                ));
+            }
+        }
+        for (k, o) in self.objects[..first].iter().enumerate() {
+            if o.surface.is_none_or(|sf| sf >= ns) {
+                return Err(format!(
+                    "objects[{k}] ({}): surface {:?} of {ns}",
+                    o.name, o.surface
+                ));
+            }
+        }
+        if let Some(k) = self.moved.iter().find(|&&k| k >= first) {
+            return Err(format!(
+                "moved: {k} is not a pickupable (there are {first})"
+            ));
+        }
+        if self.same_receptacle.len() != self.moved.len() {
+            return Err(format!(
+                "same_receptacle has {} entries for {} moved objects",
+                self.same_receptacle.len(),
+                self.moved.len()
+            ));
+        }
+        if let Some(k) = self
+            .opened
+            .iter()
+            .find(|&&k| k < first || k >= self.objects.len())
+        {
+            return Err(format!(
+                "opened: {k} is not an openable (objects {first}..{})",
+                self.objects.len()
+            ));
+        }
+        let obs = self.observation;
+        if !(1..=super::frames::MAX_FRAMES).contains(&obs.frames_per_stage) {
+            return Err(format!(
+                "observation.frames_per_stage {}: must be 1 to {}",
+                obs.frames_per_stage,
+                super::frames::MAX_FRAMES
+            ));
+        }
+        let n = obs.pose_noise;
+        if ![n.position, n.yaw, n.horizon]
+            .iter()
+            .all(|v| v.is_finite() && *v >= 0.0)
+        {
+            return Err(format!(
+                "observation.pose_noise {n:?}: standard deviations must be finite and >= 0"
+            ));
+        }
+        Ok(())
+    }
+
     /// The pickupable objects' indices (all but the openables).
     pub fn pickupables(&self) -> impl Iterator<Item = usize> + '_ {
         (0..self.objects.len()).filter(|&k| self.objects[k].pickupable)
@@ -443,24 +530,8 @@ impl Episode {
                 ),
             });
         }
-        // Openables follow the pickupables, in the room's order: ids and scoring rely on it.
-        let first = e.objects.iter().take_while(|o| o.pickupable).count();
-        let openables_ok = e.objects[first..].iter().enumerate().all(|(j, o)| {
-            !o.pickupable
-                && o.openable == Some(j)
-                && o.goal.openness.is_some()
-                && o.start.openness.is_some()
-        }) && e.objects.len() - first == e.room.openables.len();
-        if !openables_ok {
-            return Err(Error::Format {
-                path: file,
-                msg: format!(
-                    "objects must list the {} pickupables first, then the room's {} openables in order, each with goal and start openness",
-                    first,
-                    e.room.openables.len()
-                ),
-            });
-        }
+        e.validate()
+            .map_err(|msg| Error::Format { path: file, msg })?;
         Ok(e)
     }
 }
@@ -526,19 +597,22 @@ impl Stats {
     /// The statistics of `episodes`; `visible[e]`, where given, says per changed object of
     /// episode e (`Episode::changed`: moves, then openables) whether it was seen in both stages.
     pub fn of(episodes: &[Episode], visible: &[Vec<bool>]) -> Self {
-        use super::catalog::FLAT;
         use super::geometry::angle_between_yaws;
+        use super::room::is_flat;
         let n = episodes.len().max(1) as f64;
         let share = |a: usize, b: usize| a as f64 / b.max(1) as f64;
         let counts: Vec<usize> = episodes.iter().map(|e| e.pickupables().count()).collect();
-        let mut hist = [0usize; 5];
+        let (mut hist, mut changes) = ([0usize; 5], 0usize);
         let (mut moves, mut same, mut flat, mut under, mut turned) = (0, 0, 0, 0, 0);
         let (mut openables, mut opened, mut with_opened) = (0, 0, 0);
         let (mut flat_objects, mut low_contrast) = (0, 0);
         let mut distances = Vec::new();
         for e in episodes {
-            let changes = e.moved.len() + e.opened.len();
-            hist[changes.clamp(1, 5) - 1] += 1;
+            let n = e.moved.len() + e.opened.len();
+            changes += n;
+            if (1..=5).contains(&n) {
+                hist[n - 1] += 1;
+            }
             moves += e.moved.len();
             same += e.same_receptacle.iter().filter(|&&s| s).count();
             openables += e.room.openables.len();
@@ -552,12 +626,14 @@ impl Stats {
                     .sqrt();
                 distances.push(d);
                 under += (d < 0.5) as usize;
-                flat += (o.goal.size.iter().copied().fold(f64::INFINITY, f64::min) < FLAT) as usize;
+                flat += is_flat(o.goal.size) as usize;
                 turned += (angle_between_yaws(o.goal.yaw, o.start.yaw) > 10.0) as usize;
             }
             for o in e.objects.iter().filter(|o| o.pickupable) {
-                let is_flat = o.goal.size.iter().copied().fold(f64::INFINITY, f64::min) < FLAT;
-                let Some(s) = o.surface.filter(|&s| is_flat && s < e.room.surfaces.len()) else {
+                let Some(s) = o
+                    .surface
+                    .filter(|&s| is_flat(o.goal.size) && s < e.room.surfaces.len())
+                else {
                     continue;
                 };
                 let c = e.room.surface_colour(s);
@@ -569,11 +645,10 @@ impl Stats {
                 low_contrast += (dist <= 0.15) as usize;
             }
         }
-        let changes: usize = hist.iter().enumerate().map(|(i, c)| (i + 1) * c).sum();
         let seen = |part: &dyn Fn(&Episode) -> std::ops::Range<usize>| {
             let (mut yes, mut all) = (0, 0);
             for (e, v) in episodes.iter().zip(visible) {
-                for &b in &v[part(e)] {
+                for &b in v.get(part(e)).unwrap_or_default() {
                     yes += b as usize;
                     all += 1;
                 }
@@ -815,6 +890,27 @@ mod tests {
         json.as_object_mut().unwrap().remove("opened");
         std::fs::write(dir.join("episode.json"), json.to_string()).unwrap();
         let back = Episode::read(&dir).unwrap();
+        // Indices out of range are refused with the field named, before anything uses them.
+        let mut bad = e.clone();
+        bad.version = 2;
+        bad.moved.push(bad.objects.len() + 5);
+        bad.same_receptacle.push(false);
+        bad.write(&dir).unwrap();
+        let err = Episode::read(&dir).unwrap_err().to_string();
+        assert!(err.contains("moved"), "{err}");
+        let mut bad = e.clone();
+        bad.version = 2;
+        bad.room.openables[0].receptacle = 99;
+        bad.write(&dir).unwrap();
+        let err = Episode::read(&dir).unwrap_err().to_string();
+        assert!(err.contains("room.openables[0].receptacle"), "{err}");
+        let mut bad = e.clone();
+        bad.version = 2;
+        bad.observation.frames_per_stage = 0;
+        bad.write(&dir).unwrap();
+        let err = Episode::read(&dir).unwrap_err().to_string();
+        assert!(err.contains("frames_per_stage"), "{err}");
+        std::fs::write(dir.join("episode.json"), json.to_string()).unwrap();
         assert_eq!(back.observation, Observation::default());
         assert!(back.room.openables.is_empty() && back.opened.is_empty());
         std::fs::remove_dir_all(&dir).unwrap();

@@ -35,7 +35,7 @@ pub fn free_cells(room: &Room) -> Vec<[f64; 2]> {
                 && !room
                     .receptacles
                     .iter()
-                    .any(|r| r.bounds.intersects(&agent, 0.0))
+                    .any(|r| r.swept().intersects(&agent, 0.0))
                 && !room.walls.iter().any(|w| w.intersects(&agent, 0.0))
             {
                 cells.push(p);

@@ -314,6 +314,11 @@ impl Scene {
     /// The room's floor, walls and ceiling, its receptacles' parts, pickupable k (id k + 1) at
     /// `poses[k]`, and openable j (id poses.len() + j + 1) at `openness[j]`.
     pub fn new(room: &Room, poses: &[OrientedBox], openness: &[f64]) -> Self {
+        assert_eq!(
+            room.objects.len(),
+            poses.len(),
+            "a pose for every pickupable"
+        );
         let mut prims: Vec<Primitive> = room
             .walls
             .iter()

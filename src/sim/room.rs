@@ -1,6 +1,6 @@
 //! Procedural rooms (SPEC section 3): a rectangular floor, receptacles made of solid parts with
 //! their support surfaces and openable parts (drawers, cabinet, fridge and microwave doors whose
-//! openness moves real geometry), and 7-20 pickupable objects resting on those surfaces without
+//! openness moves real geometry), and 7-18 pickupable objects resting on those surfaces without
 //! interpenetration (7-24 in a house). Everything is drawn from a seed.
 
 use super::catalog::{category, ReceptacleKind, RoomType, Shape, FLAT};
@@ -258,8 +258,8 @@ impl Room {
     /// 30 degrees down from 1.58 m): nothing on a door compartment's floor under 30 cm (deep
     /// in the dark under a counter); nothing flat behind a door, under a shelf board, below
     /// 30 cm or above 1 m (all seen edge-on or hidden by a tray's walls); nothing under 8 cm
-    /// tall above 1.3 m. Goal placements and shuffle targets keep to these, so that 97% of
-    /// moved objects are seen in both stages.
+    /// tall above 1.3 m. Goal placements and shuffle targets keep to these, so that at least
+    /// 97% of a room split's moved objects are seen in both stages (99.6-99.8% measured).
     pub fn in_view(&self, s: &Surface, size: [f64; 3]) -> bool {
         let behind_door = s
             .openable
@@ -269,7 +269,7 @@ impl Room {
         let flat = is_flat(size);
         let under_board = s.clearance < 0.5 && !in_drawer;
         !(behind_door && (y < 0.3 || flat))
-            && !(flat && (y > 1.0 || y < 0.3 || under_board))
+            && !(flat && (!(0.3..=1.0).contains(&y) || under_board))
             && !(y > 1.3 && size[1] < 0.08)
     }
 
@@ -831,7 +831,7 @@ const FLAT_SHARE: f64 = 0.32;
 const LOW_CONTRAST: f64 = 0.35;
 
 /// Places the receptacles of every region, clear of `keep_out`, draws the openables' goal
-/// openness, and puts 7-20 objects (a house: 7-24) on the surfaces that are open then.
+/// openness, and puts 7-18 objects (a house: 7-24) on the surfaces that are open then.
 fn furnish(
     size: [f64; 2],
     regions: Vec<Region>,
@@ -972,6 +972,9 @@ fn furnish(
         // 7-18, mean 12.5 with a small spread: a split's 20 layouts keep the mean.
         7 + draw.index(4) + draw.index(4) + draw.index(4) + draw.index(3)
     };
+    if open.is_empty() {
+        return room;
+    }
     let total_area: f64 = open.iter().map(|(_, s)| s.area()).sum();
     let mut attempts = 0;
     while room.objects.len() < target && attempts < 2000 {
@@ -990,10 +993,10 @@ fn furnish(
         // Flat by quota rather than by coin: every room holds its share, so a split of 20
         // layouts does too.
         let flats = room.objects.iter().filter(|o| is_flat(o.pose.size)).count();
-        let is_flat = (flats as f64) < FLAT_SHARE * (room.objects.len() + 1) as f64;
-        let names = if is_flat { flat } else { bulky };
+        let flat_quota = (flats as f64) < FLAT_SHARE * (room.objects.len() + 1) as f64;
+        let names = if flat_quota { flat } else { bulky };
         let cat = category(names[draw.index(names.len())]);
-        let colour = if is_flat && draw.unit() < LOW_CONTRAST {
+        let colour = if flat_quota && draw.unit() < LOW_CONTRAST {
             let base = room.surface_colour(*surface);
             base.map(|c| (c + draw.range(-0.05, 0.05) as f32).clamp(0.0, 1.0))
         } else {
