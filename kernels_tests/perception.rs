@@ -3,7 +3,9 @@
 
 use crate::common::*;
 use rand::Rng;
-use unshuffle::perception::difference::{difference, near_occupied, occupancy, DiffParams, Grid};
+use unshuffle::perception::difference::{
+    difference, near_occupied, occupancy, DiffParams, Grid, Rule, SEEN_THROUGH,
+};
 use unshuffle::perception::fuse::{fuse_dense, Fused};
 use unshuffle::perception::gmm::{fit, fit_native, EmBatch, EmParams, Mixtures};
 use unshuffle::perception::pipeline::{observe, Settings};
@@ -175,13 +177,187 @@ fn identical_stages_give_no_change() {
     devs.extend(fallback().map(|d| ("fallback", d)));
     for (name, dev) in devs {
         let fused = fuse_dense(&dev, &w, &e.intrinsics).unwrap();
-        let change = difference(&dev, [&fused, &fused], &DiffParams::default()).unwrap();
+        for p in [DiffParams::default(), v2()] {
+            let change = difference(&dev, [&fused, &fused], &p).unwrap();
+            assert!(
+                change.index[0].is_empty() && change.index[1].is_empty(),
+                "{name} {:?}: {} / {} changed points between identical stages",
+                p.rule,
+                change.index[0].len(),
+                change.index[1].len()
+            );
+        }
+    }
+}
+
+/// Version 2's differencing at 2 cm voxels (components) with a range-dependent margin.
+fn v2() -> DiffParams {
+    DiffParams {
+        voxel: 0.02,
+        margin: 0.03,
+        rule: Rule::V2,
+        margin_per_metre: 0.01,
+        ..DiffParams::default()
+    }
+}
+
+/// An episode with only one flat (under 3 cm) but wide (over 20 cm: a laptop, a newspaper, a
+/// plate) high-contrast object moved, and that object.
+fn one_flat_move(w: u32, h: u32) -> (Episode, usize) {
+    for layout in 0..20 {
+        for index in 0..20 {
+            let mut e = Episode::generate(
+                Split::Val,
+                layout,
+                index,
+                false,
+                Intrinsics::with_fov(w, h, 90.0),
+            );
+            let room = e.goal_room();
+            let Some(&k) = e.moved.iter().find(|&&k| {
+                let o = &room.objects[k];
+                let c = room.surface_colour(o.surface);
+                let contrast = (0..3)
+                    .map(|a| (o.colour[a] - c[a]).powi(2))
+                    .sum::<f32>()
+                    .sqrt();
+                unshuffle::sim::room::is_flat(o.pose.size)
+                    && o.pose.size[0].min(o.pose.size[2]) > 0.2
+                    && contrast > 0.3
+            }) else {
+                continue;
+            };
+            for (i, o) in e.objects.iter_mut().enumerate() {
+                if i != k {
+                    o.start = o.goal.clone();
+                }
+            }
+            e.moved = vec![k];
+            e.opened.clear();
+            return (e, k);
+        }
+    }
+    unreachable!("no validation episode moves a flat object")
+}
+
+/// A flat object that version 1 loses in the table under it: version 2 finds it on both sides
+/// by colour (gap > 0: it lies on what the other stage saw), drops the table it revealed
+/// (gap < 0), and leaves one component a side, of that object.
+#[test]
+fn a_moved_flat_object_is_found_by_colour_and_the_revealed_surface_dropped() {
+    let (e, k) = one_flat_move(96, 96);
+    let id = k as u32 + 1;
+    let frames = stages(&e);
+    let dev = cpu();
+    let fused = frames
+        .each_ref()
+        .map(|f| fuse_dense(&dev, f, &e.intrinsics).unwrap());
+    let v1 = DiffParams {
+        voxel: 0.02,
+        ..DiffParams::default()
+    };
+    let old = difference(&dev, [&fused[0], &fused[1]], &v1).unwrap();
+    let change = difference(&dev, [&fused[0], &fused[1]], &v2()).unwrap();
+    for side in 0..2 {
+        let of_object = |c: &unshuffle::perception::difference::Change| {
+            c.index[side]
+                .iter()
+                .filter(|&&i| frames[side].ids[i as usize] == id)
+                .count()
+        };
         assert!(
-            change.index[0].is_empty() && change.index[1].is_empty(),
-            "{name}: {} / {} changed points between identical stages",
-            change.index[0].len(),
-            change.index[1].len()
+            of_object(&change) > 20 && of_object(&change) > 3 * of_object(&old),
+            "side {side}: v2 finds {} points of {}, v1 {}",
+            of_object(&change),
+            e.objects[k].name,
+            of_object(&old)
         );
+        // Colour changes of the object lie on what the other stage saw (gap > 0), by their
+        // median: points at its edges may see past it.
+        let mut gaps: Vec<f32> = change.index[side]
+            .iter()
+            .zip(&change.gap[side])
+            .filter(|(&i, &g)| frames[side].ids[i as usize] == id && g != SEEN_THROUGH)
+            .map(|(_, &g)| g)
+            .collect();
+        gaps.sort_by(f32::total_cmp);
+        assert!(
+            !gaps.is_empty() && gaps[gaps.len() / 2] > 0.0,
+            "side {side}: object gaps {:?}",
+            &gaps[..gaps.len().min(20)]
+        );
+        let revealed = change.index[side]
+            .iter()
+            .zip(&change.gap[side])
+            .filter(|(&i, &g)| frames[side].ids[i as usize] == 0 && g < 0.0)
+            .count();
+        assert!(
+            revealed > 10,
+            "side {side}: only {revealed} revealed surface points ({} goal {:?} start {:?}; {} changed room points)",
+            e.objects[k].name,
+            e.objects[k].goal.center,
+            e.objects[k].start.center,
+            change.index[side].iter().filter(|&&i| frames[side].ids[i as usize] == 0).count()
+        );
+    }
+    let s = Settings {
+        diff: v2(),
+        ..Settings::default()
+    };
+    let o = observe(&dev, &e, [&frames[0], &frames[1]], &s).unwrap();
+    for side in &o.sides {
+        assert_eq!(side.components, 1, "{} components", side.components);
+        let of_id = side.ids.iter().filter(|&&i| i == id).count();
+        assert!(
+            of_id * 2 > side.ids.len(),
+            "{of_id} of {} points are the object's",
+            side.ids.len()
+        );
+    }
+}
+
+/// The WGSL of version 2 against its native twin on a whole shuffle: the same changed points
+/// (a contraction to FMA may flip a point at a threshold: at most 0.1% differ) with the same
+/// gaps (f32, 1e-5 m).
+#[test]
+fn differencing_v2_on_the_fallback_adapter_matches_native() {
+    let Some(gpu) = fallback() else { return };
+    let e = Episode::generate(Split::Val, 4, 1, false, Intrinsics::with_fov(40, 32, 90.0));
+    let frames = stages(&e);
+    let run = |dev: &Device| {
+        let fused = frames
+            .each_ref()
+            .map(|f| fuse_dense(dev, f, &e.intrinsics).unwrap());
+        difference(dev, [&fused[0], &fused[1]], &v2()).unwrap()
+    };
+    let (a, b) = (run(&cpu()), run(&gpu));
+    for side in 0..2 {
+        let x: std::collections::BTreeMap<u32, f32> = a.index[side]
+            .iter()
+            .copied()
+            .zip(a.gap[side].iter().copied())
+            .collect();
+        let y: std::collections::BTreeMap<u32, f32> = b.index[side]
+            .iter()
+            .copied()
+            .zip(b.gap[side].iter().copied())
+            .collect();
+        assert!(x.len() > 20, "side {side}: {} changed points", x.len());
+        let differ = x.keys().filter(|k| !y.contains_key(k)).count()
+            + y.keys().filter(|k| !x.contains_key(k)).count();
+        assert!(
+            differ * 1000 <= x.len(),
+            "side {side}: {differ} of {} differ",
+            x.len()
+        );
+        for (k, g) in &x {
+            if let Some(h) = y.get(k) {
+                assert!(
+                    (g - h).abs() <= 1e-5 * g.abs().max(1.0),
+                    "pixel {k}: gap {g} vs {h}"
+                );
+            }
+        }
     }
 }
 
