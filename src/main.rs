@@ -795,6 +795,11 @@ fn run(cli: Cli) -> CliResult {
                     100.0 * q.recall[0], 100.0 * q.recall[1], 100.0 * q.recall_both, q.moved_objects,
                     q.spurious_per_episode, q.mean_error[0], q.mean_error[1]
                 );
+                println!(
+                    "of the moved objects seen in both stages ({}): found on both sides {:.1}%, flat ones ({}) {:.1}%; changed openables seen in both ({}): a component on each side {:.1}%",
+                    q.findable, 100.0 * q.recall_findable, q.findable_flat, 100.0 * q.recall_flat,
+                    q.findable_openables, 100.0 * q.openness_recall
+                );
             }
             Ok(())
         }

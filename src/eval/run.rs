@@ -3,7 +3,7 @@
 
 use super::assign::assign_with_stay;
 use super::metrics::{score, EpisodeMetrics, Summary};
-use super::plan::{execute, plan, Execution, Move, Opened, PlanParams, Prediction};
+use super::plan::{execute, plan, Execution, Move, Opened, OpennessAction, PlanParams, Prediction};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
@@ -32,7 +32,8 @@ pub enum Method {
     KmEmbedding,
     /// Kuhn-Munkres on a colour + shape + size cost.
     KmGeometry,
-    /// The first model on oracle perception (true centres of the moved, visible objects).
+    /// The first model on oracle perception (true centres of the moved, visible objects) with
+    /// the true openness actions of the changed, visible openables.
     Oracle,
 }
 
@@ -402,7 +403,26 @@ struct Perceptions {
     episodes: Vec<Episode>,
     tokens: TokenBatch,
     oracle: Option<TokenBatch>,
+    /// The oracle's openness actions per episode: each changed openable seen in both stages
+    /// set back to its goal openness, found at its goal-state place.
+    oracle_openness: Vec<Vec<OpennessAction>>,
     seconds: f64,
+}
+
+/// The true openness actions of an episode's changed openables seen (>= VISIBLE_PIXELS) in both
+/// stages.
+fn oracle_openness(e: &Episode, pixels: &[Vec<usize>; 2]) -> Vec<OpennessAction> {
+    e.opened
+        .iter()
+        .filter(|&&k| pixels[0][k] >= VISIBLE_PIXELS && pixels[1][k] >= VISIBLE_PIXELS)
+        .filter_map(|&k| {
+            let goal = &e.objects[k].goal;
+            goal.openness.map(|openness| OpennessAction {
+                at: goal.center,
+                openness,
+            })
+        })
+        .collect()
 }
 
 /// Renders, fuses, differences and clusters every episode and fits its mixtures, or reads the
@@ -422,6 +442,7 @@ fn perceive_all(
     };
     let mut episodes = Vec::with_capacity(dirs.len());
     let mut oracles = Vec::new();
+    let mut oracle_actions = Vec::new();
     let batch = match &cfg.tokens {
         Some(path) => {
             let all = TokenBatch::read(path)?;
@@ -443,7 +464,9 @@ fn perceive_all(
                     msg: format!("has no episode {} (from {})", e.id, dir.display()),
                 })?;
                 if with_oracle {
-                    oracles.push(oracle(&e, &pixels(dir, &e)?, meta.episodes[i].centre));
+                    let counts = pixels(dir, &e)?;
+                    oracles.push(oracle(&e, &counts, meta.episodes[i].centre));
+                    oracle_actions.push(oracle_openness(&e, &counts));
                 }
                 picked.push(i);
                 episodes.push(e);
@@ -464,6 +487,7 @@ fn perceive_all(
                     if with_oracle {
                         let counts = [w, u].map(|f| f.pixel_counts(e.objects.len()));
                         oracles.push(oracle(&e, &counts, o.centre));
+                        oracle_actions.push(oracle_openness(&e, &counts));
                     }
                     observed.push(o);
                     episodes.push(e);
@@ -478,6 +502,7 @@ fn perceive_all(
         episodes,
         tokens: batch,
         oracle: with_oracle.then(|| tokens(&oracles).batch),
+        oracle_openness: oracle_actions,
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
@@ -496,19 +521,26 @@ pub fn evaluate(
         episodes,
         tokens: batch,
         oracle: oracle_batch,
+        oracle_openness,
         seconds: perception_s,
     } = perceive_all(dev, dirs, cfg, with_oracle, tick)?;
     let n = episodes.len();
     let mut rows = Vec::new();
     let sweep = cfg.plans.len() > 1;
-    let mut add = |name: String, preds: Vec<Vec<Prediction>>, secs: f64| {
+    // `openness[e]`: episode e's openness actions (none where the slice is shorter: perception
+    // does not recognise openness changes yet, only the oracle gives them).
+    let mut add = |name: String,
+                   preds: Vec<Vec<Prediction>>,
+                   openness: &[Vec<OpennessAction>],
+                   secs: f64| {
         for pp in &cfg.plans {
             let results: Vec<EpisodeResult> = episodes
                 .iter()
                 .zip(&preds)
-                .map(|(e, p)| {
-                    // Perception does not detect openness changes yet: no openness actions.
-                    let Execution { end, moves, opened } = execute(e, &plan(p, pp), &[], pp);
+                .enumerate()
+                .map(|(i, (e, p))| {
+                    let actions = openness.get(i).map_or(&[][..], Vec::as_slice);
+                    let Execution { end, moves, opened } = execute(e, &plan(p, pp), actions, pp);
                     let goal: Vec<_> = e.objects.iter().map(|o| o.goal.clone()).collect();
                     let start: Vec<_> = e.objects.iter().map(|o| o.start.clone()).collect();
                     EpisodeResult {
@@ -563,7 +595,7 @@ pub fn evaluate(
                         } else {
                             format!("diffusion {name}")
                         };
-                        add(name, p, t.elapsed().as_secs_f64());
+                        add(name, p, &[], t.elapsed().as_secs_f64());
                     }
                 }
             }
@@ -571,7 +603,7 @@ pub fn evaluate(
                 let p = (0..n)
                     .map(|e| paired(&batch, e, &direct(&batch, e)))
                     .collect();
-                add("direct".into(), p, t.elapsed().as_secs_f64());
+                add("direct".into(), p, &[], t.elapsed().as_secs_f64());
             }
             Method::KmGeometry => {
                 for w in &cfg.geometry {
@@ -584,7 +616,7 @@ pub fn evaluate(
                     } else {
                         "km geometry+colour".into()
                     };
-                    add(name, p, t.elapsed().as_secs_f64());
+                    add(name, p, &[], t.elapsed().as_secs_f64());
                 }
             }
             Method::KmEmbedding => {
@@ -595,6 +627,7 @@ pub fn evaluate(
                     add(
                         format!("km embedding ({name})"),
                         p,
+                        &[],
                         t.elapsed().as_secs_f64(),
                     );
                 }
@@ -607,6 +640,7 @@ pub fn evaluate(
                     add(
                         format!("oracle perception, diffusion {name}"),
                         p,
+                        &oracle_openness,
                         t.elapsed().as_secs_f64(),
                     );
                 }

@@ -411,7 +411,18 @@ pub struct Quality {
     /// Share of moved objects with a component (majority id) on each side, and on both.
     pub recall: [f64; 2],
     pub recall_both: f64,
-    /// Components whose majority id is not a moved object, per episode.
+    /// Moved objects seen in both stages (at least `frames::VISIBLE_PIXELS` pixels of their id
+    /// in each stage's frames, as `gen --stats` counts them): what can be found.
+    pub findable: usize,
+    /// Of those, found on both sides; and of the flat ones (smallest side under 3 cm).
+    pub recall_findable: f64,
+    pub findable_flat: usize,
+    pub recall_flat: f64,
+    /// Changed openables seen in both stages, and the share with a component on each side.
+    pub findable_openables: usize,
+    pub openness_recall: f64,
+    /// Components whose majority points belong to no changed object of that side (moved or
+    /// opened), per episode.
     pub spurious_per_episode: f64,
     /// Mean distance from a found moved object's component mean to its true centre (goal pose
     /// on the goal side, start pose on the shuffled side), metres.
@@ -419,35 +430,52 @@ pub struct Quality {
     /// Components without a token (emptied or no hard point), per episode.
     pub dropped_per_episode: f64,
     pub noise_components_per_episode: f64,
+    /// Per category of findable moved objects: (findable, found on both sides).
+    pub by_category: std::collections::BTreeMap<String, [usize; 2]>,
 }
 
 impl Quality {
-    pub fn of(episodes: &[Episode], perceived: &[Perceived], observed_noise: usize) -> Self {
+    /// `seen[e]`, where given, says per changed object of episode e (`Episode::changed`: moves,
+    /// then openables) whether it was seen in both stages; without it everything counts.
+    pub fn of(
+        episodes: &[Episode],
+        perceived: &[Perceived],
+        seen: &[Vec<bool>],
+        observed_noise: usize,
+    ) -> Self {
         let n = episodes.len().max(1) as f64;
+        let share = |a: usize, b: usize| a as f64 / b.max(1) as f64;
         let (mut found, mut both, mut spurious, mut moved) = ([0usize; 2], 0, 0, 0);
         let (mut err, mut comps, mut dropped) = ([0.0f64; 2], [0usize; 2], 0);
-        for (e, p) in episodes.iter().zip(perceived) {
+        let (mut findable, mut found_findable, mut flat, mut found_flat) = (0, 0, 0, 0);
+        let (mut openables, mut found_openables) = (0, 0);
+        let mut by_category = std::collections::BTreeMap::new();
+        for (ei, (e, p)) in episodes.iter().zip(perceived).enumerate() {
             dropped += p.dropped;
+            let changed: Vec<usize> = e.changed().collect();
+            let seen_here = |i: usize| seen.get(ei).and_then(|v| v.get(i)).copied().unwrap_or(true);
+            let on_side = |side: usize, k: usize| {
+                let id = k as u32 + 1;
+                p.sides[side]
+                    .iter()
+                    .filter(|g| g.majority_id() == id)
+                    .max_by_key(|g| g.count_of(id))
+            };
             for side in 0..2 {
                 comps[side] += p.sides[side].len();
                 spurious += p.sides[side]
                     .iter()
                     .filter(|g| {
                         let id = g.majority_id();
-                        id == 0 || !e.moved.contains(&(id as usize - 1))
+                        id == 0 || !changed.contains(&(id as usize - 1))
                     })
                     .count();
             }
-            for &k in &e.moved {
+            for (i, &k) in e.moved.iter().enumerate() {
                 moved += 1;
-                let id = k as u32 + 1;
                 let mut on = [false; 2];
                 for side in 0..2 {
-                    let best = p.sides[side]
-                        .iter()
-                        .filter(|g| g.majority_id() == id)
-                        .max_by_key(|g| g.count_of(id));
-                    if let Some(g) = best {
+                    if let Some(g) = on_side(side, k) {
                         on[side] = true;
                         found[side] += 1;
                         let truth = if side == 0 {
@@ -461,20 +489,43 @@ impl Quality {
                             .sqrt();
                     }
                 }
-                both += (on[0] && on[1]) as usize;
+                let hit = on[0] && on[1];
+                both += hit as usize;
+                if seen_here(i) {
+                    findable += 1;
+                    found_findable += hit as usize;
+                    let is_flat = crate::sim::room::is_flat(e.objects[k].goal.size);
+                    flat += is_flat as usize;
+                    found_flat += (is_flat && hit) as usize;
+                    let c: &mut [usize; 2] = by_category.entry(e.objects[k].category.clone()).or_default();
+                    c[0] += 1;
+                    c[1] += hit as usize;
+                }
+            }
+            for (i, &k) in e.opened.iter().enumerate() {
+                if seen_here(e.moved.len() + i) {
+                    openables += 1;
+                    found_openables += (on_side(0, k).is_some() && on_side(1, k).is_some()) as usize;
+                }
             }
         }
-        let m = moved.max(1) as f64;
         Self {
             episodes: episodes.len(),
             moved_objects: moved,
             components: comps.map(|c| c as f64 / n),
-            recall: found.map(|f| f as f64 / m),
-            recall_both: both as f64 / m,
+            recall: found.map(|f| share(f, moved)),
+            recall_both: share(both, moved),
+            findable,
+            recall_findable: share(found_findable, findable),
+            findable_flat: flat,
+            recall_flat: share(found_flat, flat),
+            findable_openables: openables,
+            openness_recall: share(found_openables, openables),
             spurious_per_episode: spurious as f64 / n,
             mean_error: [0, 1].map(|s| err[s] / found[s].max(1) as f64),
             dropped_per_episode: dropped as f64 / n,
             noise_components_per_episode: observed_noise as f64 / n,
+            by_category,
         }
     }
 }
@@ -483,13 +534,15 @@ impl Quality {
 pub struct Perception {
     pub episodes: Vec<Episode>,
     pub perceived: Vec<Perceived>,
+    /// Per episode and changed object (`Episode::changed`): seen in both stages.
+    pub seen: Vec<Vec<bool>>,
     /// Noise components (under the minimum size), both sides, all episodes.
     pub noise_components: usize,
 }
 
 impl Perception {
     pub fn quality(&self) -> Quality {
-        Quality::of(&self.episodes, &self.perceived, self.noise_components)
+        Quality::of(&self.episodes, &self.perceived, &self.seen, self.noise_components)
     }
 }
 
@@ -506,6 +559,7 @@ pub fn perceive(
     let mut out = Perception {
         episodes: Vec::with_capacity(dirs.len()),
         perceived: Vec::with_capacity(dirs.len()),
+        seen: Vec::with_capacity(dirs.len()),
         noise_components: 0,
     };
     for chunk in dirs.chunks(batch.max(1)) {
@@ -515,7 +569,11 @@ pub fn perceive(
             let frames = [Stage::Walkthrough, Stage::Unshuffle]
                 .map(|stage| stage_frames(dir, &e, stage, depth_noise));
             let [w, u] = frames;
-            let o = observe(dev, &e, [&w?, &u?], s)?;
+            let (w, u) = (w?, u?);
+            let counts = [&w, &u].map(|f| f.pixel_counts(e.objects.len()));
+            let changed: Vec<usize> = e.changed().collect();
+            out.seen.push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
+            let o = observe(dev, &e, [&w, &u], s)?;
             out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
             observed.push(o);
             out.episodes.push(e);
