@@ -177,7 +177,7 @@ fn identical_stages_give_no_change() {
     devs.extend(fallback().map(|d| ("fallback", d)));
     for (name, dev) in devs {
         let fused = fuse_dense(&dev, &w, &e.intrinsics).unwrap();
-        for p in [DiffParams::default(), v2()] {
+        for p in [DiffParams::v1(0.05), v2()] {
             let change = difference(&dev, [&fused, &fused], &p).unwrap();
             assert!(
                 change.index[0].is_empty() && change.index[1].is_empty(),
@@ -252,10 +252,7 @@ fn a_moved_flat_object_is_found_by_colour_and_the_revealed_surface_dropped() {
     let fused = frames
         .each_ref()
         .map(|f| fuse_dense(&dev, f, &e.intrinsics).unwrap());
-    let v1 = DiffParams {
-        voxel: 0.02,
-        ..DiffParams::default()
-    };
+    let v1 = DiffParams::v1(0.02);
     let old = difference(&dev, [&fused[0], &fused[1]], &v1).unwrap();
     let change = difference(&dev, [&fused[0], &fused[1]], &v2()).unwrap();
     for side in 0..2 {
@@ -385,7 +382,7 @@ fn moving_one_object_changes_exactly_its_two_footprints() {
     let fused = frames
         .each_ref()
         .map(|f| fuse_dense(&dev, f, &e.intrinsics).unwrap());
-    let change = difference(&dev, [&fused[0], &fused[1]], &DiffParams::default()).unwrap();
+    let change = difference(&dev, [&fused[0], &fused[1]], &DiffParams::v1(0.05)).unwrap();
     for side in 0..2 {
         let ids: Vec<u32> = change.index[side]
             .iter()
@@ -420,7 +417,7 @@ fn moving_one_object_changes_exactly_its_two_footprints() {
     let fused1 = single
         .each_ref()
         .map(|fr| fuse_dense(&dev, fr, &e.intrinsics).unwrap());
-    let change1 = difference(&dev, [&fused1[0], &fused1[1]], &DiffParams::default()).unwrap();
+    let change1 = difference(&dev, [&fused1[0], &fused1[1]], &DiffParams::v1(0.05)).unwrap();
     let hidden = unexplained(&dev, [&fused1[0], &fused1[1]], &change1.grid);
     let background = hidden[0].iter().filter(|&&i| single[0].ids[i] == 0).count();
     assert!(
@@ -436,7 +433,12 @@ fn moving_one_object_changes_exactly_its_two_footprints() {
         );
     }
     // One component a side.
-    let o = observe(&dev, &e, [&frames[0], &frames[1]], &Settings::default()).unwrap();
+    let v1 = Settings {
+        diff: DiffParams::v1(0.05),
+        split_chroma: 0.0,
+        ..Settings::default()
+    };
+    let o = observe(&dev, &e, [&frames[0], &frames[1]], &v1).unwrap();
     assert_eq!([o.sides[0].components, o.sides[1].components], [1, 1]);
 }
 
@@ -454,11 +456,7 @@ fn differencing_on_the_fallback_adapter_matches_native() {
         })
         .expect("an episode of that layout moving two bulky objects");
     let frames = stages(&e);
-    let p = DiffParams {
-        voxel: 0.03,
-        margin: 0.05,
-        ..DiffParams::default()
-    };
+    let p = DiffParams::v1(0.03);
     let run = |dev: &Device| {
         let fused = frames
             .each_ref()

@@ -8,8 +8,7 @@ use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::plan::PlanParams;
 use unshuffle::eval::run::{evaluate, EvalConfig, GeometryCost, Method};
 use unshuffle::model::Weights;
-use unshuffle::perception::difference::DiffParams;
-use unshuffle::perception::pipeline::Settings;
+use unshuffle::perception::pipeline::Record;
 use unshuffle::sim::episode::Episode;
 
 /// Few chains and steps (lavapipe runs the transformer at ~1 GFLOP/s) and the shipped tokens'
@@ -24,18 +23,35 @@ fn small_run() -> EvalConfig {
         }],
         plans: vec![PlanParams::default()],
         geometry: vec![GeometryCost::default()],
-        perception: Settings {
-            diff: DiffParams {
-                voxel: 0.02,
-                margin: 0.05,
-                ..DiffParams::default()
-            },
-            ..Settings::default()
-        },
+        perception: Record::v1().settings,
         depth_noise: 0.0,
         batch: 1,
         tokens: None,
+        allow_settings_mismatch: false,
     }
+}
+
+/// The shipped model records no perception settings (v1's are assumed): perceiving with
+/// version 2's differencing would feed it tokens unlike its training data, so evaluation is
+/// refused before anything runs, and goes ahead only when asked to.
+#[test]
+fn a_model_of_other_perception_settings_is_refused() {
+    let (_, dirs, weights) = shipped(0, 1);
+    let mut cfg = small_run();
+    cfg.perception.diff.rule = unshuffle::perception::difference::Rule::V2;
+    let models = [("pointer".to_string(), weights)];
+    let err = evaluate(&cpu(), &dirs, &models, &[Method::Direct], &cfg, &mut || {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("--allow-settings-mismatch") && err.contains("V2"),
+        "{err}"
+    );
+    // The same settings as the tokens it was trained on pass (only the noise's margin differs).
+    let mut same = small_run();
+    same.perception.diff.depth_noise = 0.01;
+    let rows = evaluate(&cpu(), &dirs, &models, &[Method::Direct], &same, &mut || {}).unwrap();
+    assert_eq!(rows.len(), 1);
 }
 
 /// data/, its shipped episodes `skip..skip + take` and the shipped model.

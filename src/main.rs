@@ -44,22 +44,27 @@ struct Cli {
 /// Perception settings (SPEC section 4 defaults).
 #[derive(clap::Args, Clone, Debug)]
 struct PerceptionArgs {
-    /// Voxel edge for differencing and clustering, metres.
-    #[arg(long, default_value_t = 0.05)]
+    /// Voxel edge for differencing (v1) and clustering, metres.
+    #[arg(long, default_value_t = DiffParams::default().voxel)]
     voxel: f32,
-    /// How much farther the other stage must have seen through a point, metres.
-    #[arg(long, default_value_t = 0.05)]
+    /// How much farther the other stage must have seen through a point, metres (v2: at zero
+    /// range, and the half-width of "the same place").
+    #[arg(long, default_value_t = DiffParams::default().margin)]
     margin: f32,
     /// Differencing rule: v1 (voxel neighbourhood and free space) or v2 (projection into the
     /// other stage's frames: free space, or the same place in another colour).
-    #[arg(long, value_enum, default_value_t = Rule::V1)]
+    #[arg(long, value_enum, default_value_t = DiffParams::default().rule)]
     rule: Rule,
     /// v2: the margin grows by this much per metre of range.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = DiffParams::default().margin_per_metre)]
     margin_per_metre: f32,
     /// v2: rgb distance (0..1 a channel) from which the same place counts as changed.
     #[arg(long, default_value_t = DiffParams::default().colour)]
     colour: f32,
+    /// Neighbouring changed voxels whose mean chromaticities differ by more than this stay in
+    /// different components (0: connectivity alone).
+    #[arg(long, default_value_t = Settings::default().split_chroma)]
+    split_chroma: f32,
     /// Components with fewer points are noise.
     #[arg(long, default_value_t = Settings::default().min_points)]
     min_points: usize,
@@ -82,6 +87,7 @@ impl PerceptionArgs {
             },
             min_points: self.min_points,
             em: EmParams::default(),
+            split_chroma: self.split_chroma,
         }
     }
 }
@@ -130,6 +136,10 @@ struct EvalArgs {
     /// instead of perceiving again; the perception options are then ignored.
     #[arg(long)]
     tokens: Option<PathBuf>,
+    /// Evaluate (with a warning) a model whose training tokens were perceived with other
+    /// settings than these episodes are; refused without it.
+    #[arg(long)]
+    allow_settings_mismatch: bool,
     /// Write one JSON per episode and method here.
     #[arg(long)]
     dump: Option<PathBuf>,
@@ -542,9 +552,11 @@ fn run(cli: Cli) -> CliResult {
         } => {
             let data = TokenDataset::read(&data)?;
             let val = TokenDataset::read(&val)?;
+            // The weights record the perception settings of their training tokens.
             let mut model = ModelConfig {
                 decoder,
                 objective,
+                perception: data.batch.meta.as_ref().and_then(|m| m.perception.clone()),
                 ..ModelConfig::preset(&config)?
             };
             if coordinates_only {
@@ -774,7 +786,17 @@ fn run(cli: Cli) -> CliResult {
             )?;
             bar.finish_and_clear();
             let secs = t0.elapsed().as_secs_f64();
-            tokens(&p.perceived).write(&out)?;
+            let mut set = tokens(&p.perceived);
+            if let Some(meta) = set.batch.meta.as_mut() {
+                meta.perception = Some(
+                    unshuffle::perception::pipeline::Record {
+                        settings: perception.settings(),
+                        depth_noise: perception.depth_noise,
+                    }
+                    .to_json(),
+                );
+            }
+            set.write(&out)?;
             let q = p.quality();
             if json {
                 println!("{}", serde_json::to_string_pretty(&q)?);
@@ -816,12 +838,15 @@ fn run(cli: Cli) -> CliResult {
                 chains: 16,
                 seed: 0,
                 limit: None,
+                // The shipped models are version 1's: perceive as their tokens were made
+                // (`perception::pipeline::Record::v1`), not with today's defaults.
                 perception: PerceptionArgs {
                     voxel: 0.02,
                     margin: 0.05,
                     rule: Rule::V1,
                     margin_per_metre: 0.0,
                     colour: DiffParams::default().colour,
+                    split_chroma: 0.0,
                     min_points: Settings::default().min_points,
                     depth_noise: 0.0,
                 },
@@ -831,6 +856,7 @@ fn run(cli: Cli) -> CliResult {
                 geometry_cost: vec![GeometryCost::default()],
                 batch: 64,
                 tokens: None,
+                allow_settings_mismatch: false,
                 dump: None,
                 json,
             };
@@ -1017,6 +1043,7 @@ fn eval_table(dev: &Device, a: &EvalArgs) -> CliResult {
         depth_noise: a.perception.depth_noise,
         batch: a.batch,
         tokens: a.tokens.clone(),
+        allow_settings_mismatch: a.allow_settings_mismatch,
     };
     let bar = progress(dirs.len() as u64, "episodes perceived");
     let rows = evaluate(dev, &dirs, &models, &methods, &cfg, &mut || bar.inc(1))?;

@@ -55,6 +55,9 @@ pub struct EvalConfig {
     /// may hold more) read instead of perceiving again; `perception` and `depth_noise` are then
     /// the ones it was made with.
     pub tokens: Option<PathBuf>,
+    /// Warn instead of refusing when a model was trained on tokens of other perception
+    /// settings than these episodes are perceived with.
+    pub allow_settings_mismatch: bool,
 }
 
 /// One row of the table.
@@ -507,6 +510,53 @@ fn perceive_all(
     })
 }
 
+/// The perception settings of the tokens the models will see: the token set's record with
+/// `--tokens`, else `cfg.perception`; each model's training tokens must have been made alike
+/// (refused, or with `allow_settings_mismatch` warned about). Weights or token sets without a
+/// record are taken to be of version 1's settings, with a warning.
+fn check_settings(models: &[(String, Weights)], cfg: &EvalConfig) -> Result<()> {
+    use crate::perception::pipeline::Record;
+    let used = match &cfg.tokens {
+        Some(dir) => {
+            let meta_file = dir.join("meta.json");
+            let batch_meta: Option<serde_json::Value> = std::fs::read_to_string(&meta_file)
+                .ok()
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+                .and_then(|v| v.get("perception").cloned());
+            if batch_meta.is_none() {
+                eprintln!(
+                    "warning: {} records no perception settings; taken to be version 1's",
+                    meta_file.display()
+                );
+            }
+            Record::from_json(batch_meta.as_ref(), &meta_file)?.settings
+        }
+        None => cfg.perception,
+    };
+    for (name, w) in models {
+        let file = std::path::Path::new(name);
+        if w.config.perception.is_none() {
+            eprintln!(
+                "warning: model {name} records no perception settings; taken to be version 1's"
+            );
+        }
+        let trained = Record::from_json(w.config.perception.as_ref(), file)?.settings;
+        if !trained.same_tokens(&used) {
+            let msg = format!(
+                "model {name} was trained on tokens perceived with {:?}, these are perceived with {:?}",
+                trained, used
+            );
+            if !cfg.allow_settings_mismatch {
+                return Err(Error::InvalidConfig(format!(
+                    "{msg} (pass --allow-settings-mismatch to evaluate anyway)"
+                )));
+            }
+            eprintln!("warning: {msg}");
+        }
+    }
+    Ok(())
+}
+
 /// Evaluates `methods` (diffusion once per model and sampler) on the episodes in `dirs`.
 pub fn evaluate(
     dev: &Device,
@@ -516,6 +566,7 @@ pub fn evaluate(
     cfg: &EvalConfig,
     tick: &mut dyn FnMut(),
 ) -> Result<Vec<MethodResult>> {
+    check_settings(models, cfg)?;
     let with_oracle = methods.contains(&Method::Oracle) && !models.is_empty();
     let Perceptions {
         episodes,
@@ -529,57 +580,56 @@ pub fn evaluate(
     let sweep = cfg.plans.len() > 1;
     // `openness[e]`: episode e's openness actions (none where the slice is shorter: perception
     // does not recognise openness changes yet, only the oracle gives them).
-    let mut add = |name: String,
-                   preds: Vec<Vec<Prediction>>,
-                   openness: &[Vec<OpennessAction>],
-                   secs: f64| {
-        for pp in &cfg.plans {
-            let results: Vec<EpisodeResult> = episodes
-                .iter()
-                .zip(&preds)
-                .enumerate()
-                .map(|(i, (e, p))| {
-                    let actions = openness.get(i).map_or(&[][..], Vec::as_slice);
-                    let Execution { end, moves, opened } = execute(e, &plan(p, pp), actions, pp);
-                    let goal: Vec<_> = e.objects.iter().map(|o| o.goal.clone()).collect();
-                    let start: Vec<_> = e.objects.iter().map(|o| o.start.clone()).collect();
-                    EpisodeResult {
-                        id: e.id.clone(),
-                        metrics: score(&goal, &start, &end),
-                        objects: e
-                            .objects
-                            .iter()
-                            .zip(&end)
-                            .map(|(o, b)| DumpObject {
-                                name: o.name.clone(),
-                                pickupable: o.pickupable,
-                                goal: o.goal.clone(),
-                                start: o.start.clone(),
-                                end: b.clone(),
-                            })
-                            .collect(),
-                        moves,
-                        openness: opened,
-                    }
-                })
-                .collect();
-            let metrics: Vec<EpisodeMetrics> = results.iter().map(|r| r.metrics).collect();
-            rows.push(MethodResult {
-                method: if sweep {
-                    format!(
-                        "{name} (move > {} m, confidence >= {})",
-                        pp.move_threshold, pp.min_confidence
-                    )
-                } else {
-                    name.clone()
-                },
-                summary: Summary::of(&metrics),
-                episodes_per_s: n as f64 / (perception_s + secs),
-                latency_ms: 1e3 * (perception_s + secs) / n.max(1) as f64,
-                episodes: results,
-            });
-        }
-    };
+    let mut add =
+        |name: String, preds: Vec<Vec<Prediction>>, openness: &[Vec<OpennessAction>], secs: f64| {
+            for pp in &cfg.plans {
+                let results: Vec<EpisodeResult> = episodes
+                    .iter()
+                    .zip(&preds)
+                    .enumerate()
+                    .map(|(i, (e, p))| {
+                        let actions = openness.get(i).map_or(&[][..], Vec::as_slice);
+                        let Execution { end, moves, opened } =
+                            execute(e, &plan(p, pp), actions, pp);
+                        let goal: Vec<_> = e.objects.iter().map(|o| o.goal.clone()).collect();
+                        let start: Vec<_> = e.objects.iter().map(|o| o.start.clone()).collect();
+                        EpisodeResult {
+                            id: e.id.clone(),
+                            metrics: score(&goal, &start, &end),
+                            objects: e
+                                .objects
+                                .iter()
+                                .zip(&end)
+                                .map(|(o, b)| DumpObject {
+                                    name: o.name.clone(),
+                                    pickupable: o.pickupable,
+                                    goal: o.goal.clone(),
+                                    start: o.start.clone(),
+                                    end: b.clone(),
+                                })
+                                .collect(),
+                            moves,
+                            openness: opened,
+                        }
+                    })
+                    .collect();
+                let metrics: Vec<EpisodeMetrics> = results.iter().map(|r| r.metrics).collect();
+                rows.push(MethodResult {
+                    method: if sweep {
+                        format!(
+                            "{name} (move > {} m, confidence >= {})",
+                            pp.move_threshold, pp.min_confidence
+                        )
+                    } else {
+                        name.clone()
+                    },
+                    summary: Summary::of(&metrics),
+                    episodes_per_s: n as f64 / (perception_s + secs),
+                    latency_ms: 1e3 * (perception_s + secs) / n.max(1) as f64,
+                    episodes: results,
+                });
+            }
+        };
     for &m in methods {
         let t = Instant::now();
         match m {

@@ -16,6 +16,10 @@ pub struct BatchMeta {
     /// s_p, metres per token unit.
     pub position_scale: f64,
     pub episodes: Vec<EpisodeMeta>,
+    /// The perception settings the tokens were made with (`perception::pipeline::Record` as
+    /// JSON; absent in token sets made before they were recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub perception: Option<serde_json::Value>,
 }
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -209,6 +213,7 @@ mod tests {
                         centre: [1.0, 1.0, 1.0],
                     },
                 ],
+                perception: None,
             }),
         };
         batch.write(&dir).unwrap();

@@ -45,6 +45,10 @@ pub struct ModelConfig {
     pub position_scale: f64,
     /// 1 keeps a token slot, 0 zeroes it (ablations: coordinate-only keeps slots 0-2, 10-12).
     pub token_mask: Vec<u8>,
+    /// The perception settings of the tokens it was trained on (`perception::pipeline::Record`
+    /// as JSON; absent in the version 1 models, which are taken to be of v1's settings).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub perception: Option<serde_json::Value>,
 }
 
 impl ModelConfig {
@@ -79,6 +83,7 @@ impl ModelConfig {
             schedule: ScheduleConfig::default(),
             position_scale: 2.0,
             token_mask: vec![1; TOKEN],
+            perception: None,
         }
     }
 

@@ -33,12 +33,61 @@ fn find(parent: &mut [u32], mut i: u32) -> u32 {
 
 /// Labels the changed points `xyz` (on `grid`) by 26-connected component of their voxels.
 pub fn components(grid: &Grid, xyz: &[[f32; 3]], min_points: usize) -> Components {
+    components_by_colour(grid, xyz, None, min_points)
+}
+
+/// The chromaticity of an rgb colour: its channels over their sum, which shading (one factor
+/// on all three) leaves alone; near black it tends to grey instead of blowing up.
+pub fn chromaticity(c: [u8; 3]) -> [f32; 3] {
+    let e = 5.0;
+    let s = c.iter().map(|&v| v as f32).sum::<f32>() + 3.0 * e;
+    c.map(|v| (v as f32 + e) / s)
+}
+
+/// [`components`] where neighbouring voxels join only if their mean chromaticities (of
+/// `colour = (per-point rgb, tolerance)`) are within the tolerance: two touching objects of
+/// different hues stay apart (SPEC section 4 allows splitting by colour), while one object's
+/// faces, shaded differently, keep their hue.
+pub fn components_by_colour(
+    grid: &Grid,
+    xyz: &[[f32; 3]],
+    colour: Option<(&[[u8; 3]], f32)>,
+    min_points: usize,
+) -> Components {
     // The occupied voxels, sorted, with their point counts.
     let keys: Vec<u32> = xyz.iter().map(|x| grid.linear(grid.voxel_of(x))).collect();
     let mut voxels = keys.clone();
     voxels.sort_unstable();
     voxels.dedup();
     let slot = |key: u32| voxels.binary_search(&key).ok();
+    // Mean chromaticity per voxel.
+    let hue: Vec<[f32; 3]> = match colour {
+        Some((rgb, _)) => {
+            let mut sum = vec![[0.0f32; 4]; voxels.len()];
+            for (k, c) in keys.iter().zip(rgb) {
+                let s = &mut sum[slot(*k).expect("own voxel")];
+                let h = chromaticity(*c);
+                for a in 0..3 {
+                    s[a] += h[a];
+                }
+                s[3] += 1.0;
+            }
+            sum.iter()
+                .map(|s| [s[0] / s[3], s[1] / s[3], s[2] / s[3]])
+                .collect()
+        }
+        None => Vec::new(),
+    };
+    let apart = |i: usize, j: usize| match colour {
+        Some((_, tol)) => {
+            let d = (0..3)
+                .map(|a| (hue[i][a] - hue[j][a]).powi(2))
+                .sum::<f32>()
+                .sqrt();
+            d > tol
+        }
+        None => false,
+    };
     let mut parent: Vec<u32> = (0..voxels.len() as u32).collect();
     let [nx, ny, nz] = grid.dims.map(|d| d as i64);
     for (i, &key) in voxels.iter().enumerate() {
@@ -55,7 +104,8 @@ pub fn components(grid: &Grid, xyz: &[[f32; 3]], min_points: usize) -> Component
                     {
                         continue;
                     }
-                    if let Some(j) = slot(((a * ny + b) * nz + c) as u32) {
+                    if let Some(j) = slot(((a * ny + b) * nz + c) as u32).filter(|&j| !apart(i, j))
+                    {
                         let (ri, rj) = (find(&mut parent, i as u32), find(&mut parent, j as u32));
                         // The smaller index is the root: a root is its set's smallest voxel.
                         if ri != rj {
@@ -130,5 +180,26 @@ mod tests {
             ]
         );
         assert_eq!((got.noise_points, got.noise_components), (1, 1));
+    }
+
+    /// Two touching runs of voxels, one red and one blue: one component by connectivity, two
+    /// when split by colour; a red run shaded darker on one side (the same hue) stays one.
+    #[test]
+    fn colour_splits_touching_objects_of_different_hues_only() {
+        let grid = Grid::covering(&[[[0.0; 3], [1.0; 3]]], 0.1).unwrap();
+        let c = |x: f32| [x * 0.1 + 0.05, 0.15, 0.15];
+        let pts: Vec<[f32; 3]> = (1..7).map(|x| c(x as f32)).collect();
+        let red = [200, 30, 20];
+        let dark_red = [100, 15, 10];
+        let blue = [20, 40, 200];
+        let two: Vec<[u8; 3]> = (1..7).map(|x| if x < 4 { red } else { blue }).collect();
+        assert_eq!(components(&grid, &pts, 1).count(), 1);
+        let split = components_by_colour(&grid, &pts, Some((&two, 0.08)), 1);
+        assert_eq!(split.sizes, vec![3, 3]);
+        let shaded: Vec<[u8; 3]> = (1..7).map(|x| if x < 4 { red } else { dark_red }).collect();
+        assert_eq!(
+            components_by_colour(&grid, &pts, Some((&shaded, 0.08)), 1).count(),
+            1
+        );
     }
 }

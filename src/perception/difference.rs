@@ -53,7 +53,7 @@ static DIFFERENCE: Kernel = Kernel {
     ],
 };
 
-/// Which rule decides that a point changed.
+/// Which rule decides that a point changed (a record without one is version 1's).
 #[derive(
     Clone,
     Copy,
@@ -68,14 +68,16 @@ static DIFFERENCE: Kernel = Kernel {
 #[serde(rename_all = "lowercase")]
 pub enum Rule {
     /// Version 1: no point of the other stage in the 27 voxels around, and seen through.
+    /// (The serde default, for records that predate the rule.)
     #[default]
     V1,
     /// Version 2: projected into the other stage's frames, seen through or recoloured.
     V2,
 }
 
-/// Differencing parameters (SPEC section 4 defaults). Fields after `margin` are version 2's
-/// (absent from the settings of token sets made before it: serde defaults).
+/// Differencing parameters; the defaults are the best measured (see `Default`). Fields after
+/// `margin` are version 2's (absent from settings recorded before it: serde defaults, which
+/// read as version 1).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DiffParams {
     /// Voxel edge, metres (version 1's occupancy; components use it in both).
@@ -100,13 +102,15 @@ fn default_colour() -> f32 {
     0.02
 }
 
+/// The best measured on the first 200 validation episodes of benchmark v2 (README,
+/// "Perception"): version 2 at 2 cm voxels, a 3 cm margin growing 1 cm a metre.
 impl Default for DiffParams {
     fn default() -> Self {
         Self {
-            voxel: 0.05,
-            margin: 0.05,
-            rule: Rule::V1,
-            margin_per_metre: 0.0,
+            voxel: 0.02,
+            margin: 0.03,
+            rule: Rule::V2,
+            margin_per_metre: 0.01,
             depth_noise: 0.0,
             colour: default_colour(),
         }
@@ -114,6 +118,18 @@ impl Default for DiffParams {
 }
 
 impl DiffParams {
+    /// Version 1's rule with `voxel` and its 5 cm margin.
+    pub fn v1(voxel: f32) -> Self {
+        Self {
+            voxel,
+            margin: 0.05,
+            rule: Rule::V1,
+            margin_per_metre: 0.0,
+            depth_noise: 0.0,
+            colour: default_colour(),
+        }
+    }
+
     /// Version 2's margin at zero range: the base plus three standard deviations of noise.
     pub fn base_margin(&self) -> f32 {
         self.margin + 3.0 * self.depth_noise

@@ -1,7 +1,7 @@
 //! The perception pipeline as one API: episodes' frames in, Gaussian mixtures of what changed
 //! and the tokens of SPEC section 5 out, batched over episodes.
 
-use super::cluster::components;
+use super::cluster::components_by_colour;
 use super::difference::{difference, DiffParams};
 use super::fuse::{fuse_dense, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
@@ -23,14 +23,73 @@ pub struct Settings {
     /// Components with fewer points are noise.
     pub min_points: usize,
     pub em: EmParams,
+    /// Neighbouring changed voxels whose mean chromaticities differ by more than this stay in
+    /// different components (0: 26-connectivity alone, version 1).
+    #[serde(default)]
+    pub split_chroma: f32,
 }
 
+/// What a token set and a model's weights record of the perception their tokens came from.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Record {
+    pub settings: Settings,
+    /// Gaussian depth noise added to the frames, metres.
+    pub depth_noise: f64,
+}
+
+impl Record {
+    /// The settings of the version 1 shipped models and token sets, which recorded none
+    /// (`--voxel 0.02`, everything else at version 1's defaults).
+    pub fn v1() -> Self {
+        Self {
+            settings: Settings {
+                diff: DiffParams::v1(0.02),
+                min_points: 25,
+                em: EmParams::default(),
+                split_chroma: 0.0,
+            },
+            depth_noise: 0.0,
+        }
+    }
+
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).expect("settings serialise")
+    }
+
+    /// A recorded value (`None`: v1's, see `v1`); `what` names its file in an error.
+    pub fn from_json(value: Option<&serde_json::Value>, what: &std::path::Path) -> Result<Self> {
+        match value {
+            None => Ok(Self::v1()),
+            Some(v) => serde_json::from_value(v.clone()).map_err(|e| crate::error::Error::Format {
+                path: what.to_path_buf(),
+                msg: format!("recorded perception settings: {e}"),
+            }),
+        }
+    }
+}
+
+impl Settings {
+    /// Whether two settings make tokens alike: all but the depth noise's share of the margin
+    /// (a robustness run may perceive noisy frames with a model of clean ones).
+    pub fn same_tokens(&self, other: &Settings) -> bool {
+        let strip = |s: &Settings| {
+            let mut s = *s;
+            s.diff.depth_noise = 0.0;
+            s
+        };
+        strip(self) == strip(other)
+    }
+}
+
+/// The best measured on the first 200 validation episodes of benchmark v2 (README,
+/// "Perception"); `Record::v1` gives version 1's.
 impl Default for Settings {
     fn default() -> Self {
         Self {
             diff: DiffParams::default(),
             min_points: 25,
             em: EmParams::default(),
+            split_chroma: 0.04,
         }
     }
 }
@@ -73,23 +132,35 @@ pub fn observe(
         std::array::from_fn(|a| 0.5 * (b[0][a] as f64 + b[1][a] as f64))
     });
     let sides = [0, 1].map(|side| {
-        let keep = not_revealed(&change, side, s.min_points);
-        let mut c = components(&change.grid, &change.xyz[side], s.min_points);
+        let f = frames[side];
+        let rgb: Vec<[u8; 3]> = change.index[side]
+            .iter()
+            .map(|&i| {
+                let px = i as usize * 3;
+                [f.rgb[px], f.rgb[px + 1], f.rgb[px + 2]]
+            })
+            .collect();
+        let cluster = |xyz: &[[f32; 3]], rgb: &[[u8; 3]]| {
+            let colour = (s.split_chroma > 0.0).then_some((rgb, s.split_chroma));
+            components_by_colour(&change.grid, xyz, colour, s.min_points)
+        };
+        let keep = not_revealed(
+            &change,
+            side,
+            &cluster(&change.xyz[side], &rgb),
+            s.diff.depth_noise,
+        );
+        let mut c = cluster(&change.xyz[side], &rgb);
         if keep.iter().any(|k| !k) {
             // Cluster again without the revealed surfaces (their components may have held
             // an object too, which keeps its own points).
-            let kept: Vec<[f32; 3]> = (0..keep.len())
-                .filter(|&i| keep[i])
-                .map(|i| change.xyz[side][i])
-                .collect();
-            let again = components(&change.grid, &kept, s.min_points);
+            let kept: Vec<usize> = (0..keep.len()).filter(|&i| keep[i]).collect();
+            let xyz: Vec<[f32; 3]> = kept.iter().map(|&i| change.xyz[side][i]).collect();
+            let colours: Vec<[u8; 3]> = kept.iter().map(|&i| rgb[i]).collect();
+            let again = cluster(&xyz, &colours);
             let mut label = vec![None; keep.len()];
-            let mut j = 0;
-            for (i, &k) in keep.iter().enumerate() {
-                if k {
-                    label[i] = again.label[j];
-                    j += 1;
-                }
+            for (j, &i) in kept.iter().enumerate() {
+                label[i] = again.label[j];
             }
             c = super::cluster::Components { label, ..again };
         }
@@ -118,18 +189,23 @@ pub fn observe(
     })
 }
 
-/// Which changed points of `side` to keep: all but the colour changes of components whose
-/// colour-changed points lie, by their median depth gap, behind what the other stage saw there
-/// (gap < 0: the table a moved card revealed, not the card). A median over the component
-/// keeps the call robust to depth noise, which flips single points' 1 mm gaps.
-fn not_revealed(change: &super::difference::Change, side: usize, min_points: usize) -> Vec<bool> {
+/// Which changed points of `side` to keep: all but the colour changes that lie behind what
+/// the other stage saw there (gap < 0: the table a moved card revealed, not the card). A gap
+/// beyond three standard deviations of the depth noise decides for its point alone; within
+/// them (noise flips a 1 mm gap) the median gap of the point's component decides.
+fn not_revealed(
+    change: &super::difference::Change,
+    side: usize,
+    c: &super::cluster::Components,
+    depth_noise: f32,
+) -> Vec<bool> {
     use super::difference::SEEN_THROUGH;
     let gap = &change.gap[side];
     let mut keep = vec![true; gap.len()];
     if gap.iter().all(|&g| g == SEEN_THROUGH) {
         return keep;
     }
-    let c = components(&change.grid, &change.xyz[side], min_points);
+    let clear = 3.0 * depth_noise;
     let mut gaps: Vec<Vec<f32>> = vec![Vec::new(); c.count()];
     for (i, l) in c.label.iter().enumerate() {
         if let Some(l) = l {
@@ -138,17 +214,22 @@ fn not_revealed(change: &super::difference::Change, side: usize, min_points: usi
             }
         }
     }
-    let revealed: Vec<bool> = gaps
+    let behind: Vec<bool> = gaps
         .iter_mut()
         .map(|g| {
             g.sort_by(f32::total_cmp);
             !g.is_empty() && g[g.len() / 2] < 0.0
         })
         .collect();
-    for (i, l) in c.label.iter().enumerate() {
-        if let Some(l) = l {
-            keep[i] = !(revealed[*l as usize] && gap[i] != SEEN_THROUGH);
+    for (i, g) in gap.iter().enumerate() {
+        if *g == SEEN_THROUGH {
+            continue;
         }
+        keep[i] = if g.abs() > clear {
+            *g > 0.0
+        } else {
+            c.label[i].is_none_or(|l| !behind[l as usize])
+        };
     }
     keep
 }
@@ -366,6 +447,7 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
                     centre: e.centre,
                 })
                 .collect(),
+            perception: None,
         }),
     };
     let mut target = vec![0.0; b * nq * 10];
@@ -497,7 +579,9 @@ impl Quality {
                     let is_flat = crate::sim::room::is_flat(e.objects[k].goal.size);
                     flat += is_flat as usize;
                     found_flat += (is_flat && hit) as usize;
-                    let c: &mut [usize; 2] = by_category.entry(e.objects[k].category.clone()).or_default();
+                    let c: &mut [usize; 2] = by_category
+                        .entry(e.objects[k].category.clone())
+                        .or_default();
                     c[0] += 1;
                     c[1] += hit as usize;
                 }
@@ -505,7 +589,8 @@ impl Quality {
             for (i, &k) in e.opened.iter().enumerate() {
                 if seen_here(e.moved.len() + i) {
                     openables += 1;
-                    found_openables += (on_side(0, k).is_some() && on_side(1, k).is_some()) as usize;
+                    found_openables +=
+                        (on_side(0, k).is_some() && on_side(1, k).is_some()) as usize;
                 }
             }
         }
@@ -542,7 +627,12 @@ pub struct Perception {
 
 impl Perception {
     pub fn quality(&self) -> Quality {
-        Quality::of(&self.episodes, &self.perceived, &self.seen, self.noise_components)
+        Quality::of(
+            &self.episodes,
+            &self.perceived,
+            &self.seen,
+            self.noise_components,
+        )
     }
 }
 
@@ -572,7 +662,8 @@ pub fn perceive(
             let (w, u) = (w?, u?);
             let counts = [&w, &u].map(|f| f.pixel_counts(e.objects.len()));
             let changed: Vec<usize> = e.changed().collect();
-            out.seen.push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
+            out.seen
+                .push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
             let o = observe(dev, &e, [&w, &u], s)?;
             out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
             observed.push(o);

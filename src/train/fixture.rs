@@ -29,6 +29,7 @@ pub fn synthetic_dataset(seed: u64, episodes: usize, max_objects: usize) -> Toke
                     centre: [0.0; 3],
                 })
                 .collect(),
+            perception: None,
         }),
     };
     let mut target = vec![0.0f32; episodes * nq * 10];
