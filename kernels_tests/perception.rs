@@ -126,7 +126,7 @@ fn fusion_matches_the_f64_back_projection() {
 fn one_move_episode(w: u32, h: u32, min_width: f64) -> (Episode, usize) {
     for layout in 0..20 {
         for index in 0..10 {
-            let mut e = Episode::generate(
+            let e = Episode::generate(
                 Split::Val,
                 layout,
                 index,
@@ -139,17 +139,24 @@ fn one_move_episode(w: u32, h: u32, min_width: f64) -> (Episode, usize) {
             }) else {
                 continue;
             };
-            for (i, o) in e.objects.iter_mut().enumerate() {
-                if i != k {
-                    o.start = o.goal.clone();
-                }
-            }
-            e.moved = vec![k];
-            e.opened.clear();
-            return (e, k);
+            return only_move(e, k);
         }
     }
     unreachable!("no validation episode moves a tall object")
+}
+
+/// `e` with only object `k` moved: every other object and openable at its goal state.
+fn only_move(mut e: Episode, k: usize) -> (Episode, usize) {
+    for (i, o) in e.objects.iter_mut().enumerate() {
+        if i != k {
+            o.start = o.goal.clone();
+        }
+    }
+    let at = e.moved.iter().position(|&m| m == k).expect("k moved");
+    e.same_receptacle = vec![e.same_receptacle[at]];
+    e.moved = vec![k];
+    e.opened.clear();
+    (e, k)
 }
 
 /// Frame `f` of a stage alone.
@@ -206,7 +213,7 @@ fn v2() -> DiffParams {
 fn one_flat_move(w: u32, h: u32) -> (Episode, usize) {
     for layout in 0..20 {
         for index in 0..20 {
-            let mut e = Episode::generate(
+            let e = Episode::generate(
                 Split::Val,
                 layout,
                 index,
@@ -227,14 +234,7 @@ fn one_flat_move(w: u32, h: u32) -> (Episode, usize) {
             }) else {
                 continue;
             };
-            for (i, o) in e.objects.iter_mut().enumerate() {
-                if i != k {
-                    o.start = o.goal.clone();
-                }
-            }
-            e.moved = vec![k];
-            e.opened.clear();
-            return (e, k);
+            return only_move(e, k);
         }
     }
     unreachable!("no validation episode moves a flat object")

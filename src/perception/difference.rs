@@ -408,26 +408,7 @@ fn difference_gpu(
             ctx.grid((chunk.len() as u32).div_ceil(256)),
         );
     }
-    let count = u32::from_le_bytes(
-        ctx.read(&BufferRange::whole(counter.buffer(), 4))[..4]
-            .try_into()
-            .expect("4 bytes"),
-    ) as usize;
-    if count > capacity {
-        return Err(shape_err!(
-            "difference",
-            "{count} changed points, over the {capacity} one binding holds"
-        ));
-    }
-    let mut rows: Vec<[f32; 4]> = if count == 0 {
-        Vec::new()
-    } else {
-        bytemuck::pod_collect_to_vec(&ctx.read(&BufferRange {
-            buffer: changed.buffer().clone(),
-            offset: 0,
-            size: (count * 16) as u64,
-        }))
-    };
+    let mut rows = appended(ctx, &counter, &changed, capacity, 1)?;
     rows.sort_unstable_by_key(|r| r[3].to_bits());
     Ok(rows
         .iter()
@@ -572,25 +553,7 @@ fn project_gpu(
             ctx.grid((chunk.len() as u32).div_ceil(256)),
         );
     }
-    let count = u32::from_le_bytes(
-        ctx.read(&BufferRange::whole(counter.buffer(), 4))[..4]
-            .try_into()
-            .expect("4 bytes"),
-    ) as usize;
-    if count > capacity {
-        return Err(shape_err!(
-            "difference",
-            "{count} changed points, over the {capacity} one binding holds"
-        ));
-    }
-    if count == 0 {
-        return Ok(Vec::new());
-    }
-    let rows: Vec<[f32; 4]> = bytemuck::pod_collect_to_vec(&ctx.read(&BufferRange {
-        buffer: changed.buffer().clone(),
-        offset: 0,
-        size: (count * 32) as u64,
-    }));
+    let rows = appended(ctx, &counter, &changed, capacity, 2)?;
     Ok(rows
         .chunks_exact(2)
         .map(|r| (r[0][3].to_bits(), [r[0][0], r[0][1], r[0][2]], r[1][0]))
@@ -684,6 +647,36 @@ impl View<'_> {
             .any(|f| f as u32 != near && self.look(f, &c, colour).through)
             .then_some(SEEN_THROUGH)
     }
+}
+
+/// The rows a kernel appended to `changed` (`per_point` vec4 rows a point), as many points as
+/// `counter` says; an error when they overflowed its `capacity` points.
+fn appended(
+    ctx: &GpuContext,
+    counter: &crate::gpu::PooledBuffer,
+    changed: &crate::gpu::PooledBuffer,
+    capacity: usize,
+    per_point: usize,
+) -> Result<Vec<[f32; 4]>> {
+    let count = u32::from_le_bytes(
+        ctx.read(&BufferRange::whole(counter.buffer(), 4))[..4]
+            .try_into()
+            .expect("4 bytes"),
+    ) as usize;
+    if count > capacity {
+        return Err(shape_err!(
+            "difference",
+            "{count} changed points, over the {capacity} one binding holds"
+        ));
+    }
+    if count == 0 {
+        return Ok(Vec::new());
+    }
+    Ok(bytemuck::pod_collect_to_vec(&ctx.read(&BufferRange {
+        buffer: changed.buffer().clone(),
+        offset: 0,
+        size: (count * 16 * per_point) as u64,
+    })))
 }
 
 /// The occupancy bitset of a dense cloud.
