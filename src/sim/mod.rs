@@ -246,16 +246,16 @@ mod tests {
                 opened += s.opened.len();
                 assert!(s.opened.len() <= 1);
                 let goal = room.goal_openness();
-                for j in 0..goal.len() {
+                for (j, (&now, &was)) in s.openness.iter().zip(&goal).enumerate() {
                     if s.opened.contains(&j) {
-                        assert!((s.openness[j] - goal[j]).abs() >= OPEN_ENOUGH);
-                        assert!(s.openness[j] == 0.0 || s.openness[j] >= OPEN_ENOUGH);
+                        assert!((now - was).abs() >= OPEN_ENOUGH);
+                        assert!(now == 0.0 || now >= OPEN_ENOUGH);
                         assert!(!room
                             .objects
                             .iter()
                             .any(|o| room.surfaces[o.surface].openable == Some(j)));
                     } else {
-                        assert_eq!(s.openness[j], goal[j]);
+                        assert_eq!(now, was);
                     }
                 }
                 let solids = room.solids_at(&s.openness);
