@@ -146,7 +146,7 @@ fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
     let again = table(&cfg);
     cfg.tokens = Some(data.join("tokens"));
     let read = table(&cfg);
-    assert_eq!(again.len(), 6, "2 diffusion rows and 4 others");
+    assert_eq!(again.len(), 9, "2 diffusion rows, 3 others, 4 oracle rows");
     assert_eq!(again, read);
     // The tokens are really read: an episode they do not hold is refused by name.
     let other = std::env::temp_dir().join(format!("unshuffle-tokens-{}", std::process::id()));

@@ -32,8 +32,9 @@ pub enum Method {
     KmEmbedding,
     /// Kuhn-Munkres on a colour + shape + size cost.
     KmGeometry,
-    /// The first model on oracle perception (true centres of the moved, visible objects) with
-    /// the true openness actions of the changed, visible openables.
+    /// Every matcher (the first model's diffusion, direct, both Kuhn-Munkres) on oracle
+    /// perception: true centres of the moved, visible objects, and the true openness actions
+    /// of the changed, visible openables.
     Oracle,
 }
 
@@ -683,16 +684,49 @@ pub fn evaluate(
                 }
             }
             Method::Oracle => {
+                // One oracle row per matcher: how much each loses to perception.
                 if let (Some((name, w)), Some(ob), Some(sampler)) =
                     (models.first(), &oracle_batch, cfg.samplers.first())
                 {
                     let p = diffusion(dev, &Transformer::new(dev, w)?, ob, sampler)?;
+                    let label = |m: &str| format!("oracle perception, {m}");
                     add(
-                        format!("oracle perception, diffusion {name}"),
+                        label(&format!("diffusion {name}")),
                         p,
                         &oracle_openness,
                         t.elapsed().as_secs_f64(),
                     );
+                    let t = Instant::now();
+                    let p = (0..n).map(|e| paired(ob, e, &direct(ob, e))).collect();
+                    add(
+                        label("direct"),
+                        p,
+                        &oracle_openness,
+                        t.elapsed().as_secs_f64(),
+                    );
+                    let t = Instant::now();
+                    let p = (0..n)
+                        .map(|e| paired(ob, e, &km_embedding(w, ob, e)))
+                        .collect();
+                    let secs = t.elapsed().as_secs_f64();
+                    add(
+                        label(&format!("km embedding ({name})")),
+                        p,
+                        &oracle_openness,
+                        secs,
+                    );
+                    for g in &cfg.geometry {
+                        let t = Instant::now();
+                        let p = (0..n)
+                            .map(|e| paired(ob, e, &km_geometry(ob, e, g)))
+                            .collect();
+                        let m = if cfg.geometry.len() > 1 {
+                            format!("km geometry+colour (cost {g})")
+                        } else {
+                            "km geometry+colour".into()
+                        };
+                        add(label(&m), p, &oracle_openness, t.elapsed().as_secs_f64());
+                    }
                 }
             }
         }
