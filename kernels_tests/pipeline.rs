@@ -156,7 +156,7 @@ fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
     e.write(&other).unwrap();
     let err = evaluate(
         &cpu(),
-        &[other.clone()],
+        std::slice::from_ref(&other),
         &models,
         &methods,
         &cfg,
