@@ -121,11 +121,16 @@ fn fusion_matches_the_f64_back_projection() {
     }
 }
 
-/// A validation episode at a small resolution with only its first moved object at least
-/// `min_width` wide and 0.2 m tall (so the default 5 cm voxels keep it) left moved.
-fn one_move_episode(w: u32, h: u32, min_width: f64) -> (Episode, usize) {
-    for layout in 0..20 {
-        for index in 0..10 {
+/// The first validation episode (layouts in turn, episode indices below `indices` within each)
+/// at `w` x `h` with a moved object that `pick` accepts, reduced to that one move.
+fn first_move(
+    w: u32,
+    h: u32,
+    indices: usize,
+    pick: impl Fn(&Episode, usize) -> bool,
+) -> Option<(Episode, usize)> {
+    (0..20).find_map(|layout| {
+        (0..indices).find_map(|index| {
             let e = Episode::generate(
                 Split::Val,
                 layout,
@@ -133,16 +138,20 @@ fn one_move_episode(w: u32, h: u32, min_width: f64) -> (Episode, usize) {
                 false,
                 Intrinsics::with_fov(w, h, 90.0),
             );
-            let Some(&k) = e.moved.iter().find(|&&k| {
-                let size = e.objects[k].goal.size;
-                size[1] >= 0.2 && size[0] >= min_width
-            }) else {
-                continue;
-            };
-            return only_move(e, k);
-        }
-    }
-    unreachable!("no validation episode moves a tall object")
+            let k = e.moved.iter().copied().find(|&k| pick(&e, k))?;
+            Some(only_move(e, k))
+        })
+    })
+}
+
+/// A validation episode at a small resolution with only its first moved object at least
+/// `min_width` wide and 0.2 m tall (so the default 5 cm voxels keep it) left moved.
+fn one_move_episode(w: u32, h: u32, min_width: f64) -> (Episode, usize) {
+    first_move(w, h, 10, |e, k| {
+        let size = e.objects[k].goal.size;
+        size[1] >= 0.2 && size[0] >= min_width
+    })
+    .expect("a validation episode moving a tall object")
 }
 
 /// `e` with only object `k` moved: every other object and openable at its goal state.
@@ -211,33 +220,19 @@ fn v2() -> DiffParams {
 /// An episode with only one flat (under 3 cm) but wide (over 20 cm: a laptop, a newspaper, a
 /// plate) high-contrast object moved, and that object.
 fn one_flat_move(w: u32, h: u32) -> (Episode, usize) {
-    for layout in 0..20 {
-        for index in 0..20 {
-            let e = Episode::generate(
-                Split::Val,
-                layout,
-                index,
-                false,
-                Intrinsics::with_fov(w, h, 90.0),
-            );
-            let room = e.goal_room();
-            let Some(&k) = e.moved.iter().find(|&&k| {
-                let o = &room.objects[k];
-                let c = room.surface_colour(o.surface);
-                let contrast = (0..3)
-                    .map(|a| (o.colour[a] - c[a]).powi(2))
-                    .sum::<f32>()
-                    .sqrt();
-                unshuffle::sim::room::is_flat(o.pose.size)
-                    && o.pose.size[0].min(o.pose.size[2]) > 0.2
-                    && contrast > 0.3
-            }) else {
-                continue;
-            };
-            return only_move(e, k);
-        }
-    }
-    unreachable!("no validation episode moves a flat object")
+    first_move(w, h, 20, |e, k| {
+        let room = e.goal_room();
+        let o = &room.objects[k];
+        let c = room.surface_colour(o.surface);
+        let contrast = (0..3)
+            .map(|a| (o.colour[a] - c[a]).powi(2))
+            .sum::<f32>()
+            .sqrt();
+        unshuffle::sim::room::is_flat(o.pose.size)
+            && o.pose.size[0].min(o.pose.size[2]) > 0.2
+            && contrast > 0.3
+    })
+    .expect("a validation episode moving a wide flat object")
 }
 
 /// A flat object that version 1 loses in the table under it: version 2 finds it on both sides

@@ -144,13 +144,8 @@ pub fn observe(
             let colour = (s.split_chroma > 0.0).then_some((rgb, s.split_chroma));
             components_by_colour(&change.grid, xyz, colour, s.min_points)
         };
-        let keep = not_revealed(
-            &change,
-            side,
-            &cluster(&change.xyz[side], &rgb),
-            s.diff.depth_noise,
-        );
         let mut c = cluster(&change.xyz[side], &rgb);
+        let keep = not_revealed(&change, side, &c, s.diff.depth_noise);
         if keep.iter().any(|k| !k) {
             // Cluster again without the revealed surfaces (their components may have held
             // an object too, which keeps its own points).
