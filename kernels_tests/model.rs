@@ -34,6 +34,7 @@ pub fn random_batch(rng: &mut StdRng, episodes: usize, nq: usize, nc: usize) -> 
         query_mask: (0..episodes).flat_map(|_| mask(rng, nq)).collect(),
         context_mask: (0..episodes).flat_map(|_| mask(rng, nc)).collect(),
         meta: None,
+        points: None,
     }
 }
 

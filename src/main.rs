@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use unshuffle::bench::{chains, kernels};
 use unshuffle::bridge::{MtType, Objective, SamplerConfig, Schedule, ScheduleConfig};
-use unshuffle::eval::plan::PlanParams;
+use unshuffle::eval::plan::{PlanParams, Placement};
 use unshuffle::eval::run::GeometryCost;
 use unshuffle::io::{
     npy,
@@ -124,6 +124,11 @@ struct EvalArgs {
     /// (repeatable: a sweep).
     #[arg(long = "min-confidence", default_values_t = [PlanParams::default().min_confidence])]
     min_confidence: Vec<f64>,
+    /// How a moved object is placed (repeatable: a comparison, one row each): `aligned` moves
+    /// its box by the motion that aligns its two components' points (SPEC's rule where they do
+    /// not align), `mean` by SPEC's rule alone (box centre at the partner's mean).
+    #[arg(long = "placement", value_enum, default_values_t = [Placement::Aligned])]
+    placement: Vec<Placement>,
     #[arg(long, default_value_t = PlanParams::default().pick_radius)]
     pick_radius: f64,
     /// The geometry + colour baseline's cost weights RGB,SHAPE,COUNT,STAY (repeatable: a sweep).
@@ -818,9 +823,13 @@ fn run(cli: Cli) -> CliResult {
                     q.spurious_per_episode, q.mean_error[0], q.mean_error[1]
                 );
                 println!(
-                    "of the moved objects seen in both stages ({}): found on both sides {:.1}%, flat ones ({}) {:.1}%; changed openables seen in both ({}): a component on each side {:.1}%",
+                    "of the moved objects seen in both stages ({}): found on both sides {:.1}%, flat ones ({}) {:.1}%",
                     q.findable, 100.0 * q.recall_findable, q.findable_flat, 100.0 * q.recall_flat,
-                    q.findable_openables, 100.0 * q.openness_recall
+                );
+                println!(
+                    "changed openables seen in both stages ({}): openness change recognised {:.1}%; false openness actions per episode {:.2}; openables' components per episode {:.2}",
+                    q.findable_openables, 100.0 * q.openness_recall,
+                    q.openness_spurious_per_episode, q.openable_components_per_episode
                 );
             }
             Ok(())
@@ -852,6 +861,7 @@ fn run(cli: Cli) -> CliResult {
                 },
                 move_threshold: vec![PlanParams::default().move_threshold],
                 min_confidence: vec![PlanParams::default().min_confidence],
+                placement: vec![Placement::Aligned],
                 pick_radius: PlanParams::default().pick_radius,
                 geometry_cost: vec![GeometryCost::default()],
                 batch: 64,
@@ -1029,13 +1039,14 @@ fn eval_table(dev: &Device, a: &EvalArgs) -> CliResult {
             .move_threshold
             .iter()
             .flat_map(|&move_threshold| {
-                a.min_confidence
-                    .iter()
-                    .map(move |&min_confidence| PlanParams {
+                a.min_confidence.iter().flat_map(move |&min_confidence| {
+                    a.placement.iter().map(move |&placement| PlanParams {
                         move_threshold,
                         min_confidence,
                         pick_radius: a.pick_radius,
+                        placement,
                     })
+                })
             })
             .collect(),
         geometry: a.geometry_cost.clone(),

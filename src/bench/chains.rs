@@ -94,6 +94,7 @@ fn synthetic_batch(episodes: usize, nq: usize, nc: usize) -> TokenBatch {
             .map(|i| (i % nc < nc - (i / nc) % 2) as u8)
             .collect(),
         meta: None,
+        points: None,
     }
 }
 

@@ -4,6 +4,8 @@
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::geometry::{angle_between_yaws, OrientedBox};
 use crate::sim::room::{Motion, Surface};
+pub use crate::perception::openness::OpennessAction;
+use super::align::Alignment;
 use serde::{Deserialize, Serialize};
 
 /// Where a method says one shuffled-side component belongs.
@@ -16,6 +18,10 @@ pub struct Prediction {
     pub to_covariance: [[f64; 3]; 3],
     /// 0..1; baselines that pair deterministically give 1.
     pub confidence: f64,
+    /// The motion carrying the component's points onto its partner's, when they aligned: the
+    /// picked object's box is moved by it (else SPEC's rule places it at `to`).
+    #[serde(default)]
+    pub align: Option<Alignment>,
 }
 
 /// The thresholds of planning and execution (chosen on the validation split).
@@ -27,6 +33,18 @@ pub struct PlanParams {
     pub min_confidence: f64,
     /// How far from mu_i the object picked may be, metres.
     pub pick_radius: f64,
+    pub placement: Placement,
+}
+
+/// How a picked object is placed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Placement {
+    /// SPEC's rule: the box centre at the partner's mean, the yaw from its covariance.
+    Mean,
+    /// The box moved by the prediction's alignment of the two components' points, SPEC's rule
+    /// where they did not align.
+    Aligned,
 }
 
 /// Chosen on 200 validation episodes (README, "Results"): of move thresholds 0.05 / 0.1 / 0.2 m
@@ -38,6 +56,7 @@ impl Default for PlanParams {
             move_threshold: 0.05,
             min_confidence: 0.1,
             pick_radius: 0.3,
+            placement: Placement::Aligned,
         }
     }
 }
@@ -56,14 +75,6 @@ pub struct Move {
     pub placed: Option<OrientedBox>,
 }
 
-/// "Set the openness of the openable part at `at` to `openness`" (plan.json's `openness`,
-/// SPEC section 9); `at` is where the part is in the goal state, world metres.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct OpennessAction {
-    pub at: [f64; 3],
-    pub openness: f64,
-}
-
 /// An openness action and what execution made of it: the openable acted on (index into the
 /// episode's objects), `None` when no openable part was within `OPENABLE_RADIUS`.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -73,9 +84,6 @@ pub struct Opened {
     pub object: Option<usize>,
 }
 
-/// How far from an action's point an openable part may be (at any openness), metres.
-pub const OPENABLE_RADIUS: f64 = 0.5;
-
 /// An executed plan: every object's end pose (openables with their openness) and the actions
 /// as executed.
 #[derive(Clone, Debug, PartialEq)]
@@ -83,17 +91,6 @@ pub struct Execution {
     pub end: Vec<Pose>,
     pub moves: Vec<Move>,
     pub opened: Vec<Opened>,
-}
-
-/// Distance from point `p` to box `b` (0 inside).
-fn distance_to_box(p: [f64; 3], b: &OrientedBox) -> f64 {
-    let (s, c) = b.yaw.to_radians().sin_cos();
-    let r = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
-    let local = [r[0] * c - r[2] * s, r[1], r[0] * s + r[2] * c];
-    (0..3)
-        .map(|a| (local[a].abs() - 0.5 * b.size[a]).max(0.0).powi(2))
-        .sum::<f64>()
-        .sqrt()
 }
 
 /// The planned moves of an episode: predictions far enough and confident enough, in order of
@@ -163,18 +160,7 @@ pub fn execute(
         .collect();
     let mut opened = Vec::with_capacity(openness_actions.len());
     for a in openness_actions {
-        let sweep = [0.0, 0.25, 0.5, 0.75, 1.0];
-        let near = |j: usize| {
-            sweep
-                .iter()
-                .map(|&o| distance_to_box(a.at, &room.openables[j].outline_at(o)))
-                .fold(f64::INFINITY, f64::min)
-        };
-        let target = (0..room.openables.len())
-            .map(|j| (j, near(j)))
-            .filter(|&(_, d)| d <= OPENABLE_RADIUS)
-            .min_by(|x, y| x.1.total_cmp(&y.1))
-            .map(|(j, _)| j);
+        let target = room.openable_at(a.at);
         if let Some(j) = target {
             let op = &room.openables[j];
             let new = a.openness.clamp(0.0, 1.0);
@@ -186,7 +172,7 @@ pub fn execute(
                 let inside = |b: &OrientedBox| {
                     let bottom = b.y_range().0;
                     let over = [b.center[0], tray.center[1], b.center[2]];
-                    bottom >= lo - 1e-6 && bottom < hi && distance_to_box(over, &tray) == 0.0
+                    bottom >= lo - 1e-6 && bottom < hi && tray.distance(over) == 0.0
                 };
                 for k in e.pickupables() {
                     if inside(&poses[k]) {
@@ -232,16 +218,25 @@ pub fn execute(
         };
         if let Some(k) = pick {
             let cur = poses[k];
-            let yaw = placement_yaw(&m.to_covariance, cur.size, cur.yaw);
+            // Where the box's centre goes and its yaw: carried by the alignment, else at mu~
+            // with SPEC's yaw rule.
+            let align = m.align.filter(|_| p.placement == Placement::Aligned);
+            let (to, yaw) = match &align {
+                Some(a) => {
+                    let b = a.apply_box(&cur);
+                    (b.center, b.yaw)
+                }
+                None => (m.to, placement_yaw(&m.to_covariance, cur.size, cur.yaw)),
+            };
             record.yaw = Some(yaw);
             let h = cur.size[1];
-            // The highest surface under mu~ whose top is not above mu~'s bottom + 5 cm; the
-            // floor when none is.
-            let limit = m.to[1] - 0.5 * h + 0.05;
+            // The highest surface under the centre whose top is not above the box's bottom +
+            // 5 cm; the floor when none is.
+            let limit = to[1] - 0.5 * h + 0.05;
             let surface = surfaces
                 .iter()
                 .filter(|s| {
-                    s.y() <= limit && s.clearance >= h && contains_point(s, m.to[0], m.to[2])
+                    s.y() <= limit && s.clearance >= h && contains_point(s, to[0], to[2])
                 })
                 .max_by(|a, b| a.y().total_cmp(&b.y()));
             let base = surface.map_or(0.0, Surface::y);
@@ -263,7 +258,7 @@ pub fn execute(
                 (0..dirs).find_map(|d| {
                     let a = d as f64 * std::f64::consts::TAU / 16.0;
                     let b = OrientedBox {
-                        center: [m.to[0] + r * a.cos(), base + 0.5 * h, m.to[2] + r * a.sin()],
+                        center: [to[0] + r * a.cos(), base + 0.5 * h, to[2] + r * a.sin()],
                         yaw,
                         size: cur.size,
                     };
@@ -333,6 +328,38 @@ mod tests {
     }
 
     #[test]
+    fn aligned_moves_carry_the_box_to_its_goal_pose() {
+        let e = Episode::generate(Split::Val, 3, 2, false, Intrinsics::with_fov(64, 64, 90.0));
+        let preds: Vec<Prediction> = e
+            .moved
+            .iter()
+            .map(|&k| {
+                let (s, g) = (&e.objects[k].start, &e.objects[k].goal);
+                let yaw = g.yaw - s.yaw;
+                let turned = OrientedBox { center: [0.0; 3], yaw, size: [0.0; 3] }.rotate(s.center);
+                Prediction {
+                    from: s.center,
+                    to: g.center,
+                    to_covariance: [[1e-3, 0.0, 0.0], [0.0, 1e-3, 0.0], [0.0, 0.0, 1e-3]],
+                    confidence: 1.0,
+                    align: Some(Alignment {
+                        yaw,
+                        shift: std::array::from_fn(|a| g.center[a] - turned[a]),
+                        residual: 0.0,
+                    }),
+                }
+            })
+            .collect();
+        let p = PlanParams::default();
+        let Execution { end, .. } = execute(&e, &plan(&preds, &p), &[], &p);
+        for &k in &e.moved {
+            let goal = &e.objects[k].goal;
+            let iou = crate::sim::geometry::iou_box_3d(&goal.oriented_box(), &end[k].oriented_box());
+            assert!(iou > 0.9, "{} ends at IoU {iou} with its goal", e.objects[k].name);
+        }
+    }
+
+    #[test]
     fn a_perfect_plan_restores_the_goal_and_a_wrong_pick_is_refused() {
         let e = Episode::generate(Split::Val, 1, 4, false, Intrinsics::with_fov(64, 64, 90.0));
         let preds: Vec<Prediction> = e
@@ -343,6 +370,7 @@ mod tests {
                 to: e.objects[k].goal.center,
                 to_covariance: [[1e-3, 0.0, 0.0], [0.0, 1e-3, 0.0], [0.0, 0.0, 1e-3]],
                 confidence: 1.0,
+                align: None,
             })
             .collect();
         let p = PlanParams::default();

@@ -3,6 +3,7 @@
 
 use super::assign::assign_with_stay;
 use super::metrics::{score, EpisodeMetrics, Summary};
+use super::align::align_pair;
 use super::plan::{execute, plan, Execution, Move, Opened, OpennessAction, PlanParams, Prediction};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
@@ -139,13 +140,15 @@ fn paired(batch: &TokenBatch, e: usize, pairs: &[Option<usize>]) -> Vec<Predicti
     let (goal, now) = (token_gaussians(batch, e, 0), token_gaussians(batch, e, 1));
     now.iter()
         .zip(pairs)
-        .map(|(u, p)| {
+        .enumerate()
+        .map(|(i, (u, p))| {
             let (to, cov) = p.map_or(*u, |j| goal[j]);
             Prediction {
                 from: u.0,
                 to,
                 to_covariance: cov,
                 confidence: 1.0,
+                align: p.and_then(|j| align_pair(batch, e, i, j)),
             }
         })
         .collect()
@@ -320,6 +323,7 @@ fn oracle(e: &Episode, pixels: &[Vec<usize>; 2], centre: [f64; 3]) -> Perceived 
                     rgb: o.colour.map(f64::from),
                     hard_count: pixels[side][k],
                     ids: vec![(k as u32 + 1, pixels[side][k])],
+                    points: vec![],
                 }
             })
             .collect()
@@ -330,6 +334,7 @@ fn oracle(e: &Episode, pixels: &[Vec<usize>; 2], centre: [f64; 3]) -> Perceived 
         sides,
         dropped: 0,
         iterations: [0, 0],
+        openness: vec![],
     }
 }
 
@@ -364,13 +369,15 @@ fn diffusion(
                     .iter()
                     .zip(&now)
                     .zip(pairs)
-                    .map(|((&i, u), pair)| {
+                    .enumerate()
+                    .map(|(q, ((&i, u), pair))| {
                         let (to, cov) = pair.map_or(*u, |j| goal[j]);
                         Prediction {
                             from: u.0,
                             to,
                             to_covariance: cov,
                             confidence: prob(i, pair.unwrap_or(nc)),
+                            align: pair.and_then(|j| align_pair(batch, e, q, j)),
                         }
                     })
                     .collect();
@@ -395,6 +402,7 @@ fn diffusion(
                         to,
                         to_covariance: cov,
                         confidence: agree as f64 / c as f64,
+                        align: None,
                     }
                 })
                 .collect()
@@ -579,8 +587,13 @@ pub fn evaluate(
     let n = episodes.len();
     let mut rows = Vec::new();
     let sweep = cfg.plans.len() > 1;
-    // `openness[e]`: episode e's openness actions (none where the slice is shorter: perception
-    // does not recognise openness changes yet, only the oracle gives them).
+    // `openness[e]`: episode e's openness actions, as perception recognised them (token sets
+    // made before recognition hold none) or the oracle's.
+    let openness: Vec<Vec<OpennessAction>> = batch
+        .meta
+        .as_ref()
+        .map(|m| m.episodes.iter().map(|e| e.openness.clone()).collect())
+        .unwrap_or_default();
     let mut add =
         |name: String, preds: Vec<Vec<Prediction>>, openness: &[Vec<OpennessAction>], secs: f64| {
             for pp in &cfg.plans {
@@ -618,8 +631,8 @@ pub fn evaluate(
                 rows.push(MethodResult {
                     method: if sweep {
                         format!(
-                            "{name} (move > {} m, confidence >= {})",
-                            pp.move_threshold, pp.min_confidence
+                            "{name} (move > {} m, confidence >= {}, {:?} placement)",
+                            pp.move_threshold, pp.min_confidence, pp.placement
                         )
                     } else {
                         name.clone()
@@ -646,7 +659,7 @@ pub fn evaluate(
                         } else {
                             format!("diffusion {name}")
                         };
-                        add(name, p, &[], t.elapsed().as_secs_f64());
+                        add(name, p, &openness, t.elapsed().as_secs_f64());
                     }
                 }
             }
@@ -654,7 +667,7 @@ pub fn evaluate(
                 let p = (0..n)
                     .map(|e| paired(&batch, e, &direct(&batch, e)))
                     .collect();
-                add("direct".into(), p, &[], t.elapsed().as_secs_f64());
+                add("direct".into(), p, &openness, t.elapsed().as_secs_f64());
             }
             Method::KmGeometry => {
                 for w in &cfg.geometry {
@@ -667,7 +680,7 @@ pub fn evaluate(
                     } else {
                         "km geometry+colour".into()
                     };
-                    add(name, p, &[], t.elapsed().as_secs_f64());
+                    add(name, p, &openness, t.elapsed().as_secs_f64());
                 }
             }
             Method::KmEmbedding => {
@@ -678,7 +691,7 @@ pub fn evaluate(
                     add(
                         format!("km embedding ({name})"),
                         p,
-                        &[],
+                        &openness,
                         t.elapsed().as_secs_f64(),
                     );
                 }

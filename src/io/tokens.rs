@@ -3,6 +3,7 @@
 //! `context_mask.npy [B,Nc] u8` (1 = real token) and optionally `meta.json`.
 
 use super::npy;
+use crate::perception::openness::OpennessAction;
 use crate::error::{Error, Result};
 use std::path::{Path, PathBuf};
 
@@ -27,6 +28,9 @@ pub struct EpisodeMeta {
     pub id: String,
     /// The episode centre c, metres.
     pub centre: [f64; 3],
+    /// The openness changes perception recognised (plan actions, no tokens).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub openness: Vec<OpennessAction>,
 }
 
 /// A batch of B episodes' tokens, padded to Nq query and Nc context tokens.
@@ -44,7 +48,14 @@ pub struct TokenBatch {
     /// `[B, Nc]`, 1 = real.
     pub context_mask: Vec<u8>,
     pub meta: Option<BatchMeta>,
+    /// `[B, Nq + Nc, PLACEMENT_POINTS, 3]` (query tokens, then context): each component's
+    /// points in world metres, evenly subsampled (repeated cyclically when fewer; zeros for
+    /// padding), for placement by alignment. `points.npy`, optional.
+    pub points: Option<Vec<f32>>,
 }
+
+/// Points kept per component for placement.
+pub const PLACEMENT_POINTS: usize = 128;
 
 fn format(path: PathBuf, msg: String) -> Error {
     Error::Format { path, msg }
@@ -109,6 +120,23 @@ impl TokenBatch {
         } else {
             None
         };
+        let points_path = dir.join("points.npy");
+        let points = if points_path.exists() {
+            let p = npy::read_f32(&points_path, 4)?;
+            let want = [b, nq + nc, PLACEMENT_POINTS, 3];
+            if p.shape != want {
+                return Err(format(
+                    points_path,
+                    format!("shape {:?}, expected {want:?}", p.shape),
+                ));
+            }
+            if let Some(i) = p.data.iter().position(|v| !v.is_finite()) {
+                return Err(format(points_path, format!("element {i} is not finite")));
+            }
+            Some(p.data)
+        } else {
+            None
+        };
         Ok(Self {
             episodes: b,
             query_tokens: nq,
@@ -118,6 +146,7 @@ impl TokenBatch {
             query_mask,
             context_mask,
             meta,
+            points,
         })
     }
 
@@ -127,6 +156,10 @@ impl TokenBatch {
         npy::write(&dir.join("context.npy"), &[b, nc, TOKEN], &self.context)?;
         npy::write(&dir.join("query_mask.npy"), &[b, nq], &self.query_mask)?;
         npy::write(&dir.join("context_mask.npy"), &[b, nc], &self.context_mask)?;
+        if let Some(p) = &self.points {
+            let shape = [b, nq + nc, PLACEMENT_POINTS, 3];
+            npy::write(&dir.join("points.npy"), &shape, p)?;
+        }
         if let Some(meta) = &self.meta {
             let text = serde_json::to_string_pretty(meta).expect("meta serialises");
             super::write_atomic(&dir.join("meta.json"), text.as_bytes())?;
@@ -168,6 +201,10 @@ impl TokenBatch {
                 episodes: picked.iter().map(|&e| m.episodes[e].clone()).collect(),
                 ..m.clone()
             }),
+            points: self.points.as_ref().map(|p| {
+                let n = (nq + nc) * PLACEMENT_POINTS * 3;
+                picked.iter().flat_map(|&e| &p[e * n..][..n]).copied().collect()
+            }),
         }
     }
 
@@ -207,14 +244,17 @@ mod tests {
                     EpisodeMeta {
                         id: "a".into(),
                         centre: [0.0, 1.0, 2.0],
+                        openness: vec![],
                     },
                     EpisodeMeta {
                         id: "b".into(),
                         centre: [1.0, 1.0, 1.0],
+                        openness: vec![],
                     },
                 ],
                 perception: None,
             }),
+            points: Some((0..2 * 7 * PLACEMENT_POINTS * 3).map(|i| i as f32).collect()),
         };
         batch.write(&dir).unwrap();
         assert_eq!(TokenBatch::read(&dir).unwrap(), batch);

@@ -8,4 +8,5 @@ pub mod cluster;
 pub mod difference;
 pub mod fuse;
 pub mod gmm;
+pub mod openness;
 pub mod pipeline;

@@ -4,10 +4,12 @@
 use super::cluster::components_by_colour;
 use super::difference::{difference, DiffParams};
 use super::fuse::{fuse_dense, Bounds};
+use super::difference::SEEN_THROUGH;
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
+use super::openness::{recognise, OpennessAction, SidePoints};
 use crate::backend::Device;
 use crate::error::Result;
-use crate::io::tokens::{BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, TOKEN};
+use crate::io::tokens::{BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, PLACEMENT_POINTS, TOKEN};
 use crate::sim::episode::{Episode, Stage};
 use crate::sim::frames::{stage_frames, StageFrames};
 use std::path::PathBuf;
@@ -104,6 +106,8 @@ pub struct Side {
     pub label: Vec<u32>,
     pub components: usize,
     pub noise_components: usize,
+    /// Components recognised as an openable's parts (an openness change, no token).
+    pub openable_components: usize,
 }
 
 /// An episode's changes: side 0 the walkthrough's D_w (goal side), side 1 the unshuffle
@@ -114,9 +118,16 @@ pub struct Observed {
     /// The episode centre c: the midpoint of the fused walkthrough cloud's bounds.
     pub centre: [f64; 3],
     pub sides: [Side; 2],
+    /// The recognised openness changes.
+    pub openness: Vec<OpennessAction>,
 }
 
-/// Fuses, differences and clusters one episode's two stages on `dev`.
+/// How far from an openable part's surface its observed points may lie before depth noise,
+/// metres (the renderer's depth is exact; this leaves room for a real camera's few mm).
+pub const OPENABLE_TOLERANCE: f64 = 0.01;
+
+/// Fuses, differences and clusters one episode's two stages on `dev`, and recognises which
+/// components are openness changes (they leave the sides and become actions).
 pub fn observe(
     dev: &Device,
     e: &Episode,
@@ -131,7 +142,7 @@ pub fn observe(
     let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {
         std::array::from_fn(|a| 0.5 * (b[0][a] as f64 + b[1][a] as f64))
     });
-    let sides = [0, 1].map(|side| {
+    let components = [0, 1].map(|side| {
         let f = frames[side];
         let rgb: Vec<[u8; 3]> = change.index[side]
             .iter()
@@ -144,35 +155,60 @@ pub fn observe(
             let colour = (s.split_chroma > 0.0).then_some((rgb, s.split_chroma));
             components_by_colour(&change.grid, xyz, colour, s.min_points)
         };
-        let mut c = cluster(&change.xyz[side], &rgb);
+        let c = cluster(&change.xyz[side], &rgb);
         let keep = not_revealed(&change, side, &c, s.diff.depth_noise);
-        if keep.iter().any(|k| !k) {
-            // Cluster again without the revealed surfaces (their components may have held
-            // an object too, which keeps its own points).
-            let kept: Vec<usize> = (0..keep.len()).filter(|&i| keep[i]).collect();
-            let xyz: Vec<[f32; 3]> = kept.iter().map(|&i| change.xyz[side][i]).collect();
-            let colours: Vec<[u8; 3]> = kept.iter().map(|&i| rgb[i]).collect();
-            let again = cluster(&xyz, &colours);
-            let mut label = vec![None; keep.len()];
-            for (j, &i) in kept.iter().enumerate() {
-                label[i] = again.label[j];
+        if keep.iter().all(|&k| k) {
+            return c;
+        }
+        // Cluster again without the revealed surfaces (their components may have held an
+        // object too, which keeps its own points).
+        let kept: Vec<usize> = (0..keep.len()).filter(|&i| keep[i]).collect();
+        let xyz: Vec<[f32; 3]> = kept.iter().map(|&i| change.xyz[side][i]).collect();
+        let colours: Vec<[u8; 3]> = kept.iter().map(|&i| rgb[i]).collect();
+        let again = cluster(&xyz, &colours);
+        let mut label = vec![None; keep.len()];
+        for (j, &i) in kept.iter().enumerate() {
+            label[i] = again.label[j];
+        }
+        super::cluster::Components { label, ..again }
+    });
+    let through = change
+        .gap
+        .each_ref()
+        .map(|g| g.iter().map(|&g| g == SEEN_THROUGH).collect::<Vec<bool>>());
+    let points = [0, 1].map(|side| SidePoints {
+        xyz: &change.xyz[side],
+        seen_through: &through[side],
+        label: &components[side].label,
+        components: components[side].count(),
+    });
+    let tolerance = OPENABLE_TOLERANCE + 3.0 * s.diff.depth_noise as f64;
+    let recognised = recognise(&e.room.openables, [&points[0], &points[1]], tolerance);
+    let sides = [0, 1].map(|side| {
+        let (f, c) = (frames[side], &components[side]);
+        // The components left once the openables' are removed, numbered anew.
+        let mut renumber = vec![None; c.count()];
+        let mut n = 0;
+        for (k, op) in recognised.openable[side].iter().enumerate() {
+            if op.is_none() {
+                renumber[k] = Some(n);
+                n += 1;
             }
-            c = super::cluster::Components { label, ..again };
         }
         let mut out = Side {
-            components: c.count(),
+            components: n as usize,
             noise_components: c.noise_components,
+            openable_components: c.count() - n as usize,
             ..Side::default()
         };
         for (i, label) in c.label.iter().enumerate() {
-            if let Some(l) = label {
+            if let Some(l) = label.and_then(|l| renumber[l as usize]) {
                 let px = change.index[side][i] as usize;
-                let f = frames[side];
                 out.xyz.push(change.xyz[side][i]);
                 out.rgb
                     .push([f.rgb[px * 3], f.rgb[px * 3 + 1], f.rgb[px * 3 + 2]]);
                 out.ids.push(f.ids[px]);
-                out.label.push(*l);
+                out.label.push(l);
             }
         }
         out
@@ -181,6 +217,7 @@ pub fn observe(
         id: e.id.clone(),
         centre,
         sides,
+        openness: recognised.actions,
     })
 }
 
@@ -194,7 +231,6 @@ fn not_revealed(
     c: &super::cluster::Components,
     depth_noise: f32,
 ) -> Vec<bool> {
-    use super::difference::SEEN_THROUGH;
     let gap = &change.gap[side];
     let mut keep = vec![true; gap.len()];
     if gap.iter().all(|&g| g == SEEN_THROUGH) {
@@ -241,6 +277,8 @@ pub struct Gaussian {
     pub hard_count: usize,
     /// Object ids of those points with their counts, ascending by id.
     pub ids: Vec<(u32, usize)>,
+    /// Up to `PLACEMENT_POINTS` of those points, evenly spaced in their order, for placement.
+    pub points: Vec<[f32; 3]>,
 }
 
 impl Gaussian {
@@ -272,6 +310,8 @@ pub struct Perceived {
     /// Components that emptied or kept no hard point (no token), both sides.
     pub dropped: usize,
     pub iterations: [u32; 2],
+    /// The recognised openness changes.
+    pub openness: Vec<OpennessAction>,
 }
 
 /// Fits the mixtures of every side of `observed` in one EM batch (scene 2e + side).
@@ -314,6 +354,7 @@ pub fn fit_mixtures(dev: &Device, observed: &[Observed], em: &EmParams) -> Resul
                 sides,
                 dropped,
                 iterations: [m.iterations[2 * e], m.iterations[2 * e + 1]],
+                openness: o.openness.clone(),
             }
         })
         .collect())
@@ -328,6 +369,7 @@ fn gaussians(m: &Mixtures, hard: &[u32], scene: usize, first: usize, side: &Side
             let (mut mass, mut rgb) = (0.0, [0.0; 3]);
             let mut ids = std::collections::BTreeMap::new();
             let mut hard_count = 0;
+            let mut points = Vec::new();
             for i in 0..side.xyz.len() {
                 let r = m.resp[(first + i) * k + j] as f64;
                 mass += r;
@@ -337,8 +379,15 @@ fn gaussians(m: &Mixtures, hard: &[u32], scene: usize, first: usize, side: &Side
                 if hard[first + i] as usize == j {
                     hard_count += 1;
                     *ids.entry(side.ids[i]).or_insert(0) += 1;
+                    points.push(side.xyz[i]);
                 }
             }
+            let n = points.len();
+            let points = if n > PLACEMENT_POINTS {
+                (0..PLACEMENT_POINTS).map(|k| points[k * n / PLACEMENT_POINTS]).collect()
+            } else {
+                points
+            };
             Gaussian {
                 weight: if m.empty[c] { 0.0 } else { m.weights[c] },
                 mean: m.means[c],
@@ -346,6 +395,7 @@ fn gaussians(m: &Mixtures, hard: &[u32], scene: usize, first: usize, side: &Side
                 rgb: rgb.map(|v| if mass > 0.0 { v / mass } else { 0.0 }),
                 hard_count,
                 ids: ids.into_iter().collect(),
+                points,
             }
         })
         .collect()
@@ -440,10 +490,26 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
                 .map(|e| EpisodeMeta {
                     id: e.id.clone(),
                     centre: e.centre,
+                    openness: e.openness.clone(),
                 })
                 .collect(),
             perception: None,
         }),
+        points: None,
+    };
+    let with_points = episodes
+        .iter()
+        .any(|e| e.sides.iter().flatten().any(|g| !g.points.is_empty()));
+    let per_episode = (nq + nc) * PLACEMENT_POINTS * 3;
+    let mut points = vec![0.0f32; if with_points { b * per_episode } else { 0 }];
+    // Token `slot` (query tokens first) of episode `e` gets `g`'s points, repeated cyclically.
+    let mut put = |e: usize, slot: usize, g: &Gaussian| {
+        if with_points && !g.points.is_empty() {
+            let out = &mut points[e * per_episode + slot * PLACEMENT_POINTS * 3..];
+            for k in 0..PLACEMENT_POINTS {
+                out[k * 3..k * 3 + 3].copy_from_slice(&g.points[k % g.points.len()]);
+            }
+        }
     };
     let mut target = vec![0.0; b * nq * 10];
     let mut pair = vec![-1; b * nq];
@@ -458,6 +524,7 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
             t[10..20].copy_from_slice(&goal[j]);
             t[20..].copy_from_slice(&features(g));
             batch.context_mask[e * nc + j] = 1;
+            put(e, nq + j, g);
         }
         for (i, g) in ep.sides[1].iter().enumerate() {
             let u = state(g, ep.centre, s_p);
@@ -466,11 +533,13 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
             t[10..20].copy_from_slice(&u);
             t[20..].copy_from_slice(&features(g));
             batch.query_mask[e * nq + i] = 1;
+            put(e, i, g);
             let p = partner(g, &ep.sides[0]);
             pair[e * nq + i] = p.map_or(-1, |j| j as i32);
             target[(e * nq + i) * 10..][..10].copy_from_slice(&p.map_or(u, |j| goal[j]));
         }
     }
+    batch.points = with_points.then_some(points);
     TokenDataset {
         batch,
         target,
@@ -495,9 +564,13 @@ pub struct Quality {
     pub recall_findable: f64,
     pub findable_flat: usize,
     pub recall_flat: f64,
-    /// Changed openables seen in both stages, and the share with a component on each side.
+    /// Changed openables seen in both stages, and the share of them with a recognised action
+    /// that the executor's rule (`Room::openable_at`) takes to that openable and that sets it
+    /// within RoomR's 0.2 of its goal openness.
     pub findable_openables: usize,
     pub openness_recall: f64,
+    /// Recognised actions per episode that act on no openable or on one that did not change.
+    pub openness_spurious_per_episode: f64,
     /// Components whose majority points belong to no changed object of that side (moved or
     /// opened), per episode.
     pub spurious_per_episode: f64,
@@ -507,6 +580,8 @@ pub struct Quality {
     /// Components without a token (emptied or no hard point), per episode.
     pub dropped_per_episode: f64,
     pub noise_components_per_episode: f64,
+    /// Components recognised as openables' parts (both sides), per episode.
+    pub openable_components_per_episode: f64,
     /// Per category of findable moved objects: (findable, found on both sides).
     pub by_category: std::collections::BTreeMap<String, [usize; 2]>,
 }
@@ -519,13 +594,14 @@ impl Quality {
         perceived: &[Perceived],
         seen: &[Vec<bool>],
         observed_noise: usize,
+        openable_components: usize,
     ) -> Self {
         let n = episodes.len().max(1) as f64;
         let share = |a: usize, b: usize| a as f64 / b.max(1) as f64;
         let (mut found, mut both, mut spurious, mut moved) = ([0usize; 2], 0, 0, 0);
         let (mut err, mut comps, mut dropped) = ([0.0f64; 2], [0usize; 2], 0);
         let (mut findable, mut found_findable, mut flat, mut found_flat) = (0, 0, 0, 0);
-        let (mut openables, mut found_openables) = (0, 0);
+        let (mut openables, mut found_openables, mut false_openness) = (0, 0, 0);
         let mut by_category = std::collections::BTreeMap::new();
         for (ei, (e, p)) in episodes.iter().zip(perceived).enumerate() {
             dropped += p.dropped;
@@ -581,11 +657,28 @@ impl Quality {
                     c[1] += hit as usize;
                 }
             }
+            // The objects the recognised actions act on, with the openness they set.
+            let acted: Vec<(Option<usize>, f64)> = p
+                .openness
+                .iter()
+                .map(|a| {
+                    let j = e.room.openable_at(a.at);
+                    let k = j.and_then(|j| e.objects.iter().position(|o| o.openable == Some(j)));
+                    (k, a.openness)
+                })
+                .collect();
+            false_openness += acted
+                .iter()
+                .filter(|(k, _)| k.is_none_or(|k| !e.opened.contains(&k)))
+                .count();
             for (i, &k) in e.opened.iter().enumerate() {
                 if seen_here(e.moved.len() + i) {
                     openables += 1;
-                    found_openables +=
-                        (on_side(0, k).is_some() && on_side(1, k).is_some()) as usize;
+                    let goal = e.objects[k].goal.openness.unwrap_or(0.0);
+                    found_openables += acted
+                        .iter()
+                        .any(|&(a, o)| a == Some(k) && (o - goal).abs() <= 0.2)
+                        as usize;
                 }
             }
         }
@@ -601,10 +694,12 @@ impl Quality {
             recall_flat: share(found_flat, flat),
             findable_openables: openables,
             openness_recall: share(found_openables, openables),
+            openness_spurious_per_episode: false_openness as f64 / n,
             spurious_per_episode: spurious as f64 / n,
             mean_error: [0, 1].map(|s| err[s] / found[s].max(1) as f64),
             dropped_per_episode: dropped as f64 / n,
             noise_components_per_episode: observed_noise as f64 / n,
+            openable_components_per_episode: openable_components as f64 / n,
             by_category,
         }
     }
@@ -618,6 +713,8 @@ pub struct Perception {
     pub seen: Vec<Vec<bool>>,
     /// Noise components (under the minimum size), both sides, all episodes.
     pub noise_components: usize,
+    /// Components recognised as openables' parts, both sides, all episodes.
+    pub openable_components: usize,
 }
 
 impl Perception {
@@ -627,6 +724,7 @@ impl Perception {
             &self.perceived,
             &self.seen,
             self.noise_components,
+            self.openable_components,
         )
     }
 }
@@ -646,6 +744,7 @@ pub fn perceive(
         perceived: Vec::with_capacity(dirs.len()),
         seen: Vec::with_capacity(dirs.len()),
         noise_components: 0,
+        openable_components: 0,
     };
     for chunk in dirs.chunks(batch.max(1)) {
         let mut observed = Vec::with_capacity(chunk.len());
@@ -661,6 +760,7 @@ pub fn perceive(
                 .push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
             let o = observe(dev, &e, [&w, &u], s)?;
             out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
+            out.openable_components += o.sides.iter().map(|s| s.openable_components).sum::<usize>();
             observed.push(o);
             out.episodes.push(e);
             tick();

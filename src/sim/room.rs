@@ -211,7 +211,28 @@ pub struct Room {
     pub objects: Vec<RoomObject>,
 }
 
+/// How far from an openness action's point an openable part may be (at any openness), metres.
+pub const OPENABLE_RADIUS: f64 = 0.5;
+
 impl Room {
+    /// The openable (index into `self.openables`) whose part passes nearest `at` anywhere on its
+    /// sweep, within `OPENABLE_RADIUS`: what RoomR's `open` finds in view at a place. It reads the
+    /// room's geometry, never which openable changed.
+    pub fn openable_at(&self, at: [f64; 3]) -> Option<usize> {
+        let sweep = [0.0, 0.25, 0.5, 0.75, 1.0];
+        let near = |j: usize| {
+            sweep
+                .iter()
+                .map(|&o| self.openables[j].outline_at(o).distance(at))
+                .fold(f64::INFINITY, f64::min)
+        };
+        (0..self.openables.len())
+            .map(|j| (j, near(j)))
+            .filter(|&(_, d)| d <= OPENABLE_RADIUS)
+            .min_by(|x, y| x.1.total_cmp(&y.1))
+            .map(|(j, _)| j)
+    }
+
     /// The goal-state openness of every openable.
     pub fn goal_openness(&self) -> Vec<f64> {
         self.openables.iter().map(|o| o.openness).collect()

@@ -27,10 +27,12 @@ pub fn synthetic_dataset(seed: u64, episodes: usize, max_objects: usize) -> Toke
                 .map(|e| EpisodeMeta {
                     id: format!("synthetic-{e}"),
                     centre: [0.0; 3],
+                    openness: vec![],
                 })
                 .collect(),
             perception: None,
         }),
+        points: None,
     };
     let mut target = vec![0.0f32; episodes * nq * 10];
     let mut pair = vec![-1i32; episodes * nq];
