@@ -308,6 +308,71 @@ fn a_moved_flat_object_is_found_by_colour_and_the_revealed_surface_dropped() {
     }
 }
 
+/// The first validation episodes (layouts in turn) whose shuffle changed an openable of each
+/// motion (a drawer's slide, a door's swing) that both stages saw, reduced to that change
+/// alone: every pickupable at its goal.
+fn openness_changes(w: u32, h: u32) -> Vec<(Episode, usize)> {
+    let mut found: Vec<(Episode, usize)> = Vec::new();
+    for layout in 0..20 {
+        for index in 0..10 {
+            let mut e = Episode::generate(Split::Val, layout, index, false, Intrinsics::with_fov(w, h, 90.0));
+            let Some(&k) = e.opened.first() else { continue };
+            let slides = |e: &Episode, k: usize| {
+                let j = e.objects[k].openable.expect("an openable");
+                matches!(e.room.openables[j].motion, unshuffle::sim::room::Motion::Slide { .. })
+            };
+            if found.iter().any(|(f, fk)| slides(f, *fk) == slides(&e, k)) {
+                continue;
+            }
+            for o in e.objects.iter_mut().filter(|o| o.pickupable) {
+                o.start = o.goal.clone();
+            }
+            e.moved.clear();
+            e.same_receptacle.clear();
+            e.opened = vec![k];
+            let frames = stages(&e);
+            let counts = frames.each_ref().map(|f| f.pixel_counts(e.objects.len()));
+            if counts.iter().all(|c| c[k] >= 200) {
+                found.push((e, k));
+            }
+            if found.len() == 2 {
+                return found;
+            }
+        }
+    }
+    panic!("no validation episode changes a drawer and a door in view");
+}
+
+/// An opened or closed drawer and door are recognised from the frames as openness changes:
+/// one action, which the executor's rule takes to that openable, setting its goal openness
+/// within RoomR's 0.2; none of its points is left for a moved-object token.
+#[test]
+fn openness_changes_become_actions_and_leave_no_components() {
+    let dev = cpu();
+    for (e, k) in openness_changes(96, 96) {
+        let frames = stages(&e);
+        let o = observe(&dev, &e, [&frames[0], &frames[1]], &Settings::default()).unwrap();
+        let what = format!(
+            "{} ({}: goal {:?}, start {:?})",
+            e.id, e.objects[k].category, e.objects[k].goal.openness, e.objects[k].start.openness
+        );
+        assert_eq!(o.openness.len(), 1, "{what}: {:?}", o.openness);
+        let a = o.openness[0];
+        let j = e.room.openable_at(a.at);
+        assert_eq!(j, e.objects[k].openable, "{what}: acts on {j:?}");
+        let goal = e.objects[k].goal.openness.unwrap();
+        assert!((a.openness - goal).abs() <= 0.2, "{what}: sets {}", a.openness);
+        let id = k as u32 + 1;
+        for side in &o.sides {
+            assert!(
+                side.ids.iter().all(|&i| i != id),
+                "{what}: {} of the openable's points left in components",
+                side.ids.iter().filter(|&&i| i == id).count()
+            );
+        }
+    }
+}
+
 /// The WGSL of version 2 against its native twin on a whole shuffle: the same changed points
 /// (a contraction to FMA may flip a point at a threshold: at most 0.1% differ) with the same
 /// gaps (f32, 1e-5 m).

@@ -8,6 +8,7 @@ use crate::error::Result;
 use crate::perception::difference::{difference, DiffParams};
 use crate::perception::fuse::fuse_dense;
 use crate::perception::gmm::{fit, EmBatch, EmParams};
+use crate::perception::pipeline::{fit_mixtures, observe, Settings};
 use crate::sim::episode::{Episode, Intrinsics, Split, Stage};
 use crate::sim::frames::render_stage;
 use std::time::Instant;
@@ -19,6 +20,10 @@ pub struct Report {
     pub episode_points: usize,
     pub fuse_points_per_s: f64,
     pub difference_points_per_s: f64,
+    /// Perception's own stages of an episode whose frames are rendered (fusion, differencing,
+    /// components, openness recognition, EM: `observe` and `fit_mixtures` at the default
+    /// settings), episodes per second (median).
+    pub episodes_per_s: f64,
     pub em: Vec<EmRow>,
 }
 
@@ -63,7 +68,7 @@ fn em_scenes(scenes: usize) -> (Vec<[f32; 3]>, Vec<usize>, Vec<u32>) {
 
 pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report> {
     let intr = Intrinsics::with_fov(224, 224, 90.0);
-    let (mut fuse_s, mut diff_s, mut points) = (Vec::new(), Vec::new(), 0);
+    let (mut fuse_s, mut diff_s, mut episode_s, mut points) = (Vec::new(), Vec::new(), Vec::new(), 0);
     for i in 0..episodes.max(1) {
         let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
         let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
@@ -77,6 +82,11 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         difference(dev, [&a, &b], &DiffParams::default())?;
         diff_s.push(t.elapsed().as_secs_f64());
         points = a.points.rows() + b.points.rows();
+        let s = Settings::default();
+        let t = Instant::now();
+        let o = observe(dev, &e, [&frames[0], &frames[1]], &s)?;
+        fit_mixtures(dev, &[o], &s.em)?;
+        episode_s.push(t.elapsed().as_secs_f64());
     }
     let mut em = Vec::new();
     for &scenes in em_batches {
@@ -106,6 +116,7 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         episode_points: points,
         fuse_points_per_s: points as f64 / median(&mut fuse_s),
         difference_points_per_s: points as f64 / median(&mut diff_s),
+        episodes_per_s: 1.0 / median(&mut episode_s),
         em,
     })
 }
@@ -113,11 +124,12 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
 impl Report {
     pub fn to_table(&self) -> String {
         let mut out = format!(
-            "{}: an episode's {} points (2 stages x 64 frames x 224^2): fusion {:.1} M points/s, differencing {:.1} M points/s\n",
+            "{}: an episode's {} points (2 stages x 64 frames x 224^2): fusion {:.1} M points/s, differencing {:.1} M points/s; perception's own stages {:.2} episodes/s\n",
             self.backend,
             self.episode_points,
             self.fuse_points_per_s / 1e6,
-            self.difference_points_per_s / 1e6
+            self.difference_points_per_s / 1e6,
+            self.episodes_per_s
         );
         let rows: Vec<Vec<String>> = self
             .em

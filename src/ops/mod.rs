@@ -54,6 +54,28 @@ impl Device {
         })
     }
 
+    /// `data` as a tensor of `shape`: moved without a copy on the native backend, uploaded on
+    /// a GPU.
+    pub fn from_vec<T: Element>(&self, data: Vec<T>, shape: &[usize]) -> Result<Tensor<T>> {
+        match self {
+            Device::Cpu(_) => {
+                let n: usize = shape.iter().product();
+                if n != data.len() {
+                    return Err(shape_err!(
+                        "from_vec",
+                        "shape {shape:?} holds {n} elements but {} were given",
+                        data.len()
+                    ));
+                }
+                Ok(Tensor::new(
+                    shape.to_vec(),
+                    Storage::Cpu(Arc::new(HostVec { data, pool: None })),
+                ))
+            }
+            Device::Gpu(_) => self.upload(&data, shape),
+        }
+    }
+
     /// Copies a tensor back to the host (submitting recorded GPU work first).
     pub fn to_vec<T: Element>(&self, t: &Tensor<T>) -> Result<Vec<T>> {
         match (&t.storage, self) {

@@ -601,6 +601,19 @@ impl View<'_> {
         }
         let m = p.margin + p.margin_per_metre * z;
         let (iu, iv) = (u as i32, v as i32);
+        let same_colour = |px: usize| {
+            let b = unpack(self.rgb[px]);
+            let (dr, dg, db) = (b[0] - colour[0], b[1] - colour[1], b[2] - colour[2]);
+            (dr * dr + dg * dg + db * db).sqrt() <= p.colour
+        };
+        // Most points are what the frame saw at their own pixel: the window cannot be seen
+        // through there, and the colour matches (the full window gives the same answer).
+        let centre = (f * p.height as usize + iv as usize) * p.width as usize + iu as usize;
+        let d = self.depth[centre];
+        if valid_depth(d) && (d - z).abs() <= m && same_colour(centre) {
+            out.same = true;
+            return out;
+        }
         let mut through = true;
         for dv in -1..=1 {
             for du in -1..=1 {
@@ -613,9 +626,7 @@ impl View<'_> {
                 if valid && (d - z).abs() <= m {
                     out.band += 1;
                     out.gap += d - z;
-                    let b = unpack(self.rgb[px]);
-                    let (dr, dg, db) = (b[0] - colour[0], b[1] - colour[1], b[2] - colour[2]);
-                    if (dr * dr + dg * dg + db * db).sqrt() <= p.colour {
+                    if same_colour(px) {
                         out.same = true;
                     }
                 }

@@ -139,23 +139,30 @@ pub fn fuse_dense(dev: &Device, frames: &StageFrames, intr: &Intrinsics) -> Resu
     let world_to_cam = dev.upload(bytemuck::cast_slice::<_, f32>(&to_cam), &[f * 3, 4])?;
     let (points, bounds) = match dev {
         Device::Cpu(_) => {
-            let mut pts = vec![[0.0f32; 4]; f * h * w];
-            pts.par_chunks_mut(w.max(1))
+            // Written in place a frame per task, each task's bounds folded on the way.
+            let mut pts = vec![0.0f32; f * h * w * 4];
+            let bounds = pts
+                .par_chunks_mut((h * w * 4).max(1))
                 .enumerate()
-                .for_each(|(row, out)| {
-                    let (fi, v) = (row / h, row % h);
+                .map(|(fi, out)| {
                     let m = &to_world[fi * 3..fi * 3 + 3];
-                    for (u, o) in out.iter_mut().enumerate() {
-                        let d = frames.depth[row * w + u];
+                    let depth = &frames.depth[fi * h * w..][..h * w];
+                    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+                    for (i, (o, &d)) in out.chunks_exact_mut(4).zip(depth).enumerate() {
                         if valid_depth(d) {
-                            let c = camera_point(u, v, d, &k);
-                            *o = [dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c), 1.0];
+                            let c = camera_point(i % w, i / w, d, &k);
+                            let p = [dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c)];
+                            for a in 0..3 {
+                                lo[a] = lo[a].min(p[a]);
+                                hi[a] = hi[a].max(p[a]);
+                            }
+                            o.copy_from_slice(&[p[0], p[1], p[2], 1.0]);
                         }
                     }
-                });
-            let bounds = bounds_of(&pts);
-            let flat: Vec<f32> = bytemuck::cast_slice(&pts).to_vec();
-            (dev.upload(&flat, &[f * h * w, 4])?, bounds)
+                    (lo[0] <= hi[0]).then_some([lo, hi])
+                })
+                .reduce(|| None, union);
+            (dev.from_vec(pts, &[f * h * w, 4])?, bounds)
         }
         Device::Gpu(ctx) => {
             let points = Device::output_gpu::<f32>(ctx, &[f * h * w, 4]);
@@ -216,31 +223,15 @@ fn from_order_key(k: u32) -> f32 {
     })
 }
 
-/// Bounds of the valid points of a dense cloud.
-pub fn bounds_of(points: &[[f32; 4]]) -> Option<Bounds> {
-    points
-        .par_iter()
-        .filter(|p| p[3] != 0.0)
-        .fold(
-            || None,
-            |acc: Option<Bounds>, p| {
-                let [lo, hi] = acc.unwrap_or([[f32::INFINITY; 3], [f32::NEG_INFINITY; 3]]);
-                Some([
-                    std::array::from_fn(|a| lo[a].min(p[a])),
-                    std::array::from_fn(|a| hi[a].max(p[a])),
-                ])
-            },
-        )
-        .reduce(
-            || None,
-            |a, b| match (a, b) {
-                (Some([l0, h0]), Some([l1, h1])) => Some([
-                    std::array::from_fn(|i| l0[i].min(l1[i])),
-                    std::array::from_fn(|i| h0[i].max(h1[i])),
-                ]),
-                (x, None) | (None, x) => x,
-            },
-        )
+/// The bounds of two sets of points.
+fn union(a: Option<Bounds>, b: Option<Bounds>) -> Option<Bounds> {
+    match (a, b) {
+        (Some([l0, h0]), Some([l1, h1])) => Some([
+            std::array::from_fn(|i| l0[i].min(l1[i])),
+            std::array::from_fn(|i| h0[i].max(h1[i])),
+        ]),
+        (x, None) | (None, x) => x,
+    }
 }
 
 /// A world point cloud.
