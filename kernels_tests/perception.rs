@@ -315,11 +315,20 @@ fn openness_changes(w: u32, h: u32) -> Vec<(Episode, usize)> {
     let mut found: Vec<(Episode, usize)> = Vec::new();
     for layout in 0..20 {
         for index in 0..10 {
-            let mut e = Episode::generate(Split::Val, layout, index, false, Intrinsics::with_fov(w, h, 90.0));
+            let mut e = Episode::generate(
+                Split::Val,
+                layout,
+                index,
+                false,
+                Intrinsics::with_fov(w, h, 90.0),
+            );
             let Some(&k) = e.opened.first() else { continue };
             let slides = |e: &Episode, k: usize| {
                 let j = e.objects[k].openable.expect("an openable");
-                matches!(e.room.openables[j].motion, unshuffle::sim::room::Motion::Slide { .. })
+                matches!(
+                    e.room.openables[j].motion,
+                    unshuffle::sim::room::Motion::Slide { .. }
+                )
             };
             if found.iter().any(|(f, fk)| slides(f, *fk) == slides(&e, k)) {
                 continue;
@@ -361,7 +370,11 @@ fn openness_changes_become_actions_and_leave_no_components() {
         let j = e.room.openable_at(a.at);
         assert_eq!(j, e.objects[k].openable, "{what}: acts on {j:?}");
         let goal = e.objects[k].goal.openness.unwrap();
-        assert!((a.openness - goal).abs() <= 0.2, "{what}: sets {}", a.openness);
+        assert!(
+            (a.openness - goal).abs() <= 0.2,
+            "{what}: sets {}",
+            a.openness
+        );
         let id = k as u32 + 1;
         for side in &o.sides {
             assert!(

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use unshuffle::bench::{chains, kernels};
 use unshuffle::bridge::{MtType, Objective, SamplerConfig, Schedule, ScheduleConfig};
-use unshuffle::eval::plan::{PlanParams, Placement};
+use unshuffle::eval::plan::{Placement, PlanParams};
 use unshuffle::eval::run::GeometryCost;
 use unshuffle::io::{
     npy,

@@ -68,7 +68,8 @@ fn em_scenes(scenes: usize) -> (Vec<[f32; 3]>, Vec<usize>, Vec<u32>) {
 
 pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report> {
     let intr = Intrinsics::with_fov(224, 224, 90.0);
-    let (mut fuse_s, mut diff_s, mut episode_s, mut points) = (Vec::new(), Vec::new(), Vec::new(), 0);
+    let (mut fuse_s, mut diff_s, mut episode_s, mut points) =
+        (Vec::new(), Vec::new(), Vec::new(), 0);
     for i in 0..episodes.max(1) {
         let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
         let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));

@@ -116,7 +116,13 @@ pub fn align(from: &[[f64; 3]], to: &[[f64; 3]]) -> Option<Alignment> {
 }
 
 /// Up to `iterations` of trimmed point-to-point ICP from `a`.
-fn icp(from: &[[f64; 3]], to: &[[f64; 3]], mut a: Alignment, keep: usize, iterations: usize) -> Alignment {
+fn icp(
+    from: &[[f64; 3]],
+    to: &[[f64; 3]],
+    mut a: Alignment,
+    keep: usize,
+    iterations: usize,
+) -> Alignment {
     for _ in 0..iterations {
         // Each moved point with its nearest goal-side point, the nearest `keep` of them.
         let mut pairs: Vec<(f64, usize, usize)> = from
@@ -152,7 +158,11 @@ fn icp(from: &[[f64; 3]], to: &[[f64; 3]], mut a: Alignment, keep: usize, iterat
 pub fn token_points(batch: &TokenBatch, e: usize, side: usize, i: usize) -> Option<Vec<[f64; 3]>> {
     let points = batch.points.as_ref()?;
     let (n, mask, first) = if side == 0 {
-        (batch.context_tokens, &batch.context_mask, batch.query_tokens)
+        (
+            batch.context_tokens,
+            &batch.context_mask,
+            batch.query_tokens,
+        )
     } else {
         (batch.query_tokens, &batch.query_mask, 0)
     };
@@ -169,7 +179,10 @@ pub fn token_points(batch: &TokenBatch, e: usize, side: usize, i: usize) -> Opti
 
 /// The alignment of query `i` onto context `j` of episode `e`.
 pub fn align_pair(batch: &TokenBatch, e: usize, i: usize, j: usize) -> Option<Alignment> {
-    align(&token_points(batch, e, 1, i)?, &token_points(batch, e, 0, j)?)
+    align(
+        &token_points(batch, e, 1, i)?,
+        &token_points(batch, e, 0, j)?,
+    )
 }
 
 #[cfg(test)]
@@ -213,7 +226,11 @@ mod tests {
             yaw: 20.0,
             size: [0.3, 0.06, 0.12],
         };
-        let moves = [(0.0, [0.5, 0.0, -0.3]), (35.0, [-1.2, 0.1, 0.4]), (160.0, [0.0, -0.2, 2.0])];
+        let moves = [
+            (0.0, [0.5, 0.0, -0.3]),
+            (35.0, [-1.2, 0.1, 0.4]),
+            (160.0, [0.0, -0.2, 2.0]),
+        ];
         for (k, (yaw, shift)) in moves.into_iter().enumerate() {
             let truth = Alignment {
                 yaw,
@@ -228,7 +245,10 @@ mod tests {
             let end = a.apply_box(&start);
             // Within a centimetre and 3 degrees (the points are a few centimetres apart); a
             // box is the same box turned half a turn.
-            assert!(d2(end.center, goal.center).sqrt() < 0.01, "{a:?} {end:?} {goal:?}");
+            assert!(
+                d2(end.center, goal.center).sqrt() < 0.01,
+                "{a:?} {end:?} {goal:?}"
+            );
             let dyaw = (end.yaw - goal.yaw).rem_euclid(180.0);
             assert!(dyaw.min(180.0 - dyaw) < 3.0, "{a:?} {end:?} {goal:?}");
         }

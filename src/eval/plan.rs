@@ -1,11 +1,11 @@
 //! Plans and their execution in the simulator (SPEC section 8): openness actions first, then
 //! the moves.
 
+use super::align::Alignment;
+pub use crate::perception::openness::OpennessAction;
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::geometry::{angle_between_yaws, OrientedBox};
 use crate::sim::room::{Motion, Surface};
-pub use crate::perception::openness::OpennessAction;
-use super::align::Alignment;
 use serde::{Deserialize, Serialize};
 
 /// Where a method says one shuffled-side component belongs.
@@ -235,9 +235,7 @@ pub fn execute(
             let limit = to[1] - 0.5 * h + 0.05;
             let surface = surfaces
                 .iter()
-                .filter(|s| {
-                    s.y() <= limit && s.clearance >= h && contains_point(s, to[0], to[2])
-                })
+                .filter(|s| s.y() <= limit && s.clearance >= h && contains_point(s, to[0], to[2]))
                 .max_by(|a, b| a.y().total_cmp(&b.y()));
             let base = surface.map_or(0.0, Surface::y);
             let free = |b: &OrientedBox| {
@@ -336,7 +334,12 @@ mod tests {
             .map(|&k| {
                 let (s, g) = (&e.objects[k].start, &e.objects[k].goal);
                 let yaw = g.yaw - s.yaw;
-                let turned = OrientedBox { center: [0.0; 3], yaw, size: [0.0; 3] }.rotate(s.center);
+                let turned = OrientedBox {
+                    center: [0.0; 3],
+                    yaw,
+                    size: [0.0; 3],
+                }
+                .rotate(s.center);
                 Prediction {
                     from: s.center,
                     to: g.center,
@@ -354,8 +357,13 @@ mod tests {
         let Execution { end, .. } = execute(&e, &plan(&preds, &p), &[], &p);
         for &k in &e.moved {
             let goal = &e.objects[k].goal;
-            let iou = crate::sim::geometry::iou_box_3d(&goal.oriented_box(), &end[k].oriented_box());
-            assert!(iou > 0.9, "{} ends at IoU {iou} with its goal", e.objects[k].name);
+            let iou =
+                crate::sim::geometry::iou_box_3d(&goal.oriented_box(), &end[k].oriented_box());
+            assert!(
+                iou > 0.9,
+                "{} ends at IoU {iou} with its goal",
+                e.objects[k].name
+            );
         }
     }
 

@@ -1,9 +1,9 @@
 //! One evaluation run over a set of episodes: perception once, then every method's
 //! predictions, plans, execution and metrics (SPEC section 8's comparison table).
 
+use super::align::align_pair;
 use super::assign::assign_with_stay;
 use super::metrics::{score, EpisodeMetrics, Summary};
-use super::align::align_pair;
 use super::plan::{execute, plan, Execution, Move, Opened, OpennessAction, PlanParams, Prediction};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;

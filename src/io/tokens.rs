@@ -3,8 +3,8 @@
 //! `context_mask.npy [B,Nc] u8` (1 = real token) and optionally `meta.json`.
 
 use super::npy;
-use crate::perception::openness::OpennessAction;
 use crate::error::{Error, Result};
+use crate::perception::openness::OpennessAction;
 use std::path::{Path, PathBuf};
 
 /// Width of a token: x_t (10), anchor state (10), features (4) (SPEC section 5).
@@ -203,7 +203,11 @@ impl TokenBatch {
             }),
             points: self.points.as_ref().map(|p| {
                 let n = (nq + nc) * PLACEMENT_POINTS * 3;
-                picked.iter().flat_map(|&e| &p[e * n..][..n]).copied().collect()
+                picked
+                    .iter()
+                    .flat_map(|&e| &p[e * n..][..n])
+                    .copied()
+                    .collect()
             }),
         }
     }
@@ -254,7 +258,11 @@ mod tests {
                 ],
                 perception: None,
             }),
-            points: Some((0..2 * 7 * PLACEMENT_POINTS * 3).map(|i| i as f32).collect()),
+            points: Some(
+                (0..2 * 7 * PLACEMENT_POINTS * 3)
+                    .map(|i| i as f32)
+                    .collect(),
+            ),
         };
         batch.write(&dir).unwrap();
         assert_eq!(TokenBatch::read(&dir).unwrap(), batch);

@@ -60,7 +60,9 @@ fn diagonal(points: &[[f64; 3]]) -> f64 {
         .map(|a| {
             let (lo, hi) = points
                 .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p[a]), h.max(p[a])));
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| {
+                    (l.min(p[a]), h.max(p[a]))
+                });
             (hi - lo).powi(2)
         })
         .sum::<f64>()
@@ -84,7 +86,12 @@ fn on_parts(op: &Openable, o: f64, points: &[[f64; 3]], tolerance: f64) -> usize
 /// that count.
 fn best_openness(op: &Openable, points: &[[f64; 3]], tolerance: f64) -> (f64, usize) {
     (0..=GRID)
-        .map(|s| (openness_of(s), on_parts(op, openness_of(s), points, tolerance)))
+        .map(|s| {
+            (
+                openness_of(s),
+                on_parts(op, openness_of(s), points, tolerance),
+            )
+        })
         .fold((0.0, 0), |best, c| if c.1 > best.1 { c } else { best })
 }
 
@@ -119,9 +126,7 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
             if m.is_empty() || (through as f64) < SEEN_THROUGH * m.len() as f64 {
                 continue;
             }
-            let points: Vec<[f64; 3]> = strided(m)
-                .map(|i| side.xyz[i].map(f64::from))
-                .collect();
+            let points: Vec<[f64; 3]> = strided(m).map(|i| side.xyz[i].map(f64::from)).collect();
             let centre: [f64; 3] = std::array::from_fn(|a| {
                 points.iter().map(|p| p[a]).sum::<f64>() / points.len() as f64
             });
@@ -130,7 +135,8 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
                 .enumerate()
                 .filter(|(_, op)| {
                     let size = op.outline.size;
-                    let outline = (size[0] * size[0] + size[1] * size[1] + size[2] * size[2]).sqrt();
+                    let outline =
+                        (size[0] * size[0] + size[1] * size[1] + size[2] * size[2]).sqrt();
                     diagonal(&points) >= EXTENT * outline && near_sweep(op, centre, 0.5)
                 })
                 .map(|(j, op)| (j, best_openness(op, &points, tolerance).1))
@@ -145,9 +151,8 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
     }
     let mut actions = Vec::new();
     for (j, op) in openables.iter().enumerate() {
-        let [goal, now] = [0, 1].map(|s| {
-            (!held[s][j].is_empty()).then(|| best_openness(op, &held[s][j], tolerance).0)
-        });
+        let [goal, now] = [0, 1]
+            .map(|s| (!held[s][j].is_empty()).then(|| best_openness(op, &held[s][j], tolerance).0));
         let target = match (goal, now) {
             (None, None) => continue,
             (Some(g), Some(u)) if (g - u).abs() < UNCHANGED => continue,
@@ -160,9 +165,8 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
         };
         let side = if goal.is_some() { 0 } else { 1 };
         let points = &held[side][j];
-        let at = std::array::from_fn(|a| {
-            points.iter().map(|p| p[a]).sum::<f64>() / points.len() as f64
-        });
+        let at =
+            std::array::from_fn(|a| points.iter().map(|p| p[a]).sum::<f64>() / points.len() as f64);
         actions.push(OpennessAction {
             at,
             openness: target,
@@ -205,7 +209,16 @@ mod tests {
 
     fn room_with_openables() -> crate::sim::room::Room {
         (0..40)
-            .map(|i| Episode::generate(Split::Val, i % 20, i / 20, false, Intrinsics::with_fov(32, 32, 90.0)).room)
+            .map(|i| {
+                Episode::generate(
+                    Split::Val,
+                    i % 20,
+                    i / 20,
+                    false,
+                    Intrinsics::with_fov(32, 32, 90.0),
+                )
+                .room
+            })
             .find(|r| {
                 r.openables.iter().any(|o| o.category == "drawer")
                     && r.openables.iter().any(|o| o.category != "drawer")
@@ -213,7 +226,11 @@ mod tests {
             .expect("some room has drawers and doors")
     }
 
-    fn side<'a>(xyz: &'a [[f32; 3]], through: &'a [bool], label: &'a [Option<u32>]) -> SidePoints<'a> {
+    fn side<'a>(
+        xyz: &'a [[f32; 3]],
+        through: &'a [bool],
+        label: &'a [Option<u32>],
+    ) -> SidePoints<'a> {
         SidePoints {
             xyz,
             seen_through: through,
@@ -232,7 +249,12 @@ mod tests {
                 let label = pts.each_ref().map(|p| vec![Some(0); p.len()]);
                 let sides = [0, 1].map(|s| side(&pts[s], &through[s], &label[s]));
                 let r = recognise(&room.openables, [&sides[0], &sides[1]], 0.01);
-                assert_eq!(r.openable, [vec![Some(j)], vec![Some(j)]], "{} {goal} {now}", op.category);
+                assert_eq!(
+                    r.openable,
+                    [vec![Some(j)], vec![Some(j)]],
+                    "{} {goal} {now}",
+                    op.category
+                );
                 assert_eq!(r.actions.len(), 1);
                 assert!((r.actions[0].openness - goal).abs() <= 0.1, "{r:?}");
                 // Seen on the shuffled side alone (the goal's closed part was hidden).
@@ -256,7 +278,13 @@ mod tests {
         let colour_only = vec![false; pts.len()];
         let s = side(&pts, &colour_only, &label);
         let r = recognise(&room.openables, [&s, &s], 0.01);
-        assert_eq!(r, Recognised { actions: vec![], openable: [vec![None], vec![None]] });
+        assert_eq!(
+            r,
+            Recognised {
+                actions: vec![],
+                openable: [vec![None], vec![None]]
+            }
+        );
         // The same openness on both sides: recognised as the part, but no action.
         let through = vec![true; pts.len()];
         let s = side(&pts, &through, &label);

@@ -2,14 +2,16 @@
 //! and the tokens of SPEC section 5 out, batched over episodes.
 
 use super::cluster::components_by_colour;
+use super::difference::SEEN_THROUGH;
 use super::difference::{difference, DiffParams};
 use super::fuse::{fuse_dense, Bounds};
-use super::difference::SEEN_THROUGH;
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, OpennessAction, SidePoints};
 use crate::backend::Device;
 use crate::error::Result;
-use crate::io::tokens::{BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, PLACEMENT_POINTS, TOKEN};
+use crate::io::tokens::{
+    BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, PLACEMENT_POINTS, TOKEN,
+};
 use crate::sim::episode::{Episode, Stage};
 use crate::sim::frames::{stage_frames, StageFrames};
 use std::path::PathBuf;
@@ -384,7 +386,9 @@ fn gaussians(m: &Mixtures, hard: &[u32], scene: usize, first: usize, side: &Side
             }
             let n = points.len();
             let points = if n > PLACEMENT_POINTS {
-                (0..PLACEMENT_POINTS).map(|k| points[k * n / PLACEMENT_POINTS]).collect()
+                (0..PLACEMENT_POINTS)
+                    .map(|k| points[k * n / PLACEMENT_POINTS])
+                    .collect()
             } else {
                 points
             };

@@ -36,7 +36,11 @@ impl OrientedBox {
     /// Distance from point `p` to the box (0 inside).
     pub fn distance(&self, p: [f64; 3]) -> f64 {
         let (s, c) = self.yaw.to_radians().sin_cos();
-        let r = [p[0] - self.center[0], p[1] - self.center[1], p[2] - self.center[2]];
+        let r = [
+            p[0] - self.center[0],
+            p[1] - self.center[1],
+            p[2] - self.center[2],
+        ];
         // The inverse of `rotate`.
         let local = [r[0] * c - r[2] * s, r[1], r[0] * s + r[2] * c];
         (0..3)
