@@ -8,11 +8,11 @@ use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::plan::PlanParams;
 use unshuffle::eval::run::{evaluate, EvalConfig, GeometryCost, Method};
 use unshuffle::model::Weights;
-use unshuffle::perception::pipeline::Record;
+use unshuffle::perception::pipeline::Settings;
 use unshuffle::sim::episode::Episode;
 
 /// Few chains and steps (lavapipe runs the transformer at ~1 GFLOP/s) and the shipped tokens'
-/// perception settings.
+/// perception settings (the defaults).
 fn small_run() -> EvalConfig {
     EvalConfig {
         samplers: vec![SamplerConfig {
@@ -23,7 +23,7 @@ fn small_run() -> EvalConfig {
         }],
         plans: vec![PlanParams::default()],
         geometry: vec![GeometryCost::default()],
-        perception: Record::v1().settings,
+        perception: Settings::default(),
         depth_noise: 0.0,
         batch: 1,
         tokens: None,
@@ -31,20 +31,20 @@ fn small_run() -> EvalConfig {
     }
 }
 
-/// The shipped model records no perception settings (v1's are assumed): perceiving with
-/// version 2's differencing would feed it tokens unlike its training data, so evaluation is
+/// The shipped model records the perception settings of its training tokens: perceiving with
+/// version 1's differencing would feed it tokens unlike its training data, so evaluation is
 /// refused before anything runs, and goes ahead only when asked to.
 #[test]
 fn a_model_of_other_perception_settings_is_refused() {
     let (_, dirs, weights) = shipped(0, 1);
     let mut cfg = small_run();
-    cfg.perception.diff.rule = unshuffle::perception::difference::Rule::V2;
+    cfg.perception.diff.rule = unshuffle::perception::difference::Rule::V1;
     let models = [("pointer".to_string(), weights)];
     let err = evaluate(&cpu(), &dirs, &models, &[Method::Direct], &cfg, &mut || {})
         .unwrap_err()
         .to_string();
     assert!(
-        err.contains("--allow-settings-mismatch") && err.contains("V2"),
+        err.contains("--allow-settings-mismatch") && err.contains("V1"),
         "{err}"
     );
     // The same settings as the tokens it was trained on pass (only the noise's margin differs).

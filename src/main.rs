@@ -836,6 +836,7 @@ fn run(cli: Cli) -> CliResult {
         }
         Command::Eval { eval } => eval_table(&open()?, &eval),
         Command::Run { data, json } => {
+            let defaults = Settings::default();
             let args = EvalArgs {
                 episodes: data.join("episodes"),
                 weights: vec![
@@ -847,16 +848,15 @@ fn run(cli: Cli) -> CliResult {
                 chains: 16,
                 seed: 0,
                 limit: None,
-                // The shipped models are version 1's: perceive as their tokens were made
-                // (`perception::pipeline::Record::v1`), not with today's defaults.
+                // The shipped models' training tokens were perceived with the defaults.
                 perception: PerceptionArgs {
-                    voxel: 0.02,
-                    margin: 0.05,
-                    rule: Rule::V1,
-                    margin_per_metre: 0.0,
-                    colour: DiffParams::default().colour,
-                    split_chroma: 0.0,
-                    min_points: Settings::default().min_points,
+                    voxel: defaults.diff.voxel,
+                    margin: defaults.diff.margin,
+                    rule: defaults.diff.rule,
+                    margin_per_metre: defaults.diff.margin_per_metre,
+                    colour: defaults.diff.colour,
+                    split_chroma: defaults.split_chroma,
+                    min_points: defaults.min_points,
                     depth_noise: 0.0,
                 },
                 move_threshold: vec![PlanParams::default().move_threshold],
