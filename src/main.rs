@@ -127,7 +127,7 @@ struct EvalArgs {
     /// How a moved object is placed (repeatable: a comparison, one row each): `aligned` moves
     /// its box by the motion that aligns its two components' points (SPEC's rule where they do
     /// not align), `mean` by SPEC's rule alone (box centre at the partner's mean).
-    #[arg(long = "placement", value_enum, default_values_t = [Placement::Aligned])]
+    #[arg(long = "placement", value_enum, default_values_t = [PlanParams::default().placement])]
     placement: Vec<Placement>,
     #[arg(long, default_value_t = PlanParams::default().pick_radius)]
     pick_radius: f64,
@@ -861,7 +861,7 @@ fn run(cli: Cli) -> CliResult {
                 },
                 move_threshold: vec![PlanParams::default().move_threshold],
                 min_confidence: vec![PlanParams::default().min_confidence],
-                placement: vec![Placement::Aligned],
+                placement: vec![PlanParams::default().placement],
                 pick_radius: PlanParams::default().pick_radius,
                 geometry_cost: vec![GeometryCost::default()],
                 batch: 64,

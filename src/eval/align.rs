@@ -16,7 +16,8 @@ pub struct Alignment {
     /// Degrees.
     pub yaw: f64,
     pub shift: [f64; 3],
-    /// Root mean square distance of the kept correspondences, metres.
+    /// Root mean square distance of the kept correspondences, metres, as the last ICP
+    /// iteration measured them (before its update, when the iterations ran out).
     pub residual: f64,
 }
 

@@ -33,6 +33,7 @@ pub struct PlanParams {
     pub min_confidence: f64,
     /// How far from mu_i the object picked may be, metres.
     pub pick_radius: f64,
+    /// How a picked object is placed.
     pub placement: Placement,
 }
 
@@ -222,8 +223,10 @@ pub fn execute(
             // with SPEC's yaw rule.
             let align = m.align.filter(|_| p.placement == Placement::Aligned);
             let (to, yaw) = match &align {
+                // The alignment carries the shuffled stage's pose (before any openness
+                // action moved a drawer's contents) to the goal's.
                 Some(a) => {
-                    let b = a.apply_box(&cur);
+                    let b = a.apply_box(&e.objects[k].start.oriented_box());
                     (b.center, b.yaw)
                 }
                 None => (m.to, placement_yaw(&m.to_covariance, cur.size, cur.yaw)),

@@ -156,9 +156,17 @@ impl TokenBatch {
         npy::write(&dir.join("context.npy"), &[b, nc, TOKEN], &self.context)?;
         npy::write(&dir.join("query_mask.npy"), &[b, nq], &self.query_mask)?;
         npy::write(&dir.join("context_mask.npy"), &[b, nc], &self.context_mask)?;
-        if let Some(p) = &self.points {
-            let shape = [b, nq + nc, PLACEMENT_POINTS, 3];
-            npy::write(&dir.join("points.npy"), &shape, p)?;
+        let points = dir.join("points.npy");
+        match &self.points {
+            Some(p) => npy::write(&points, &[b, nq + nc, PLACEMENT_POINTS, 3], p)?,
+            // A stale one of an earlier set would be read back as this set's.
+            None if points.exists() => {
+                std::fs::remove_file(&points).map_err(|source| Error::Io {
+                    path: points.clone(),
+                    source,
+                })?
+            }
+            None => {}
         }
         if let Some(meta) = &self.meta {
             let text = serde_json::to_string_pretty(meta).expect("meta serialises");

@@ -607,7 +607,9 @@ impl View<'_> {
             (dr * dr + dg * dg + db * db).sqrt() <= p.colour
         };
         // Most points are what the frame saw at their own pixel: the window cannot be seen
-        // through there, and the colour matches (the full window gives the same answer).
+        // through there, and the colour matches. `judge` then decides as the full window
+        // would (not seen through, same colour); band and gap are left unset, which it does
+        // not read in that case.
         let centre = (f * p.height as usize + iv as usize) * p.width as usize + iu as usize;
         let d = self.depth[centre];
         if valid_depth(d) && (d - z).abs() <= m && same_colour(centre) {

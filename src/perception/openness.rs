@@ -12,7 +12,7 @@
 //! openable is the one whose parts hold the most of that stage's points; the action sets the
 //! goal side's, or closes a part seen only open on the shuffled side.
 
-use crate::sim::room::Openable;
+use crate::sim::room::{Openable, OPENABLE_RADIUS};
 use serde::{Deserialize, Serialize};
 
 /// "Set the openness of the openable part at `at` to `openness`" (plan.json's `openness`,
@@ -130,6 +130,7 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
             let centre: [f64; 3] = std::array::from_fn(|a| {
                 points.iter().map(|p| p[a]).sum::<f64>() / points.len() as f64
             });
+            let extent = diagonal(&points);
             let best = openables
                 .iter()
                 .enumerate()
@@ -137,7 +138,7 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
                     let size = op.outline.size;
                     let outline =
                         (size[0] * size[0] + size[1] * size[1] + size[2] * size[2]).sqrt();
-                    diagonal(&points) >= EXTENT * outline && near_sweep(op, centre, 0.5)
+                    extent >= EXTENT * outline && near_sweep(op, centre, OPENABLE_RADIUS)
                 })
                 .map(|(j, op)| (j, best_openness(op, &points, tolerance).1))
                 .max_by_key(|&(j, n)| (n, std::cmp::Reverse(j)));
@@ -163,12 +164,12 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
             (None, Some(u)) if u >= UNCHANGED => 0.0,
             (None, Some(_)) => 0.75,
         };
-        let side = if goal.is_some() { 0 } else { 1 };
-        let points = &held[side][j];
-        let at =
-            std::array::from_fn(|a| points.iter().map(|p| p[a]).sum::<f64>() / points.len() as f64);
+        // The place: the part's outline centre where it was seen (the goal side's estimate,
+        // else the shuffled side's), which the executor's nearest-part rule takes back to
+        // this openable (a points' mean may lie off every sampled outline).
+        let seen_at = goal.or(now).expect("seen on a side");
         actions.push(OpennessAction {
-            at,
+            at: op.outline_at(seen_at).center,
             openness: target,
         });
     }

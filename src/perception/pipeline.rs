@@ -2,8 +2,7 @@
 //! and the tokens of SPEC section 5 out, batched over episodes.
 
 use super::cluster::components_by_colour;
-use super::difference::SEEN_THROUGH;
-use super::difference::{difference, DiffParams};
+use super::difference::{difference, DiffParams, SEEN_THROUGH};
 use super::fuse::{fuse_dense, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, OpennessAction, SidePoints};
@@ -16,8 +15,9 @@ use crate::sim::episode::{Episode, Stage};
 use crate::sim::frames::{stage_frames, StageFrames};
 use std::path::PathBuf;
 
-/// Token format version written to `meta.json`.
-pub const TOKENS_VERSION: u32 = 1;
+/// Token format version written to `meta.json`: 2 since openables' components became
+/// openness actions (`meta.json`'s per-episode `openness`) and `points.npy` was added.
+pub const TOKENS_VERSION: u32 = 2;
 /// SPEC section 5's position scale s_p, metres per token unit.
 pub const POSITION_SCALE: f64 = 2.0;
 
