@@ -275,6 +275,13 @@ mod tests {
         batch.write(&dir).unwrap();
         assert_eq!(TokenBatch::read(&dir).unwrap(), batch);
         assert_eq!(batch.x_big_t().len(), 2 * 3 * 10);
+        // A set without points written over one with them leaves no stale points.npy.
+        let bare = TokenBatch {
+            points: None,
+            ..batch.clone()
+        };
+        bare.write(&dir).unwrap();
+        assert_eq!(TokenBatch::read(&dir).unwrap(), bare);
         npy::write(&dir.join("query_mask.npy"), &[2, 3], &[1u8, 2, 0, 1, 0, 0]).unwrap();
         let err = TokenBatch::read(&dir).unwrap_err().to_string();
         assert!(
