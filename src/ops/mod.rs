@@ -28,30 +28,31 @@ pub enum Activation {
     Gelu,
 }
 
+/// An error unless `shape` holds exactly `len` elements.
+fn check_len(op: &'static str, shape: &[usize], len: usize) -> Result<()> {
+    let n: usize = shape.iter().product();
+    if n != len {
+        return Err(shape_err!(
+            op,
+            "shape {shape:?} holds {n} elements but {len} were given"
+        ));
+    }
+    Ok(())
+}
+
 impl Device {
     /// Copies `data` to the device as a tensor of `shape`.
     pub fn upload<T: Element>(&self, data: &[T], shape: &[usize]) -> Result<Tensor<T>> {
-        let n: usize = shape.iter().product();
-        if n != data.len() {
-            return Err(shape_err!(
-                "upload",
-                "shape {shape:?} holds {n} elements but {} were given",
-                data.len()
-            ));
+        match self {
+            Device::Cpu(_) => self.from_vec(data.to_vec(), shape),
+            Device::Gpu(ctx) => {
+                check_len("upload", shape, data.len())?;
+                Ok(Tensor::new(
+                    shape.to_vec(),
+                    Storage::Gpu(Arc::new(ctx.upload(bytemuck::cast_slice(data)))),
+                ))
+            }
         }
-        Ok(match self {
-            Device::Cpu(_) => Tensor::new(
-                shape.to_vec(),
-                Storage::Cpu(Arc::new(HostVec {
-                    data: data.to_vec(),
-                    pool: None,
-                })),
-            ),
-            Device::Gpu(ctx) => Tensor::new(
-                shape.to_vec(),
-                Storage::Gpu(Arc::new(ctx.upload(bytemuck::cast_slice(data)))),
-            ),
-        })
     }
 
     /// `data` as a tensor of `shape`: moved without a copy on the native backend, uploaded on
@@ -59,14 +60,7 @@ impl Device {
     pub fn from_vec<T: Element>(&self, data: Vec<T>, shape: &[usize]) -> Result<Tensor<T>> {
         match self {
             Device::Cpu(_) => {
-                let n: usize = shape.iter().product();
-                if n != data.len() {
-                    return Err(shape_err!(
-                        "from_vec",
-                        "shape {shape:?} holds {n} elements but {} were given",
-                        data.len()
-                    ));
-                }
+                check_len("upload", shape, data.len())?;
                 Ok(Tensor::new(
                     shape.to_vec(),
                     Storage::Cpu(Arc::new(HostVec { data, pool: None })),

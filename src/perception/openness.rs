@@ -95,13 +95,6 @@ fn best_openness(op: &Openable, points: &[[f64; 3]], tolerance: f64) -> (f64, us
         .fold((0.0, 0), |best, c| if c.1 > best.1 { c } else { best })
 }
 
-/// Whether `p` is within `pad` of the space openable `op` sweeps (a cheap first test).
-fn near_sweep(op: &Openable, p: [f64; 3], pad: f64) -> bool {
-    [0.0, 0.25, 0.5, 0.75, 1.0]
-        .iter()
-        .any(|&o| op.outline_at(o).distance(p) <= pad)
-}
-
 /// Every `len / SAMPLE`-th index (all when fewer).
 fn strided(indices: &[usize]) -> impl Iterator<Item = usize> + '_ {
     let step = indices.len().div_ceil(SAMPLE).max(1);
@@ -138,7 +131,7 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
                     let size = op.outline.size;
                     let outline =
                         (size[0] * size[0] + size[1] * size[1] + size[2] * size[2]).sqrt();
-                    extent >= EXTENT * outline && near_sweep(op, centre, OPENABLE_RADIUS)
+                    extent >= EXTENT * outline && op.sweep_distance(centre) <= OPENABLE_RADIUS
                 })
                 .map(|(j, op)| (j, best_openness(op, &points, tolerance).1))
                 .max_by_key(|&(j, n)| (n, std::cmp::Reverse(j)));

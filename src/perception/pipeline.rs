@@ -144,20 +144,24 @@ pub fn observe(
     let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {
         std::array::from_fn(|a| 0.5 * (b[0][a] as f64 + b[1][a] as f64))
     });
-    let components = [0, 1].map(|side| {
+    // Per changed point: its pixel's colour.
+    let rgb = [0, 1].map(|side| {
         let f = frames[side];
-        let rgb: Vec<[u8; 3]> = change.index[side]
+        change.index[side]
             .iter()
             .map(|&i| {
                 let px = i as usize * 3;
                 [f.rgb[px], f.rgb[px + 1], f.rgb[px + 2]]
             })
-            .collect();
+            .collect::<Vec<[u8; 3]>>()
+    });
+    let components = [0, 1].map(|side| {
+        let rgb = &rgb[side];
         let cluster = |xyz: &[[f32; 3]], rgb: &[[u8; 3]]| {
             let colour = (s.split_chroma > 0.0).then_some((rgb, s.split_chroma));
             components_by_colour(&change.grid, xyz, colour, s.min_points)
         };
-        let c = cluster(&change.xyz[side], &rgb);
+        let c = cluster(&change.xyz[side], rgb);
         let keep = not_revealed(&change, side, &c, s.diff.depth_noise);
         if keep.iter().all(|&k| k) {
             return c;
@@ -205,11 +209,9 @@ pub fn observe(
         };
         for (i, label) in c.label.iter().enumerate() {
             if let Some(l) = label.and_then(|l| renumber[l as usize]) {
-                let px = change.index[side][i] as usize;
                 out.xyz.push(change.xyz[side][i]);
-                out.rgb
-                    .push([f.rgb[px * 3], f.rgb[px * 3 + 1], f.rgb[px * 3 + 2]]);
-                out.ids.push(f.ids[px]);
+                out.rgb.push(rgb[side][i]);
+                out.ids.push(f.ids[change.index[side][i] as usize]);
                 out.label.push(l);
             }
         }

@@ -157,6 +157,14 @@ impl Openable {
     pub fn outline_at(&self, openness: f64) -> OrientedBox {
         self.moved(&self.outline, openness)
     }
+
+    /// Distance from `p` to the outline anywhere on its sweep (sampled at 0, 1/4, ..., 1).
+    pub fn sweep_distance(&self, p: [f64; 3]) -> f64 {
+        [0.0, 0.25, 0.5, 0.75, 1.0]
+            .iter()
+            .map(|&o| self.outline_at(o).distance(p))
+            .fold(f64::INFINITY, f64::min)
+    }
 }
 
 /// A pickupable object of the room in its goal pose.
@@ -219,15 +227,8 @@ impl Room {
     /// sweep, within `OPENABLE_RADIUS`: what RoomR's `open` finds in view at a place. It reads the
     /// room's geometry, never which openable changed.
     pub fn openable_at(&self, at: [f64; 3]) -> Option<usize> {
-        let sweep = [0.0, 0.25, 0.5, 0.75, 1.0];
-        let near = |j: usize| {
-            sweep
-                .iter()
-                .map(|&o| self.openables[j].outline_at(o).distance(at))
-                .fold(f64::INFINITY, f64::min)
-        };
         (0..self.openables.len())
-            .map(|j| (j, near(j)))
+            .map(|j| (j, self.openables[j].sweep_distance(at)))
             .filter(|&(_, d)| d <= OPENABLE_RADIUS)
             .min_by(|x, y| x.1.total_cmp(&y.1))
             .map(|(j, _)| j)
