@@ -5,6 +5,7 @@ pub mod chains;
 pub mod kernels;
 pub mod machine;
 pub mod perception;
+pub mod render;
 pub mod train;
 
 /// Median of a non-empty sample.

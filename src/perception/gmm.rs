@@ -66,6 +66,29 @@ pub struct Mixtures {
     pub trace: Vec<Vec<f64>>,
 }
 
+/// The scene offsets `[B + 1]` of points whose scene ids `scene` `[P]` are sorted (B = 1 + the
+/// largest id; a scene without points is empty), as [`EmBatch::offsets`] takes them; the error
+/// names the first entry out of order.
+pub fn scene_offsets(scene: &[u32]) -> std::result::Result<Vec<usize>, String> {
+    if let Some(i) = scene.windows(2).position(|w| w[0] > w[1]) {
+        return Err(format!(
+            "not sorted: entry {} is {} after {}",
+            i + 1,
+            scene[i + 1],
+            scene[i]
+        ));
+    }
+    let b = scene.last().map_or(0, |&s| s as usize + 1);
+    let mut offsets = vec![0usize; b + 1];
+    for &s in scene {
+        offsets[s as usize + 1] += 1;
+    }
+    for s in 0..b {
+        offsets[s + 1] += offsets[s];
+    }
+    Ok(offsets)
+}
+
 impl EmBatch<'_> {
     pub fn scenes(&self) -> usize {
         self.offsets.len().saturating_sub(1)
@@ -613,4 +636,23 @@ fn fit_gpu(ctx: &GpuContext, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> 
         out.converged[s] = states[s].converged != 0;
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::scene_offsets;
+
+    #[test]
+    fn scene_offsets_fold_sorted_ids_and_name_the_first_out_of_order() {
+        assert_eq!(scene_offsets(&[]).unwrap(), vec![0]);
+        // Scene 1 has no points; scene 3 is the last.
+        assert_eq!(
+            scene_offsets(&[0, 0, 2, 3, 3, 3]).unwrap(),
+            vec![0, 2, 2, 3, 6]
+        );
+        assert_eq!(
+            scene_offsets(&[0, 2, 1]).unwrap_err(),
+            "not sorted: entry 2 is 1 after 2"
+        );
+    }
 }

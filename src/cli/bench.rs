@@ -1,0 +1,143 @@
+//! `unshuffle bench ...`: every benchmark, its report as a table or JSON.
+
+use super::{print_report, CliResult};
+use unshuffle::bench::{chains, kernels, perception, render, train};
+use unshuffle::model::ModelConfig;
+use unshuffle::Device;
+
+#[derive(clap::Subcommand)]
+pub enum Bench {
+    /// Every tensor op at the model's shapes: median time, GFLOP/s, GB/s, share of peak.
+    Kernels {
+        /// Scenes per batch (repeatable); default 64, 1024, 4096 (64 on the software adapter).
+        #[arg(long = "batch")]
+        batches: Vec<usize>,
+        /// Measure each case for at least this many seconds.
+        #[arg(long, default_value_t = 0.5)]
+        min_seconds: f64,
+        /// Only ops whose name contains this (repeatable), e.g. `--op linear`.
+        #[arg(long = "op")]
+        ops: Vec<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Chain-steps per second of the sampler (transformer + step kernel) for 64, 1024 and 8192
+    /// chains, small and paper configs, with the share of time in each part.
+    Chains {
+        /// Total chains (repeatable); default 64, 1024, 8192.
+        #[arg(long = "chains")]
+        chains: Vec<usize>,
+        /// Time each case over at least this many seconds of steps.
+        #[arg(long, default_value_t = 2.0)]
+        min_seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Perception: fusion and differencing points/s over whole episodes, EM point-iterations/s
+    /// for batches of scenes.
+    Perception {
+        /// Episodes to time differencing over (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        episodes: usize,
+        /// EM batch sizes in scenes (repeatable); default 1, 64, 1024.
+        #[arg(long = "scenes")]
+        scenes: Vec<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The renderer: rays per second over whole exploration trajectories of validation episodes.
+    Render {
+        /// Episodes to render (both stages, the whole trajectory each).
+        #[arg(long, default_value_t = 4)]
+        episodes: usize,
+        #[arg(long, default_value_t = 224)]
+        resolution: u32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One training step (forward, backward, Adam) on the native backend: ms, GFLOP/s, % peak.
+    Train {
+        /// small or paper (repeatable); default small.
+        #[arg(long = "config")]
+        configs: Vec<String>,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, default_value_t = 3.0)]
+        min_seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// `default` where the repeatable option was not given.
+fn or_default<T>(given: Vec<T>, default: Vec<T>) -> Vec<T> {
+    if given.is_empty() {
+        default
+    } else {
+        given
+    }
+}
+
+pub fn bench(dev: &Device, what: Bench) -> CliResult {
+    match what {
+        Bench::Kernels {
+            batches,
+            min_seconds,
+            ops,
+            json,
+        } => {
+            let opts = kernels::Options {
+                batches: (!batches.is_empty()).then_some(batches),
+                min_seconds,
+                ops,
+                ..kernels::Options::default()
+            };
+            let report = kernels::run(dev, &opts)?;
+            print_report(json, &report, report.to_table())
+        }
+        Bench::Chains {
+            chains: counts,
+            min_seconds,
+            json,
+        } => {
+            let opts = chains::Options {
+                chains: or_default(counts, vec![64, 1024, 8192]),
+                min_seconds,
+                ..chains::Options::default()
+            };
+            let report = chains::run(dev, &opts)?;
+            print_report(json, &report, report.to_table())
+        }
+        Bench::Perception {
+            episodes,
+            scenes,
+            json,
+        } => {
+            let scenes = or_default(scenes, vec![1, 64, 1024]);
+            let report = perception::run(dev, episodes, &scenes)?;
+            print_report(json, &report, report.to_table())
+        }
+        Bench::Render {
+            episodes,
+            resolution,
+            json,
+        } => {
+            let report = render::run(episodes, resolution);
+            print_report(json, &report, report.to_table())
+        }
+        Bench::Train {
+            configs,
+            batch,
+            min_seconds,
+            json,
+        } => {
+            let names = or_default(configs, vec!["small".to_string()]);
+            let presets = names
+                .iter()
+                .map(|n| Ok((n.as_str(), ModelConfig::preset(n)?)))
+                .collect::<Result<Vec<_>, unshuffle::Error>>()?;
+            let report = train::run(&presets, batch, min_seconds)?;
+            print_report(json, &report, report.to_table())
+        }
+    }
+}

@@ -1,0 +1,198 @@
+//! The benchmark's data: `gen` (episodes of a split), `show` (a room from above, or one of its
+//! frames) and `export-ply` (a stage's fused point cloud).
+
+use super::{progress, CliResult};
+use std::path::PathBuf;
+use unshuffle::sim::episode::{
+    Episode, Intrinsics, Observation, PoseNoise, Split, Stage, Stats, EPISODES_PER_LAYOUT,
+};
+use unshuffle::sim::frames::{render_stage, stage_frames, MAX_FRAMES, VISIBLE_PIXELS};
+use unshuffle::Error;
+
+#[derive(clap::Args)]
+pub struct GenArgs {
+    #[arg(long, value_enum)]
+    split: Split,
+    /// The multi-room house set (2-4 rooms with doors) instead of single rooms.
+    #[arg(long)]
+    houses: bool,
+    /// At most this many episodes (layouts in turn, then episodes within each layout).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Also render and write every episode's frames (walkthrough/ and unshuffle/ with
+    /// depth, rgb, ids and poses .npy): about 70 MB an episode at 224x224.
+    #[arg(long)]
+    frames: bool,
+    /// Print statistics of the generated episodes. The share of moved objects seen in
+    /// both stages needs their frames: it is measured on every episode with --frames,
+    /// else on the first --visibility-sample episodes (rendered, not written).
+    #[arg(long)]
+    stats: bool,
+    #[arg(long, default_value_t = 200)]
+    visibility_sample: usize,
+    /// An exploration budget: the first N frames of each stage's coverage trajectory
+    /// (recorded in episode.json; at most 64, the default).
+    #[arg(long, default_value_t = MAX_FRAMES)]
+    frames_per_stage: usize,
+    /// Camera pose noise given to perception (not to the renderer), recorded in
+    /// episode.json: standard deviations POSITION_M,YAW_DEG,HORIZON_DEG.
+    #[arg(long, value_name = "POS,YAW,HORIZON")]
+    pose_noise: Option<PoseNoise>,
+    #[arg(long)]
+    json: bool,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn gen(a: GenArgs) -> CliResult {
+    if !(1..=MAX_FRAMES).contains(&a.frames_per_stage) {
+        return Err(Error::InvalidConfig(format!(
+            "--frames-per-stage {}: must be 1 to {MAX_FRAMES}",
+            a.frames_per_stage
+        ))
+        .into());
+    }
+    let observation = Observation {
+        frames_per_stage: a.frames_per_stage,
+        pose_noise: a.pose_noise.unwrap_or_default(),
+    };
+    let split = a.split;
+    let total = split.layouts() * EPISODES_PER_LAYOUT;
+    let n = a.episodes.unwrap_or(total).min(total);
+    let bar = progress(n as u64, "episodes");
+    let intrinsics = Intrinsics::with_fov(224, 224, 90.0);
+    let t0 = std::time::Instant::now();
+    // Layouts in turn first, so a small --episodes still covers many rooms.
+    let mut visible = Vec::new();
+    let made: Vec<Episode> = (0..n)
+        .map(|i| {
+            let (layout, index) = (i % split.layouts(), i / split.layouts());
+            let mut e = Episode::generate(split, layout, index, a.houses, intrinsics);
+            e.observation = observation;
+            let dir = a.out.join(&e.id);
+            e.write(&dir)?;
+            let measure = a.stats && (a.frames || i < a.visibility_sample);
+            if a.frames || measure {
+                let order = [Stage::Walkthrough, Stage::Unshuffle];
+                let stages = order.map(|stage| render_stage(&e, stage, 0.0));
+                if measure {
+                    let [w, u] = stages.each_ref().map(|f| f.pixel_counts(e.objects.len()));
+                    let changed: Vec<usize> = e.changed().collect();
+                    visible.push(e.seen_in_both(&changed, [&w, &u]));
+                }
+                if a.frames {
+                    for (f, stage) in stages.iter().zip(order) {
+                        f.write(&dir.join(stage.dir_name()))?;
+                    }
+                }
+            }
+            bar.inc(1);
+            Ok(e)
+        })
+        .collect::<Result<_, Error>>()?;
+    bar.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    eprintln!(
+        "{n} episodes in {secs:.2} s ({:.0} episodes/s); wrote {}",
+        n as f64 / secs,
+        a.out.display()
+    );
+    if a.stats {
+        print_stats(&Stats::of(&made, &visible), a.houses, a.json)?;
+    }
+    Ok(())
+}
+
+fn print_stats(s: &Stats, houses: bool, json: bool) -> CliResult {
+    let rows = s.rows(houses);
+    if json {
+        let out = serde_json::json!({ "stats": s, "rows": rows });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    println!(
+        "{} episodes; changes per episode 1..5: {:?}; openables per room {:.1}; moves on the same receptacle {:.1}%; visibility measured on {} episodes (>= {VISIBLE_PIXELS} pixels in each stage)",
+        s.episodes,
+        s.changes_histogram,
+        s.openables_mean,
+        100.0 * s.same_receptacle_share,
+        s.visibility_episodes,
+    );
+    println!(
+        "{:<48} {:>8}  {:<20} {:<14}",
+        "statistic", "ours", "RoomR val / test", "band"
+    );
+    for r in rows {
+        let band = match (r.band, r.within) {
+            (Some([lo, hi]), Some(ok)) => format!("{lo}-{hi} {}", if ok { "ok" } else { "OUT" }),
+            _ => "-".into(),
+        };
+        println!(
+            "{:<48} {:>8.3}  {:<20} {:<14}",
+            r.statistic, r.ours, r.roomr, band
+        );
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct ShowArgs {
+    /// An episode directory or its episode.json.
+    episode: PathBuf,
+    /// Instead of the view from above, frame N of the exploration trajectory (rgb).
+    #[arg(long)]
+    frame: Option<usize>,
+    #[arg(long, value_enum, default_value_t = Stage::Walkthrough)]
+    stage: Stage,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn show(a: ShowArgs) -> CliResult {
+    let e = Episode::read(&a.episode)?;
+    match a.frame {
+        None => unshuffle::sim::topdown::draw(&e, &a.out)?,
+        Some(i) => {
+            let cams = unshuffle::sim::explore::trajectory(&e.goal_room(), MAX_FRAMES);
+            let cam = cams.get(i).ok_or_else(|| {
+                Error::InvalidConfig(format!(
+                    "frame {i}: the trajectory has {} frames",
+                    cams.len()
+                ))
+            })?;
+            let f = unshuffle::sim::render::render(&e.stage_scene(a.stage), &e.intrinsics, cam);
+            f.save_rgb_png(e.intrinsics.width as usize, &a.out)?;
+        }
+    }
+    eprintln!("wrote {}", a.out.display());
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct ExportPlyArgs {
+    episode: PathBuf,
+    #[arg(long, value_enum, default_value_t = Stage::Walkthrough)]
+    stage: Stage,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn export_ply(a: ExportPlyArgs) -> CliResult {
+    let e = Episode::read(&a.episode)?;
+    let dir = if a.episode.is_dir() {
+        a.episode.clone()
+    } else {
+        a.episode.parent().map(PathBuf::from).unwrap_or_default()
+    };
+    let frames = stage_frames(&dir, &e, a.stage, 0.0)?;
+    let cloud = unshuffle::perception::fuse::fuse(&frames, &e.intrinsics);
+    cloud.write_ply(&a.out)?;
+    eprintln!(
+        "{} points from {} frames ({} pixels without depth); wrote {}",
+        cloud.xyz.len(),
+        frames.frames,
+        cloud.skipped,
+        a.out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,35 @@
+//! The command families of `unshuffle`: each module holds its commands' argument structs and
+//! the functions that run them, a thin layer over the library.
+
+pub mod bench;
+pub mod data;
+pub mod eval;
+pub mod info;
+pub mod model;
+pub mod perceive;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+pub type CliResult = Result<(), Box<dyn std::error::Error>>;
+
+/// A progress bar on stderr with rate and ETA.
+pub fn progress(len: u64, unit: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{bar:40}} {{pos}}/{{len}} {unit} {{per_sec}} eta {{eta}}"
+        ))
+        .expect("progress template"),
+    );
+    bar
+}
+
+/// Prints a report as JSON or as its text table.
+pub fn print_report<T: serde::Serialize>(json: bool, report: &T, table: String) -> CliResult {
+    if json {
+        println!("{}", serde_json::to_string_pretty(report)?);
+    } else {
+        println!("{table}");
+    }
+    Ok(())
+}

@@ -1,0 +1,220 @@
+//! The denoiser's commands: `init` (weights), `eps` (one forward pass), `sample` (the bridge
+//! sampler on a token batch) and `train` (Algorithm 1).
+
+use super::{progress, CliResult};
+use indicatif::ProgressStyle;
+use std::path::PathBuf;
+use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
+use unshuffle::io::npy;
+use unshuffle::io::tokens::{TokenBatch, TokenDataset, TOKEN};
+use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
+use unshuffle::train::{train, RunFiles, TrainConfig};
+use unshuffle::Device;
+
+#[derive(clap::Args)]
+pub struct InitArgs {
+    /// small (d=128, L=4, h=4) or paper (d=512, L=6, h=8).
+    #[arg(long, default_value = "small")]
+    config: String,
+    #[arg(long, value_enum, default_value_t = Decoder::Regress)]
+    decoder: Decoder,
+    #[arg(long, value_enum, default_value_t = Objective::Grad)]
+    objective: Objective,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn init(a: InitArgs) -> CliResult {
+    let config = ModelConfig {
+        decoder: a.decoder,
+        objective: a.objective,
+        ..ModelConfig::preset(&a.config)?
+    };
+    Weights::init(config, a.seed)?.save(&a.out)?;
+    eprintln!("wrote {}", a.out.display());
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct EpsArgs {
+    #[arg(long)]
+    weights: PathBuf,
+    #[arg(long)]
+    batch: PathBuf,
+    #[arg(long)]
+    t: usize,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn eps(dev: &Device, a: EpsArgs) -> CliResult {
+    let weights = Weights::load(&a.weights)?;
+    let batch = TokenBatch::read(&a.batch)?;
+    let model = Transformer::new(dev, &weights)?;
+    let denoiser = BatchDenoiser::new(dev, &model, &batch, 1)?;
+    let (b, nq) = (batch.episodes, batch.query_tokens);
+    let x_t = dev.upload(&batch.x_big_t(), &[b, 1, nq, STATE])?;
+    let eps = denoiser.predict(dev, &x_t, a.t)?;
+    npy::write(&a.out, &[b, nq, STATE], &dev.to_vec(&eps)?)?;
+    eprintln!("wrote {} on {}", a.out.display(), dev.describe());
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct SampleArgs {
+    #[arg(long)]
+    weights: PathBuf,
+    #[arg(long)]
+    batch: PathBuf,
+    #[arg(long, default_value_t = 200)]
+    sample_steps: usize,
+    #[arg(long, default_value_t = 1.0)]
+    eta: f64,
+    #[arg(long, default_value_t = 16)]
+    chains: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Directory for x0.npy, x0_mean.npy, spread.npy (and assign.npy for the pointer decoder).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
+    let weights = Weights::load(&a.weights)?;
+    let batch = TokenBatch::read(&a.batch)?;
+    let model = Transformer::new(dev, &weights)?;
+    let config = SamplerConfig {
+        sample_steps: a.sample_steps,
+        eta: a.eta,
+        chains: a.chains,
+        seed: a.seed,
+    };
+    let bar = progress(batch.episodes as u64, "episodes");
+    let t0 = std::time::Instant::now();
+    let result = model::sample_batch(dev, &model, &batch, config, 0, &mut |done| {
+        bar.set_position(done as u64)
+    })?;
+    bar.finish_and_clear();
+    let (b, c, nq, out) = (batch.episodes, a.chains, batch.query_tokens, &a.out);
+    npy::write(&out.join("x0.npy"), &[b, c, nq, STATE], &result.x0)?;
+    npy::write(&out.join("x0_mean.npy"), &[b, nq, STATE], &result.mean)?;
+    npy::write(&out.join("spread.npy"), &[b, nq], &result.spread)?;
+    if let Some(p) = &result.assignment {
+        let shape = [b, nq, batch.context_tokens + 1];
+        npy::write(&out.join("assign.npy"), &shape, p)?;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    eprintln!(
+        "{b} episodes x {c} chains x {} steps in {secs:.2} s on {} ({:.0} chain-steps/s); wrote {}",
+        a.sample_steps,
+        dev.describe(),
+        (b * c * a.sample_steps) as f64 / secs,
+        out.display()
+    );
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long)]
+    val: PathBuf,
+    #[arg(long, default_value = "small")]
+    config: String,
+    #[arg(long, value_enum, default_value_t = Decoder::Regress)]
+    decoder: Decoder,
+    #[arg(long, value_enum, default_value_t = Objective::Grad)]
+    objective: Objective,
+    #[arg(long, default_value_t = 1000)]
+    steps: u64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Episodes per step.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Standard deviation of the jitter of input means, token units.
+    #[arg(long, default_value_t = 0.005)]
+    augment_sigma: f64,
+    #[arg(long, default_value_t = 500)]
+    checkpoint_every: u64,
+    #[arg(long, default_value_t = 100)]
+    val_every: u64,
+    /// The weights file; the optimiser checkpoint and the loss curve (.loss.jsonl,
+    /// .loss.png) go beside it.
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its last checkpoint, bit for bit.
+    #[arg(long)]
+    resume: bool,
+    /// The coordinate-only ablation: anchors and features keep only the 3 mean
+    /// coordinates (the token mask, recorded in the weights' metadata).
+    #[arg(long)]
+    coordinates_only: bool,
+}
+
+pub fn train_model(a: TrainArgs) -> CliResult {
+    let data = TokenDataset::read(&a.data)?;
+    let val = TokenDataset::read(&a.val)?;
+    // The weights record the perception settings of their training tokens.
+    let mut model = ModelConfig {
+        decoder: a.decoder,
+        objective: a.objective,
+        perception: data.batch.meta.as_ref().and_then(|m| m.perception.clone()),
+        ..ModelConfig::preset(&a.config)?
+    };
+    if a.coordinates_only {
+        model.token_mask = (0..TOKEN)
+            .map(|s| matches!(s, 0..=2 | 10..=12) as u8)
+            .collect();
+    }
+    let cfg = TrainConfig {
+        steps: a.steps,
+        batch: a.batch,
+        lr: a.lr,
+        seed: a.seed,
+        augment_sigma: a.augment_sigma,
+        checkpoint_every: a.checkpoint_every,
+        val_every: a.val_every,
+        ..TrainConfig::default()
+    };
+    let bar = progress(a.steps, "steps");
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} steps {per_sec} eta {eta} {msg}")
+            .expect("progress template"),
+    );
+    let files = RunFiles::beside(&a.out);
+    let report = train(
+        Weights::init(model, a.seed)?,
+        &data,
+        &val,
+        &cfg,
+        &files,
+        a.resume,
+        &mut |step, loss| {
+            bar.set_position(step);
+            bar.set_message(format!("loss {loss:.4}"));
+        },
+    )?;
+    bar.finish_and_clear();
+    eprintln!(
+        "{} steps in {:.0} s: train loss {:.4}, val loss {:.4} (predicting zero: {:.4}); wrote {}",
+        report.steps,
+        report.seconds,
+        report.final_loss,
+        report.val_loss,
+        report.val_zero_loss,
+        a.out.display()
+    );
+    if let Some((step, v)) = report.best_val {
+        eprintln!(
+            "lowest val loss {v:.4} at step {step}: {}",
+            files.best.display()
+        );
+    }
+    Ok(())
+}
