@@ -6,6 +6,8 @@ use rand::{rngs::StdRng, Rng};
 use unshuffle::bridge::{Objective, Schedule};
 use unshuffle::io::tokens::{TokenBatch, TOKEN};
 use unshuffle::model::transformer::step_embedding;
+use unshuffle::model::net::{Linear, Mlp, Norm, PointerHead, LN_EPS, POINTER_RESIDUAL};
+use unshuffle::model::weights::Param;
 use unshuffle::model::{tokens::assemble, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::ops::{attention, linear, norm};
 use unshuffle::{Activation, Device};
@@ -43,21 +45,29 @@ pub fn random_batch(rng: &mut StdRng, episodes: usize, nq: usize, nc: usize) -> 
 /// of the query tokens as in the batch, chains = 1).
 fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
     let c = &w.config;
+    let net = w.net();
     let (d, nq, nc) = (c.d, b.query_tokens, b.context_tokens);
     let n = nq + nc;
-    let p = |name: &str| &w.get(name).data[..];
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let lin = |x: &[f64], name: &str, rows: usize, out: usize, inp: usize, act| {
+    let lin = |x: &[f64], l: &Linear<&Param>, rows: usize, act| {
+        let (out, inp) = (l.weight.shape[0], l.weight.shape[1]);
         linear::reference(
             &f32s(x),
-            p(&format!("{name}.weight")),
-            Some(p(&format!("{name}.bias"))),
+            &l.weight.data,
+            Some(&l.bias.data),
             [rows, out, inp],
             act,
         )
     };
+    let norm = |x: &[f64], l: &Norm<&Param>| {
+        norm::reference(&f32s(x), &l.weight.data, &l.bias.data, d, LN_EPS as f64)
+    };
+    let mlp = |x: &[f64], m: &Mlp<&Param>, rows: usize| {
+        let h = lin(x, &m.hidden, rows, Activation::Gelu);
+        lin(&h, &m.out, rows, Activation::None)
+    };
     let steps = step_embedding(c.schedule.timesteps, d);
-    let types = p("type_embedding.weight");
+    let types = &net.types.data;
     let mut out = Vec::new();
     for e in 0..b.episodes {
         let tokens: Vec<f64> = b.query[e * nq * TOKEN..][..nq * TOKEN]
@@ -70,29 +80,15 @@ fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
             .chain(&b.context_mask[e * nc..][..nc])
             .map(|&m| m as u32)
             .collect();
-        let h = lin(&tokens, "encoder.0", n, d, TOKEN, Activation::Gelu);
-        let mut x = lin(&h, "encoder.2", n, d, d, Activation::None);
+        let mut x = mlp(&tokens, &net.encoder, n);
         for k in 0..n {
             for j in 0..d {
                 x[k * d + j] += types[(k >= nq) as usize * d + j] as f64 + steps[t * d + j] as f64;
             }
         }
-        for i in 0..c.layers {
-            let l = format!("layers.{i}");
-            let a = norm::reference(
-                &f32s(&x),
-                p(&format!("{l}.norm1.weight")),
-                p(&format!("{l}.norm1.bias")),
-                d,
-                1e-5,
-            );
-            let qkv = linear::reference(
-                &f32s(&a),
-                p(&format!("{l}.self_attn.in_proj_weight")),
-                Some(p(&format!("{l}.self_attn.in_proj_bias"))),
-                [n, 3 * d, d],
-                Activation::None,
-            );
+        for layer in &net.layers {
+            let a = norm(&x, &layer.norm1);
+            let qkv = lin(&a, &layer.in_proj, n, Activation::None);
             let dims = attention::Dims {
                 batch: 1,
                 tokens: n,
@@ -100,38 +96,18 @@ fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
                 heads: c.heads,
             };
             let att = attention::reference(&f32s(&qkv), &mask, dims);
-            let o = lin(
-                &att,
-                &format!("{l}.self_attn.out_proj"),
-                n,
-                d,
-                d,
-                Activation::None,
-            );
+            let o = lin(&att, &layer.out_proj, n, Activation::None);
             x.iter_mut().zip(&o).for_each(|(x, o)| *x += o);
-            let a = norm::reference(
-                &f32s(&x),
-                p(&format!("{l}.norm2.weight")),
-                p(&format!("{l}.norm2.bias")),
-                d,
-                1e-5,
-            );
-            let f = lin(&a, &format!("{l}.linear1"), n, 4 * d, d, Activation::Gelu);
-            let f = lin(&f, &format!("{l}.linear2"), n, d, 4 * d, Activation::None);
+            let a = norm(&x, &layer.norm2);
+            let f = lin(&a, &layer.linear1, n, Activation::Gelu);
+            let f = lin(&f, &layer.linear2, n, Activation::None);
             x.iter_mut().zip(&f).for_each(|(x, f)| *x += f);
         }
-        let x = norm::reference(
-            &f32s(&x),
-            p("final_norm.weight"),
-            p("final_norm.bias"),
-            d,
-            1e-5,
-        );
-        let y = lin(&x[..nq * d], "decoder.0", nq, d, d, Activation::Gelu);
-        let y = lin(&y, "decoder.2", nq, 10, d, Activation::None);
-        let y = match c.decoder {
-            Decoder::Regress => y,
-            Decoder::Pointer => pointer_reference(w, b, e, &x, &y, t, &mask),
+        let x = norm(&x, &net.final_norm);
+        let y = mlp(&x[..nq * d], &net.decoder, nq);
+        let y = match &net.pointer {
+            None => y,
+            Some(head) => pointer_reference(w, head, b, e, &x, &y, t, &mask),
         };
         for k in 0..nq {
             let real = b.query_mask[e * nq + k] != 0;
@@ -148,8 +124,10 @@ fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
 /// The model's output `[E, 1, Nq, 10]` with x_t = x_T, and its assignment probabilities.
 /// The pointer decoder of SPEC section 6 in f64 for one episode, x_t = x_T (the query tokens'
 /// first 10 slots), all token slots kept.
+#[allow(clippy::too_many_arguments)] // the decoder's inputs, as the model has them
 fn pointer_reference(
     w: &Weights,
+    head: &PointerHead<&Param>,
     b: &TokenBatch,
     e: usize,
     h: &[f64],
@@ -159,13 +137,12 @@ fn pointer_reference(
 ) -> Vec<f64> {
     let c = &w.config;
     let (d, nq, nc) = (c.d, b.query_tokens, b.context_tokens);
-    let p = |name: &str| &w.get(name).data[..];
-    let dense = |x: &[f64], name: &str, out: usize| -> Vec<f64> {
+    let dense = |x: &[f64], l: &Linear<&Param>, out: usize| -> Vec<f64> {
         (0..out)
             .map(|o| {
-                p(&format!("{name}.bias"))[o] as f64
+                l.bias.data[o] as f64
                     + (0..d)
-                        .map(|k| p(&format!("{name}.weight"))[o * d + k] as f64 * x[k])
+                        .map(|k| l.weight.data[o * d + k] as f64 * x[k])
                         .sum::<f64>()
             })
             .collect()
@@ -182,12 +159,12 @@ fn pointer_reference(
     let mut out = vec![0.0; nq * 10];
     for i in 0..nq {
         let hq = &h[i * d..][..d];
-        let q = dense(hq, "pointer.query", d);
-        let stay = dense(hq, "pointer.stay", 1)[0];
+        let q = dense(hq, &head.query, d);
+        let stay = dense(hq, &head.stay, 1)[0];
         let mut scores: Vec<Option<f64>> = (0..nc)
             .map(|j| {
                 (mask[nq + j] != 0).then(|| {
-                    let k = dense(&h[(nq + j) * d..][..d], "pointer.key", d);
+                    let k = dense(&h[(nq + j) * d..][..d], &head.key, d);
                     q.iter().zip(&k).map(|(a, b)| a * b).sum::<f64>() / (d as f64).sqrt()
                 })
             })
@@ -204,7 +181,7 @@ fn pointer_reference(
             .collect();
         let total: f64 = ex.iter().sum();
         for s in 0..10 {
-            let mut x0 = ex[nc] / total * token(i)[10 + s] as f64 + 0.1 * dec[i * 10 + s];
+            let mut x0 = ex[nc] / total * token(i)[10 + s] as f64 + POINTER_RESIDUAL as f64 * dec[i * 10 + s];
             for j in 0..nc {
                 x0 += ex[j] / total * token(nq + j)[10 + s] as f64;
             }

@@ -1,7 +1,8 @@
 // The pointer decoder (SPEC section 6): per query token i of every scene,
 //   s_ij = q_i . k_j / sqrt(d) over the real context tokens j, stay score s_i0,
 //   p_i  = softmax [s_i1 .. s_iNc, s_i0],
-//   x0_hat_i = sum_j p_ij a_j + p_i0 a_i + 0.1 dec_i    (a = anchor state, token slots 10..20)
+//   x0_hat_i = sum_j p_ij a_j + p_i0 a_i + r dec_i    (a = anchor state, token slots 10..20;
+//   r = p.residual, the host's POINTER_RESIDUAL)
 // and the output in the objective's form, out = alpha x_t + beta x_T + gamma x0_hat.
 //   qs  [scenes * Nq, d + 1]: pointer.query(h_i) with pointer.stay(h_i) as its last column
 //   kp  [scenes * Nc, d]:     pointer.key(h_j)
@@ -21,7 +22,7 @@ struct Params {
     alpha: f32,
     beta: f32,
     gamma: f32,
-    _pad0: u32,
+    residual: f32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -95,7 +96,7 @@ fn pointer(
     var x0: array<f32, 10>;
     let own = (e * n + i) * TOKEN;
     for (var c = 0u; c < STATE; c++) {
-        x0[c] = p_stay * anchors[own + 10u + c] + 0.1 * dec[row * STATE + c];
+        x0[c] = p_stay * anchors[own + 10u + c] + p.residual * dec[row * STATE + c];
     }
     for (var j = 0u; j < p.contexts; j++) {
         let pj = prob[row * width + j] * inv;

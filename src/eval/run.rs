@@ -10,7 +10,6 @@ use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
 use crate::io::tokens::{TokenBatch, TOKEN};
 use crate::model::{sample_batch, Transformer, Weights};
-use crate::ops::elementwise::gelu_f64;
 use crate::perception::pipeline::{
     fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
 };
@@ -172,49 +171,54 @@ fn direct(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
     pairs
 }
 
-/// The first model's token encoder, Linear(24, d) -> GELU -> Linear(d, d), on the host, on the
-/// token as the network sees it (the token mask applied to every slot, as token assembly does).
-fn encode(w: &Weights, token: &[f32]) -> Vec<f64> {
-    let keep = &w.config.token_mask;
-    let x: Vec<f64> = token
-        .iter()
-        .zip(keep)
-        .map(|(&v, &k)| if k != 0 { v as f64 } else { 0.0 })
-        .collect();
-    let lin = |name: &str, x: &[f64]| -> Vec<f64> {
-        let (wt, b) = (
-            w.get(&format!("{name}.weight")),
-            w.get(&format!("{name}.bias")),
-        );
-        let (n, k) = (wt.shape[0], wt.shape[1]);
-        (0..n)
-            .map(|r| {
-                b.data[r] as f64
-                    + (0..k)
-                        .map(|c| wt.data[r * k + c] as f64 * x[c])
-                        .sum::<f64>()
-            })
-            .collect()
-    };
-    let h: Vec<f64> = lin("encoder.0", &x).into_iter().map(gelu_f64).collect();
-    lin("encoder.2", &h)
+/// The first model's token encoder's output for every token of a batch (padded ones too),
+/// `[E*Nc, d]` and `[E*Nq, d]` on the host: what the embedding baseline matches.
+struct Embeddings {
+    d: usize,
+    context: Vec<f32>,
+    query: Vec<f32>,
 }
 
-fn km_embedding(w: &Weights, batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
-    let [c, q] = [0, 1].map(|side| -> Vec<Vec<f64>> {
-        side_tokens(batch, e, side)
-            .into_iter()
-            .map(|tok| encode(w, tok))
+impl Embeddings {
+    fn of(dev: &Device, w: &Weights, batch: &TokenBatch) -> Result<Self> {
+        let model = Transformer::new(dev, w)?;
+        let encode = |tokens: &[f32]| -> Result<Vec<f32>> {
+            if tokens.is_empty() {
+                return Ok(Vec::new());
+            }
+            dev.to_vec(&model.encode(dev, tokens)?)
+        };
+        Ok(Self {
+            d: w.config.d,
+            context: encode(&batch.context)?,
+            query: encode(&batch.query)?,
+        })
+    }
+
+    /// The real tokens' embeddings of episode `e` on one side (0 goal, 1 shuffled).
+    fn side(&self, batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
+        let (n, emb, mask) = if side == 0 {
+            (batch.context_tokens, &self.context, &batch.context_mask)
+        } else {
+            (batch.query_tokens, &self.query, &batch.query_mask)
+        };
+        (0..n)
+            .filter(|&i| mask[e * n + i] == 1)
+            .map(|i| &emb[(e * n + i) * self.d..][..self.d])
             .collect()
-    });
-    let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+    }
+}
+
+/// Kuhn-Munkres on the cosine distance of the token embeddings (SPEC section 8), in f64.
+fn km_embedding(emb: &Embeddings, batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
+    let [c, q] = [0, 1].map(|side| emb.side(batch, e, side));
+    let dot = |a: &[f32], b: &[f32]| -> f64 {
+        a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
+    };
+    let norm = |v: &[f32]| dot(v, v).sqrt().max(1e-12);
     let cost: Vec<f64> = q
         .iter()
-        .flat_map(|a| {
-            c.iter().map(move |b| {
-                1.0 - a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>() / (norm(a) * norm(b))
-            })
-        })
+        .flat_map(|a| c.iter().map(move |b| 1.0 - dot(a, b) / (norm(a) * norm(b))))
         .collect();
     assign_with_stay(&cost, q.len(), c.len(), &vec![1.0; q.len()])
 }
@@ -685,8 +689,9 @@ pub fn evaluate(
             }
             Method::KmEmbedding => {
                 if let Some((name, w)) = models.first() {
+                    let emb = Embeddings::of(dev, w, &batch)?;
                     let p = (0..n)
-                        .map(|e| paired(&batch, e, &km_embedding(w, &batch, e)))
+                        .map(|e| paired(&batch, e, &km_embedding(&emb, &batch, e)))
                         .collect();
                     add(
                         format!("km embedding ({name})"),
@@ -718,8 +723,9 @@ pub fn evaluate(
                         t.elapsed().as_secs_f64(),
                     );
                     let t = Instant::now();
+                    let emb = Embeddings::of(dev, w, ob)?;
                     let p = (0..n)
-                        .map(|e| paired(ob, e, &km_embedding(w, ob, e)))
+                        .map(|e| paired(ob, e, &km_embedding(&emb, ob, e)))
                         .collect();
                     let secs = t.elapsed().as_secs_f64();
                     add(

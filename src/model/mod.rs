@@ -2,6 +2,7 @@
 //! adapter that lets the bridge sampler run it over every chain.
 
 pub mod config;
+pub mod net;
 pub mod pointer;
 pub mod tokens;
 pub mod transformer;

@@ -1,6 +1,7 @@
 //! The pointer decoder's attention over the context anchors (`shaders/pointer.wgsl`) and its
 //! native twin; see the shader for the formulas and layouts.
 
+use super::net::POINTER_RESIDUAL;
 use crate::backend::Device;
 use crate::bridge::STATE;
 use crate::error::{shape_err, Result};
@@ -38,7 +39,8 @@ struct Params {
     alpha: f32,
     beta: f32,
     gamma: f32,
-    _pad: [u32; 3],
+    residual: f32,
+    _pad: [u32; 2],
 }
 
 /// The problem's sizes and the objective's output coefficients (alpha, beta, gamma).
@@ -122,7 +124,7 @@ pub fn pointer(
                     pr.iter_mut().for_each(|v| *v /= total);
                     let own = (e * n + i) * TOKEN;
                     for c in 0..STATE {
-                        let mut x0 = pr[nc] * an[own + 10 + c] + 0.1 * dec[row * STATE + c];
+                        let mut x0 = pr[nc] * an[own + 10 + c] + POINTER_RESIDUAL * dec[row * STATE + c];
                         for j in 0..nc {
                             x0 += pr[j] * an[(e * n + nq + j) * TOKEN + 10 + c];
                         }
@@ -149,7 +151,8 @@ pub fn pointer(
                 alpha: alpha as f32,
                 beta: beta as f32,
                 gamma: gamma as f32,
-                _pad: [0; 3],
+                residual: POINTER_RESIDUAL,
+                _pad: [0; 2],
             };
             let buffers = [
                 device_range("pointer", qs)?,

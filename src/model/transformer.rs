@@ -4,6 +4,7 @@
 //! query tokens.
 
 use super::config::{Decoder, ModelConfig};
+use super::net::{Linear, Net};
 use super::pointer::{pointer, PointerDims};
 use super::tokens::assemble;
 use super::weights::Weights;
@@ -13,10 +14,6 @@ use crate::error::{shape_err, Error, Result};
 use crate::io::tokens::{TokenBatch, TOKEN};
 use crate::ops::Activation;
 use crate::tensor::Tensor;
-use std::collections::HashMap;
-
-/// LayerNorm epsilon of PyTorch's default.
-const LN_EPS: f32 = 1e-5;
 
 /// The sinusoidal embedding of integer steps, `[T, d]`, in f64 on the host: for k < d/2,
 /// f_k = exp(-ln(10000) k / (d/2)), row t = [sin(t f_k) for all k, cos(t f_k) for all k].
@@ -36,7 +33,10 @@ pub fn step_embedding(timesteps: usize, d: usize) -> Vec<f32> {
 /// The model's tensors on a device.
 pub struct Transformer {
     pub config: ModelConfig,
-    params: HashMap<String, Tensor>,
+    net: Net<Tensor>,
+    /// The pointer decoder's query and stay projections as one `[d + 1, d]` layer (they read
+    /// the same input).
+    query_stay: Option<Linear<Tensor>>,
     /// `[T, d]`.
     steps: Tensor,
     /// `type_embedding.weight` `[2, d]` on the host, for building layouts.
@@ -80,62 +80,50 @@ impl Transformer {
     pub fn new(dev: &Device, weights: &Weights) -> Result<Self> {
         let config = weights.config.clone();
         config.validate()?;
-        let mut params = weights
-            .params
-            .iter()
-            .map(|(name, p)| Ok((name.clone(), dev.upload(&p.data, &p.shape)?)))
-            .collect::<Result<HashMap<_, _>>>()?;
-        if config.decoder == Decoder::Pointer {
-            // pointer.query and pointer.stay read the same input: one [d + 1, d] layer.
-            let d = config.d;
-            let cat = |a: &str, b: &str| -> Vec<f32> {
-                let mut v = weights.get(a).data.clone();
-                v.extend_from_slice(&weights.get(b).data);
-                v
-            };
-            params.insert(
-                "pointer.query_stay.weight".into(),
-                dev.upload(
-                    &cat("pointer.query.weight", "pointer.stay.weight"),
-                    &[d + 1, d],
-                )?,
-            );
-            params.insert(
-                "pointer.query_stay.bias".into(),
-                dev.upload(&cat("pointer.query.bias", "pointer.stay.bias"), &[d + 1])?,
-            );
-        }
+        let host = weights.net();
+        let mut uploaded = host
+            .params()
+            .into_iter()
+            .map(|p| dev.upload(&p.data, &p.shape))
+            .collect::<Result<Vec<_>>>()?
+            .into_iter();
+        let net = host.map(&mut |_| uploaded.next().expect("one tensor per parameter"));
+        let query_stay = match &host.pointer {
+            None => None,
+            Some(head) => {
+                let cat = |a: &[f32], b: &[f32]| [a, b].concat();
+                let d = config.d;
+                Some(Linear {
+                    weight: dev.upload(
+                        &cat(&head.query.weight.data, &head.stay.weight.data),
+                        &[d + 1, d],
+                    )?,
+                    bias: dev.upload(&cat(&head.query.bias.data, &head.stay.bias.data), &[d + 1])?,
+                })
+            }
+        };
         let t = config.schedule.timesteps;
         let steps = dev.upload(&step_embedding(t, config.d), &[t, config.d])?;
         Ok(Self {
             schedule: Schedule::new(config.schedule)?,
-            types: weights.get("type_embedding.weight").data.clone(),
+            types: host.types.data.clone(),
             config,
-            params,
+            net,
+            query_stay,
             steps,
         })
     }
 
-    fn p(&self, name: &str) -> &Tensor {
-        &self.params[name]
-    }
-
-    fn linear(&self, dev: &Device, x: &Tensor, name: &str, act: Activation) -> Result<Tensor> {
-        dev.linear(
-            x,
-            self.p(&format!("{name}.weight")),
-            Some(self.p(&format!("{name}.bias"))),
-            act,
-        )
-    }
-
-    fn norm(&self, dev: &Device, x: &Tensor, name: &str) -> Result<Tensor> {
-        dev.layer_norm(
-            x,
-            self.p(&format!("{name}.weight")),
-            self.p(&format!("{name}.bias")),
-            LN_EPS,
-        )
+    /// The token encoder on `[n, 24]` tokens as the network sees them (the config's token mask
+    /// applied): `[n, d]`, the embedding the Kuhn-Munkres baseline matches.
+    pub fn encode(&self, dev: &Device, tokens: &[f32]) -> Result<Tensor> {
+        let keep = &self.config.token_mask;
+        let masked: Vec<f32> = tokens
+            .chunks(TOKEN)
+            .flat_map(|tok| tok.iter().zip(keep).map(|(&v, &k)| if k != 0 { v } else { 0.0 }))
+            .collect();
+        let x = dev.upload(&masked, &[tokens.len() / TOKEN, TOKEN])?;
+        self.net.encoder.forward(dev, &x)
     }
 
     /// The batch's episodes, each repeated over `chains` chains, on `dev`.
@@ -235,38 +223,18 @@ impl Transformer {
             self.config.slot_bits(),
         )?;
         // Token encoder, then type and step embeddings.
-        let h = self.linear(dev, &tokens, "encoder.0", Activation::Gelu)?;
-        let h = self.linear(dev, &h, "encoder.2", Activation::None)?;
+        let net = &self.net;
+        let h = net.encoder.forward(dev, &tokens)?;
         let h = dev.add_row(&h.reshape(&[s_n, n * d]).expect("len"), &scenes.types, 0)?;
         let mut x = dev.add_row(&h.reshape(&[s_n, n, d]).expect("len"), &self.steps, t)?;
-        for i in 0..self.config.layers {
-            let p = format!("layers.{i}");
-            let a = self.norm(dev, &x, &format!("{p}.norm1"))?;
-            let qkv = dev.linear(
-                &a,
-                self.p(&format!("{p}.self_attn.in_proj_weight")),
-                Some(self.p(&format!("{p}.self_attn.in_proj_bias"))),
-                Activation::None,
-            )?;
-            let att = dev.attention(&qkv, &scenes.mask, self.config.heads)?;
-            let o = self.linear(
-                dev,
-                &att,
-                &format!("{p}.self_attn.out_proj"),
-                Activation::None,
-            )?;
-            x = dev.add(&x, &o)?;
-            let a = self.norm(dev, &x, &format!("{p}.norm2"))?;
-            let f = self.linear(dev, &a, &format!("{p}.linear1"), Activation::Gelu)?;
-            let f = self.linear(dev, &f, &format!("{p}.linear2"), Activation::None)?;
-            x = dev.add(&x, &f)?;
+        for layer in &net.layers {
+            x = layer.forward(dev, &x, &scenes.mask, self.config.heads)?;
         }
-        let x = self.norm(dev, &x, "final_norm")?;
+        let x = net.final_norm.forward(dev, &x)?;
         // Decoder on the query tokens only.
         let flat = x.reshape(&[s_n * n, d]).expect("len");
         let hq = dev.gather_rows(&flat, &scenes.query_rows)?;
-        let y = self.linear(dev, &hq, "decoder.0", Activation::Gelu)?;
-        let y = self.linear(dev, &y, "decoder.2", Activation::None)?;
+        let y = net.decoder.forward(dev, &hq)?;
         let shape = [scenes.episodes, scenes.chains, nq, STATE];
         match self.config.decoder {
             Decoder::Regress => {
@@ -274,9 +242,12 @@ impl Transformer {
                 Ok((y.reshape(&shape).expect("len"), None))
             }
             Decoder::Pointer => {
+                let (Some(query_stay), Some(head)) = (&self.query_stay, &net.pointer) else {
+                    unreachable!("a pointer config has its head (checked at load)");
+                };
                 let hc = dev.gather_rows(&flat, &scenes.context_rows)?;
-                let qs = self.linear(dev, &hq, "pointer.query_stay", Activation::None)?;
-                let kp = self.linear(dev, &hc, "pointer.key", Activation::None)?;
+                let qs = query_stay.forward(dev, &hq, Activation::None)?;
+                let kp = head.key.forward(dev, &hc, Activation::None)?;
                 let dims = PointerDims {
                     scenes: s_n,
                     chains: scenes.chains,

@@ -3,10 +3,10 @@
 //! batch_first, norm_first)` layers under those names loads them unchanged), with the model
 //! config as JSON under `__metadata__["config"]`. Loading checks every name, shape and dtype.
 
-use super::config::{Decoder, ModelConfig};
+use super::config::ModelConfig;
+use super::net::{Init, Net, Spec};
 use crate::bridge::random::{key_of, normal, philox4x32_10, uniform01};
 use crate::error::{Error, Result};
-use crate::io::tokens::TOKEN;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
@@ -15,69 +15,6 @@ use std::path::Path;
 pub struct Param {
     pub shape: Vec<usize>,
     pub data: Vec<f32>,
-}
-
-/// How PyTorch initialises a tensor by default (what `unshuffle init` reproduces).
-#[derive(Clone, Copy, Debug)]
-enum Init {
-    /// U(-b, b): Linear weights and biases (b = 1/sqrt(fan_in)), MHA's in_proj (xavier).
-    Uniform(f64),
-    Constant(f32),
-    /// N(0, 1): nn.Embedding.
-    Normal,
-}
-
-/// Every tensor of a model, in file order, with its shape and default initialisation.
-fn layout(c: &ModelConfig) -> Vec<(String, Vec<usize>, Init)> {
-    let d = c.d;
-    let lin = |fan_in: usize| Init::Uniform(1.0 / (fan_in as f64).sqrt());
-    let mut v: Vec<(String, Vec<usize>, Init)> = Vec::new();
-    let linear = |v: &mut Vec<_>, name: &str, out: usize, inp: usize| {
-        v.push((format!("{name}.weight"), vec![out, inp], lin(inp)));
-        v.push((format!("{name}.bias"), vec![out], lin(inp)));
-    };
-    let norm = |v: &mut Vec<(String, Vec<usize>, Init)>, name: &str| {
-        v.push((format!("{name}.weight"), vec![d], Init::Constant(1.0)));
-        v.push((format!("{name}.bias"), vec![d], Init::Constant(0.0)));
-    };
-    linear(&mut v, "encoder.0", d, TOKEN);
-    linear(&mut v, "encoder.2", d, d);
-    v.push(("type_embedding.weight".into(), vec![2, d], Init::Normal));
-    for i in 0..c.layers {
-        let p = format!("layers.{i}");
-        // MultiheadAttention._reset_parameters: xavier_uniform_ in_proj, zero biases; the
-        // out_proj weight keeps Linear's default.
-        let xavier = (6.0 / (d + 3 * d) as f64).sqrt();
-        v.push((
-            format!("{p}.self_attn.in_proj_weight"),
-            vec![3 * d, d],
-            Init::Uniform(xavier),
-        ));
-        v.push((
-            format!("{p}.self_attn.in_proj_bias"),
-            vec![3 * d],
-            Init::Constant(0.0),
-        ));
-        v.push((format!("{p}.self_attn.out_proj.weight"), vec![d, d], lin(d)));
-        v.push((
-            format!("{p}.self_attn.out_proj.bias"),
-            vec![d],
-            Init::Constant(0.0),
-        ));
-        linear(&mut v, &format!("{p}.linear1"), 4 * d, d);
-        linear(&mut v, &format!("{p}.linear2"), d, 4 * d);
-        norm(&mut v, &format!("{p}.norm1"));
-        norm(&mut v, &format!("{p}.norm2"));
-    }
-    norm(&mut v, "final_norm");
-    linear(&mut v, "decoder.0", d, d);
-    linear(&mut v, "decoder.2", 10, d);
-    if c.decoder == Decoder::Pointer {
-        linear(&mut v, "pointer.query", d, d);
-        linear(&mut v, "pointer.key", d, d);
-        linear(&mut v, "pointer.stay", 1, d);
-    }
-    v
 }
 
 /// A model's configuration and tensors, on the host.
@@ -100,12 +37,13 @@ impl Weights {
     pub fn init(config: ModelConfig, seed: u64) -> Result<Self> {
         config.validate()?;
         let key = key_of(seed);
-        let params = layout(&config)
+        let params = Net::layout(&config)
+            .params()
             .into_iter()
             .enumerate()
-            .map(|(j, (name, shape, init))| {
-                let n: usize = shape.iter().product();
-                let data = (0..n as u32)
+            .map(|(j, spec)| {
+                let Spec { name, shape, init } = spec.clone();
+                let data = (0..spec.numel() as u32)
                     .map(|i| {
                         let counter = [i, j as u32, 0, 0];
                         match init {
@@ -122,6 +60,11 @@ impl Weights {
             })
             .collect();
         Ok(Self { config, params })
+    }
+
+    /// The parameters as the model's typed tree (every name was checked at load or init).
+    pub fn net(&self) -> Net<&Param> {
+        Net::layout(&self.config).map(&mut |s| self.get(&s.name))
     }
 
     pub fn get(&self, name: &str) -> &Param {
@@ -151,9 +94,9 @@ impl Weights {
         config
             .validate()
             .map_err(|e| format(path, format!("model config: {e}")))?;
-        let expected = layout(&config);
+        let layout = Net::layout(&config);
         let mut params = BTreeMap::new();
-        for (name, shape, _) in &expected {
+        for Spec { name, shape, .. } in layout.params() {
             let view = st
                 .tensor(name)
                 .map_err(|_| format(path, format!("missing tensor `{name}` (shape {shape:?})")))?;
@@ -240,41 +183,32 @@ mod tests {
         w.save(&path).unwrap();
         assert_eq!(Weights::load(&path).unwrap(), w);
         // Default init: LayerNorm weight 1, in_proj bias 0, Linear weights inside 1/sqrt(fan_in).
-        assert!(w
-            .get("layers.1.norm2.weight")
-            .data
-            .iter()
-            .all(|&v| v == 1.0));
-        assert!(w
-            .get("layers.0.self_attn.in_proj_bias")
-            .data
-            .iter()
-            .all(|&v| v == 0.0));
-        assert!(w
-            .get("encoder.0.weight")
-            .data
-            .iter()
-            .all(|v| v.abs() <= 1.0 / 24f32.sqrt()));
+        let net = w.net();
+        assert!(net.layers[1].norm2.weight.data.iter().all(|&v| v == 1.0));
+        assert!(net.layers[0].in_proj.bias.data.iter().all(|&v| v == 0.0));
+        let bound = 1.0 / 24f32.sqrt();
+        assert!(net.encoder.hidden.weight.data.iter().all(|v| v.abs() <= bound));
 
-        let mut bad = w.clone();
-        bad.params.get_mut("decoder.2.weight").unwrap().shape = vec![10, 8];
-        bad.params
-            .get_mut("decoder.2.weight")
-            .unwrap()
-            .data
-            .truncate(80);
-        bad.save(&path).unwrap();
-        let err = Weights::load(&path).unwrap_err().to_string();
-        assert!(
-            err.contains("`decoder.2.weight` has shape [10, 8], expected [10, 16]"),
-            "{err}"
+        let layout = Net::layout(&config);
+        let name = |spec: &Spec| spec.name.clone();
+        let (decoder_weight, final_bias) = (
+            name(&layout.decoder.out.weight),
+            name(&layout.final_norm.bias),
         );
-
         let mut bad = w.clone();
-        bad.params.remove("final_norm.bias");
+        let p = bad.params.get_mut(&decoder_weight).unwrap();
+        p.shape = vec![10, 8];
+        p.data.truncate(80);
         bad.save(&path).unwrap();
         let err = Weights::load(&path).unwrap_err().to_string();
-        assert!(err.contains("missing tensor `final_norm.bias`"), "{err}");
+        let want = format!("`{decoder_weight}` has shape [10, 8], expected [10, 16]");
+        assert!(err.contains(&want), "{err}");
+
+        let mut bad = w.clone();
+        bad.params.remove(&final_bias);
+        bad.save(&path).unwrap();
+        let err = Weights::load(&path).unwrap_err().to_string();
+        assert!(err.contains(&format!("missing tensor `{final_bias}`")), "{err}");
 
         let mut bad = w.clone();
         bad.params.insert(

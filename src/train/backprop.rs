@@ -10,12 +10,12 @@ use crate::backend::Device;
 use crate::bridge::STATE;
 use crate::error::Result;
 use crate::io::tokens::TOKEN;
+use crate::model::net::{Linear, Net, Norm, PointerHead, LN_EPS, POINTER_RESIDUAL};
 use crate::model::transformer::step_embedding;
-use crate::model::{Decoder, ModelConfig, Weights};
+use crate::model::weights::Param;
+use crate::model::{ModelConfig, Weights};
 use crate::ops::{attention, elementwise::gelu_f32, linear, norm, rows, Activation};
 use std::collections::BTreeMap;
-
-const LN_EPS: f32 = 1e-5;
 
 /// One training batch: B scenes of Nq query and Nc context tokens (queries first), each at its
 /// own step t, with the regression target of every query token.
@@ -38,55 +38,43 @@ pub struct TrainBatch {
     pub anchors: Vec<f32>,
 }
 
-/// Gradients by parameter name.
+/// Gradients by parameter name (what the optimiser and its checkpoints key on).
 pub type Grads = BTreeMap<String, Vec<f32>>;
 
-struct Cpu {
+/// Gradients as the model's tree, zero to start.
+type GradNet = Net<Vec<f32>>;
+
+/// The cpu device the taped forward pass runs its ops on.
+struct Host {
     dev: Device,
 }
 
-impl Cpu {
-    fn linear(&self, w: &Weights, name: &str, x: &[f32], rows: usize, act: Activation) -> Vec<f32> {
-        let (wt, bt) = (
-            w.get(&format!("{name}.weight")),
-            w.get(&format!("{name}.bias")),
-        );
-        let k = wt.shape[1];
-        let x = self.dev.upload(x, &[rows, k]).expect("shape");
-        let wd = self.dev.upload(&wt.data, &wt.shape).expect("shape");
-        let bd = self.dev.upload(&bt.data, &bt.shape).expect("shape");
-        self.dev
-            .to_vec(&self.dev.linear(&x, &wd, Some(&bd), act).expect("linear"))
-            .expect("host")
+impl Host {
+    fn linear(&self, l: &Linear<&Param>, x: &[f32], rows: usize, act: Activation) -> Result<Vec<f32>> {
+        let k = l.weight.shape[1];
+        let up = |p: &Param| self.dev.upload(&p.data, &p.shape);
+        let x = self.dev.upload(x, &[rows, k])?;
+        let y = self
+            .dev
+            .linear(&x, &up(l.weight)?, Some(&up(l.bias)?), act)?;
+        self.dev.to_vec(&y)
     }
 
-    fn norm(&self, w: &Weights, name: &str, x: &[f32], d: usize) -> Vec<f32> {
+    fn norm(&self, n: &Norm<&Param>, x: &[f32], d: usize) -> Result<Vec<f32>> {
+        let xt = self.dev.upload(x, &[x.len() / d, d])?;
         let (g, b) = (
-            w.get(&format!("{name}.weight")),
-            w.get(&format!("{name}.bias")),
+            self.dev.upload(&n.weight.data, &[d])?,
+            self.dev.upload(&n.bias.data, &[d])?,
         );
-        let xt = self.dev.upload(x, &[x.len() / d, d]).expect("shape");
-        let (gt, bt) = (
-            self.dev.upload(&g.data, &[d]).expect("shape"),
-            self.dev.upload(&b.data, &[d]).expect("shape"),
-        );
-        self.dev
-            .to_vec(&self.dev.layer_norm(&xt, &gt, &bt, LN_EPS).expect("norm"))
-            .expect("host")
+        self.dev.to_vec(&self.dev.layer_norm(&xt, &g, &b, LN_EPS)?)
     }
 
-    fn attention(&self, qkv: &[f32], mask: &[u32], dims: attention::Dims) -> Vec<f32> {
+    fn attention(&self, qkv: &[f32], mask: &[u32], dims: attention::Dims) -> Result<Vec<f32>> {
         let q = self
             .dev
-            .upload(qkv, &[dims.batch, dims.tokens, 3 * dims.d])
-            .expect("shape");
-        let m = self
-            .dev
-            .upload(mask, &[dims.batch, dims.tokens])
-            .expect("shape");
-        self.dev
-            .to_vec(&self.dev.attention(&q, &m, dims.heads).expect("attention"))
-            .expect("host")
+            .upload(qkv, &[dims.batch, dims.tokens, 3 * dims.d])?;
+        let m = self.dev.upload(mask, &[dims.batch, dims.tokens])?;
+        self.dev.to_vec(&self.dev.attention(&q, &m, dims.heads)?)
     }
 }
 
@@ -106,61 +94,51 @@ fn add(a: &mut [f32], b: &[f32]) {
     a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
 }
 
-fn acc(grads: &mut Grads, name: &str, g: Vec<f32>) {
-    match grads.get_mut(name) {
-        Some(v) => add(v, &g),
-        None => {
-            grads.insert(name.to_string(), g);
-        }
+impl Linear<&Param> {
+    /// Accumulates this layer's weight and bias gradients into `grad` and returns dx, for
+    /// y = act(x W^T + b) with pre-activation z (empty without an activation).
+    #[allow(clippy::too_many_arguments)] // the linear layer's operands, named as in its backward
+    fn backward(
+        &self,
+        grad: &mut Linear<Vec<f32>>,
+        x: &[f32],
+        z: &[f32],
+        dy: &[f32],
+        rows: usize,
+        act: Activation,
+    ) -> Vec<f32> {
+        let (n, k) = (self.weight.shape[0], self.weight.shape[1]);
+        let g = linear::backward(x, &self.weight.data, z, dy, [rows, n, k], act);
+        add(&mut grad.weight, &g.dw);
+        add(&mut grad.bias, &g.db);
+        g.dx
     }
 }
 
-#[allow(clippy::too_many_arguments)] // the linear layer's operands, named as in its backward
-fn lin_back(
-    grads: &mut Grads,
-    w: &Weights,
-    name: &str,
-    x: &[f32],
-    z: &[f32],
-    dy: &[f32],
-    rows: usize,
-    act: Activation,
-) -> Vec<f32> {
-    let wt = w.get(&format!("{name}.weight"));
-    let (n, k) = (wt.shape[0], wt.shape[1]);
-    let g = linear::backward(x, &wt.data, z, dy, [rows, n, k], act);
-    acc(grads, &format!("{name}.weight"), g.dw);
-    acc(grads, &format!("{name}.bias"), g.db);
-    g.dx
-}
-
-fn norm_back(
-    grads: &mut Grads,
-    w: &Weights,
-    name: &str,
-    x: &[f32],
-    dy: &[f32],
-    d: usize,
-) -> Vec<f32> {
-    let g = norm::backward(x, &w.get(&format!("{name}.weight")).data, dy, d, LN_EPS);
-    acc(grads, &format!("{name}.weight"), g.dgamma);
-    acc(grads, &format!("{name}.bias"), g.dbeta);
-    g.dx
+impl Norm<&Param> {
+    fn backward(&self, grad: &mut Norm<Vec<f32>>, x: &[f32], dy: &[f32], d: usize) -> Vec<f32> {
+        let g = norm::backward(x, &self.weight.data, dy, d, LN_EPS);
+        add(&mut grad.weight, &g.dgamma);
+        add(&mut grad.bias, &g.dbeta);
+        g.dx
+    }
 }
 
 /// Mean squared error over the real query tokens' 10 slots, and its gradients.
 pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     let c: &ModelConfig = &w.config;
-    let cpu = Cpu { dev: Device::cpu() };
+    let net = w.net();
+    let host = Host { dev: Device::cpu() };
     let (b_n, nq, nc, d) = (batch.scenes, batch.queries, batch.contexts, c.d);
     let n = nq + nc;
     let rows_all = b_n * n;
     // Encoder MLP, then type and per-scene step embeddings.
-    let h1_pre = cpu.linear(w, "encoder.0", &batch.tokens, rows_all, Activation::None);
+    let enc = &net.encoder;
+    let h1_pre = host.linear(&enc.hidden, &batch.tokens, rows_all, Activation::None)?;
     let h1: Vec<f32> = h1_pre.iter().map(|&v| gelu_f32(v)).collect();
-    let mut x = cpu.linear(w, "encoder.2", &h1, rows_all, Activation::None);
+    let mut x = host.linear(&enc.out, &h1, rows_all, Activation::None)?;
     let steps = step_embedding(c.schedule.timesteps, d);
-    let types = &w.get("type_embedding.weight").data;
+    let types = &net.types.data;
     for s in 0..b_n {
         for k in 0..n {
             let row = &mut x[(s * n + k) * d..][..d];
@@ -175,35 +153,17 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
         heads: c.heads,
     };
     let mut tapes = Vec::with_capacity(c.layers);
-    for i in 0..c.layers {
-        let p = format!("layers.{i}");
-        let a1 = cpu.norm(w, &format!("{p}.norm1"), &x, d);
-        let qkv = {
-            let wt = w.get(&format!("{p}.self_attn.in_proj_weight"));
-            let bt = w.get(&format!("{p}.self_attn.in_proj_bias"));
-            let xt = cpu.dev.upload(&a1, &[rows_all, d])?;
-            let y = cpu.dev.linear(
-                &xt,
-                &cpu.dev.upload(&wt.data, &wt.shape)?,
-                Some(&cpu.dev.upload(&bt.data, &bt.shape)?),
-                Activation::None,
-            )?;
-            cpu.dev.to_vec(&y)?
-        };
-        let att = cpu.attention(&qkv, &batch.mask, dims);
-        let o = cpu.linear(
-            w,
-            &format!("{p}.self_attn.out_proj"),
-            &att,
-            rows_all,
-            Activation::None,
-        );
+    for layer in &net.layers {
+        let a1 = host.norm(&layer.norm1, &x, d)?;
+        let qkv = host.linear(&layer.in_proj, &a1, rows_all, Activation::None)?;
+        let att = host.attention(&qkv, &batch.mask, dims)?;
+        let o = host.linear(&layer.out_proj, &att, rows_all, Activation::None)?;
         let mut x_mid = x.clone();
         add(&mut x_mid, &o);
-        let a2 = cpu.norm(w, &format!("{p}.norm2"), &x_mid, d);
-        let f1_pre = cpu.linear(w, &format!("{p}.linear1"), &a2, rows_all, Activation::None);
+        let a2 = host.norm(&layer.norm2, &x_mid, d)?;
+        let f1_pre = host.linear(&layer.linear1, &a2, rows_all, Activation::None)?;
         let f1: Vec<f32> = f1_pre.iter().map(|&v| gelu_f32(v)).collect();
-        let f2 = cpu.linear(w, &format!("{p}.linear2"), &f1, rows_all, Activation::None);
+        let f2 = host.linear(&layer.linear2, &f1, rows_all, Activation::None)?;
         let mut x_out = x_mid.clone();
         add(&mut x_out, &f2);
         tapes.push(LayerTape {
@@ -217,7 +177,7 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
             f1,
         });
     }
-    let xf = cpu.norm(w, "final_norm", &x, d);
+    let xf = host.norm(&net.final_norm, &x, d)?;
     let query_rows: Vec<u32> = (0..b_n)
         .flat_map(|s| (0..nq).map(move |k| (s * n + k) as u32))
         .collect();
@@ -226,13 +186,14 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
         .flat_map(|&r| xf[r as usize * d..][..d].to_vec())
         .collect();
     let q_rows = b_n * nq;
-    let dz_pre = cpu.linear(w, "decoder.0", &hq, q_rows, Activation::None);
+    let dec = &net.decoder;
+    let dz_pre = host.linear(&dec.hidden, &hq, q_rows, Activation::None)?;
     let dh: Vec<f32> = dz_pre.iter().map(|&v| gelu_f32(v)).collect();
-    let y = cpu.linear(w, "decoder.2", &dh, q_rows, Activation::None);
+    let y = host.linear(&dec.out, &dh, q_rows, Activation::None)?;
 
-    let pointer_tape = match c.decoder {
-        Decoder::Regress => None,
-        Decoder::Pointer => Some(pointer_forward(&cpu, w, batch, &xf, &hq, &y)?),
+    let pointer_tape = match &net.pointer {
+        None => None,
+        Some(head) => Some(pointer_forward(&host, c, head, batch, &xf, &hq, &y)?),
     };
     let y = pointer_tape.as_ref().map_or(y, |tp| tp.out.clone());
 
@@ -253,35 +214,25 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     let loss = loss / count as f64;
 
     // Backward.
-    let mut grads = Grads::new();
-    let (dy, d_hq_pointer, d_hc) = match &pointer_tape {
-        None => (dy, None, None),
-        Some(tp) => {
-            let (ddec, d_hq, d_hc) = pointer_backward(&mut grads, w, batch, tp, &hq, &dy);
+    let mut g: GradNet = net.map(&mut |p| vec![0.0f32; p.data.len()]);
+    let (dy, d_hq_pointer, d_hc) = match (&pointer_tape, &net.pointer, &mut g.pointer) {
+        (Some(tp), Some(head), Some(grad)) => {
+            let (ddec, d_hq, d_hc) = pointer_backward(head, grad, batch, tp, &hq, &dy);
             (ddec, Some(d_hq), Some(d_hc))
         }
+        _ => (dy, None, None),
     };
-    let d_dh = lin_back(
-        &mut grads,
-        w,
-        "decoder.2",
-        &dh,
-        &[],
-        &dy,
-        q_rows,
-        Activation::None,
-    );
-    let d_hq = lin_back(
-        &mut grads,
-        w,
-        "decoder.0",
+    let d_dh = dec
+        .out
+        .backward(&mut g.decoder.out, &dh, &[], &dy, q_rows, Activation::None);
+    let mut d_hq = dec.hidden.backward(
+        &mut g.decoder.hidden,
         &hq,
         &dz_pre,
         &d_dh,
         q_rows,
         Activation::Gelu,
     );
-    let mut d_hq = d_hq;
     if let Some(extra) = d_hq_pointer {
         add(&mut d_hq, &extra);
     }
@@ -295,91 +246,67 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
             &rows::gather_backward(&d_hc, &context_rows, rows_all, d),
         );
     }
-    let mut dx = norm_back(&mut grads, w, "final_norm", &x, &d_xf, d);
-    for (i, tape) in tapes.iter().enumerate().rev() {
-        let p = format!("layers.{i}");
+    let mut dx = net.final_norm.backward(&mut g.final_norm, &x, &d_xf, d);
+    for ((layer, grad), tape) in net.layers.iter().zip(&mut g.layers).zip(&tapes).rev() {
         // x_out = x_mid + linear2(gelu(linear1(norm2(x_mid)))).
-        let d_f1 = lin_back(
-            &mut grads,
-            w,
-            &format!("{p}.linear2"),
-            &tape.f1,
-            &[],
-            &dx,
-            rows_all,
-            Activation::None,
-        );
-        let d_a2 = lin_back(
-            &mut grads,
-            w,
-            &format!("{p}.linear1"),
+        let none = Activation::None;
+        let d_f1 = layer
+            .linear2
+            .backward(&mut grad.linear2, &tape.f1, &[], &dx, rows_all, none);
+        let d_a2 = layer.linear1.backward(
+            &mut grad.linear1,
             &tape.a2,
             &tape.f1_pre,
             &d_f1,
             rows_all,
             Activation::Gelu,
         );
-        let mut d_mid = norm_back(&mut grads, w, &format!("{p}.norm2"), &tape.x_mid, &d_a2, d);
+        let mut d_mid = layer.norm2.backward(&mut grad.norm2, &tape.x_mid, &d_a2, d);
         add(&mut d_mid, &dx);
         // x_mid = x_in + out_proj(attention(in_proj(norm1(x_in)))).
-        let d_att = lin_back(
-            &mut grads,
-            w,
-            &format!("{p}.self_attn.out_proj"),
-            &tape.att,
-            &[],
-            &d_mid,
-            rows_all,
-            Activation::None,
-        );
+        let d_att = layer
+            .out_proj
+            .backward(&mut grad.out_proj, &tape.att, &[], &d_mid, rows_all, none);
         let d_qkv = attention::backward(&tape.qkv, &batch.mask, &d_att, dims);
-        let wt = w.get(&format!("{p}.self_attn.in_proj_weight"));
-        let g = linear::backward(
-            &tape.a1,
-            &wt.data,
-            &[],
-            &d_qkv,
-            [rows_all, 3 * d, d],
-            Activation::None,
-        );
-        acc(&mut grads, &format!("{p}.self_attn.in_proj_weight"), g.dw);
-        acc(&mut grads, &format!("{p}.self_attn.in_proj_bias"), g.db);
-        let mut d_in = norm_back(&mut grads, w, &format!("{p}.norm1"), &tape.x_in, &g.dx, d);
+        let d_a1 = layer
+            .in_proj
+            .backward(&mut grad.in_proj, &tape.a1, &[], &d_qkv, rows_all, none);
+        let mut d_in = layer.norm1.backward(&mut grad.norm1, &tape.x_in, &d_a1, d);
         add(&mut d_in, &d_mid);
         dx = d_in;
     }
     // Embeddings: the type rows collect their tokens' gradients; the step table is fixed.
-    let mut d_types = vec![0.0f32; 2 * d];
     for s in 0..b_n {
         for k in 0..n {
             add(
-                &mut d_types[(k >= nq) as usize * d..][..d],
+                &mut g.types[(k >= nq) as usize * d..][..d],
                 &dx[(s * n + k) * d..][..d],
             );
         }
     }
-    acc(&mut grads, "type_embedding.weight", d_types);
-    let d_h1 = lin_back(
-        &mut grads,
-        w,
-        "encoder.2",
-        &h1,
-        &[],
-        &dx,
-        rows_all,
-        Activation::None,
-    );
-    lin_back(
-        &mut grads,
-        w,
-        "encoder.0",
+    let d_h1 = enc
+        .out
+        .backward(&mut g.encoder.out, &h1, &[], &dx, rows_all, Activation::None);
+    enc.hidden.backward(
+        &mut g.encoder.hidden,
         &batch.tokens,
         &h1_pre,
         &d_h1,
         rows_all,
         Activation::Gelu,
     );
-    Ok((loss, grads))
+    Ok((loss, named(c, g)))
+}
+
+/// The gradient tree keyed by the parameters' names.
+fn named(c: &ModelConfig, mut g: GradNet) -> Grads {
+    let layout = Net::layout(c);
+    let mut names = layout.params().into_iter().map(|s| s.name.clone());
+    let mut out = Grads::new();
+    g.each_mut(&mut |v| {
+        out.insert(names.next().expect("one name per parameter"), std::mem::take(v));
+    });
+    out
 }
 
 /// What the pointer decoder's backward pass needs.
@@ -399,23 +326,23 @@ struct PointerTape {
 
 /// The pointer decoder of SPEC section 6 on the host, with each scene's own step t.
 fn pointer_forward(
-    cpu: &Cpu,
-    w: &Weights,
+    host: &Host,
+    c: &ModelConfig,
+    head: &PointerHead<&Param>,
     b: &TrainBatch,
     xf: &[f32],
     hq: &[f32],
     dec: &[f32],
 ) -> Result<PointerTape> {
-    let c = &w.config;
     let (b_n, nq, nc, d) = (b.scenes, b.queries, b.contexts, c.d);
     let n = nq + nc;
     let schedule = crate::bridge::Schedule::new(c.schedule)?;
     let hc: Vec<f32> = (0..b_n)
         .flat_map(|s| xf[(s * n + nq) * d..(s * n + n) * d].to_vec())
         .collect();
-    let q = cpu.linear(w, "pointer.query", hq, b_n * nq, Activation::None);
-    let stay = cpu.linear(w, "pointer.stay", hq, b_n * nq, Activation::None);
-    let k = cpu.linear(w, "pointer.key", &hc, b_n * nc, Activation::None);
+    let q = host.linear(&head.query, hq, b_n * nq, Activation::None)?;
+    let stay = host.linear(&head.stay, hq, b_n * nq, Activation::None)?;
+    let k = host.linear(&head.key, &hc, b_n * nc, Activation::None)?;
     let scale = 1.0 / (d as f32).sqrt();
     let width = nc + 1;
     let (mut out, mut p) = (
@@ -457,7 +384,7 @@ fn pointer_forward(
             pr.iter_mut().for_each(|v| *v /= total);
             let own = &b.anchors[(s * n + i) * TOKEN..][..TOKEN];
             for st in 0..STATE {
-                let mut x0 = pr[nc] * own[10 + st] + 0.1 * dec[r * STATE + st];
+                let mut x0 = pr[nc] * own[10 + st] + POINTER_RESIDUAL * dec[r * STATE + st];
                 for j in 0..nc {
                     x0 += pr[j] * b.anchors[(s * n + nq + j) * TOKEN + 10 + st];
                 }
@@ -478,14 +405,14 @@ fn pointer_forward(
 /// Backward of [`pointer_forward`]: accumulates the pointer layers' gradients and returns the
 /// gradient of the MLP decoder's output, of hq and of hc.
 fn pointer_backward(
-    grads: &mut Grads,
-    w: &Weights,
+    head: &PointerHead<&Param>,
+    grad: &mut PointerHead<Vec<f32>>,
     b: &TrainBatch,
     tp: &PointerTape,
     hq: &[f32],
     dout: &[f32],
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let (b_n, nq, nc, d) = (b.scenes, b.queries, b.contexts, w.config.d);
+    let (b_n, nq, nc, d) = (b.scenes, b.queries, b.contexts, head.key.weight.shape[1]);
     let n = nq + nc;
     let width = nc + 1;
     let scale = 1.0 / (d as f32).sqrt();
@@ -501,7 +428,7 @@ fn pointer_backward(
                 .map(|st| tp.gamma[s] * dout[r * STATE + st])
                 .collect();
             for st in 0..STATE {
-                ddec[r * STATE + st] = 0.1 * dx0[st];
+                ddec[r * STATE + st] = POINTER_RESIDUAL * dx0[st];
             }
             let anchor = |k: usize| &b.anchors[(s * n + k) * TOKEN + 10..][..STATE];
             let dp: Vec<f32> = (0..width)
@@ -523,40 +450,17 @@ fn pointer_backward(
             dstay[r] = pr[nc] * (dp[nc] - mean);
         }
     }
-    let rows_q = b_n * nq;
-    let mut d_hq = lin_back(
-        grads,
-        w,
-        "pointer.query",
-        hq,
-        &[],
-        &dq,
-        rows_q,
-        Activation::None,
-    );
-    add(
-        &mut d_hq,
-        &lin_back(
-            grads,
-            w,
-            "pointer.stay",
-            hq,
-            &[],
-            &dstay,
-            rows_q,
-            Activation::None,
-        ),
-    );
-    let d_hc = lin_back(
-        grads,
-        w,
-        "pointer.key",
-        &tp.hc,
-        &[],
-        &dk,
-        b_n * nc,
-        Activation::None,
-    );
+    let (rows_q, none) = (b_n * nq, Activation::None);
+    let mut d_hq = head
+        .query
+        .backward(&mut grad.query, hq, &[], &dq, rows_q, none);
+    let d_stay = head
+        .stay
+        .backward(&mut grad.stay, hq, &[], &dstay, rows_q, none);
+    add(&mut d_hq, &d_stay);
+    let d_hc = head
+        .key
+        .backward(&mut grad.key, &tp.hc, &[], &dk, b_n * nc, none);
     (ddec, d_hq, d_hc)
 }
 
