@@ -212,7 +212,7 @@ fn gen_perceive_and_fit_gmm_write_their_files() {
     ]);
     let q: serde_json::Value = serde_json::from_str(&summary).unwrap();
     assert_eq!(q["episodes"], 2);
-    let data = unshuffle::io::tokens::TokenDataset::read(&dir.join("tokens")).unwrap();
+    let data = unshuffle::tokens::TokenDataset::read(&dir.join("tokens")).unwrap();
     assert_eq!(data.batch.episodes, 2);
     assert!(data
         .batch

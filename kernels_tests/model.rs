@@ -4,12 +4,13 @@
 use crate::common::*;
 use rand::{rngs::StdRng, Rng};
 use unshuffle::bridge::{Objective, Schedule};
-use unshuffle::io::tokens::{TokenBatch, TOKEN};
-use unshuffle::model::transformer::step_embedding;
 use unshuffle::model::net::{Linear, Mlp, Norm, PointerHead, LN_EPS, POINTER_RESIDUAL};
+use unshuffle::model::transformer::step_embedding;
 use unshuffle::model::weights::Param;
-use unshuffle::model::{tokens::assemble, Decoder, ModelConfig, Transformer, Weights};
+use unshuffle::model::{Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::ops::{attention, linear, norm};
+use unshuffle::tokens::assemble;
+use unshuffle::tokens::{TokenBatch, TOKEN};
 use unshuffle::{Activation, Device};
 
 fn tiny() -> ModelConfig {
@@ -181,7 +182,8 @@ fn pointer_reference(
             .collect();
         let total: f64 = ex.iter().sum();
         for s in 0..10 {
-            let mut x0 = ex[nc] / total * token(i)[10 + s] as f64 + POINTER_RESIDUAL as f64 * dec[i * 10 + s];
+            let mut x0 = ex[nc] / total * token(i)[10 + s] as f64
+                + POINTER_RESIDUAL as f64 * dec[i * 10 + s];
             for j in 0..nc {
                 x0 += ex[j] / total * token(nq + j)[10 + s] as f64;
             }
@@ -414,7 +416,8 @@ fn model_gradients_match_finite_differences() {
 }
 
 fn model_gradients(decoder: Decoder, objective: Objective) {
-    use unshuffle::train::backprop::{anchors_host, assemble_host};
+    use unshuffle::tokens::anchors;
+    use unshuffle::train::trainer::assemble_on_host;
     use unshuffle::train::{loss_and_grads, TrainBatch};
     let (mut rng, seed) = rng(&format!("model gradients {decoder:?} {objective:?}"));
     let config = ModelConfig {
@@ -431,9 +434,9 @@ fn model_gradients(decoder: Decoder, objective: Objective) {
         scenes: 2,
         queries: nq,
         contexts: nc,
-        tokens: assemble_host(&w.config, &b.x_big_t(), &b.query, &b.context, nq, nc),
+        tokens: assemble_on_host(&w.config, &b.x_big_t(), &b.query, &b.context, [2, nq, nc]),
         x_t: b.x_big_t(),
-        anchors: anchors_host(&w.config, &b.query, &b.context, nq, nc),
+        anchors: anchors(&w.config.token_mask, &b.query, &b.context, nq, nc),
         mask: (0..2)
             .flat_map(|e| {
                 b.query_mask[e * nq..][..nq]

@@ -18,6 +18,7 @@ pub mod raster;
 pub mod shaders;
 pub mod sim;
 pub mod tensor;
+pub mod tokens;
 pub mod train;
 
 pub use backend::{BackendKind, Device};

@@ -7,9 +7,9 @@ use super::table;
 use crate::backend::Device;
 use crate::bridge::{reverse_step, Denoiser, NoiseSource, Schedule, StepCoefficients, STATE};
 use crate::error::Result;
-use crate::io::tokens::{TokenBatch, TOKEN};
 use crate::model::{BatchDenoiser, ModelConfig, Transformer, Weights};
 use crate::tensor::Tensor;
+use crate::tokens::{TokenBatch, TOKEN};
 use std::time::Instant;
 
 #[derive(Clone, Debug)]

@@ -6,8 +6,8 @@ use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
 use unshuffle::io::npy;
-use unshuffle::io::tokens::{TokenBatch, TokenDataset, TOKEN};
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
+use unshuffle::tokens::{TokenBatch, TokenDataset, TOKEN};
 use unshuffle::train::{train, RunFiles, TrainConfig};
 use unshuffle::Device;
 

@@ -5,8 +5,8 @@
 //! a component mean (the centre of what the cameras saw, a few centimetres off the box centre)
 //! cancels where both stages saw the object alike.
 
-use crate::io::tokens::{TokenBatch, PLACEMENT_POINTS};
 use crate::sim::geometry::OrientedBox;
+use crate::tokens::{TokenBatch, PLACEMENT_POINTS};
 use serde::{Deserialize, Serialize};
 
 /// x -> rotate(yaw, x) + shift, with `OrientedBox::rotate`'s convention (+yaw turns +z towards

@@ -2,10 +2,10 @@
 //! the moves.
 
 use super::align::Alignment;
-pub use crate::perception::openness::OpennessAction;
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::geometry::{angle_between_yaws, OrientedBox};
 use crate::sim::room::{Motion, Surface};
+pub use crate::tokens::OpennessAction;
 use serde::{Deserialize, Serialize};
 
 /// Where a method says one shuffled-side component belongs.

@@ -8,13 +8,13 @@ use super::plan::{execute, plan, Execution, Move, Opened, OpennessAction, PlanPa
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
-use crate::io::tokens::{TokenBatch, TOKEN};
 use crate::model::{sample_batch, Transformer, Weights};
 use crate::perception::pipeline::{
     fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
 };
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::frames::{stage_frames, VISIBLE_PIXELS};
+use crate::tokens::{gaussian_of, TokenBatch, TOKEN};
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -90,21 +90,6 @@ pub struct DumpObject {
     pub goal: Pose,
     pub start: Pose,
     pub end: Pose,
-}
-
-/// A state of SPEC section 5 back to a mean and covariance in metres.
-pub fn gaussian_of(state: &[f32], centre: [f64; 3], s_p: f64) -> ([f64; 3], [[f64; 3]; 3]) {
-    let s = |i: usize| state[i] as f64;
-    let mean = [0, 1, 2].map(|a| s(a) * s_p + centre[a]);
-    let l = [
-        [s(3).exp(), 0.0, 0.0],
-        [s(6), s(4).exp(), 0.0],
-        [s(7), s(8), s(5).exp()],
-    ];
-    let cov = std::array::from_fn(|r| {
-        std::array::from_fn(|c| (0..3).map(|k| l[r][k] * l[c][k]).sum::<f64>() * s_p * s_p)
-    });
-    (mean, cov)
 }
 
 /// Chains within this distance of their mean prediction agree (the confidence of a diffusion
@@ -212,9 +197,8 @@ impl Embeddings {
 /// Kuhn-Munkres on the cosine distance of the token embeddings (SPEC section 8), in f64.
 fn km_embedding(emb: &Embeddings, batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
     let [c, q] = [0, 1].map(|side| emb.side(batch, e, side));
-    let dot = |a: &[f32], b: &[f32]| -> f64 {
-        a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
-    };
+    let dot =
+        |a: &[f32], b: &[f32]| -> f64 { a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum() };
     let norm = |v: &[f32]| dot(v, v).sqrt().max(1e-12);
     let cost: Vec<f64> = q
         .iter()

@@ -1,8 +1,7 @@
-//! Files of SPEC.md section 9: `.npy` arrays and token batches. Every error names the file and
+//! Files of SPEC.md section 9: `.npy` arrays (token sets are `crate::tokens`). Every error names the file and
 //! what is wrong with it; every write goes to a temporary file that is renamed into place.
 
 pub mod npy;
-pub mod tokens;
 
 use crate::error::{Error, Result};
 use std::path::Path;

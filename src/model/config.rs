@@ -3,7 +3,7 @@
 
 use crate::bridge::{Objective, ScheduleConfig};
 use crate::error::{Error, Result};
-use crate::io::tokens::TOKEN;
+use crate::tokens::{POSITION_SCALE, TOKEN};
 
 /// Version of the weights format (names, shapes, metadata).
 pub const FORMAT_VERSION: u32 = 1;
@@ -81,7 +81,7 @@ impl ModelConfig {
             decoder: Decoder::Regress,
             objective: Objective::Grad,
             schedule: ScheduleConfig::default(),
-            position_scale: 2.0,
+            position_scale: POSITION_SCALE,
             token_mask: vec![1; TOKEN],
             perception: None,
         }

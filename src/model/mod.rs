@@ -4,7 +4,6 @@
 pub mod config;
 pub mod net;
 pub mod pointer;
-pub mod tokens;
 pub mod transformer;
 pub mod weights;
 
@@ -15,8 +14,8 @@ pub use weights::Weights;
 use crate::backend::Device;
 use crate::bridge::{Denoiser, Objective, SampleOutput, Sampler, SamplerConfig, Schedule, STATE};
 use crate::error::Result;
-use crate::io::tokens::TokenBatch;
 use crate::tensor::Tensor;
+use crate::tokens::TokenBatch;
 use std::cell::RefCell;
 
 /// The transformer over a token batch's episodes, each repeated over `chains` chains: the

@@ -9,7 +9,7 @@ use crate::backend::Device;
 use crate::error::Result;
 use crate::ops::Activation;
 use crate::tensor::Tensor;
-use crate::io::tokens::TOKEN;
+use crate::tokens::TOKEN;
 
 /// LayerNorm epsilon (PyTorch's default).
 pub const LN_EPS: f32 = 1e-5;

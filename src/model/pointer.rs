@@ -6,10 +6,10 @@ use crate::backend::Device;
 use crate::bridge::STATE;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, Kernel};
-use crate::io::tokens::TOKEN;
 use crate::ops::{device_range, host};
 use crate::shaders;
 use crate::tensor::Tensor;
+use crate::tokens::TOKEN;
 use rayon::prelude::*;
 
 static POINTER: Kernel = Kernel {
@@ -124,7 +124,8 @@ pub fn pointer(
                     pr.iter_mut().for_each(|v| *v /= total);
                     let own = (e * n + i) * TOKEN;
                     for c in 0..STATE {
-                        let mut x0 = pr[nc] * an[own + 10 + c] + POINTER_RESIDUAL * dec[row * STATE + c];
+                        let mut x0 =
+                            pr[nc] * an[own + 10 + c] + POINTER_RESIDUAL * dec[row * STATE + c];
                         for j in 0..nc {
                             x0 += pr[j] * an[(e * n + nq + j) * TOKEN + 10 + c];
                         }

@@ -6,14 +6,14 @@
 use super::config::{Decoder, ModelConfig};
 use super::net::{Linear, Net};
 use super::pointer::{pointer, PointerDims};
-use super::tokens::assemble;
 use super::weights::Weights;
 use crate::backend::Device;
 use crate::bridge::{Schedule, STATE};
 use crate::error::{shape_err, Error, Result};
-use crate::io::tokens::{TokenBatch, TOKEN};
 use crate::ops::Activation;
 use crate::tensor::Tensor;
+use crate::tokens::{anchors, assemble};
+use crate::tokens::{TokenBatch, TOKEN};
 
 /// The sinusoidal embedding of integer steps, `[T, d]`, in f64 on the host: for k < d/2,
 /// f_k = exp(-ln(10000) k / (d/2)), row t = [sin(t f_k) for all k, cos(t f_k) for all k].
@@ -98,7 +98,8 @@ impl Transformer {
                         &cat(&head.query.weight.data, &head.stay.weight.data),
                         &[d + 1, d],
                     )?,
-                    bias: dev.upload(&cat(&head.query.bias.data, &head.stay.bias.data), &[d + 1])?,
+                    bias: dev
+                        .upload(&cat(&head.query.bias.data, &head.stay.bias.data), &[d + 1])?,
                 })
             }
         };
@@ -120,7 +121,11 @@ impl Transformer {
         let keep = &self.config.token_mask;
         let masked: Vec<f32> = tokens
             .chunks(TOKEN)
-            .flat_map(|tok| tok.iter().zip(keep).map(|(&v, &k)| if k != 0 { v } else { 0.0 }))
+            .flat_map(|tok| {
+                tok.iter()
+                    .zip(keep)
+                    .map(|(&v, &k)| if k != 0 { v } else { 0.0 })
+            })
             .collect();
         let x = dev.upload(&masked, &[tokens.len() / TOKEN, TOKEN])?;
         self.net.encoder.forward(dev, &x)
@@ -155,22 +160,13 @@ impl Transformer {
         let types: Vec<f32> = (0..n)
             .flat_map(|k| self.types[(k >= nq) as usize * d..][..d].to_vec())
             .collect();
-        let keep = &self.config.token_mask;
-        let mut anchors = Vec::with_capacity(episodes * n * TOKEN);
-        for e in 0..episodes {
-            let tokens = batch.query[e * nq * TOKEN..][..nq * TOKEN]
-                .chunks(TOKEN)
-                .chain(batch.context[e * nc * TOKEN..][..nc * TOKEN].chunks(TOKEN));
-            for tok in tokens {
-                anchors.extend(tok.iter().enumerate().map(|(slot, &v)| {
-                    if slot < STATE || keep[slot] != 0 {
-                        v
-                    } else {
-                        0.0
-                    }
-                }));
-            }
-        }
+        let anchors = anchors(
+            &self.config.token_mask,
+            &batch.query,
+            &batch.context,
+            nq,
+            nc,
+        );
         Ok(Scenes {
             episodes,
             chains,

@@ -187,7 +187,13 @@ mod tests {
         assert!(net.layers[1].norm2.weight.data.iter().all(|&v| v == 1.0));
         assert!(net.layers[0].in_proj.bias.data.iter().all(|&v| v == 0.0));
         let bound = 1.0 / 24f32.sqrt();
-        assert!(net.encoder.hidden.weight.data.iter().all(|v| v.abs() <= bound));
+        assert!(net
+            .encoder
+            .hidden
+            .weight
+            .data
+            .iter()
+            .all(|v| v.abs() <= bound));
 
         let layout = Net::layout(&config);
         let name = |spec: &Spec| spec.name.clone();
@@ -208,7 +214,10 @@ mod tests {
         bad.params.remove(&final_bias);
         bad.save(&path).unwrap();
         let err = Weights::load(&path).unwrap_err().to_string();
-        assert!(err.contains(&format!("missing tensor `{final_bias}`")), "{err}");
+        assert!(
+            err.contains(&format!("missing tensor `{final_bias}`")),
+            "{err}"
+        );
 
         let mut bad = w.clone();
         bad.params.insert(

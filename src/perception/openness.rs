@@ -13,15 +13,7 @@
 //! goal side's, or closes a part seen only open on the shuffled side.
 
 use crate::sim::room::{Openable, OPENABLE_RADIUS};
-use serde::{Deserialize, Serialize};
-
-/// "Set the openness of the openable part at `at` to `openness`" (plan.json's `openness`,
-/// SPEC section 9); `at` is where the part was seen, world metres.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct OpennessAction {
-    pub at: [f64; 3],
-    pub openness: f64,
-}
+pub use crate::tokens::OpennessAction;
 
 /// One side's changed points in components, as recognition needs them.
 pub struct SidePoints<'a> {

@@ -5,21 +5,17 @@ use super::cluster::components_by_colour;
 use super::difference::{difference, DiffParams, SEEN_THROUGH};
 use super::fuse::{fuse_dense, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
-use super::openness::{recognise, OpennessAction, SidePoints};
+use super::openness::{recognise, SidePoints};
 use crate::backend::Device;
 use crate::error::Result;
-use crate::io::tokens::{
-    BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, PLACEMENT_POINTS, TOKEN,
-};
 use crate::sim::episode::{Episode, Stage};
 use crate::sim::frames::{stage_frames, StageFrames};
+use crate::tokens::OpennessAction;
+use crate::tokens::{
+    features, state, BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, FEATURES, PLACEMENT_POINTS,
+    POSITION_SCALE, TOKEN, TOKENS_VERSION,
+};
 use std::path::PathBuf;
-
-/// Token format version written to `meta.json`: 2 since openables' components became
-/// openness actions (`meta.json`'s per-episode `openness`) and `points.npy` was added.
-pub const TOKENS_VERSION: u32 = 2;
-/// SPEC section 5's position scale s_p, metres per token unit.
-pub const POSITION_SCALE: f64 = 2.0;
 
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Settings {
@@ -407,42 +403,6 @@ fn gaussians(m: &Mixtures, hard: &[u32], scene: usize, first: usize, side: &Side
         .collect()
 }
 
-/// SPEC section 5's state of a component: (mu - c) / s_p, log L00, log L11, log L22, L10, L20,
-/// L21 of the Cholesky factor of Sigma / s_p^2, log pi.
-pub fn state(g: &Gaussian, centre: [f64; 3], s_p: f64) -> [f32; 10] {
-    let s = g.covariance.map(|row| row.map(|v| v / (s_p * s_p)));
-    let l00 = s[0][0].max(1e-30).sqrt();
-    let l10 = s[1][0] / l00;
-    let l20 = s[2][0] / l00;
-    let l11 = (s[1][1] - l10 * l10).max(1e-30).sqrt();
-    let l21 = (s[2][1] - l20 * l10) / l11;
-    let l22 = (s[2][2] - l20 * l20 - l21 * l21).max(1e-30).sqrt();
-    let m = std::array::from_fn::<f64, 3, _>(|a| (g.mean[a] - centre[a]) / s_p);
-    [
-        m[0],
-        m[1],
-        m[2],
-        l00.ln(),
-        l11.ln(),
-        l22.ln(),
-        l10,
-        l20,
-        l21,
-        g.weight.ln(),
-    ]
-    .map(|v| v as f32)
-}
-
-/// Mean colour and ln(max(hard count, 1)) / 10.
-pub fn features(g: &Gaussian) -> [f32; 4] {
-    [
-        g.rgb[0] as f32,
-        g.rgb[1] as f32,
-        g.rgb[2] as f32,
-        ((g.hard_count.max(1) as f64).ln() / 10.0) as f32,
-    ]
-}
-
 /// The training partner of query (shuffled-side) component `u`: the goal-side component
 /// holding the most points of u's majority object id (the lower index on ties), or `None`
 /// (u pairs with itself) for background or an object the goal side does not hold.
@@ -522,22 +482,22 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
     for (e, ep) in episodes.iter().enumerate() {
         let goal: Vec<[f32; 10]> = ep.sides[0]
             .iter()
-            .map(|g| state(g, ep.centre, s_p))
+            .map(|g| state(g.weight, g.mean, &g.covariance, ep.centre, s_p))
             .collect();
         for (j, g) in ep.sides[0].iter().enumerate() {
             let t = &mut batch.context[(e * nc + j) * TOKEN..][..TOKEN];
             t[..10].copy_from_slice(&goal[j]);
             t[10..20].copy_from_slice(&goal[j]);
-            t[20..].copy_from_slice(&features(g));
+            t[FEATURES..].copy_from_slice(&features(g.rgb, g.hard_count));
             batch.context_mask[e * nc + j] = 1;
             put(e, nq + j, g);
         }
         for (i, g) in ep.sides[1].iter().enumerate() {
-            let u = state(g, ep.centre, s_p);
+            let u = state(g.weight, g.mean, &g.covariance, ep.centre, s_p);
             let t = &mut batch.query[(e * nq + i) * TOKEN..][..TOKEN];
             t[..10].copy_from_slice(&u);
             t[10..20].copy_from_slice(&u);
-            t[20..].copy_from_slice(&features(g));
+            t[FEATURES..].copy_from_slice(&features(g.rgb, g.hard_count));
             batch.query_mask[e * nq + i] = 1;
             put(e, i, g);
             let p = partner(g, &ep.sides[0]);

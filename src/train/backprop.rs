@@ -9,12 +9,12 @@
 use crate::backend::Device;
 use crate::bridge::STATE;
 use crate::error::Result;
-use crate::io::tokens::TOKEN;
 use crate::model::net::{Linear, Net, Norm, PointerHead, LN_EPS, POINTER_RESIDUAL};
 use crate::model::transformer::step_embedding;
 use crate::model::weights::Param;
 use crate::model::{ModelConfig, Weights};
 use crate::ops::{attention, elementwise::gelu_f32, linear, norm, rows, Activation};
+use crate::tokens::TOKEN;
 use std::collections::BTreeMap;
 
 /// One training batch: B scenes of Nq query and Nc context tokens (queries first), each at its
@@ -50,7 +50,13 @@ struct Host {
 }
 
 impl Host {
-    fn linear(&self, l: &Linear<&Param>, x: &[f32], rows: usize, act: Activation) -> Result<Vec<f32>> {
+    fn linear(
+        &self,
+        l: &Linear<&Param>,
+        x: &[f32],
+        rows: usize,
+        act: Activation,
+    ) -> Result<Vec<f32>> {
         let k = l.weight.shape[1];
         let up = |p: &Param| self.dev.upload(&p.data, &p.shape);
         let x = self.dev.upload(x, &[rows, k])?;
@@ -264,9 +270,10 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
         let mut d_mid = layer.norm2.backward(&mut grad.norm2, &tape.x_mid, &d_a2, d);
         add(&mut d_mid, &dx);
         // x_mid = x_in + out_proj(attention(in_proj(norm1(x_in)))).
-        let d_att = layer
-            .out_proj
-            .backward(&mut grad.out_proj, &tape.att, &[], &d_mid, rows_all, none);
+        let d_att =
+            layer
+                .out_proj
+                .backward(&mut grad.out_proj, &tape.att, &[], &d_mid, rows_all, none);
         let d_qkv = attention::backward(&tape.qkv, &batch.mask, &d_att, dims);
         let d_a1 = layer
             .in_proj
@@ -284,9 +291,14 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
             );
         }
     }
-    let d_h1 = enc
-        .out
-        .backward(&mut g.encoder.out, &h1, &[], &dx, rows_all, Activation::None);
+    let d_h1 = enc.out.backward(
+        &mut g.encoder.out,
+        &h1,
+        &[],
+        &dx,
+        rows_all,
+        Activation::None,
+    );
     enc.hidden.backward(
         &mut g.encoder.hidden,
         &batch.tokens,
@@ -304,7 +316,10 @@ fn named(c: &ModelConfig, mut g: GradNet) -> Grads {
     let mut names = layout.params().into_iter().map(|s| s.name.clone());
     let mut out = Grads::new();
     g.each_mut(&mut |v| {
-        out.insert(names.next().expect("one name per parameter"), std::mem::take(v));
+        out.insert(
+            names.next().expect("one name per parameter"),
+            std::mem::take(v),
+        );
     });
     out
 }
@@ -468,68 +483,4 @@ fn pointer_backward(
 pub fn loss(w: &Weights, batch: &TrainBatch) -> Result<f64> {
     // The forward pass is shared with training; its gradients are dropped.
     loss_and_grads(w, batch).map(|(l, _)| l)
-}
-
-/// `[B, N, 24]` tokens from query tokens whose x_t slots hold `x_t` and the context tokens, with
-/// the token mask applied.
-pub fn assemble_host(
-    c: &ModelConfig,
-    x_t: &[f32],
-    query: &[f32],
-    context: &[f32],
-    nq: usize,
-    nc: usize,
-) -> Vec<f32> {
-    let b_n = query.len() / (nq * TOKEN).max(1);
-    let mut out = Vec::with_capacity(b_n * (nq + nc) * TOKEN);
-    for s in 0..b_n {
-        for k in 0..nq {
-            let tok = &query[(s * nq + k) * TOKEN..][..TOKEN];
-            out.extend((0..TOKEN).map(|slot| {
-                let v = if slot < STATE {
-                    x_t[(s * nq + k) * STATE + slot]
-                } else {
-                    tok[slot]
-                };
-                v * c.token_mask[slot] as f32
-            }));
-        }
-        for j in 0..nc {
-            let tok = &context[(s * nc + j) * TOKEN..][..TOKEN];
-            out.extend(
-                tok.iter()
-                    .enumerate()
-                    .map(|(slot, &v)| v * c.token_mask[slot] as f32),
-            );
-        }
-    }
-    out
-}
-
-/// `[B, N, 24]` pointer anchors: query tokens' raw slots 0..10 (x_T), every other slot with the
-/// token mask applied (as `Transformer::scenes`).
-pub fn anchors_host(
-    c: &ModelConfig,
-    query: &[f32],
-    context: &[f32],
-    nq: usize,
-    nc: usize,
-) -> Vec<f32> {
-    let b_n = query.len() / (nq * TOKEN).max(1);
-    let mut out = Vec::with_capacity(b_n * (nq + nc) * TOKEN);
-    for s in 0..b_n {
-        let tokens = query[s * nq * TOKEN..][..nq * TOKEN]
-            .chunks(TOKEN)
-            .chain(context[s * nc * TOKEN..][..nc * TOKEN].chunks(TOKEN));
-        for tok in tokens {
-            out.extend(tok.iter().enumerate().map(|(slot, &v)| {
-                if slot < STATE {
-                    v
-                } else {
-                    v * c.token_mask[slot] as f32
-                }
-            }));
-        }
-    }
-    out
 }

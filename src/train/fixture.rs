@@ -3,7 +3,7 @@
 //! comes from perception on the simulated rooms).
 
 use crate::bridge::random::{key_of, normal, philox4x32_10, uniform01};
-use crate::io::tokens::{BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, TOKEN};
+use crate::tokens::{BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, TOKEN};
 
 /// `episodes` scenes of 3..=`max_objects` objects each. Every object has a goal-side component
 /// (context token) and a shuffled-side one (query token) with the same colour and size; 1 to 5

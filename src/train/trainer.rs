@@ -3,14 +3,15 @@
 //! keyed by (seed, step), so a run is deterministic and `--resume` continues bit for bit.
 
 use super::adam::Adam;
-use super::backprop::{anchors_host, assemble_host, loss_and_grads, TrainBatch};
+use super::backprop::{loss_and_grads, TrainBatch};
 use super::plot::loss_png;
+use crate::backend::Device;
 use crate::bridge::objective::q_sample;
 use crate::bridge::random::{key_of, normal, philox4x32_10};
 use crate::bridge::{Schedule, STATE};
 use crate::error::{Error, Result};
-use crate::io::tokens::{TokenDataset, TOKEN};
-use crate::model::Weights;
+use crate::model::{ModelConfig, Weights};
+use crate::tokens::{anchors, assemble, TokenDataset, TOKEN};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -176,8 +177,8 @@ fn batch(
             count += STATE;
         }
     }
-    let tokens = assemble_host(&w.config, &x_t, &query, &context, nq, nc);
-    let anchors = anchors_host(&w.config, &query, &context, nq, nc);
+    let tokens = assemble_on_host(&w.config, &x_t, &query, &context, [episodes.len(), nq, nc]);
+    let anchors = anchors(&w.config.token_mask, &query, &context, nq, nc);
     let tb = TrainBatch {
         scenes: episodes.len(),
         queries: nq,
@@ -190,6 +191,28 @@ fn batch(
         anchors,
     };
     (tb, zero / count.max(1) as f64)
+}
+
+/// The transformer's input tokens `[B, Nq + Nc, 24]` (x_t in the query tokens' first slots,
+/// the token mask applied): the assembly kernel on the native backend.
+pub fn assemble_on_host(
+    config: &ModelConfig,
+    x_t: &[f32],
+    query: &[f32],
+    context: &[f32],
+    [b, nq, nc]: [usize; 3],
+) -> Vec<f32> {
+    let dev = Device::cpu();
+    let up = |v: &[f32], shape: &[usize]| dev.upload(v, shape).expect("batch shapes");
+    let tokens = assemble(
+        &dev,
+        &up(x_t, &[b, 1, nq, STATE]),
+        &up(query, &[b, nq, TOKEN]),
+        &up(context, &[b, nc, TOKEN]),
+        config.slot_bits(),
+    )
+    .expect("batch shapes");
+    dev.to_vec(&tokens).expect("host tensor")
 }
 
 /// The key and the fixed steps of validation-style batches: episode e is always drawn at the

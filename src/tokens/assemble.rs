@@ -5,10 +5,10 @@ use crate::backend::Device;
 use crate::bridge::STATE;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, Kernel};
-use crate::io::tokens::TOKEN;
 use crate::ops::{device_range, host};
 use crate::shaders;
 use crate::tensor::Tensor;
+use crate::tokens::TOKEN;
 use rayon::prelude::*;
 
 static ASSEMBLE: Kernel = Kernel {
@@ -118,4 +118,27 @@ pub fn assemble(
             Ok(out)
         }
     }
+}
+
+/// The pointer decoder's anchors `[B, Nq + Nc, 24]` of `B` episodes' tokens: a query token's
+/// slots 0..10 as they are (x_T), every other slot with the token mask `keep` applied (1
+/// keeps a slot).
+pub fn anchors(keep: &[u8], query: &[f32], context: &[f32], nq: usize, nc: usize) -> Vec<f32> {
+    let b_n = query.len() / (nq * TOKEN).max(1);
+    let mut out = Vec::with_capacity(b_n * (nq + nc) * TOKEN);
+    for s in 0..b_n {
+        let tokens = query[s * nq * TOKEN..][..nq * TOKEN]
+            .chunks(TOKEN)
+            .chain(context[s * nc * TOKEN..][..nc * TOKEN].chunks(TOKEN));
+        for tok in tokens {
+            out.extend(tok.iter().enumerate().map(|(slot, &v)| {
+                if slot < STATE || keep[slot] != 0 {
+                    v
+                } else {
+                    0.0
+                }
+            }));
+        }
+    }
+    out
 }

@@ -1,14 +1,21 @@
-//! Token batches on disk (SPEC.md section 9): a directory with `query.npy [B,Nq,24]` (its x_t
+//! Token batches and their files (SPEC.md section 9): a directory with `query.npy [B,Nq,24]` (its x_t
 //! slots hold x_T), `context.npy [B,Nc,24]`, `query_mask.npy [B,Nq] u8`,
 //! `context_mask.npy [B,Nc] u8` (1 = real token) and optionally `meta.json`.
 
-use super::npy;
+use super::TOKEN;
 use crate::error::{Error, Result};
-use crate::perception::openness::OpennessAction;
+use crate::io::npy;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-/// Width of a token: x_t (10), anchor state (10), features (4) (SPEC section 5).
-pub const TOKEN: usize = 24;
+/// "Set the openness of the openable part at `at` to `openness`" (plan.json's `openness`,
+/// SPEC section 9); `at` is where the part was seen, world metres. Perception recognises these
+/// beside the tokens; a plan executes them.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OpennessAction {
+    pub at: [f64; 3],
+    pub openness: f64,
+}
 
 /// `meta.json`: what turns token units back into metres.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -170,7 +177,7 @@ impl TokenBatch {
         }
         if let Some(meta) = &self.meta {
             let text = serde_json::to_string_pretty(meta).expect("meta serialises");
-            super::write_atomic(&dir.join("meta.json"), text.as_bytes())?;
+            crate::io::write_atomic(&dir.join("meta.json"), text.as_bytes())?;
         }
         Ok(())
     }
