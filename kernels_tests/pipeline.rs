@@ -5,10 +5,11 @@
 use crate::common::*;
 use std::path::PathBuf;
 use unshuffle::bridge::SamplerConfig;
-use unshuffle::eval::plan::PlanParams;
-use unshuffle::eval::run::{evaluate, EvalConfig, GeometryCost, Method};
+use unshuffle::eval::baselines::GeometryCost;
+use unshuffle::eval::run::{evaluate, EvalConfig, Method};
 use unshuffle::model::Weights;
 use unshuffle::perception::pipeline::Settings;
+use unshuffle::plan::PlanParams;
 use unshuffle::sim::episode::Episode;
 
 /// Few chains and steps (lavapipe runs the transformer at ~1 GFLOP/s) and the shipped tokens'
@@ -169,4 +170,53 @@ fn shipped_tokens_give_the_table_that_perceiving_again_gives() {
         msg.contains("meta.json") && msg.contains("test_999_99"),
         "{msg}"
     );
+}
+
+/// The library's entry point from perceived tokens to plans (no simulator types): on the
+/// shipped tokens it gives what `evaluate` moves, and carries perception's openness actions.
+#[test]
+fn infer_plans_the_shipped_tokens_as_evaluate_does() {
+    use unshuffle::model::Transformer;
+    use unshuffle::tokens::TokenDataset;
+    let (data, dirs, weights) = shipped(0, 2);
+    let set = TokenDataset::read(&data.join("tokens")).unwrap();
+    let ids: Vec<String> = dirs
+        .iter()
+        .map(|d| d.file_name().unwrap().to_string_lossy().to_string())
+        .collect();
+    let meta = set.batch.meta.as_ref().unwrap();
+    let index: Vec<usize> = ids
+        .iter()
+        .map(|id| meta.episodes.iter().position(|m| &m.id == id).unwrap())
+        .collect();
+    assert_eq!(index, [0, 1], "the shipped tokens are in episode order");
+    let batch = set.batch.slice(0..2);
+    let cfg = small_run();
+    let dev = cpu();
+    let model = Transformer::new(&dev, &weights).unwrap();
+    let plans =
+        unshuffle::plan::infer(&dev, &model, &batch, cfg.samplers[0], &cfg.plans[0]).unwrap();
+    assert_eq!(plans.len(), 2);
+    assert!(plans.iter().any(|p| !p.moves.is_empty()), "{plans:?}");
+    let rows = evaluate(
+        &dev,
+        &dirs,
+        &[("pointer".into(), weights)],
+        &[Method::Diffusion],
+        &EvalConfig {
+            tokens: Some(data.join("tokens")),
+            ..cfg
+        },
+        &mut || {},
+    )
+    .unwrap();
+    for (e, plan) in plans.iter().enumerate() {
+        assert_eq!(
+            plan.openness,
+            batch.meta.as_ref().unwrap().episodes[e].openness
+        );
+        let moved: Vec<[f64; 3]> = rows[0].episodes[e].moves.iter().map(|m| m.to).collect();
+        let planned: Vec<[f64; 3]> = plan.moves.iter().map(|m| m.to).collect();
+        assert_eq!(planned, moved, "episode {e}");
+    }
 }

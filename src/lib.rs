@@ -14,6 +14,7 @@ pub mod io;
 pub mod model;
 pub mod ops;
 pub mod perception;
+pub mod plan;
 pub mod raster;
 pub mod shaders;
 pub mod sim;

@@ -6,10 +6,11 @@ use super::{progress, CliResult};
 use std::path::PathBuf;
 use unshuffle::bench::table;
 use unshuffle::bridge::SamplerConfig;
+use unshuffle::eval::baselines::GeometryCost;
 use unshuffle::eval::metrics::{paired, Estimate};
-use unshuffle::eval::plan::{Placement, PlanParams};
-use unshuffle::eval::run::{evaluate, EvalConfig, GeometryCost, Method, MethodResult};
+use unshuffle::eval::run::{evaluate, EvalConfig, Method, MethodResult};
 use unshuffle::model::Weights;
+use unshuffle::plan::{Placement, PlanParams};
 use unshuffle::sim::episode::Episode;
 use unshuffle::Device;
 

@@ -1,8 +1,6 @@
-//! End to end (SPEC section 8): plans from the methods' predictions, their execution in the
-//! simulator, and the RoomR metrics.
+//! End to end (SPEC section 8): every method (diffusion and the baselines) on a set of
+//! episodes, their plans executed in the simulator, and the RoomR metrics with intervals.
 
-pub mod align;
-pub mod assign;
+pub mod baselines;
 pub mod metrics;
-pub mod plan;
 pub mod run;

@@ -1,10 +1,8 @@
 //! One evaluation run over a set of episodes: perception once, then every method's
 //! predictions, plans, execution and metrics (SPEC section 8's comparison table).
 
-use super::align::align_pair;
-use super::assign::assign_with_stay;
+use super::baselines::{direct, km_embedding, km_geometry, Embeddings, GeometryCost};
 use super::metrics::{score, EpisodeMetrics, Summary};
-use super::plan::{execute, plan, Execution, Move, Opened, OpennessAction, PlanParams, Prediction};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
@@ -12,9 +10,13 @@ use crate::model::{sample_batch, Transformer, Weights};
 use crate::perception::pipeline::{
     fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
 };
+use crate::plan::{
+    execute, paired, plan, predictions, Execution, Move, Opened, OpennessAction, PlanParams,
+    Prediction,
+};
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::frames::{stage_frames, VISIBLE_PIXELS};
-use crate::tokens::{gaussian_of, TokenBatch, TOKEN};
+use crate::tokens::TokenBatch;
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -92,196 +94,6 @@ pub struct DumpObject {
     pub end: Pose,
 }
 
-/// Chains within this distance of their mean prediction agree (the confidence of a diffusion
-/// prediction is the share that do).
-const AGREE_RADIUS: f64 = 0.1;
-
-/// The real (unpadded) tokens of episode `e` on one side: 0 the goal side (context), 1 the
-/// shuffled side (query).
-fn side_tokens(batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
-    let (n, toks, mask) = if side == 0 {
-        (batch.context_tokens, &batch.context, &batch.context_mask)
-    } else {
-        (batch.query_tokens, &batch.query, &batch.query_mask)
-    };
-    (0..n)
-        .filter(|&i| mask[e * n + i] == 1)
-        .map(|i| &toks[(e * n + i) * TOKEN..][..TOKEN])
-        .collect()
-}
-
-fn token_gaussians(batch: &TokenBatch, e: usize, side: usize) -> Vec<([f64; 3], [[f64; 3]; 3])> {
-    let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
-    let (centre, s_p) = (meta.episodes[e].centre, meta.position_scale);
-    side_tokens(batch, e, side)
-        .into_iter()
-        .map(|tok| gaussian_of(&tok[10..20], centre, s_p))
-        .collect()
-}
-
-/// Predictions from a pairing of queries with contexts (`None`: stay).
-fn paired(batch: &TokenBatch, e: usize, pairs: &[Option<usize>]) -> Vec<Prediction> {
-    let (goal, now) = (token_gaussians(batch, e, 0), token_gaussians(batch, e, 1));
-    now.iter()
-        .zip(pairs)
-        .enumerate()
-        .map(|(i, (u, p))| {
-            let (to, cov) = p.map_or(*u, |j| goal[j]);
-            Prediction {
-                from: u.0,
-                to,
-                to_covariance: cov,
-                confidence: 1.0,
-                align: p.and_then(|j| align_pair(batch, e, i, j)),
-            }
-        })
-        .collect()
-}
-
-fn direct(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
-    let order = |toks: &[f32], mask: &[u8], n: usize| {
-        let mut idx: Vec<usize> = (0..n).filter(|&i| mask[e * n + i] == 1).collect();
-        // Descending weight (log pi, slot 9), ties by index.
-        idx.sort_by(|&a, &b| {
-            toks[(e * n + b) * TOKEN + 9].total_cmp(&toks[(e * n + a) * TOKEN + 9])
-        });
-        idx
-    };
-    let q = order(&batch.query, &batch.query_mask, batch.query_tokens);
-    let c = order(&batch.context, &batch.context_mask, batch.context_tokens);
-    let mut pairs = vec![None; q.len()];
-    for (qi, cj) in q.iter().zip(&c) {
-        pairs[*qi] = Some(*cj);
-    }
-    pairs
-}
-
-/// The first model's token encoder's output for every token of a batch (padded ones too),
-/// `[E*Nc, d]` and `[E*Nq, d]` on the host: what the embedding baseline matches.
-struct Embeddings {
-    d: usize,
-    context: Vec<f32>,
-    query: Vec<f32>,
-}
-
-impl Embeddings {
-    fn of(dev: &Device, w: &Weights, batch: &TokenBatch) -> Result<Self> {
-        let model = Transformer::new(dev, w)?;
-        let encode = |tokens: &[f32]| -> Result<Vec<f32>> {
-            if tokens.is_empty() {
-                return Ok(Vec::new());
-            }
-            dev.to_vec(&model.encode(dev, tokens)?)
-        };
-        Ok(Self {
-            d: w.config.d,
-            context: encode(&batch.context)?,
-            query: encode(&batch.query)?,
-        })
-    }
-
-    /// The real tokens' embeddings of episode `e` on one side (0 goal, 1 shuffled).
-    fn side(&self, batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
-        let (n, emb, mask) = if side == 0 {
-            (batch.context_tokens, &self.context, &batch.context_mask)
-        } else {
-            (batch.query_tokens, &self.query, &batch.query_mask)
-        };
-        (0..n)
-            .filter(|&i| mask[e * n + i] == 1)
-            .map(|i| &emb[(e * n + i) * self.d..][..self.d])
-            .collect()
-    }
-}
-
-/// Kuhn-Munkres on the cosine distance of the token embeddings (SPEC section 8), in f64.
-fn km_embedding(emb: &Embeddings, batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
-    let [c, q] = [0, 1].map(|side| emb.side(batch, e, side));
-    let dot =
-        |a: &[f32], b: &[f32]| -> f64 { a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum() };
-    let norm = |v: &[f32]| dot(v, v).sqrt().max(1e-12);
-    let cost: Vec<f64> = q
-        .iter()
-        .flat_map(|a| c.iter().map(move |b| 1.0 - dot(a, b) / (norm(a) * norm(b))))
-        .collect();
-    assign_with_stay(&cost, q.len(), c.len(), &vec![1.0; q.len()])
-}
-
-/// The geometry + colour baseline's cost (SPEC section 8): `rgb` ||rgb_i - rgb_j||_2 + `shape`
-/// sum |token slots 3..5 difference| + `count` |ln count_i - ln count_j|, and `stay` for
-/// leaving a query where it is. SPEC's starting point is 5, 1, 3, 2; the default was chosen on
-/// 200 validation episodes from a 320-point grid (README, Results): 33.0% Success there against
-/// 8.5% for the starting point, most of it from the higher stay cost.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-pub struct GeometryCost {
-    pub rgb: f64,
-    pub shape: f64,
-    pub count: f64,
-    pub stay: f64,
-}
-
-impl Default for GeometryCost {
-    fn default() -> Self {
-        Self {
-            rgb: 10.0,
-            shape: 1.0,
-            count: 1.0,
-            stay: 6.0,
-        }
-    }
-}
-
-impl std::fmt::Display for GeometryCost {
-    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-        write!(
-            f,
-            "{},{},{},{}",
-            self.rgb, self.shape, self.count, self.stay
-        )
-    }
-}
-
-impl std::str::FromStr for GeometryCost {
-    type Err = String;
-
-    /// `RGB,SHAPE,COUNT,STAY`, four finite non-negative weights.
-    fn from_str(text: &str) -> std::result::Result<Self, String> {
-        let w: Vec<f64> = text
-            .split(',')
-            .map(|x| x.trim().parse::<f64>())
-            .collect::<std::result::Result<_, _>>()
-            .map_err(|e| format!("{text:?}: {e}"))?;
-        match w[..] {
-            [rgb, shape, count, stay] if w.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok(Self {
-                rgb,
-                shape,
-                count,
-                stay,
-            }),
-            _ => Err(format!(
-                "{text:?}: expected RGB,SHAPE,COUNT,STAY, four non-negative numbers"
-            )),
-        }
-    }
-}
-
-fn km_geometry(batch: &TokenBatch, e: usize, w: &GeometryCost) -> Vec<Option<usize>> {
-    let (q, c) = (side_tokens(batch, e, 1), side_tokens(batch, e, 0));
-    let cost: Vec<f64> = q
-        .iter()
-        .flat_map(|a| {
-            c.iter().map(move |b| {
-                let d = |s: usize| (a[s] - b[s]) as f64;
-                let rgb = (d(20).powi(2) + d(21).powi(2) + d(22).powi(2)).sqrt();
-                let shape: f64 = (3..6).map(|s| d(s).abs()).sum();
-                // Slot 23 is ln(count) / 10.
-                w.rgb * rgb + w.shape * shape + w.count * (10.0 * d(23)).abs()
-            })
-        })
-        .collect();
-    assign_with_stay(&cost, q.len(), c.len(), &vec![w.stay; q.len()])
-}
-
 /// Oracle perception: one component per moved object seen (>= VISIBLE_PIXELS) on each side at
 /// its true centre, Sigma from its box, its true colour, pi its share of the side's pixels.
 fn oracle(e: &Episode, pixels: &[Vec<usize>; 2], centre: [f64; 3]) -> Perceived {
@@ -326,6 +138,7 @@ fn oracle(e: &Episode, pixels: &[Vec<usize>; 2], centre: [f64; 3]) -> Perceived 
     }
 }
 
+/// Diffusion's predictions: the sampler on every episode, then its output read as predictions.
 fn diffusion(
     dev: &Device,
     model: &Transformer,
@@ -333,69 +146,7 @@ fn diffusion(
     cfg: &SamplerConfig,
 ) -> Result<Vec<Vec<Prediction>>> {
     let out = sample_batch(dev, model, batch, *cfg, 0, &mut |_| {})?;
-    let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
-    let (nq, nc, c) = (batch.query_tokens, batch.context_tokens, cfg.chains);
-    Ok((0..batch.episodes)
-        .map(|e| {
-            let (centre, s_p) = (meta.episodes[e].centre, meta.position_scale);
-            let (goal, now) = (token_gaussians(batch, e, 0), token_gaussians(batch, e, 1));
-            let real: Vec<usize> = (0..nq)
-                .filter(|&i| batch.query_mask[e * nq + i] == 1)
-                .collect();
-            if let Some(p) = &out.assignment {
-                // The pointer decoder: the chain-averaged assignment probabilities of the last
-                // step give each move's partner, one to one by Kuhn-Munkres on -ln p (a stay
-                // column per query), and its confidence.
-                let prob = |i: usize, j: usize| p[(e * nq + i) * (nc + 1) + j].max(1e-12) as f64;
-                let cost: Vec<f64> = real
-                    .iter()
-                    .flat_map(|&i| (0..goal.len()).map(move |j| -prob(i, j).ln()))
-                    .collect();
-                let stay: Vec<f64> = real.iter().map(|&i| -prob(i, nc).ln()).collect();
-                let pairs = assign_with_stay(&cost, real.len(), goal.len(), &stay);
-                return real
-                    .iter()
-                    .zip(&now)
-                    .zip(pairs)
-                    .enumerate()
-                    .map(|(q, ((&i, u), pair))| {
-                        let (to, cov) = pair.map_or(*u, |j| goal[j]);
-                        Prediction {
-                            from: u.0,
-                            to,
-                            to_covariance: cov,
-                            confidence: prob(i, pair.unwrap_or(nc)),
-                            align: pair.and_then(|j| align_pair(batch, e, q, j)),
-                        }
-                    })
-                    .collect();
-            }
-            // The regress decoder: the chains' mean state, confidence the share of chains
-            // that agree with it.
-            real.iter()
-                .zip(&now)
-                .map(|(&i, u)| {
-                    let (to, cov) = gaussian_of(&out.mean[(e * nq + i) * 10..][..10], centre, s_p);
-                    let agree = (0..c)
-                        .filter(|&ch| {
-                            let x = &out.x0[((e * c + ch) * nq + i) * 10..][..3];
-                            let d2: f64 = (0..3)
-                                .map(|a| (x[a] as f64 * s_p + centre[a] - to[a]).powi(2))
-                                .sum();
-                            d2.sqrt() <= AGREE_RADIUS
-                        })
-                        .count();
-                    Prediction {
-                        from: u.0,
-                        to,
-                        to_covariance: cov,
-                        confidence: agree as f64 / c as f64,
-                        align: None,
-                    }
-                })
-                .collect()
-        })
-        .collect())
+    Ok(predictions(batch, &out))
 }
 
 /// The episodes, what perception made of them and, where asked for, oracle perception.

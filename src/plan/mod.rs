@@ -1,11 +1,19 @@
-//! Plans and their execution in the simulator (SPEC section 8): openness actions first, then
-//! the moves.
+//! From the sampler's output to a plan, and a plan's execution in the simulator (SPEC section
+//! 8): predictions (where each shuffled-side component belongs, with a confidence and a
+//! placement), the plan (the predictions worth acting on, and the openness actions) and its
+//! execution, openness actions first, then the moves.
 
-use super::align::Alignment;
+pub mod align;
+pub mod assign;
+pub mod predict;
+
+pub use predict::{infer, paired, predictions, Plan};
+
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::geometry::{angle_between_yaws, OrientedBox};
 use crate::sim::room::{Motion, Surface};
 pub use crate::tokens::OpennessAction;
+use align::Alignment;
 use serde::{Deserialize, Serialize};
 
 /// Where a method says one shuffled-side component belongs.

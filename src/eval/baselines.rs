@@ -1,0 +1,157 @@
+//! The baselines of SPEC section 8, each a pairing of the shuffled side's components with the
+//! goal side's (`None`: stay): direct (both sides by weight), Kuhn-Munkres on the model's token
+//! embeddings, and Kuhn-Munkres on geometry and colour.
+
+use crate::backend::Device;
+use crate::error::Result;
+use crate::model::{Transformer, Weights};
+use crate::plan::assign::assign_with_stay;
+use crate::plan::predict::side_tokens;
+use crate::tokens::{TokenBatch, TOKEN};
+use serde::Serialize;
+
+/// Direct: both sides' real components in descending weight, paired in that order (the
+/// longer side's extra components stay).
+pub fn direct(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
+    let order = |toks: &[f32], mask: &[u8], n: usize| {
+        let mut idx: Vec<usize> = (0..n).filter(|&i| mask[e * n + i] == 1).collect();
+        // Descending weight (log pi, slot 9), ties by index.
+        idx.sort_by(|&a, &b| {
+            toks[(e * n + b) * TOKEN + 9].total_cmp(&toks[(e * n + a) * TOKEN + 9])
+        });
+        idx
+    };
+    let q = order(&batch.query, &batch.query_mask, batch.query_tokens);
+    let c = order(&batch.context, &batch.context_mask, batch.context_tokens);
+    let mut pairs = vec![None; q.len()];
+    for (qi, cj) in q.iter().zip(&c) {
+        pairs[*qi] = Some(*cj);
+    }
+    pairs
+}
+
+/// The first model's token encoder's output for every token of a batch (padded ones too),
+/// `[E*Nc, d]` and `[E*Nq, d]` on the host: what the embedding baseline matches.
+pub struct Embeddings {
+    d: usize,
+    context: Vec<f32>,
+    query: Vec<f32>,
+}
+
+impl Embeddings {
+    pub fn of(dev: &Device, w: &Weights, batch: &TokenBatch) -> Result<Self> {
+        let model = Transformer::new(dev, w)?;
+        let encode = |tokens: &[f32]| -> Result<Vec<f32>> {
+            if tokens.is_empty() {
+                return Ok(Vec::new());
+            }
+            dev.to_vec(&model.encode(dev, tokens)?)
+        };
+        Ok(Self {
+            d: w.config.d,
+            context: encode(&batch.context)?,
+            query: encode(&batch.query)?,
+        })
+    }
+
+    /// The real tokens' embeddings of episode `e` on one side (0 goal, 1 shuffled).
+    fn side(&self, batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
+        let (n, emb, mask) = if side == 0 {
+            (batch.context_tokens, &self.context, &batch.context_mask)
+        } else {
+            (batch.query_tokens, &self.query, &batch.query_mask)
+        };
+        (0..n)
+            .filter(|&i| mask[e * n + i] == 1)
+            .map(|i| &emb[(e * n + i) * self.d..][..self.d])
+            .collect()
+    }
+}
+
+/// Kuhn-Munkres on the cosine distance of the token embeddings (SPEC section 8), in f64.
+pub fn km_embedding(emb: &Embeddings, batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
+    let [c, q] = [0, 1].map(|side| emb.side(batch, e, side));
+    let dot =
+        |a: &[f32], b: &[f32]| -> f64 { a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum() };
+    let norm = |v: &[f32]| dot(v, v).sqrt().max(1e-12);
+    let cost: Vec<f64> = q
+        .iter()
+        .flat_map(|a| c.iter().map(move |b| 1.0 - dot(a, b) / (norm(a) * norm(b))))
+        .collect();
+    assign_with_stay(&cost, q.len(), c.len(), &vec![1.0; q.len()])
+}
+
+/// The geometry + colour baseline's cost (SPEC section 8): `rgb` ||rgb_i - rgb_j||_2 + `shape`
+/// sum |token slots 3..5 difference| + `count` |ln count_i - ln count_j|, and `stay` for
+/// leaving a query where it is. SPEC's starting point is 5, 1, 3, 2; the default was chosen on
+/// 200 validation episodes from a 320-point grid (README, Results): 33.0% Success there against
+/// 8.5% for the starting point, most of it from the higher stay cost.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct GeometryCost {
+    pub rgb: f64,
+    pub shape: f64,
+    pub count: f64,
+    pub stay: f64,
+}
+
+impl Default for GeometryCost {
+    fn default() -> Self {
+        Self {
+            rgb: 10.0,
+            shape: 1.0,
+            count: 1.0,
+            stay: 6.0,
+        }
+    }
+}
+
+impl std::fmt::Display for GeometryCost {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(
+            f,
+            "{},{},{},{}",
+            self.rgb, self.shape, self.count, self.stay
+        )
+    }
+}
+
+impl std::str::FromStr for GeometryCost {
+    type Err = String;
+
+    /// `RGB,SHAPE,COUNT,STAY`, four finite non-negative weights.
+    fn from_str(text: &str) -> std::result::Result<Self, String> {
+        let w: Vec<f64> = text
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| format!("{text:?}: {e}"))?;
+        match w[..] {
+            [rgb, shape, count, stay] if w.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok(Self {
+                rgb,
+                shape,
+                count,
+                stay,
+            }),
+            _ => Err(format!(
+                "{text:?}: expected RGB,SHAPE,COUNT,STAY, four non-negative numbers"
+            )),
+        }
+    }
+}
+
+pub fn km_geometry(batch: &TokenBatch, e: usize, w: &GeometryCost) -> Vec<Option<usize>> {
+    let (q, c) = (side_tokens(batch, e, 1), side_tokens(batch, e, 0));
+    let cost: Vec<f64> = q
+        .iter()
+        .flat_map(|a| {
+            c.iter().map(move |b| {
+                let d = |s: usize| (a[s] - b[s]) as f64;
+                let rgb = (d(20).powi(2) + d(21).powi(2) + d(22).powi(2)).sqrt();
+                let shape: f64 = (3..6).map(|s| d(s).abs()).sum();
+                // Slot 23 is ln(count) / 10.
+                w.rgb * rgb + w.shape * shape + w.count * (10.0 * d(23)).abs()
+            })
+        })
+        .collect();
+    assign_with_stay(&cost, q.len(), c.len(), &vec![w.stay; q.len()])
+}
