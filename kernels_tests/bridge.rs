@@ -2,11 +2,11 @@
 
 use crate::common::*;
 use rand::{rngs::StdRng, Rng};
-use unshuffle::bridge::random::{self, key_of, normal_f64};
 use unshuffle::bridge::{
     reverse_step, Denoiser, NoiseSource, Objective, Sampler, SamplerConfig, Schedule,
     ScheduleConfig, StepCoefficients, STATE,
 };
+use unshuffle::rng::{self, key_of, normal_f64};
 use unshuffle::{Activation, Device, Result, Tensor};
 
 /// x0_hat = x_t A^T + b per token: cheap, deterministic, and the same on every backend. It
@@ -290,7 +290,7 @@ fn check_oracle_moments(dev: &Device, chains: usize) {
         let x_t: Vec<f32> = (0..chains * STATE)
             .map(|i| {
                 let d = i % STATE;
-                let z = random::normal([i as u32, t as u32, 0, 1], key) as f64;
+                let z = rng::normal([i as u32, t as u32, 0, 1], key) as f64;
                 ((1.0 - m_t) * x0[d] as f64 + m_t * xb[d] as f64 + v_t.sqrt() * z) as f32
             })
             .collect();

@@ -3,7 +3,7 @@
 
 use crate::common::*;
 use rand::Rng;
-use unshuffle::bridge::random::{key_of, streams};
+use unshuffle::rng::{key_of, streams};
 
 #[test]
 fn philox_words_identical_and_normals_within_1e_6_on_cpu_and_fallback() {

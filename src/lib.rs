@@ -16,13 +16,13 @@ pub mod ops;
 pub mod perception;
 pub mod plan;
 pub mod raster;
+pub mod rng;
 pub mod shaders;
 pub mod sim;
-pub mod tensor;
 pub mod tokens;
 pub mod train;
 
+pub use backend::tensor::Tensor;
 pub use backend::{BackendKind, Device};
 pub use error::{Error, Result};
 pub use ops::Activation;
-pub use tensor::Tensor;

@@ -4,11 +4,11 @@
 //! Each case is timed over a few seconds of steps, not whole 200-step runs.
 
 use super::table;
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::bridge::{reverse_step, Denoiser, NoiseSource, Schedule, StepCoefficients, STATE};
 use crate::error::Result;
 use crate::model::{BatchDenoiser, ModelConfig, Transformer, Weights};
-use crate::tensor::Tensor;
 use crate::tokens::{TokenBatch, TOKEN};
 use std::time::Instant;
 

@@ -3,10 +3,10 @@
 //! counted per call and the rate compared with the machine's measured limits.
 
 use super::{machine, median, table};
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::error::Result;
 use crate::ops::Activation;
-use crate::tensor::Tensor;
 use std::time::Instant;
 
 /// Benchmark settings; the defaults are the shapes.

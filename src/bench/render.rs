@@ -4,7 +4,7 @@
 use crate::sim::episode::{Episode, Intrinsics, Split, Stage};
 use crate::sim::explore::trajectory;
 use crate::sim::frames::MAX_FRAMES;
-use crate::sim::render::render;
+use crate::sim::render::{render, stage_scene};
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Report {
@@ -44,7 +44,7 @@ pub fn run(episodes: usize, resolution: u32) -> Report {
         let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
         let cams = trajectory(&e.goal_room(), MAX_FRAMES);
         for stage in [Stage::Walkthrough, Stage::Unshuffle] {
-            let scene = e.stage_scene(stage);
+            let scene = stage_scene(&e, stage);
             let t = std::time::Instant::now();
             for cam in &cams {
                 std::hint::black_box(render(&scene, &intr, cam));

@@ -2,7 +2,6 @@
 //! section 7, following the official BBDM code rather than the paper's garbled equations).
 
 pub mod objective;
-pub mod random;
 pub mod sampler;
 pub mod schedule;
 pub mod step;

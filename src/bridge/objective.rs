@@ -107,8 +107,8 @@ impl Objective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bridge::random::{key_of, normal};
     use crate::bridge::ScheduleConfig;
+    use crate::rng::{key_of, normal};
 
     #[test]
     fn forward_samples_have_the_moments_of_q() {

@@ -4,12 +4,12 @@
 //! without a readback between steps; every intermediate is a pool buffer whose shape repeats each
 //! step, so the buffers of the first step serve all the others (allocated once per batch).
 
-use super::random::key_of;
 use super::step::{reverse_step, NoiseSource, StepCoefficients, STATE};
 use super::{Objective, Schedule};
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::error::{shape_err, Result};
-use crate::tensor::Tensor;
+use crate::rng::key_of;
 
 /// The network inside the loop, seen by the sampler: states in, objective outputs out.
 pub trait Denoiser {

@@ -9,14 +9,14 @@
 //! four coefficients in f64 and the kernel takes the network output directly: one multiply-add
 //! per term, no separate conversion pass.
 
-use super::random::normal;
 use super::{Objective, Schedule};
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
+use crate::backend::{device_range, host};
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, Kernel};
-use crate::ops::{device_range, host};
+use crate::rng::normal;
 use crate::shaders;
-use crate::tensor::Tensor;
 use rayon::prelude::*;
 
 /// Width of a token's state: (mu, Cholesky factor, log pi) of SPEC section 5.

@@ -7,6 +7,7 @@ use unshuffle::sim::episode::{
     Episode, Intrinsics, Observation, PoseNoise, Split, Stage, Stats, EPISODES_PER_LAYOUT,
 };
 use unshuffle::sim::frames::{render_stage, stage_frames, MAX_FRAMES, VISIBLE_PIXELS};
+use unshuffle::sim::render::{render, stage_scene};
 use unshuffle::Error;
 
 #[derive(clap::Args)]
@@ -160,7 +161,7 @@ pub fn show(a: ShowArgs) -> CliResult {
                     cams.len()
                 ))
             })?;
-            let f = unshuffle::sim::render::render(&e.stage_scene(a.stage), &e.intrinsics, cam);
+            let f = render(&stage_scene(&e, a.stage), &e.intrinsics, cam);
             f.save_rgb_png(e.intrinsics.width as usize, &a.out)?;
         }
     }

@@ -11,10 +11,10 @@ pub use config::{Decoder, ModelConfig};
 pub use transformer::{Scenes, Transformer};
 pub use weights::Weights;
 
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::bridge::{Denoiser, Objective, SampleOutput, Sampler, SamplerConfig, Schedule, STATE};
 use crate::error::Result;
-use crate::tensor::Tensor;
 use crate::tokens::TokenBatch;
 use std::cell::RefCell;
 

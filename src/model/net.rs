@@ -5,10 +5,10 @@
 //! tests all walk the same structs, and the forward passes of its layers live here.
 
 use super::config::{Decoder, ModelConfig};
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::error::Result;
 use crate::ops::Activation;
-use crate::tensor::Tensor;
 use crate::tokens::TOKEN;
 
 /// LayerNorm epsilon (PyTorch's default).

@@ -2,13 +2,13 @@
 //! native twin; see the shader for the formulas and layouts.
 
 use super::net::POINTER_RESIDUAL;
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
+use crate::backend::{device_range, host};
 use crate::bridge::STATE;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, Kernel};
-use crate::ops::{device_range, host};
 use crate::shaders;
-use crate::tensor::Tensor;
 use crate::tokens::TOKEN;
 use rayon::prelude::*;
 

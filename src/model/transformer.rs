@@ -7,11 +7,11 @@ use super::config::{Decoder, ModelConfig};
 use super::net::{Linear, Net};
 use super::pointer::{pointer, PointerDims};
 use super::weights::Weights;
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::bridge::{Schedule, STATE};
 use crate::error::{shape_err, Error, Result};
 use crate::ops::Activation;
-use crate::tensor::Tensor;
 use crate::tokens::{anchors, assemble};
 use crate::tokens::{TokenBatch, TOKEN};
 

@@ -5,8 +5,8 @@
 
 use super::config::ModelConfig;
 use super::net::{Init, Net, Spec};
-use crate::bridge::random::{key_of, normal, philox4x32_10, uniform01};
 use crate::error::{Error, Result};
+use crate::rng::{key_of, normal, philox4x32_10, uniform01};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 

@@ -5,12 +5,13 @@
 //! out `[batch, tokens, d]` = per head softmax(q k^T / sqrt(dh)) v over the real keys. Padded
 //! queries, and queries of a scene with no real key, get zeros (PyTorch gives NaN there).
 
-use super::{device_rows, host, shape_err};
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
+use crate::backend::{device_rows, host};
+use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
 use crate::shaders;
-use crate::tensor::Tensor;
 use rayon::prelude::*;
 
 static ATTENTION: Kernel = Kernel {

@@ -1,11 +1,12 @@
 //! Element-wise maps: exact-erf GELU and the residual add (`shaders/elementwise.wgsl`).
 
-use super::{device_range, device_rows, host, shape_err};
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
+use crate::backend::{device_range, device_rows, host};
+use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
 use crate::shaders;
-use crate::tensor::Tensor;
 use rayon::prelude::*;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -1,13 +1,15 @@
 //! Linear layer `y = x W^T + b` with an optional fused GELU (`shaders/linear.wgsl`).
 //! x `[m, k]`, W `[n, k]` (PyTorch's layout), b `[n]`, y `[m, n]`.
 
-use super::{check_binding, device_range, device_rows, host, shape_err, with_last, Activation};
+use super::{with_last, Activation};
+use crate::backend::tensor::Tensor;
+use crate::backend::{check_binding, device_range, device_rows, host};
 use crate::backend::{CpuDevice, Device};
+use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, GpuContext, Kernel};
 use crate::ops::elementwise::gelu_in_place;
 use crate::shaders;
-use crate::tensor::Tensor;
 use rayon::prelude::*;
 
 pub(crate) fn run(

@@ -12,10 +12,10 @@ pub mod linear;
 pub mod norm;
 pub mod rows;
 
+use crate::backend::tensor::{Element, Storage, Tensor};
 use crate::backend::Device;
-use crate::error::{shape_err, Error, Result};
-use crate::gpu::{BufferRange, GpuContext};
-use crate::tensor::{Element, HostVec, Storage, Tensor};
+use crate::error::Result;
+use crate::gpu::GpuContext;
 use std::sync::Arc;
 
 /// Activation fused into a linear layer's epilogue.
@@ -28,71 +28,7 @@ pub enum Activation {
     Gelu,
 }
 
-/// An error unless `shape` holds exactly `len` elements.
-fn check_len(op: &'static str, shape: &[usize], len: usize) -> Result<()> {
-    let n: usize = shape.iter().product();
-    if n != len {
-        return Err(shape_err!(
-            op,
-            "shape {shape:?} holds {n} elements but {len} were given"
-        ));
-    }
-    Ok(())
-}
-
 impl Device {
-    /// Copies `data` to the device as a tensor of `shape`.
-    pub fn upload<T: Element>(&self, data: &[T], shape: &[usize]) -> Result<Tensor<T>> {
-        match self {
-            Device::Cpu(_) => self.from_vec(data.to_vec(), shape),
-            Device::Gpu(ctx) => {
-                check_len("upload", shape, data.len())?;
-                Ok(Tensor::new(
-                    shape.to_vec(),
-                    Storage::Gpu(Arc::new(ctx.upload(bytemuck::cast_slice(data)))),
-                ))
-            }
-        }
-    }
-
-    /// `data` as a tensor of `shape`: moved without a copy on the native backend, uploaded on
-    /// a GPU.
-    pub fn from_vec<T: Element>(&self, data: Vec<T>, shape: &[usize]) -> Result<Tensor<T>> {
-        match self {
-            Device::Cpu(_) => {
-                check_len("upload", shape, data.len())?;
-                Ok(Tensor::new(
-                    shape.to_vec(),
-                    Storage::Cpu(Arc::new(HostVec { data, pool: None })),
-                ))
-            }
-            Device::Gpu(_) => self.upload(&data, shape),
-        }
-    }
-
-    /// Copies a tensor back to the host (submitting recorded GPU work first).
-    pub fn to_vec<T: Element>(&self, t: &Tensor<T>) -> Result<Vec<T>> {
-        match (&t.storage, self) {
-            (Storage::Cpu(v), _) => Ok(v.data.clone()),
-            (Storage::Gpu(_), Device::Gpu(ctx)) => {
-                if t.is_empty() {
-                    return Ok(Vec::new());
-                }
-                let range = t.gpu_range().expect("gpu tensor");
-                let bytes = ctx.read(&BufferRange {
-                    size: (t.len() * std::mem::size_of::<T>()) as u64,
-                    ..range
-                });
-                Ok(bytemuck::pod_collect_to_vec(&bytes))
-            }
-            (Storage::Gpu(_), Device::Cpu(_)) => Err(Error::WrongDevice {
-                op: "to_vec",
-                found: "gpu",
-                expected: "cpu",
-            }),
-        }
-    }
-
     /// An output tensor of `shape` whose contents the op will write (NaN bits when poisoning).
     /// Elements are 4 bytes (f32 or u32), which the fill kernel's word pattern relies on.
     pub(crate) fn output_gpu<T: Element>(ctx: &GpuContext, shape: &[usize]) -> Tensor<T> {
@@ -161,56 +97,6 @@ impl Device {
     pub fn scatter_rows(&self, src: &Tensor, idx: &Tensor<u32>, rows: usize) -> Result<Tensor> {
         rows::scatter(self, src, idx, rows)
     }
-}
-
-/// The host elements of `t`, or an error if it lives on the GPU.
-pub(crate) fn host<'a, T: Element>(op: &'static str, t: &'a Tensor<T>) -> Result<&'a [T]> {
-    t.host().ok_or(Error::WrongDevice {
-        op,
-        found: "gpu",
-        expected: "cpu",
-    })
-}
-
-/// The GPU buffer of `t`, or an error if it lives on the host.
-pub(crate) fn device_range<T: Element>(op: &'static str, t: &Tensor<T>) -> Result<BufferRange> {
-    t.gpu_range().ok_or(Error::WrongDevice {
-        op,
-        found: "cpu",
-        expected: "gpu",
-    })
-}
-
-/// Rows `rows` of `t` (as `[rows, last_dim]`), or an error if it lives on the host.
-pub(crate) fn device_rows<T: Element>(
-    op: &'static str,
-    t: &Tensor<T>,
-    rows: std::ops::Range<usize>,
-) -> Result<BufferRange> {
-    t.gpu_rows(rows).ok_or(Error::WrongDevice {
-        op,
-        found: "cpu",
-        expected: "gpu",
-    })
-}
-
-/// Checks that a whole tensor fits one binding (weights, gathered sources).
-pub(crate) fn check_binding<T: Element>(
-    op: &'static str,
-    ctx: &GpuContext,
-    what: &str,
-    t: &Tensor<T>,
-) -> Result<()> {
-    let bytes = (t.len() * std::mem::size_of::<T>()) as u64;
-    if bytes > ctx.max_binding() {
-        return Err(shape_err!(
-            op,
-            "{what} {:?} takes {bytes} bytes, over the adapter's storage binding limit of {}",
-            t.shape(),
-            ctx.max_binding()
-        ));
-    }
-    Ok(())
 }
 
 /// `shape` with its last dimension replaced.

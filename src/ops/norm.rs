@@ -1,12 +1,13 @@
 //! LayerNorm over the last axis (`shaders/norm.wgsl`), PyTorch's `nn.LayerNorm` with biased
 //! variance. x `[rows, d]`, gamma and beta `[d]`.
 
-use super::{device_range, device_rows, host, shape_err};
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
+use crate::backend::{device_range, device_rows, host};
+use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
 use crate::shaders;
-use crate::tensor::Tensor;
 use rayon::prelude::*;
 
 static LAYER_NORM: Kernel = Kernel {

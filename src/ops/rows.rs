@@ -1,12 +1,13 @@
 //! Gather and scatter of token rows (`shaders/rows.wgsl`): picking the query tokens out of a
 //! scene for the decoder, and putting rows back.
 
-use super::{check_binding, device_range, device_rows, host, shape_err};
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
+use crate::backend::{check_binding, device_range, device_rows, host};
+use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
 use crate::shaders;
-use crate::tensor::Tensor;
 use rayon::prelude::*;
 
 static GATHER: Kernel = Kernel {

@@ -14,9 +14,9 @@
 
 use super::fuse::{dot4, valid_depth, Bounds, Fused};
 use crate::backend::Device;
+use crate::backend::{check_binding, device_range, device_rows};
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, BufferRange, GpuContext, Kernel};
-use crate::ops::{check_binding, device_range, device_rows};
 use crate::shaders;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -466,7 +466,7 @@ fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Res
         };
         let mut rows = match dev {
             Device::Cpu(_) => {
-                fn host(t: &crate::tensor::Tensor) -> &[f32] {
+                fn host(t: &crate::backend::tensor::Tensor) -> &[f32] {
                     t.host().expect("native tensors")
                 }
                 let points: &[[f32; 4]] = bytemuck::cast_slice(host(&this.points));

@@ -3,14 +3,14 @@
 //! one per pixel with a validity flag, so a point's index is its pixel's and the differencing
 //! that follows needs no compaction; [`fuse`] compacts them with colour and id for export.
 
+use crate::backend::device_rows;
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::error::{Error, Result};
 use crate::gpu::{Access, Kernel};
-use crate::ops::device_rows;
 use crate::shaders;
 use crate::sim::episode::Intrinsics;
 use crate::sim::frames::StageFrames;
-use crate::tensor::Tensor;
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::Path;

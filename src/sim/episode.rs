@@ -6,9 +6,11 @@
 //! their poses), openness changes, and the observation knobs; version 1 files are still read
 //! (they have none of these).
 
+pub use super::camera::Intrinsics;
 use super::catalog::{RoomType, Shape};
 use super::geometry::OrientedBox;
-use super::room::{generate, generate_house, Room, RoomObject};
+use super::layout::{generate, generate_house};
+use super::room::{Room, RoomObject};
 use super::shuffle::shuffle;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -19,6 +21,10 @@ pub const EPISODE_VERSION: u32 = 2;
 const READS: [u32; 2] = [1, 2];
 /// Episodes per room layout (RoomR's).
 pub const EPISODES_PER_LAYOUT: usize = 50;
+/// Frames per stage by default, and at most (SPEC section 3).
+pub const MAX_FRAMES: usize = 64;
+/// Pixels an object needs in a stage's frames to count as seen there (`gen --stats`).
+pub const VISIBLE_PIXELS: usize = 20;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -59,32 +65,6 @@ impl Split {
 pub enum Stage {
     Walkthrough,
     Unshuffle,
-}
-
-/// Pinhole intrinsics in pixels.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Intrinsics {
-    pub width: u32,
-    pub height: u32,
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-}
-
-impl Intrinsics {
-    /// A square-pixel camera with horizontal field of view `fov_deg`.
-    pub fn with_fov(width: u32, height: u32, fov_deg: f64) -> Self {
-        let f = 0.5 * width as f64 / (0.5 * fov_deg.to_radians()).tan();
-        Self {
-            width,
-            height,
-            fx: f,
-            fy: f,
-            cx: 0.5 * width as f64,
-            cy: 0.5 * height as f64,
-        }
-    }
 }
 
 /// A pose as `episode.json` writes it: the box and its 8 corners (corner i has local signs bit
@@ -196,7 +176,7 @@ pub struct Observation {
 impl Default for Observation {
     fn default() -> Self {
         Self {
-            frames_per_stage: super::frames::MAX_FRAMES,
+            frames_per_stage: MAX_FRAMES,
             pose_noise: PoseNoise::default(),
         }
     }
@@ -375,11 +355,10 @@ impl Episode {
             ));
         }
         let obs = self.observation;
-        if !(1..=super::frames::MAX_FRAMES).contains(&obs.frames_per_stage) {
+        if !(1..=MAX_FRAMES).contains(&obs.frames_per_stage) {
             return Err(format!(
                 "observation.frames_per_stage {}: must be 1 to {}",
-                obs.frames_per_stage,
-                super::frames::MAX_FRAMES
+                obs.frames_per_stage, MAX_FRAMES
             ));
         }
         let n = obs.pose_noise;
@@ -429,7 +408,7 @@ impl Episode {
 
     /// Per object of `which`: whether it has at least `VISIBLE_PIXELS` pixels in both stages.
     pub fn seen_in_both(&self, which: &[usize], counts: [&[usize]; 2]) -> Vec<bool> {
-        let min = super::frames::VISIBLE_PIXELS;
+        let min = VISIBLE_PIXELS;
         which
             .iter()
             .map(|&k| counts[0][k] >= min && counts[1][k] >= min)
@@ -461,21 +440,6 @@ impl Episode {
             o.openness = v;
         }
         room
-    }
-
-    /// The scene of `stage`: its pickupables' poses and openables' openness.
-    pub fn stage_scene(&self, stage: Stage) -> super::render::Scene {
-        let room = self.goal_room();
-        let poses: Vec<OrientedBox> = self
-            .objects
-            .iter()
-            .filter(|o| o.pickupable)
-            .map(|o| match stage {
-                Stage::Walkthrough => o.goal.oriented_box(),
-                Stage::Unshuffle => o.start.oriented_box(),
-            })
-            .collect();
-        super::render::Scene::new(&room, &poses, &self.openness(stage))
     }
 
     pub fn write(&self, dir: &Path) -> Result<()> {

@@ -4,15 +4,14 @@
 
 use super::episode::{Episode, Stage};
 use super::explore::trajectory;
-use super::render::{render, CameraPose};
-use crate::bridge::random::{key_of, normal, normal_f64};
+use super::render::{render, stage_scene, CameraPose};
 use crate::error::{Error, Result};
 use crate::io::npy;
+use crate::rng::{key_of, normal, normal_f64};
 use rayon::prelude::*;
 use std::path::Path;
 
-/// Frames per stage by default (SPEC section 3).
-pub const MAX_FRAMES: usize = 64;
+pub use super::episode::{MAX_FRAMES, VISIBLE_PIXELS};
 
 /// One stage's frames: `depth [F,H,W]` z-depth in metres (0 = no return), `rgb [F,H,W,3]`,
 /// `ids [F,H,W]` (0 = background, k = objects[k-1]), `poses [F,4,4]` camera to world.
@@ -43,7 +42,7 @@ impl Stage {
 pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames {
     let mut cams = trajectory(&e.goal_room(), MAX_FRAMES);
     cams.truncate(e.observation.frames_per_stage);
-    let scene = e.stage_scene(stage);
+    let scene = stage_scene(e, stage);
     let (w, h) = (e.intrinsics.width as usize, e.intrinsics.height as usize);
     let mut out = StageFrames {
         frames: cams.len(),
@@ -100,9 +99,6 @@ pub fn add_depth_noise(frames: &mut StageFrames, e: &Episode, stage: Stage, sigm
         }
     });
 }
-
-/// Pixels an object needs in a stage's frames to count as seen there (`gen --stats`).
-pub const VISIBLE_PIXELS: usize = 20;
 
 impl StageFrames {
     /// Pixels of each of `objects` objects over all frames (index k for id k + 1).

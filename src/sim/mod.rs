@@ -1,17 +1,21 @@
 //! The synthetic RoomR-style rearrangement benchmark (SPEC section 3): rooms, shuffles and,
 //! later, exploration and rendering.
 
+pub mod camera;
 pub mod catalog;
 pub mod episode;
 pub mod explore;
 pub mod frames;
+pub mod furniture;
 pub mod geometry;
+pub mod layout;
+pub mod navigation;
 pub mod render;
 pub mod room;
 pub mod shuffle;
 pub mod topdown;
 
-use crate::bridge::random::{key_of, philox4x32_10};
+use crate::rng::{key_of, philox4x32_10};
 
 /// A seeded stream of uniform draws (Philox: the same seed gives the same room everywhere).
 pub struct Draw {
@@ -51,7 +55,8 @@ impl Draw {
 mod tests {
     use super::catalog::RoomType;
     use super::geometry::iou_box_3d;
-    use super::room::{generate, generate_house, Room};
+    use super::layout::{generate, generate_house};
+    use super::room::Room;
     use super::shuffle::shuffle;
 
     /// 60 single rooms and 30 houses.
@@ -205,7 +210,7 @@ mod tests {
     /// in by furniture may be cut off, in houses as in single rooms.)
     #[test]
     fn every_room_of_a_house_is_reachable() {
-        use super::explore::{every_region_reachable, largest_walkable_part};
+        use super::navigation::{every_region_reachable, largest_walkable_part};
         for seed in 0..30u64 {
             let house = generate_house(5000 + seed);
             assert!((2..=4).contains(&house.regions.len()));

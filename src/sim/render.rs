@@ -8,44 +8,27 @@
 //! clockwise from above, as objects) and a horizon (degrees, positive looks down, as
 //! AI2-THOR's); camera-to-world is R = yaw_rotation * pitch_rotation.
 
+pub use super::camera::CameraPose;
+use super::camera::Intrinsics;
 use super::catalog::Shape;
+use super::episode::{Episode, Stage};
 use super::geometry::OrientedBox;
 use super::room::{Room, WALL_HEIGHT};
 use rayon::prelude::*;
 
-/// A camera pose in the world.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct CameraPose {
-    pub position: [f64; 3],
-    pub yaw: f64,
-    pub horizon: f64,
-}
-
-impl CameraPose {
-    /// Camera-to-world rotation applied to a camera-frame direction.
-    pub fn to_world(&self, v: [f64; 3]) -> [f64; 3] {
-        let (sp, cp) = self.horizon.to_radians().sin_cos();
-        // Pitch about camera x: +horizon tilts the forward axis down.
-        let p = [v[0], v[1] * cp - v[2] * sp, v[1] * sp + v[2] * cp];
-        let (sy, cy) = self.yaw.to_radians().sin_cos();
-        [p[0] * cy + p[2] * sy, p[1], -p[0] * sy + p[2] * cy]
-    }
-
-    /// The 4x4 camera-to-world matrix, row-major (`poses.npy` of SPEC section 9).
-    pub fn matrix(&self) -> [[f32; 4]; 4] {
-        let (x, y, z) = (
-            self.to_world([1.0, 0.0, 0.0]),
-            self.to_world([0.0, 1.0, 0.0]),
-            self.to_world([0.0, 0.0, 1.0]),
-        );
-        let p = self.position;
-        [
-            [x[0] as f32, y[0] as f32, z[0] as f32, p[0] as f32],
-            [x[1] as f32, y[1] as f32, z[1] as f32, p[1] as f32],
-            [x[2] as f32, y[2] as f32, z[2] as f32, p[2] as f32],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    }
+/// The scene of an episode's `stage`: its pickupables' poses and openables' openness.
+pub fn stage_scene(e: &Episode, stage: Stage) -> Scene {
+    let room = e.goal_room();
+    let poses: Vec<OrientedBox> = e
+        .objects
+        .iter()
+        .filter(|o| o.pickupable)
+        .map(|o| match stage {
+            Stage::Walkthrough => o.goal.oriented_box(),
+            Stage::Unshuffle => o.start.oriented_box(),
+        })
+        .collect();
+    Scene::new(&room, &poses, &e.openness(stage))
 }
 
 /// One solid of the scene, with its local frame precomputed.
@@ -481,7 +464,7 @@ const LIGHT: [f64; 3] = [0.27, 0.92, 0.28];
 
 /// Renders what the camera sees. Pixel (u, v) looks along ((u + 1/2 - cx)/fx, -(v + 1/2 -
 /// cy)/fy, 1) in the camera frame; its depth is the hit's distance along the optical axis.
-pub fn render(scene: &Scene, intr: &super::episode::Intrinsics, cam: &CameraPose) -> Frame {
+pub fn render(scene: &Scene, intr: &Intrinsics, cam: &CameraPose) -> Frame {
     let (w, h) = (intr.width as usize, intr.height as usize);
     let mut depth = vec![0.0f32; w * h];
     let mut rgb = vec![0u8; w * h * 3];

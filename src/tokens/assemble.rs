@@ -1,13 +1,13 @@
 //! Assembling the transformer's input tokens for every chain (`shaders/tokens.wgsl`): the chain's
 //! state x_t in the query tokens' first 10 slots, the rest from the token batch.
 
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
+use crate::backend::{device_range, host};
 use crate::bridge::STATE;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, Kernel};
-use crate::ops::{device_range, host};
 use crate::shaders;
-use crate::tensor::Tensor;
 use crate::tokens::TOKEN;
 use rayon::prelude::*;
 

@@ -2,7 +2,7 @@
 //! known pairings and displacements. A test fixture, not the product's training data (that
 //! comes from perception on the simulated rooms).
 
-use crate::bridge::random::{key_of, normal, philox4x32_10, uniform01};
+use crate::rng::{key_of, normal, philox4x32_10, uniform01};
 use crate::tokens::{BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, TOKEN};
 
 /// `episodes` scenes of 3..=`max_objects` objects each. Every object has a goal-side component

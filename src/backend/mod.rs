@@ -2,10 +2,18 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterChoice, GpuContext};
-use crate::tensor::{Element, HostVec, Storage, Tensor};
+pub mod access;
+pub mod tensor;
+
+pub use access::{check_binding, device_range, device_rows, host};
+pub use tensor::{Element, Tensor};
+
+use crate::error::shape_err;
+use crate::gpu::BufferRange;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
+use tensor::{HostVec, Storage};
 
 /// The backend a command asks for.
 #[derive(
@@ -211,6 +219,72 @@ impl Device {
         if let Self::Gpu(ctx) = self {
             ctx.submit();
             ctx.wait();
+        }
+    }
+}
+
+/// An error unless `shape` holds exactly `len` elements.
+fn check_len(op: &'static str, shape: &[usize], len: usize) -> Result<()> {
+    let n: usize = shape.iter().product();
+    if n != len {
+        return Err(shape_err!(
+            op,
+            "shape {shape:?} holds {n} elements but {len} were given"
+        ));
+    }
+    Ok(())
+}
+
+impl Device {
+    /// Copies `data` to the device as a tensor of `shape`.
+    pub fn upload<T: Element>(&self, data: &[T], shape: &[usize]) -> Result<Tensor<T>> {
+        match self {
+            Device::Cpu(_) => self.from_vec(data.to_vec(), shape),
+            Device::Gpu(ctx) => {
+                check_len("upload", shape, data.len())?;
+                Ok(Tensor::new(
+                    shape.to_vec(),
+                    Storage::Gpu(Arc::new(ctx.upload(bytemuck::cast_slice(data)))),
+                ))
+            }
+        }
+    }
+
+    /// `data` as a tensor of `shape`: moved without a copy on the native backend, uploaded on
+    /// a GPU.
+    pub fn from_vec<T: Element>(&self, data: Vec<T>, shape: &[usize]) -> Result<Tensor<T>> {
+        match self {
+            Device::Cpu(_) => {
+                check_len("upload", shape, data.len())?;
+                Ok(Tensor::new(
+                    shape.to_vec(),
+                    Storage::Cpu(Arc::new(HostVec { data, pool: None })),
+                ))
+            }
+            Device::Gpu(_) => self.upload(&data, shape),
+        }
+    }
+
+    /// Copies a tensor back to the host (submitting recorded GPU work first).
+    pub fn to_vec<T: Element>(&self, t: &Tensor<T>) -> Result<Vec<T>> {
+        match (&t.storage, self) {
+            (Storage::Cpu(v), _) => Ok(v.data.clone()),
+            (Storage::Gpu(_), Device::Gpu(ctx)) => {
+                if t.is_empty() {
+                    return Ok(Vec::new());
+                }
+                let range = t.gpu_range().expect("gpu tensor");
+                let bytes = ctx.read(&BufferRange {
+                    size: (t.len() * std::mem::size_of::<T>()) as u64,
+                    ..range
+                });
+                Ok(bytemuck::pod_collect_to_vec(&bytes))
+            }
+            (Storage::Gpu(_), Device::Cpu(_)) => Err(Error::WrongDevice {
+                op: "to_vec",
+                found: "gpu",
+                expected: "cpu",
+            }),
         }
     }
 }

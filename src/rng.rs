@@ -4,11 +4,11 @@
 //! (seed, counter), so chains, batches and backends never change what a seed draws. The u32
 //! stream is bit-identical on every backend; normals agree to about 1e-6.
 
+use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::error::{Error, Result};
 use crate::gpu::{Access, Kernel};
 use crate::shaders;
-use crate::tensor::Tensor;
 
 const M0: u32 = 0xD251_1F53;
 const M1: u32 = 0xCD9E_8D57;
