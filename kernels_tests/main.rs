@@ -11,6 +11,7 @@ mod bridge;
 mod cli;
 mod common;
 mod elementwise;
+mod gmm;
 mod grad;
 mod linear;
 mod model;

@@ -4,10 +4,11 @@
 use super::{progress, CliResult};
 use std::path::PathBuf;
 use unshuffle::sim::episode::{
-    Episode, Intrinsics, Observation, PoseNoise, Split, Stage, Stats, EPISODES_PER_LAYOUT,
+    Episode, Intrinsics, Observation, PoseNoise, Split, Stage, EPISODES_PER_LAYOUT,
 };
 use unshuffle::sim::frames::{render_stage, stage_frames, MAX_FRAMES, VISIBLE_PIXELS};
 use unshuffle::sim::render::{render, stage_scene};
+use unshuffle::sim::stats::Stats;
 use unshuffle::Error;
 
 #[derive(clap::Args)]

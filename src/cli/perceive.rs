@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use unshuffle::io::npy;
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
-use unshuffle::perception::pipeline::{perceive, tokens, Quality, Record, Settings};
+use unshuffle::perception::pipeline::{perceive, tokens, Record, Settings};
+use unshuffle::perception::quality::Quality;
 use unshuffle::sim::episode::Episode;
 use unshuffle::{Device, Error};
 

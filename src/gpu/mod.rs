@@ -6,9 +6,14 @@
 //! whole sampling loop) therefore becomes one command buffer. Set `UNSHUFFLE_GPU_SYNC=1` to submit
 //! and wait after every dispatch instead, which pins a GPU fault to the op that caused it.
 
+mod adapter;
+mod chunks;
 mod kernel;
 mod pool;
 
+use adapter::{describe, instance, INSTALL_HINT};
+pub use adapter::{enumerate_adapters, AdapterChoice, AdapterSummary};
+pub use chunks::row_chunks;
 pub use kernel::{Access, Kernel, Shader};
 pub use pool::{BufferPool, PoolStats, PooledBuffer};
 
@@ -16,89 +21,6 @@ use crate::error::{Error, Result};
 use kernel::{CachedPipeline, PipelineCache};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-
-/// Which kind of adapter to open.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub enum AdapterChoice {
-    /// A hardware adapter (discrete preferred over integrated), optionally the first whose name
-    /// contains the given text (case-insensitive).
-    Hardware { name: Option<String> },
-    /// The software rasteriser (Mesa lavapipe on Linux).
-    Software,
-}
-
-/// What the engine reports of an adapter in `unshuffle info`.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct AdapterSummary {
-    pub name: String,
-    pub device_type: String,
-    pub backend: String,
-    pub driver: String,
-    pub driver_info: String,
-    pub max_storage_buffer_binding_size: u64,
-    pub max_buffer_size: u64,
-    pub max_compute_workgroup_storage_size: u32,
-    pub max_compute_invocations_per_workgroup: u32,
-    pub max_compute_workgroups_per_dimension: u32,
-    pub timestamp_query: bool,
-    pub shader_f16: bool,
-    pub subgroup: bool,
-}
-
-impl AdapterSummary {
-    fn of(adapter: &wgpu::Adapter) -> Self {
-        let info = adapter.get_info();
-        let limits = adapter.limits();
-        let features = adapter.features();
-        Self {
-            name: info.name,
-            device_type: format!("{:?}", info.device_type),
-            backend: format!("{:?}", info.backend),
-            driver: info.driver,
-            driver_info: info.driver_info,
-            max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
-            max_buffer_size: limits.max_buffer_size,
-            max_compute_workgroup_storage_size: limits.max_compute_workgroup_storage_size,
-            max_compute_invocations_per_workgroup: limits.max_compute_invocations_per_workgroup,
-            max_compute_workgroups_per_dimension: limits.max_compute_workgroups_per_dimension,
-            timestamp_query: features.contains(wgpu::Features::TIMESTAMP_QUERY),
-            shader_f16: features.contains(wgpu::Features::SHADER_F16),
-            subgroup: features.contains(wgpu::Features::SUBGROUP),
-        }
-    }
-
-    pub fn is_software(&self) -> bool {
-        self.device_type == "Cpu"
-    }
-}
-
-fn instance() -> wgpu::Instance {
-    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle())
-}
-
-/// Every adapter wgpu finds on this machine.
-pub fn enumerate_adapters() -> Vec<AdapterSummary> {
-    pollster::block_on(instance().enumerate_adapters(wgpu::Backends::all()))
-        .iter()
-        .map(AdapterSummary::of)
-        .collect()
-}
-
-const INSTALL_HINT: &str = "On Debian/Ubuntu the software adapter is Mesa lavapipe: \
-    `apt-get install mesa-vulkan-drivers libvulkan1`; a hardware adapter needs the vendor's Vulkan \
-    driver (or Metal / DX12)";
-
-fn describe(found: &[AdapterSummary]) -> String {
-    if found.is_empty() {
-        "no adapter found at all".to_string()
-    } else {
-        let names: Vec<String> = found
-            .iter()
-            .map(|a| format!("{} ({}, {})", a.name, a.device_type, a.backend))
-            .collect();
-        format!("found {}", names.join("; "))
-    }
-}
 
 /// One recorded command.
 enum Command {
@@ -668,67 +590,4 @@ fn count_passes(commands: &[Command]) -> usize {
         in_pass = is_dispatch;
     }
     passes
-}
-
-/// See [`GpuContext::row_chunks`].
-pub fn row_chunks(
-    rows: usize,
-    row_bytes: &[u64],
-    max_binding: u64,
-    alignment: u64,
-    max_rows: usize,
-) -> Vec<std::ops::Range<usize>> {
-    let widest = row_bytes.iter().copied().max().unwrap_or(4).max(1);
-    // Rows per chunk must keep every binding's offset aligned: a multiple of
-    // alignment / gcd(alignment, row_bytes) for each binding.
-    let step = row_bytes
-        .iter()
-        .map(|&b| alignment / gcd(alignment, b.max(1)))
-        .fold(1, lcm)
-        .max(1);
-    // Alignment is a hard requirement: a row wider than max_binding / step cannot be chunked
-    // finer than `step` rows, and wgpu's validation reports the oversized binding.
-    let fit = (max_binding / widest).min(max_rows as u64);
-    let per_chunk = ((fit / step) * step).max(step) as usize;
-    (0..rows)
-        .step_by(per_chunk.max(1))
-        .map(|r| r..(r + per_chunk).min(rows))
-        .collect()
-}
-
-fn gcd(a: u64, b: u64) -> u64 {
-    if b == 0 {
-        a
-    } else {
-        gcd(b, a % b)
-    }
-}
-
-fn lcm(a: u64, b: u64) -> u64 {
-    a / gcd(a, b) * b
-}
-
-#[cfg(test)]
-mod tests {
-    use super::row_chunks;
-
-    #[test]
-    fn chunks_cover_rows_and_respect_limits() {
-        for rows in [0usize, 1, 7, 100, 1000] {
-            for row_bytes in [[4u64, 12], [512, 2048], [36, 100]] {
-                let chunks = row_chunks(rows, &row_bytes, 4096, 256, usize::MAX);
-                let covered: usize = chunks.iter().map(|c| c.len()).sum();
-                assert_eq!(covered, rows);
-                for c in &chunks {
-                    for &b in &row_bytes {
-                        assert_eq!(c.start as u64 * b % 256, 0, "unaligned {c:?} {b}");
-                        let step = 256 / super::gcd(256, b);
-                        if step * b <= 4096 {
-                            assert!(c.len() as u64 * b <= 4096, "{c:?} {b}");
-                        }
-                    }
-                }
-            }
-        }
-    }
 }

@@ -12,7 +12,7 @@
 //!
 //! The dense points are chunked under the binding limit.
 
-use super::fuse::{dot4, valid_depth, Bounds, Fused};
+use super::fuse::{dot4, nearest_views, unpack_rgb, valid_depth, Bounds, Fused};
 use crate::backend::Device;
 use crate::backend::{check_binding, device_range, device_rows};
 use crate::error::{shape_err, Result};
@@ -134,37 +134,6 @@ impl DiffParams {
     pub fn base_margin(&self) -> f32 {
         self.margin + 3.0 * self.depth_noise
     }
-}
-
-/// How close (metres, and cosine of the angle between viewing directions) the other stage's
-/// camera must be to a frame's for version 2's colour test to compare the two.
-const SAME_VIEW_DISTANCE: f32 = 0.3;
-const SAME_VIEW_COS: f32 = 0.966;
-/// `nearest` of a frame without a frame of the other stage close enough.
-const NO_FRAME: u32 = u32::MAX;
-
-/// For each camera of `a`, the camera of `b` nearest in position that looks the same way
-/// (within `SAME_VIEW_DISTANCE` and about 15 degrees), or `NO_FRAME`.
-pub fn nearest_views(a: &[super::fuse::Camera], b: &[super::fuse::Camera]) -> Vec<u32> {
-    a.iter()
-        .map(|ca| {
-            let dist = |cb: &super::fuse::Camera| {
-                (0..3)
-                    .map(|k| (ca.centre[k] - cb.centre[k]).powi(2))
-                    .sum::<f32>()
-                    .sqrt()
-            };
-            b.iter()
-                .enumerate()
-                .filter(|(_, cb)| {
-                    dist(cb) <= SAME_VIEW_DISTANCE
-                        && (0..3).map(|k| ca.forward[k] * cb.forward[k]).sum::<f32>()
-                            >= SAME_VIEW_COS
-                })
-                .min_by(|x, y| dist(x.1).total_cmp(&dist(y.1)))
-                .map_or(NO_FRAME, |(i, _)| i as u32)
-        })
-        .collect()
 }
 
 /// The voxel grid: voxel of x is floor(x * inv_voxel) - origin, linear index (x * ny + y) * nz
@@ -482,7 +451,7 @@ fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Res
                     .enumerate()
                     .filter_map(|(i, x)| {
                         let near = nearest[i / prm.pixels_a as usize];
-                        view.judge(x, unpack(rgb_a[i]), near)
+                        view.judge(x, unpack_rgb(rgb_a[i]), near)
                             .map(|g| (i as u32, [x[0], x[1], x[2]], g))
                     })
                     .collect::<Vec<_>>()
@@ -560,15 +529,6 @@ fn project_gpu(
         .collect())
 }
 
-/// An rgb word (r | g << 8 | b << 16) as 0..1 channels, as `shaders/project.wgsl` unpacks it.
-fn unpack(c: u32) -> [f32; 3] {
-    [
-        (c & 255) as f32 / 255.0,
-        ((c >> 8) & 255) as f32 / 255.0,
-        ((c >> 16) & 255) as f32 / 255.0,
-    ]
-}
-
 /// What the other stage observed (version 2's native twin of `shaders/project.wgsl`).
 struct View<'a> {
     p: &'a ProjectParams,
@@ -602,7 +562,7 @@ impl View<'_> {
         let m = p.margin + p.margin_per_metre * z;
         let (iu, iv) = (u as i32, v as i32);
         let same_colour = |px: usize| {
-            let b = unpack(self.rgb[px]);
+            let b = unpack_rgb(self.rgb[px]);
             let (dr, dg, db) = (b[0] - colour[0], b[1] - colour[1], b[2] - colour[2]);
             (dr * dr + dg * dg + db * db).sqrt() <= p.colour
         };

@@ -74,6 +74,15 @@ pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
         .collect()
 }
 
+/// An rgb word (r | g << 8 | b << 16) as 0..1 channels, as `shaders/project.wgsl` unpacks it.
+pub fn unpack_rgb(c: u32) -> [f32; 3] {
+    [
+        (c & 255) as f32 / 255.0,
+        ((c >> 8) & 255) as f32 / 255.0,
+        ((c >> 16) & 255) as f32 / 255.0,
+    ]
+}
+
 /// The valid-depth test of SPEC section 4 (0, NaN and inf are skipped).
 pub fn valid_depth(d: f32) -> bool {
     d.is_finite() && d > 0.0
@@ -286,4 +295,35 @@ impl Cloud {
         }
         crate::io::write_atomic(path, &bytes)
     }
+}
+
+/// How close (metres, and cosine of the angle between viewing directions) the other stage's
+/// camera must be to a frame's for version 2's colour test to compare the two.
+const SAME_VIEW_DISTANCE: f32 = 0.3;
+const SAME_VIEW_COS: f32 = 0.966;
+/// `nearest` of a frame without a frame of the other stage close enough.
+const NO_FRAME: u32 = u32::MAX;
+
+/// For each camera of `a`, the camera of `b` nearest in position that looks the same way
+/// (within `SAME_VIEW_DISTANCE` and about 15 degrees), or `NO_FRAME`.
+pub fn nearest_views(a: &[Camera], b: &[Camera]) -> Vec<u32> {
+    a.iter()
+        .map(|ca| {
+            let dist = |cb: &Camera| {
+                (0..3)
+                    .map(|k| (ca.centre[k] - cb.centre[k]).powi(2))
+                    .sum::<f32>()
+                    .sqrt()
+            };
+            b.iter()
+                .enumerate()
+                .filter(|(_, cb)| {
+                    dist(cb) <= SAME_VIEW_DISTANCE
+                        && (0..3).map(|k| ca.forward[k] * cb.forward[k]).sum::<f32>()
+                            >= SAME_VIEW_COS
+                })
+                .min_by(|x, y| dist(x.1).total_cmp(&dist(y.1)))
+                .map_or(NO_FRAME, |(i, _)| i as u32)
+        })
+        .collect()
 }

@@ -10,3 +10,4 @@ pub mod fuse;
 pub mod gmm;
 pub mod openness;
 pub mod pipeline;
+pub mod quality;

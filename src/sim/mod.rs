@@ -13,6 +13,7 @@ pub mod navigation;
 pub mod render;
 pub mod room;
 pub mod shuffle;
+pub mod stats;
 pub mod topdown;
 
 use crate::rng::{key_of, philox4x32_10};
