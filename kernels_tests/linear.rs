@@ -55,7 +55,8 @@ fn check(dev: &Device, name: &str, [m, n, k]: [usize; 3], bias: bool, act: Activ
 }
 
 fn all_cases(dev: &Device, name: &str) {
-    let mut flip = rand::rng();
+    // The cases' bias and activation flags replay with UNSHUFFLE_TEST_SEED like their inputs.
+    let (mut flip, _) = rng(&format!("linear {name} flags"));
     for &shape in SHAPES {
         let act = if flip.random() {
             Activation::Gelu

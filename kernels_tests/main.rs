@@ -21,4 +21,5 @@ mod pipeline;
 mod random;
 mod rows;
 mod shaders;
+mod structure;
 mod train;

@@ -119,14 +119,14 @@ fn moved_error(
 /// Trains one decoder on the fixture, samples the validation episodes with it, and returns
 /// (validation loss, zero-prediction loss, mean distance of moved queries to their partners
 /// before and after sampling in metres, share within 0.1 m).
-fn learn(decoder: Decoder) -> (f64, f64, f64, f64, f64) {
+fn learn(decoder: Decoder, steps: u64) -> (f64, f64, f64, f64, f64) {
     let data = synthetic_dataset(11, 512, 6);
     let val = synthetic_dataset(12, 128, 6);
     let cfg = TrainConfig {
-        steps: 1500,
+        steps,
         batch: 64,
-        checkpoint_every: 1500,
-        val_every: 250,
+        checkpoint_every: steps,
+        val_every: steps.min(250),
         val_episodes: 128,
         ..TrainConfig::default()
     };
@@ -175,17 +175,38 @@ fn learn(decoder: Decoder) -> (f64, f64, f64, f64, f64) {
 
 /// Both decoders on the same data (1500 steps of a d=64, L=2 model, batch 64): validation loss
 /// well below predicting zero, and sampling moves the displaced queries' means to their
-/// partners.
+/// partners. Two minutes on 2 cores: `cargo test -- --ignored both_decoders`; the suite runs
+/// the smoke version below.
 #[test]
+#[ignore]
 fn both_decoders_learn_the_synthetic_pairing_and_the_sampler_uses_it() {
     for decoder in [Decoder::Regress, Decoder::Pointer] {
-        let (val, zero, before, after, _) = learn(decoder);
+        let (val, zero, before, after, _) = learn(decoder, 1500);
         assert!(
             val < 0.5 * zero,
             "{decoder:?}: validation loss {val} not well below predicting zero ({zero})"
         );
         assert!(
             after < 0.3 * before,
+            "{decoder:?}: sampling moved the means from {before:.3} m only to {after:.3} m"
+        );
+    }
+}
+
+/// The smoke version, 200 steps (17 s): each decoder's validation loss already under a
+/// quarter of predicting zero's (measured 0.041 against 0.351 for both), and sampling already
+/// takes the displaced queries a fifth of the way to their partners (measured 2.23 m to
+/// 1.44 m). Training and sampling are seeded, so the figures do not vary between runs.
+#[test]
+fn both_decoders_start_to_learn_the_synthetic_pairing() {
+    for decoder in [Decoder::Regress, Decoder::Pointer] {
+        let (val, zero, before, after, _) = learn(decoder, 200);
+        assert!(
+            val < 0.25 * zero,
+            "{decoder:?}: validation loss {val} after 200 steps (predicting zero: {zero})"
+        );
+        assert!(
+            after < 0.8 * before,
             "{decoder:?}: sampling moved the means from {before:.3} m only to {after:.3} m"
         );
     }

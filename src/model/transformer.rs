@@ -39,7 +39,7 @@ pub struct Transformer {
     query_stay: Option<Linear<Tensor>>,
     /// `[T, d]`.
     steps: Tensor,
-    /// `type_embedding.weight` `[2, d]` on the host, for building layouts.
+    /// The type embedding `[2, d]` on the host, for building layouts.
     types: Vec<f32>,
     schedule: Schedule,
 }

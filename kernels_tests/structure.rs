@@ -1,0 +1,234 @@
+//! The shape of the tree: no source file over 700 lines (main.rs at most 300), no import
+//! cycle between the library's stages (its top-level modules) or between the files of one
+//! directory, and PyTorch's parameter names spelled in model/net.rs alone.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            rust_files(&path, out);
+        } else if path.extension().is_some_and(|e| e == "rs") {
+            out.push(path);
+        }
+    }
+}
+
+#[test]
+fn no_source_file_is_over_700_lines_and_main_over_300() {
+    let mut files = Vec::new();
+    for dir in ["src", "kernels_tests"] {
+        rust_files(&root().join(dir), &mut files);
+    }
+    for f in files {
+        let lines = std::fs::read_to_string(&f).unwrap().lines().count();
+        let limit = if f.ends_with("src/main.rs") { 300 } else { 700 };
+        assert!(
+            lines <= limit,
+            "{} has {lines} lines (limit {limit})",
+            f.display()
+        );
+    }
+}
+
+/// A library file's module path (`sim::room`; `sim` for sim/mod.rs), or `None` for the crate
+/// root and the command line.
+fn module_of(src: &Path, file: &Path) -> Option<Vec<String>> {
+    let rel = file.strip_prefix(src).unwrap().with_extension("");
+    let mut parts: Vec<String> = rel.iter().map(|p| p.to_string_lossy().into()).collect();
+    if parts.last().is_some_and(|p| p == "mod") {
+        parts.pop();
+    }
+    let bin = parts == ["main"] || parts.first().is_some_and(|p| p == "cli");
+    (!bin && parts != ["lib"] && !parts.is_empty()).then_some(parts)
+}
+
+/// Identifiers after `prefix` joined by `::`, for every occurrence in `text`.
+fn paths_after(text: &str, prefix: &str) -> Vec<Vec<String>> {
+    let ident = |c: char| c.is_ascii_alphanumeric() || c == '_';
+    let mut out = Vec::new();
+    for (at, _) in text.match_indices(prefix) {
+        if text[..at].ends_with(ident) {
+            continue;
+        }
+        let mut rest = &text[at + prefix.len()..];
+        let mut path = Vec::new();
+        loop {
+            let end = rest.find(|c: char| !ident(c)).unwrap_or(rest.len());
+            if end == 0
+                || !rest[..1]
+                    .chars()
+                    .all(|c| c.is_ascii_lowercase() || c == '_')
+            {
+                break;
+            }
+            path.push(rest[..end].to_string());
+            match rest[end..].strip_prefix("::") {
+                Some(r) => rest = r,
+                None => break,
+            }
+        }
+        if !path.is_empty() {
+            out.push(path);
+        }
+    }
+    out
+}
+
+/// Each library module's dependencies on other modules (by `crate::` and `super::` paths,
+/// comments and `#[cfg(test)]` tails left out).
+fn module_graph() -> BTreeMap<Vec<String>, BTreeSet<Vec<String>>> {
+    let src = root().join("src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let texts: BTreeMap<Vec<String>, String> = files
+        .iter()
+        .filter_map(|f| Some((module_of(&src, f)?, std::fs::read_to_string(f).unwrap())))
+        .collect();
+    let resolve = |path: &[String]| -> Option<Vec<String>> {
+        (1..=path.len())
+            .rev()
+            .map(|k| path[..k].to_vec())
+            .find(|m| texts.contains_key(m))
+    };
+    let mut graph = BTreeMap::new();
+    for (module, text) in &texts {
+        let code: String = text
+            .split("#[cfg(test)]")
+            .next()
+            .unwrap()
+            .lines()
+            .map(|l| l.split("//").next().unwrap())
+            .collect::<Vec<_>>()
+            .join("\n");
+        let mut deps = BTreeSet::new();
+        let mut add = |path: Vec<String>| {
+            if let Some(m) = resolve(&path).filter(|m| m != module) {
+                deps.insert(m);
+            }
+        };
+        paths_after(&code, "crate::").into_iter().for_each(&mut add);
+        // `use crate::{a, b::c}` lists.
+        for (at, _) in code.match_indices("crate::{") {
+            let list = &code[at + 8..];
+            let list = &list[..list.find('}').unwrap_or(list.len())];
+            for item in list.split(',') {
+                let path: Vec<String> = item.trim().split("::").map(|s| s.trim().into()).collect();
+                add(path);
+            }
+        }
+        let parent = &module[..module.len() - 1];
+        for path in paths_after(&code, "super::") {
+            add([parent.to_vec(), path].concat());
+        }
+        graph.insert(module.clone(), deps);
+    }
+    graph
+}
+
+/// The strongly connected sets of more than one node.
+fn cycles(graph: &BTreeMap<Vec<String>, BTreeSet<Vec<String>>>) -> Vec<Vec<Vec<String>>> {
+    let reach = |from: &Vec<String>| {
+        let (mut seen, mut stack) = (BTreeSet::new(), vec![from.clone()]);
+        while let Some(n) = stack.pop() {
+            for m in graph.get(&n).into_iter().flatten() {
+                if seen.insert(m.clone()) {
+                    stack.push(m.clone());
+                }
+            }
+        }
+        seen
+    };
+    let reached: BTreeMap<_, _> = graph.keys().map(|n| (n.clone(), reach(n))).collect();
+    let mut out: Vec<Vec<Vec<String>>> = Vec::new();
+    for n in graph.keys() {
+        let set: Vec<Vec<String>> = graph
+            .keys()
+            .filter(|m| *m != n && reached[n].contains(*m) && reached[*m].contains(n))
+            .chain(std::iter::once(n))
+            .cloned()
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        if set.len() > 1 && !out.contains(&set) {
+            out.push(set);
+        }
+    }
+    out
+}
+
+#[test]
+fn no_import_cycle_between_stages_or_files_of_a_directory() {
+    let graph = module_graph();
+    assert!(graph.contains_key(&vec!["sim".to_string(), "room".to_string()]));
+    // Stages: the top-level modules.
+    let mut stages: BTreeMap<Vec<String>, BTreeSet<Vec<String>>> = BTreeMap::new();
+    for (m, deps) in &graph {
+        let entry = stages.entry(m[..1].to_vec()).or_default();
+        entry.extend(
+            deps.iter()
+                .map(|d| d[..1].to_vec())
+                .filter(|d| d[..] != m[..1]),
+        );
+    }
+    assert!(stages[&vec!["sim".to_string()]].contains(&vec!["rng".to_string()]));
+    assert_eq!(
+        cycles(&stages),
+        Vec::<Vec<Vec<String>>>::new(),
+        "between stages"
+    );
+    // Files of one directory.
+    let dirs: BTreeSet<Vec<String>> = graph.keys().map(|m| m[..m.len() - 1].to_vec()).collect();
+    for dir in dirs.iter().filter(|d| !d.is_empty()) {
+        let inside = |m: &Vec<String>| m.len() == dir.len() + 1 && m[..dir.len()] == dir[..];
+        let local: BTreeMap<_, BTreeSet<_>> = graph
+            .iter()
+            .filter(|(m, _)| inside(m))
+            .map(|(m, deps)| {
+                (
+                    m.clone(),
+                    deps.iter().filter(|d| inside(d)).cloned().collect(),
+                )
+            })
+            .collect();
+        assert_eq!(cycles(&local), Vec::<Vec<Vec<String>>>::new(), "in {dir:?}");
+    }
+}
+
+#[test]
+fn pytorch_parameter_names_are_spelled_in_model_net_alone() {
+    let mut files = Vec::new();
+    for dir in ["src", "kernels_tests"] {
+        rust_files(&root().join(dir), &mut files);
+    }
+    let names = [
+        "\"encoder.0",
+        "\"encoder.2",
+        "\"decoder.0",
+        "\"decoder.2",
+        "\"pointer.query",
+        "\"pointer.key",
+        "\"pointer.stay",
+        "\"layers.",
+        "self_attn.",
+        "type_embedding.weight",
+        "\"final_norm",
+        "}.norm1",
+        "}.linear1",
+    ];
+    for f in files
+        .iter()
+        .filter(|f| !f.ends_with("model/net.rs") && !f.ends_with("structure.rs"))
+    {
+        let text = std::fs::read_to_string(f).unwrap();
+        for name in names {
+            assert!(!text.contains(name), "{} spells `{name}`", f.display());
+        }
+    }
+}
