@@ -40,6 +40,38 @@ pub(crate) struct CachedPipeline {
     pub pipeline: wgpu::ComputePipeline,
     pub layout: wgpu::BindGroupLayout,
     pub label: String,
+    /// Bytes of the shader's uniform struct (binding 0), as naga lays it out: the size the
+    /// host's parameter struct must have.
+    pub uniform_size: u64,
+}
+
+impl Shader {
+    /// The size of the program's uniform struct at group 0, binding 0, by naga's layout rules
+    /// (what the host's `#[repr(C)]` twin must match), or why there is none.
+    pub fn uniform_size(&self) -> Result<u64, String> {
+        let module = naga::front::wgsl::parse_str(self.source)
+            .map_err(|e| format!("{}: {}", self.name, e.emit_to_string(self.source)))?;
+        let mut layouter = naga::proc::Layouter::default();
+        layouter
+            .update(module.to_ctx())
+            .map_err(|e| format!("{}: layout: {e}", self.name))?;
+        let binding0 = |b: &Option<naga::ResourceBinding>| {
+            b.as_ref().is_some_and(|b| b.group == 0 && b.binding == 0)
+        };
+        let uniforms: Vec<_> = module
+            .global_variables
+            .iter()
+            .filter(|(_, g)| g.space == naga::AddressSpace::Uniform && binding0(&g.binding))
+            .collect();
+        match uniforms[..] {
+            [(_, g)] => Ok(layouter[g.ty].size as u64),
+            _ => Err(format!(
+                "{}: {} uniforms at group 0, binding 0 (expected one)",
+                self.name,
+                uniforms.len()
+            )),
+        }
+    }
 }
 
 /// Pipelines and shader modules, keyed by shader name and entry point.
@@ -114,10 +146,15 @@ impl PipelineCache {
             compilation_options: wgpu::PipelineCompilationOptions::default(),
             cache: None,
         });
+        let uniform_size = kernel
+            .shader
+            .uniform_size()
+            .unwrap_or_else(|e| panic!("{label}: {e}"));
         let cached = Arc::new(CachedPipeline {
             pipeline,
             layout,
             label,
+            uniform_size,
         });
         self.pipelines
             .lock()

@@ -290,8 +290,18 @@ impl GpuContext {
             return;
         }
         let pipeline = self.pipelines.get(&self.device, kernel);
-        let align = self.limits.min_uniform_buffer_offset_alignment as usize;
         let bytes = bytemuck::bytes_of(params);
+        // The Rust twin of the shader's uniform struct is mirrored by hand: a field added on
+        // one side only would shift every later one.
+        assert_eq!(
+            bytes.len() as u64,
+            pipeline.uniform_size,
+            "{}: the host's parameters are {} bytes, the shader's uniform struct {}",
+            kernel.label(),
+            bytes.len(),
+            pipeline.uniform_size
+        );
+        let align = self.limits.min_uniform_buffer_offset_alignment as usize;
         {
             let mut rec = self.recording.lock().expect("recording lock");
             let offset = rec.uniforms.len().next_multiple_of(align);
