@@ -68,10 +68,21 @@ fn rows_fallback_match_reference() {
     }
 }
 
+/// Two source rows for one destination row are an error on every backend (the GPU's threads
+/// would race); indices past the end may repeat (their rows are dropped).
 #[test]
-fn scatter_rejects_repeated_indices() {
-    let dev = cpu();
-    let src = dev.upload(&[1.0; 4], &[2, 2]).unwrap();
-    let idx = dev.upload(&[1u32, 1], &[2]).unwrap();
-    assert!(dev.scatter_rows(&src, &idx, 3).is_err());
+fn scatter_rejects_repeated_indices_on_every_backend() {
+    for dev in std::iter::once(cpu()).chain(fallback()) {
+        let src = dev.upload(&[1.0; 6], &[3, 2]).unwrap();
+        let idx = dev.upload(&[1u32, 2, 1], &[3]).unwrap();
+        let err = dev.scatter_rows(&src, &idx, 3).unwrap_err().to_string();
+        assert!(
+            err.contains("index 1 appears twice"),
+            "{}: {err}",
+            dev.describe()
+        );
+        let idx = dev.upload(&[5u32, 0, 5], &[3]).unwrap();
+        let out = dev.scatter_rows(&src, &idx, 3).unwrap();
+        assert_eq!(dev.to_vec(&out).unwrap(), [1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+    }
 }

@@ -102,21 +102,21 @@ pub(crate) fn scatter(
         Device::Cpu(cpu) => {
             let (s, ix) = (host("scatter_rows", src)?, host("scatter_rows", idx)?);
             // Rows no index names are zeros by definition, so start from zeros.
+            check_distinct(ix, rows)?;
             let mut out = cpu.alloc::<f32>(rows * d);
             out.fill(0.0);
-            let mut seen = vec![false; rows];
             for (r, &t) in ix.iter().enumerate() {
                 let t = t as usize;
                 if t < rows {
-                    if std::mem::replace(&mut seen[t], true) {
-                        return Err(shape_err!("scatter_rows", "index {t} appears twice"));
-                    }
                     out[t * d..][..d].copy_from_slice(&s[r * d..][..d]);
                 }
             }
             Ok(cpu.tensor(vec![rows, d], out))
         }
         Device::Gpu(ctx) => {
+            // Two threads writing one row would race: the indices are read back and checked
+            // first (a synchronisation; scatter_rows is on no hot path).
+            check_distinct(&dev.to_vec(idx)?, rows)?;
             let out = Device::output_gpu(ctx, &[rows, d]);
             check_binding("scatter_rows", ctx, "destination", &out)?;
             let out_range = device_range("scatter_rows", &out)?;
@@ -152,6 +152,19 @@ pub fn gather_reference(src: &[f32], d: usize, idx: &[u32]) -> Vec<f64> {
             (0..d).map(move |c| if i < rows { src[i * d + c] as f64 } else { 0.0 })
         })
         .collect()
+}
+
+/// An error unless every index under `rows` appears at most once (indices at or past `rows`
+/// drop their source row and may repeat).
+fn check_distinct(idx: &[u32], rows: usize) -> Result<()> {
+    let mut seen = vec![false; rows];
+    for &t in idx {
+        let t = t as usize;
+        if t < rows && std::mem::replace(&mut seen[t], true) {
+            return Err(shape_err!("scatter_rows", "index {t} appears twice"));
+        }
+    }
+    Ok(())
 }
 
 pub fn scatter_reference(src: &[f32], d: usize, idx: &[u32], rows: usize) -> Vec<f64> {
