@@ -516,6 +516,25 @@ struct Params {
     _pad: u32,
 }
 
+/// One component as `shaders/gmm.wgsl` stores it: five vec4 (its header comment), where
+/// Sigma = L L^T, P = L^-1 and log_norm = ln weight - ln det L - 1.5 ln(2 pi).
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct GpuComponent {
+    weight: f32,
+    mean: [f32; 3],
+    /// p00, p10, p11, p20, p21, p22.
+    precision: [f32; 6],
+    log_norm: f32,
+    /// Nonzero once the component emptied.
+    empty: f32,
+    /// c00, c10, c11, c20, c21, c22.
+    covariance: [f32; 6],
+    _pad: [f32; 2],
+}
+
+const _: () = assert!(std::mem::size_of::<GpuComponent>() == 5 * 16);
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct SceneState {
@@ -561,11 +580,11 @@ fn fit_gpu(ctx: &GpuContext, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> 
             _pad: 0.0,
         })
         .collect();
-    let comps = vec![0f32; b * k * 20];
+    let comps = vec![<GpuComponent as bytemuck::Zeroable>::zeroed(); b * k];
     for (what, bytes) in [
         ("points", n * 16),
         ("responsibilities", n * k * 4),
-        ("components", b * k * 80),
+        ("components", b * k * std::mem::size_of::<GpuComponent>()),
     ] {
         if bytes as u64 > ctx.max_binding() {
             return Err(shape_err!(
@@ -620,16 +639,15 @@ fn fit_gpu(ctx: &GpuContext, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> 
     ctx.dispatch(&ESTEP, &params(1), &ranges, point_groups);
     ctx.dispatch(&LOGLIK, &params(1), &ranges, scene_groups);
     let states = read_states();
-    let comps: Vec<f32> = bytemuck::pod_collect_to_vec(&ctx.read(&ranges[3]));
+    let comps: Vec<GpuComponent> = bytemuck::pod_collect_to_vec(&ctx.read(&ranges[3]));
     let mut out = Mixtures::empty(b, k);
     out.resp = bytemuck::pod_collect_to_vec(&ctx.read(&ranges[4]));
     for s in 0..b {
         for j in 0..k {
-            let c = &comps[(s * k + j) * 20..][..20];
-            let mean = [c[1], c[2], c[3]].map(f64::from);
-            let cov = [c[12], c[13], c[14], c[15], c[16], c[17]].map(f64::from);
-            let empty = c[11] != 0.0 || j >= states[s].k as usize;
-            out.set(s, j, c[0] as f64, mean, cov, empty, centres[s]);
+            let c = &comps[s * k + j];
+            let empty = c.empty != 0.0 || j >= states[s].k as usize;
+            let (mean, cov) = (c.mean.map(f64::from), c.covariance.map(f64::from));
+            out.set(s, j, c.weight as f64, mean, cov, empty, centres[s]);
         }
         out.loglik[s] = states[s].final_ll as f64;
         out.iterations[s] = states[s].iterations;
