@@ -7,8 +7,11 @@ use crate::error::Result;
 use crate::model::{Transformer, Weights};
 use crate::plan::assign::assign_with_stay;
 use crate::plan::predict::side_tokens;
-use crate::tokens::{TokenBatch, TOKEN};
+use crate::tokens::{TokenBatch, FEATURES, TOKEN};
 use serde::Serialize;
+
+/// A state's log pi (SPEC section 5).
+const LOG_WEIGHT: usize = 9;
 
 /// Direct: both sides' real components in descending weight, paired in that order (the
 /// longer side's extra components stay).
@@ -17,7 +20,8 @@ pub fn direct(batch: &TokenBatch, e: usize) -> Vec<Option<usize>> {
         let mut idx: Vec<usize> = (0..n).filter(|&i| mask[e * n + i] == 1).collect();
         // Descending weight (log pi, slot 9), ties by index.
         idx.sort_by(|&a, &b| {
-            toks[(e * n + b) * TOKEN + 9].total_cmp(&toks[(e * n + a) * TOKEN + 9])
+            toks[(e * n + b) * TOKEN + LOG_WEIGHT]
+                .total_cmp(&toks[(e * n + a) * TOKEN + LOG_WEIGHT])
         });
         idx
     };
@@ -146,10 +150,10 @@ pub fn km_geometry(batch: &TokenBatch, e: usize, w: &GeometryCost) -> Vec<Option
         .flat_map(|a| {
             c.iter().map(move |b| {
                 let d = |s: usize| (a[s] - b[s]) as f64;
-                let rgb = (d(20).powi(2) + d(21).powi(2) + d(22).powi(2)).sqrt();
+                let rgb = (0..3).map(|c| d(FEATURES + c).powi(2)).sum::<f64>().sqrt();
                 let shape: f64 = (3..6).map(|s| d(s).abs()).sum();
                 // Slot 23 is ln(count) / 10.
-                w.rgb * rgb + w.shape * shape + w.count * (10.0 * d(23)).abs()
+                w.rgb * rgb + w.shape * shape + w.count * (10.0 * d(FEATURES + 3)).abs()
             })
         })
         .collect();

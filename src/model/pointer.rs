@@ -9,7 +9,7 @@ use crate::bridge::STATE;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, Kernel};
 use crate::shaders;
-use crate::tokens::TOKEN;
+use crate::tokens::{ANCHOR, TOKEN};
 use rayon::prelude::*;
 
 static POINTER: Kernel = Kernel {
@@ -125,9 +125,9 @@ pub fn pointer(
                     let own = (e * n + i) * TOKEN;
                     for c in 0..STATE {
                         let mut x0 =
-                            pr[nc] * an[own + 10 + c] + POINTER_RESIDUAL * dec[row * STATE + c];
+                            pr[nc] * an[own + ANCHOR + c] + POINTER_RESIDUAL * dec[row * STATE + c];
                         for j in 0..nc {
-                            x0 += pr[j] * an[(e * n + nq + j) * TOKEN + 10 + c];
+                            x0 += pr[j] * an[(e * n + nq + j) * TOKEN + ANCHOR + c];
                         }
                         o[c] = (alpha as f32) * xt[row * STATE + c]
                             + (beta as f32) * an[own + c]

@@ -12,8 +12,8 @@ use crate::sim::episode::{Episode, Stage};
 use crate::sim::frames::{stage_frames, StageFrames};
 use crate::tokens::OpennessAction;
 use crate::tokens::{
-    features, state, BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, FEATURES, PLACEMENT_POINTS,
-    POSITION_SCALE, TOKEN, TOKENS_VERSION,
+    features, state, BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, ANCHOR, FEATURES,
+    PLACEMENT_POINTS, POSITION_SCALE, TOKEN, TOKENS_VERSION,
 };
 use std::path::PathBuf;
 
@@ -487,7 +487,7 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
         for (j, g) in ep.sides[0].iter().enumerate() {
             let t = &mut batch.context[(e * nc + j) * TOKEN..][..TOKEN];
             t[..10].copy_from_slice(&goal[j]);
-            t[10..20].copy_from_slice(&goal[j]);
+            t[ANCHOR..FEATURES].copy_from_slice(&goal[j]);
             t[FEATURES..].copy_from_slice(&features(g.rgb, g.hard_count));
             batch.context_mask[e * nc + j] = 1;
             put(e, nq + j, g);
@@ -496,7 +496,7 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
             let u = state(g.weight, g.mean, &g.covariance, ep.centre, s_p);
             let t = &mut batch.query[(e * nq + i) * TOKEN..][..TOKEN];
             t[..10].copy_from_slice(&u);
-            t[10..20].copy_from_slice(&u);
+            t[ANCHOR..FEATURES].copy_from_slice(&u);
             t[FEATURES..].copy_from_slice(&features(g.rgb, g.hard_count));
             batch.query_mask[e * nq + i] = 1;
             put(e, i, g);

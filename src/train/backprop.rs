@@ -14,7 +14,7 @@ use crate::model::transformer::step_embedding;
 use crate::model::weights::Param;
 use crate::model::{ModelConfig, Weights};
 use crate::ops::{attention, elementwise::gelu_f32, linear, norm, rows, Activation};
-use crate::tokens::TOKEN;
+use crate::tokens::{ANCHOR, TOKEN};
 use std::collections::BTreeMap;
 
 /// One training batch: B scenes of Nq query and Nc context tokens (queries first), each at its
@@ -399,9 +399,9 @@ fn pointer_forward(
             pr.iter_mut().for_each(|v| *v /= total);
             let own = &b.anchors[(s * n + i) * TOKEN..][..TOKEN];
             for st in 0..STATE {
-                let mut x0 = pr[nc] * own[10 + st] + POINTER_RESIDUAL * dec[r * STATE + st];
+                let mut x0 = pr[nc] * own[ANCHOR + st] + POINTER_RESIDUAL * dec[r * STATE + st];
                 for j in 0..nc {
-                    x0 += pr[j] * b.anchors[(s * n + nq + j) * TOKEN + 10 + st];
+                    x0 += pr[j] * b.anchors[(s * n + nq + j) * TOKEN + ANCHOR + st];
                 }
                 out[r * STATE + st] = alpha * b.x_t[r * STATE + st] + beta * own[st] + g * x0;
             }

@@ -11,7 +11,7 @@ use crate::bridge::{Schedule, STATE};
 use crate::error::{Error, Result};
 use crate::model::{ModelConfig, Weights};
 use crate::rng::{key_of, normal, philox4x32_10};
-use crate::tokens::{anchors, assemble, TokenDataset, TOKEN};
+use crate::tokens::{anchors, assemble, TokenDataset, ANCHOR, TOKEN};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -127,7 +127,7 @@ fn batch(
                 for s in 0..3 {
                     let z = sigma as f32 * normal([i as u32, s as u32, which, 20 + stream], key);
                     tok[s] += z;
-                    tok[10 + s] += z;
+                    tok[ANCHOR + s] += z;
                 }
             }
         }
