@@ -6,7 +6,7 @@ use crate::backend::Device;
 use crate::error::Result;
 use crate::model::{Transformer, Weights};
 use crate::plan::assign::assign_with_stay;
-use crate::plan::predict::side_tokens;
+use crate::plan::predict::{real_rows, side_tokens};
 use crate::tokens::{TokenBatch, FEATURES, TOKEN};
 use serde::Serialize;
 
@@ -60,14 +60,13 @@ impl Embeddings {
 
     /// The real tokens' embeddings of episode `e` on one side (0 goal, 1 shuffled).
     fn side(&self, batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
-        let (n, emb, mask) = if side == 0 {
-            (batch.context_tokens, &self.context, &batch.context_mask)
+        let emb = if side == 0 {
+            &self.context
         } else {
-            (batch.query_tokens, &self.query, &batch.query_mask)
+            &self.query
         };
-        (0..n)
-            .filter(|&i| mask[e * n + i] == 1)
-            .map(|i| &emb[(e * n + i) * self.d..][..self.d])
+        real_rows(batch, e, side)
+            .map(|r| &emb[r * self.d..][..self.d])
             .collect()
     }
 }

@@ -16,17 +16,26 @@ use crate::tokens::{gaussian_of, TokenBatch, ANCHOR, STATE, TOKEN};
 /// prediction is the share that do).
 const AGREE_RADIUS: f64 = 0.1;
 
-/// The real (unpadded) tokens of episode `e` on one side: 0 the goal side (context), 1 the
-/// shuffled side (query).
-pub fn side_tokens(batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
-    let (n, toks, mask) = if side == 0 {
-        (batch.context_tokens, &batch.context, &batch.context_mask)
+/// The rows (in the side's `[E*N]` tokens) of episode `e`'s real (unpadded) tokens on one
+/// side: 0 the goal side (context), 1 the shuffled side (query).
+pub fn real_rows(batch: &TokenBatch, e: usize, side: usize) -> impl Iterator<Item = usize> + '_ {
+    let (n, mask) = if side == 0 {
+        (batch.context_tokens, &batch.context_mask)
     } else {
-        (batch.query_tokens, &batch.query, &batch.query_mask)
+        (batch.query_tokens, &batch.query_mask)
     };
-    (0..n)
-        .filter(|&i| mask[e * n + i] == 1)
-        .map(|i| &toks[(e * n + i) * TOKEN..][..TOKEN])
+    (e * n..(e + 1) * n).filter(move |&r| mask[r] == 1)
+}
+
+/// The real tokens of episode `e` on one side (see [`real_rows`]).
+pub fn side_tokens(batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
+    let toks = if side == 0 {
+        &batch.context
+    } else {
+        &batch.query
+    };
+    real_rows(batch, e, side)
+        .map(|r| &toks[r * TOKEN..][..TOKEN])
         .collect()
 }
 
