@@ -61,6 +61,8 @@ fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
         )
     };
     let norm = |x: &[f64], l: &Norm<&Param>| {
+        // The backends' epsilon is the f32 nearest 1e-5 (PyTorch keeps 1e-5 in f64; the
+        // difference, 2.5e-13, is far below the tolerance).
         norm::reference(&f32s(x), &l.weight.data, &l.bias.data, d, LN_EPS as f64)
     };
     let mlp = |x: &[f64], m: &Mlp<&Param>, rows: usize| {
@@ -436,7 +438,7 @@ fn model_gradients(decoder: Decoder, objective: Objective) {
         contexts: nc,
         tokens: assemble_on_host(&w.config, &b.x_big_t(), &b.query, &b.context, [2, nq, nc]),
         x_t: b.x_big_t(),
-        anchors: anchors(&w.config.token_mask, &b.query, &b.context, nq, nc),
+        anchors: anchors(&w.config.token_mask, &b.query, &b.context, [2, nq, nc]),
         mask: (0..2)
             .flat_map(|e| {
                 b.query_mask[e * nq..][..nq]

@@ -49,36 +49,58 @@ fn module_of(src: &Path, file: &Path) -> Option<Vec<String>> {
     (!bin && parts != ["lib"] && !parts.is_empty()).then_some(parts)
 }
 
-/// Identifiers after `prefix` joined by `::`, for every occurrence in `text`.
+/// Every path named after `prefix` (`crate::`, `super::`, `pub use `) in `text`, with
+/// `{a, b::{c, d}}` lists expanded.
 fn paths_after(text: &str, prefix: &str) -> Vec<Vec<String>> {
     let ident = |c: char| c.is_ascii_alphanumeric() || c == '_';
     let mut out = Vec::new();
     for (at, _) in text.match_indices(prefix) {
-        if text[..at].ends_with(ident) {
-            continue;
-        }
-        let mut rest = &text[at + prefix.len()..];
-        let mut path = Vec::new();
-        loop {
-            let end = rest.find(|c: char| !ident(c)).unwrap_or(rest.len());
-            if end == 0
-                || !rest[..1]
-                    .chars()
-                    .all(|c| c.is_ascii_lowercase() || c == '_')
-            {
-                break;
-            }
-            path.push(rest[..end].to_string());
-            match rest[end..].strip_prefix("::") {
-                Some(r) => rest = r,
-                None => break,
-            }
-        }
-        if !path.is_empty() {
-            out.push(path);
+        if !text[..at].ends_with(ident) {
+            use_tree(&text[at + prefix.len()..], &[], &mut out);
         }
     }
     out
+}
+
+/// Reads one use tree at the start of `s` below `base` into `out`; returns the bytes read.
+fn use_tree(s: &str, base: &[String], out: &mut Vec<Vec<String>>) -> usize {
+    let ident = |c: char| c.is_ascii_alphanumeric() || c == '_';
+    let skip = |i: usize| i + s[i..].len() - s[i..].trim_start().len();
+    let mut path = base.to_vec();
+    let mut i = skip(0);
+    loop {
+        if s[i..].starts_with('{') {
+            i += 1;
+            loop {
+                i = skip(i);
+                if s[i..].starts_with('}') {
+                    return i + 1;
+                }
+                let read = use_tree(&s[i..], &path, out);
+                if read == 0 {
+                    return i;
+                }
+                i = skip(i + read);
+                if s[i..].starts_with(',') {
+                    i += 1;
+                }
+            }
+        }
+        let end = s[i..].find(|c: char| !ident(c)).unwrap_or(s.len() - i);
+        if end == 0 {
+            break;
+        }
+        path.push(s[i..i + end].to_string());
+        i += end;
+        match s[i..].strip_prefix("::") {
+            Some(_) => i += 2,
+            None => break,
+        }
+    }
+    if path.len() > base.len() {
+        out.push(path);
+    }
+    i
 }
 
 /// Each library module's dependencies on other modules (by `crate::` and `super::` paths,
@@ -97,10 +119,17 @@ fn module_graph() -> BTreeMap<Vec<String>, BTreeSet<Vec<String>>> {
             .map(|k| path[..k].to_vec())
             .find(|m| texts.contains_key(m))
     };
+    // `pub use backend::{BackendKind, Device};` in lib.rs: Device -> backend.
+    let lib = std::fs::read_to_string(src.join("lib.rs")).unwrap();
+    let root_exports: BTreeMap<String, Vec<String>> = paths_after(&lib, "pub use ")
+        .into_iter()
+        .filter(|p| p.len() > 1)
+        .map(|p| (p[p.len() - 1].clone(), p[..p.len() - 1].to_vec()))
+        .collect();
     let mut graph = BTreeMap::new();
     for (module, text) in &texts {
         let code: String = text
-            .split("#[cfg(test)]")
+            .split("#[cfg(test)]\nmod tests")
             .next()
             .unwrap()
             .lines()
@@ -113,14 +142,11 @@ fn module_graph() -> BTreeMap<Vec<String>, BTreeSet<Vec<String>>> {
                 deps.insert(m);
             }
         };
-        paths_after(&code, "crate::").into_iter().for_each(&mut add);
-        // `use crate::{a, b::c}` lists.
-        for (at, _) in code.match_indices("crate::{") {
-            let list = &code[at + 8..];
-            let list = &list[..list.find('}').unwrap_or(list.len())];
-            for item in list.split(',') {
-                let path: Vec<String> = item.trim().split("::").map(|s| s.trim().into()).collect();
-                add(path);
+        for path in paths_after(&code, "crate::") {
+            // A name the crate root re-exports stands for its module.
+            match root_exports.get(&path[0]) {
+                Some(module) => add([module.clone(), path[1..].to_vec()].concat()),
+                None => add(path),
             }
         }
         let parent = &module[..module.len() - 1];
@@ -231,4 +257,22 @@ fn pytorch_parameter_names_are_spelled_in_model_net_alone() {
             assert!(!text.contains(name), "{} spells `{name}`", f.display());
         }
     }
+}
+
+#[test]
+fn use_trees_expand_nested_lists() {
+    let text = "use crate::{a::{b, c::D}, e};\nlet x = crate::f::G::new();\nuse super::{h, i::J};";
+    let got = paths_after(text, "crate::");
+    let want = [
+        vec!["a", "b"],
+        vec!["a", "c", "D"],
+        vec!["e"],
+        vec!["f", "G", "new"],
+    ];
+    let want: Vec<Vec<String>> = want
+        .iter()
+        .map(|p| p.iter().map(|s| s.to_string()).collect())
+        .collect();
+    assert_eq!(got, want);
+    assert_eq!(paths_after(text, "super::").len(), 2);
 }

@@ -1,5 +1,5 @@
 // Noise of the bridge sampler (SPEC section 7), prepended to the kernels that draw it; the same
-// functions as src/bridge/random.rs.
+// functions as src/rng.rs.
 //
 // Philox4x32-10 (Salmon et al., Random123): its u32 stream is bit-identical on every backend.
 // WGSL has no 64-bit integers, so the 32x32 -> 64 multiply is built from 16-bit halves.

@@ -1,6 +1,6 @@
 //! Splitting a tensor's rows into chunks that fit one storage binding at aligned offsets.
 
-/// See [`GpuContext::row_chunks`].
+/// See [`super::GpuContext::row_chunks`].
 pub fn row_chunks(
     rows: usize,
     row_bytes: &[u64],

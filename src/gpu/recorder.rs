@@ -58,13 +58,11 @@ impl GpuContext {
             "{}: wrong number of buffers",
             kernel.label()
         );
-        if groups.contains(&0) {
-            return;
-        }
         let pipeline = self.pipelines.get(&self.device, kernel);
         let bytes = bytemuck::bytes_of(params);
         // The Rust twin of the shader's uniform struct is mirrored by hand: a field added on
-        // one side only would shift every later one.
+        // one side only changes the size (a swap of two fields of one size would not: the
+        // check is of sizes).
         assert_eq!(
             bytes.len() as u64,
             pipeline.uniform_size,
@@ -73,6 +71,9 @@ impl GpuContext {
             bytes.len(),
             pipeline.uniform_size
         );
+        if groups.contains(&0) {
+            return;
+        }
         let align = self.limits.min_uniform_buffer_offset_alignment as usize;
         {
             let mut rec = self.recording.lock().expect("recording lock");

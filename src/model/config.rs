@@ -114,6 +114,11 @@ impl ModelConfig {
                 self.d, self.heads
             ));
         }
+        if let Some(v) = self.token_mask.iter().find(|&&v| v > 1) {
+            return bad(format!(
+                "token_mask holds {v}: each slot is 0 (zeroed) or 1 (kept)"
+            ));
+        }
         if self.token_mask.len() != TOKEN {
             return bad(format!(
                 "token_mask has {} slots, tokens have {TOKEN}",

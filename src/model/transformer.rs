@@ -164,8 +164,7 @@ impl Transformer {
             &self.config.token_mask,
             &batch.query,
             &batch.context,
-            nq,
-            nc,
+            [episodes, nq, nc],
         );
         Ok(Scenes {
             episodes,

@@ -101,8 +101,8 @@ pub(crate) fn scatter(
     match dev {
         Device::Cpu(cpu) => {
             let (s, ix) = (host("scatter_rows", src)?, host("scatter_rows", idx)?);
-            // Rows no index names are zeros by definition, so start from zeros.
             check_distinct(ix, rows)?;
+            // Rows no index names are zeros by definition, so start from zeros.
             let mut out = cpu.alloc::<f32>(rows * d);
             out.fill(0.0);
             for (r, &t) in ix.iter().enumerate() {

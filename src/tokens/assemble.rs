@@ -120,11 +120,10 @@ pub fn assemble(
     }
 }
 
-/// The pointer decoder's anchors `[B, Nq + Nc, 24]` of `B` episodes' tokens: a query token's
-/// slots 0..10 as they are (x_T), every other slot with the token mask `keep` applied (1
-/// keeps a slot).
-pub fn anchors(keep: &[u8], query: &[f32], context: &[f32], nq: usize, nc: usize) -> Vec<f32> {
-    let b_n = query.len() / (nq * TOKEN).max(1);
+/// The pointer decoder's anchors `[B, Nq + Nc, 24]` of `B` episodes' tokens (query
+/// `[B, Nq, 24]`, context `[B, Nc, 24]`): a query token's slots 0..10 as they are (x_T), every
+/// other slot with the token mask `keep` applied (1 keeps a slot).
+pub fn anchors(keep: &[u8], query: &[f32], context: &[f32], [b_n, nq, nc]: [usize; 3]) -> Vec<f32> {
     let mut out = Vec::with_capacity(b_n * (nq + nc) * TOKEN);
     for s in 0..b_n {
         let tokens = query[s * nq * TOKEN..][..nq * TOKEN]

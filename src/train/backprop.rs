@@ -103,7 +103,6 @@ fn add(a: &mut [f32], b: &[f32]) {
 impl Linear<&Param> {
     /// Accumulates this layer's weight and bias gradients into `grad` and returns dx, for
     /// y = act(x W^T + b) with pre-activation z (empty without an activation).
-    #[allow(clippy::too_many_arguments)] // the linear layer's operands, named as in its backward
     fn backward(
         &self,
         grad: &mut Linear<Vec<f32>>,
@@ -445,7 +444,7 @@ fn pointer_backward(
             for st in 0..STATE {
                 ddec[r * STATE + st] = POINTER_RESIDUAL * dx0[st];
             }
-            let anchor = |k: usize| &b.anchors[(s * n + k) * TOKEN + 10..][..STATE];
+            let anchor = |k: usize| &b.anchors[(s * n + k) * TOKEN + ANCHOR..][..STATE];
             let dp: Vec<f32> = (0..width)
                 .map(|j| {
                     let a = if j < nc { anchor(nq + j) } else { anchor(i) };

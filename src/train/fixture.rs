@@ -3,7 +3,10 @@
 //! comes from perception on the simulated rooms).
 
 use crate::rng::{key_of, normal, philox4x32_10, uniform01};
-use crate::tokens::{BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, ANCHOR, FEATURES, TOKEN};
+use crate::tokens::{
+    BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, ANCHOR, FEATURES, POSITION_SCALE, STATE,
+    TOKEN,
+};
 
 /// `episodes` scenes of 3..=`max_objects` objects each. Every object has a goal-side component
 /// (context token) and a shuffled-side one (query token) with the same colour and size; 1 to 5
@@ -22,7 +25,7 @@ pub fn synthetic_dataset(seed: u64, episodes: usize, max_objects: usize) -> Toke
         context_mask: vec![0; episodes * nc],
         meta: Some(BatchMeta {
             version: 1,
-            position_scale: 2.0,
+            position_scale: POSITION_SCALE,
             episodes: (0..episodes)
                 .map(|e| EpisodeMeta {
                     id: format!("synthetic-{e}"),
@@ -78,14 +81,14 @@ pub fn synthetic_dataset(seed: u64, episodes: usize, max_objects: usize) -> Toke
                 ])
             };
             let c = &mut batch.context[(e * nc + j) * TOKEN..][..TOKEN];
-            c[..10].copy_from_slice(&goal);
+            c[..STATE].copy_from_slice(&goal);
             c[ANCHOR..FEATURES].copy_from_slice(&goal);
-            c[20..].copy_from_slice(&features);
+            c[FEATURES..].copy_from_slice(&features);
             batch.context_mask[e * nc + j] = 1;
             let q = &mut batch.query[(e * nq + qi) * TOKEN..][..TOKEN];
-            q[..10].copy_from_slice(&shuffled);
+            q[..STATE].copy_from_slice(&shuffled);
             q[ANCHOR..FEATURES].copy_from_slice(&shuffled);
-            q[20..].copy_from_slice(&features);
+            q[FEATURES..].copy_from_slice(&features);
             batch.query_mask[e * nq + qi] = 1;
             target[(e * nq + qi) * 10..][..10].copy_from_slice(&goal);
             pair[e * nq + qi] = j as i32;

@@ -178,7 +178,12 @@ fn batch(
         }
     }
     let tokens = assemble_on_host(&w.config, &x_t, &query, &context, [episodes.len(), nq, nc]);
-    let anchors = anchors(&w.config.token_mask, &query, &context, nq, nc);
+    let anchors = anchors(
+        &w.config.token_mask,
+        &query,
+        &context,
+        [episodes.len(), nq, nc],
+    );
     let tb = TrainBatch {
         scenes: episodes.len(),
         queries: nq,
