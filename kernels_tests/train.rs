@@ -5,7 +5,7 @@
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::model::{sample_batch, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::train::fixture::synthetic_dataset;
-use unshuffle::train::{train, RunFiles, TrainConfig};
+use unshuffle::train::{train, RunFiles, Start, TrainConfig};
 use unshuffle::Device;
 
 fn config(d: usize, layers: usize) -> ModelConfig {
@@ -18,7 +18,9 @@ fn config(d: usize, layers: usize) -> ModelConfig {
 }
 
 fn temp(name: &str) -> std::path::PathBuf {
-    std::env::temp_dir().join(format!("unshuffle-train-{name}-{}", std::process::id()))
+    let dir = std::env::temp_dir().join(format!("unshuffle-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
 }
 
 #[test]
@@ -41,7 +43,7 @@ fn training_resumes_bit_for_bit() {
         &val,
         &cfg,
         &straight,
-        false,
+        Start::New,
         &mut |_, _| {},
     )
     .unwrap();
@@ -55,11 +57,52 @@ fn training_resumes_bit_for_bit() {
             ..cfg.clone()
         },
         &resumed,
-        false,
+        Start::New,
         &mut |_, _| {},
     )
     .unwrap();
-    train(w0, &data, &val, &cfg, &resumed, true, &mut |_, _| {}).unwrap();
+    // A new run over these files is refused; so is resuming them with another seed.
+    let err = train(
+        w0.clone(),
+        &data,
+        &val,
+        &cfg,
+        &resumed,
+        Start::New,
+        &mut |_, _| {},
+    );
+    assert!(err.unwrap_err().to_string().contains("already holds a run"));
+    let other_seed = TrainConfig {
+        seed: 9,
+        ..cfg.clone()
+    };
+    let err = train(
+        w0.clone(),
+        &data,
+        &val,
+        &other_seed,
+        &resumed,
+        Start::Resume,
+        &mut |_, _| {},
+    );
+    let err = err.unwrap_err().to_string();
+    assert!(err.contains("seed: 0 in the checkpoint, 9 now"), "{err}");
+    // A kill after the weights file of a later step was written but before its checkpoint:
+    // the weights file is ahead of the checkpoint, and the resume continues from the latter.
+    Weights::init(config(32, 1), 99)
+        .unwrap()
+        .save(&resumed.weights)
+        .unwrap();
+    train(
+        w0,
+        &data,
+        &val,
+        &cfg,
+        &resumed,
+        Start::Resume,
+        &mut |_, _| {},
+    )
+    .unwrap();
     assert_eq!(
         Weights::load(&straight.weights).unwrap(),
         Weights::load(&resumed.weights).unwrap(),
@@ -143,7 +186,7 @@ fn learn(decoder: Decoder, steps: u64) -> (f64, f64, f64, f64, f64) {
         &val,
         &cfg,
         &files,
-        false,
+        Start::New,
         &mut |_, _| {},
     )
     .unwrap();

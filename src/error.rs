@@ -39,6 +39,13 @@ pub enum Error {
         msg: String,
     },
 
+    /// An output another run is writing (its lock is held).
+    #[error("{path}: {msg}")]
+    Busy {
+        path: std::path::PathBuf,
+        msg: String,
+    },
+
     /// A tensor of one device handed to an op of another.
     #[error("{op}: tensor lives on `{found}` but the op runs on `{expected}`")]
     WrongDevice {

@@ -3,6 +3,7 @@
 
 use super::{progress, CliResult};
 use std::path::PathBuf;
+use unshuffle::io::OutputLock;
 use unshuffle::sim::episode::{
     Episode, Intrinsics, Observation, PoseNoise, Split, Stage, EPISODES_PER_LAYOUT,
 };
@@ -54,6 +55,10 @@ pub fn gen(a: GenArgs) -> CliResult {
         ))
         .into());
     }
+    if a.episodes == Some(0) {
+        return Err(Error::InvalidConfig("--episodes 0: nothing to generate".into()).into());
+    }
+    let _lock = OutputLock::directory(&a.out)?;
     let observation = Observation {
         frames_per_stage: a.frames_per_stage,
         pose_noise: a.pose_noise.unwrap_or_default(),

@@ -5,10 +5,10 @@ use super::{progress, CliResult};
 use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
-use unshuffle::io::npy;
+use unshuffle::io::{npy, OutputLock};
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::tokens::{TokenBatch, TokenDataset, TOKEN};
-use unshuffle::train::{train, RunFiles, TrainConfig};
+use unshuffle::train::{train, RunFiles, Start, TrainConfig};
 use unshuffle::Device;
 
 #[derive(clap::Args)]
@@ -91,6 +91,7 @@ pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
         chains: a.chains,
         seed: a.seed,
     };
+    let _lock = OutputLock::directory(&a.out)?;
     let bar = progress(batch.episodes as u64, "episodes");
     let t0 = std::time::Instant::now();
     let result = model::sample_batch(dev, &model, &batch, config, 0, &mut |done| {
@@ -101,9 +102,17 @@ pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
     npy::write(&out.join("x0.npy"), &[b, c, nq, STATE], &result.x0)?;
     npy::write(&out.join("x0_mean.npy"), &[b, nq, STATE], &result.mean)?;
     npy::write(&out.join("spread.npy"), &[b, nq], &result.spread)?;
-    if let Some(p) = &result.assignment {
-        let shape = [b, nq, batch.context_tokens + 1];
-        npy::write(&out.join("assign.npy"), &shape, p)?;
+    let assign = out.join("assign.npy");
+    match &result.assignment {
+        Some(p) => npy::write(&assign, &[b, nq, batch.context_tokens + 1], p)?,
+        // A previous run's assignment (another decoder) must not stay beside these states.
+        None if assign.exists() => {
+            std::fs::remove_file(&assign).map_err(|source| unshuffle::Error::Io {
+                path: assign.clone(),
+                source,
+            })?
+        }
+        None => {}
     }
     let secs = t0.elapsed().as_secs_f64();
     eprintln!(
@@ -148,9 +157,13 @@ pub struct TrainArgs {
     /// .loss.png) go beside it.
     #[arg(long)]
     out: PathBuf,
-    /// Continue the run in --out from its last checkpoint, bit for bit.
-    #[arg(long)]
+    /// Continue the run in --out from its last checkpoint, bit for bit (refused when the
+    /// checkpoint's model, seed, batch, lr, augmentation or data differ from these).
+    #[arg(long, conflicts_with = "force")]
     resume: bool,
+    /// Start a new run over the files of an existing one in --out (refused without it).
+    #[arg(long)]
+    force: bool,
     /// The coordinate-only ablation: anchors and features keep only the 3 mean
     /// coordinates (the token mask, recorded in the weights' metadata).
     #[arg(long)]
@@ -194,7 +207,13 @@ pub fn train_model(a: TrainArgs) -> CliResult {
         &val,
         &cfg,
         &files,
-        a.resume,
+        if a.resume {
+            Start::Resume
+        } else if a.force {
+            Start::Overwrite
+        } else {
+            Start::New
+        },
         &mut |step, loss| {
             bar.set_position(step);
             bar.set_message(format!("loss {loss:.4}"));

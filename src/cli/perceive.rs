@@ -3,7 +3,7 @@
 
 use super::{progress, CliResult};
 use std::path::{Path, PathBuf};
-use unshuffle::io::npy;
+use unshuffle::io::{npy, OutputLock};
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
 use unshuffle::perception::pipeline::{perceive, tokens, Record, Settings};
@@ -97,6 +97,7 @@ pub struct PerceiveArgs {
 }
 
 pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
+    let _lock = OutputLock::directory(&a.out)?;
     let mut dirs = Episode::list(&a.episodes)?;
     dirs.truncate(a.limit.unwrap_or(usize::MAX));
     let bar = progress(dirs.len() as u64, "episodes");

@@ -31,7 +31,33 @@ where
     })?;
     let file = npyz::NpyFile::new(&bytes[..])
         .map_err(|e| format(path, format!("not a valid .npy file: {e}")))?;
-    let shape: Vec<usize> = file.shape().iter().map(|&d| d as usize).collect();
+    let shape: Vec<usize> = file
+        .shape()
+        .iter()
+        .map(|&d| usize::try_from(d))
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| {
+            format(
+                path,
+                format!("shape {:?} does not fit memory", file.shape()),
+            )
+        })?;
+    // The header's shape is checked against the bytes present before anything is allocated
+    // (npyz would multiply it out with wrapping arithmetic).
+    let elements = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+    let size = std::mem::size_of::<T>();
+    match elements.and_then(|n| n.checked_mul(size)) {
+        Some(need) if need <= bytes.len() => {}
+        _ => {
+            return Err(format(
+                path,
+                format!(
+                    "shape {shape:?} needs more than the file's {} bytes",
+                    bytes.len()
+                ),
+            ))
+        }
+    }
     if shape.len() != rank {
         return Err(format(
             path,
@@ -58,6 +84,12 @@ where
     let data = file
         .into_vec::<T>()
         .map_err(|e| format(path, format!("cannot read the elements: {e}")))?;
+    if Some(data.len()) != elements {
+        return Err(format(
+            path,
+            format!("{} elements for shape {shape:?}", data.len()),
+        ));
+    }
     Ok(Array { shape, data })
 }
 

@@ -80,9 +80,16 @@ impl Weights {
             path: path.to_path_buf(),
             source,
         })?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)
+        Self::from_safetensors(path, &bytes, "")
+    }
+
+    /// The weights held in a safetensors file's bytes under `prefix` (`""` for a weights file;
+    /// a training checkpoint keeps them under `w.` beside the optimiser's state), with every
+    /// check of [`Weights::load`]; `path` names the file in errors.
+    pub fn from_safetensors(path: &Path, bytes: &[u8], prefix: &str) -> Result<Self> {
+        let st = safetensors::SafeTensors::deserialize(bytes)
             .map_err(|e| format(path, format!("not a valid safetensors file: {e}")))?;
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
             .map_err(|e| format(path, format!("unreadable header: {e}")))?;
         let config_json = meta
             .metadata()
@@ -97,9 +104,12 @@ impl Weights {
         let layout = Net::layout(&config);
         let mut params = BTreeMap::new();
         for Spec { name, shape, .. } in layout.params() {
-            let view = st
-                .tensor(name)
-                .map_err(|_| format(path, format!("missing tensor `{name}` (shape {shape:?})")))?;
+            let view = st.tensor(&format!("{prefix}{name}")).map_err(|_| {
+                format(
+                    path,
+                    format!("missing tensor `{prefix}{name}` (shape {shape:?})"),
+                )
+            })?;
             if view.dtype() != safetensors::Dtype::F32 {
                 return Err(format(
                     path,
@@ -131,6 +141,7 @@ impl Weights {
         let unexpected: Vec<&str> = st
             .names()
             .into_iter()
+            .filter_map(|n| n.strip_prefix(prefix))
             .filter(|n| !params.contains_key(*n))
             .collect();
         if !unexpected.is_empty() {
@@ -144,8 +155,20 @@ impl Weights {
 
     /// Writes the weights atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<()> {
-        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = self
-            .params
+        let meta = HashMap::from([("config".to_string(), self.config_json())]);
+        let bytes = safetensors::serialize(self.views(""), Some(meta))
+            .map_err(|e| format(path, format!("cannot encode: {e}")))?;
+        crate::io::write_atomic(path, &bytes)
+    }
+
+    /// The config as `__metadata__["config"]` holds it.
+    pub fn config_json(&self) -> String {
+        serde_json::to_string(&self.config).expect("config serialises")
+    }
+
+    /// Every tensor as a safetensors view named `{prefix}{name}`.
+    pub fn views(&self, prefix: &str) -> Vec<(String, safetensors::tensor::TensorView<'_>)> {
+        self.params
             .iter()
             .map(|(name, p)| {
                 let view = safetensors::tensor::TensorView::new(
@@ -154,16 +177,9 @@ impl Weights {
                     bytemuck::cast_slice(&p.data),
                 )
                 .expect("shape matches data");
-                (name.clone(), view)
+                (format!("{prefix}{name}"), view)
             })
-            .collect();
-        let meta = HashMap::from([(
-            "config".to_string(),
-            serde_json::to_string(&self.config).expect("config serialises"),
-        )]);
-        let bytes = safetensors::serialize(views, Some(meta))
-            .map_err(|e| format(path, format!("cannot encode: {e}")))?;
-        crate::io::write_atomic(path, &bytes)
+            .collect()
     }
 }
 

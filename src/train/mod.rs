@@ -7,4 +7,4 @@ pub mod plot;
 pub mod trainer;
 
 pub use backprop::{loss, loss_and_grads, Grads, TrainBatch};
-pub use trainer::{train, validate, RunFiles, TrainConfig, TrainReport};
+pub use trainer::{train, validate, RunFiles, Start, TrainConfig, TrainReport};

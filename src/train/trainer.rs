@@ -262,9 +262,41 @@ pub fn validate(w: &Weights, val: &TokenDataset, cfg: &TrainConfig) -> Result<(f
     Ok((loss / parts, zero / parts))
 }
 
-fn save_optimizer(path: &Path, adam: &Adam, step: u64, cfg: &TrainConfig) -> Result<()> {
-    let mut views = Vec::new();
-    for (prefix, map) in [("m", &adam.m), ("v", &adam.v)] {
+/// What a run's checkpoint (`W.opt.safetensors`) holds: the step, the optimiser's state, the
+/// weights of that step (`w.` tensors) and what the run was started with. It is written last
+/// of a checkpoint's files and in one rename, so it is the commit point: whatever a kill
+/// leaves, the checkpoint file is whole and consistent with itself.
+struct Checkpoint {
+    step: u64,
+    adam: Adam,
+    weights: Weights,
+    train: TrainConfig,
+    /// [`fingerprint`] of the training set.
+    data: u64,
+}
+
+/// FNV-1a over a token set's tokens and masks: tells a resume that its data changed.
+fn fingerprint(data: &TokenDataset) -> u64 {
+    let b = &data.batch;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let bytes = [
+        bytemuck::cast_slice::<f32, u8>(&b.query),
+        bytemuck::cast_slice(&b.context),
+        &b.query_mask,
+        &b.context_mask,
+        bytemuck::cast_slice(&data.target),
+    ];
+    for chunk in bytes {
+        for &x in chunk {
+            h = (h ^ x as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    h
+}
+
+fn save_checkpoint(path: &Path, c: &Checkpoint) -> Result<()> {
+    let mut views = c.weights.views("w.");
+    for (prefix, map) in [("m", &c.adam.m), ("v", &c.adam.v)] {
         for (name, data) in map {
             let view = safetensors::tensor::TensorView::new(
                 safetensors::Dtype::F32,
@@ -276,12 +308,14 @@ fn save_optimizer(path: &Path, adam: &Adam, step: u64, cfg: &TrainConfig) -> Res
         }
     }
     let meta = HashMap::from([
-        ("step".to_string(), step.to_string()),
-        ("adam_t".to_string(), adam.t.to_string()),
+        ("step".to_string(), c.step.to_string()),
+        ("adam_t".to_string(), c.adam.t.to_string()),
         (
             "train".to_string(),
-            serde_json::to_string(cfg).expect("config serialises"),
+            serde_json::to_string(&c.train).expect("config serialises"),
         ),
+        ("config".to_string(), c.weights.config_json()),
+        ("data".to_string(), c.data.to_string()),
     ]);
     let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| Error::Format {
         path: path.into(),
@@ -290,7 +324,7 @@ fn save_optimizer(path: &Path, adam: &Adam, step: u64, cfg: &TrainConfig) -> Res
     crate::io::write_atomic(path, &bytes)
 }
 
-fn load_optimizer(path: &Path, lr: f64) -> Result<(Adam, u64)> {
+fn load_checkpoint(path: &Path, lr: f64) -> Result<Checkpoint> {
     let bad = |msg: String| Error::Format {
         path: path.into(),
         msg,
@@ -303,31 +337,102 @@ fn load_optimizer(path: &Path, lr: f64) -> Result<(Adam, u64)> {
         .map_err(|e| bad(format!("not a checkpoint: {e}")))?;
     let (_, meta) =
         safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
-    let get = |k: &str| {
-        meta.metadata()
-            .as_ref()
-            .and_then(|m| m.get(k))
-            .and_then(|v| v.parse::<u64>().ok())
+    let text = |k: &str| meta.metadata().as_ref().and_then(|m| m.get(k)).cloned();
+    let number = |k: &str| {
+        text(k).and_then(|v| v.parse::<u64>().ok()).ok_or_else(|| {
+            bad(format!(
+                "no `{k}` in the metadata (a checkpoint of an older build?)"
+            ))
+        })
     };
-    let (step, t) = (
-        get("step").ok_or_else(|| bad("no step in metadata".into()))?,
-        get("adam_t").unwrap_or(0),
-    );
+    let (step, t, data) = (number("step")?, number("adam_t")?, number("data")?);
+    let train: TrainConfig = serde_json::from_str(&text("train").unwrap_or_default())
+        .map_err(|e| bad(format!("training config: {e}")))?;
+    let weights = Weights::from_safetensors(path, &bytes, "w.")?;
     let mut adam = Adam::new(lr);
     adam.t = t;
     for (name, view) in st.tensors() {
-        let data: Vec<f32> = view
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
+        let data = || -> Vec<f32> { bytemuck::pod_collect_to_vec(view.data()) };
         match name.split_once('.') {
-            Some(("m", p)) => adam.m.insert(p.to_string(), data),
-            Some(("v", p)) => adam.v.insert(p.to_string(), data),
+            Some(("m", p)) => adam.m.insert(p.to_string(), data()),
+            Some(("v", p)) => adam.v.insert(p.to_string(), data()),
+            Some(("w", _)) => None,
             _ => return Err(bad(format!("unexpected tensor `{name}`"))),
         };
     }
-    Ok((adam, step))
+    for (name, p) in &weights.params {
+        for (which, map) in [("m", &adam.m), ("v", &adam.v)] {
+            if map.get(name).is_some_and(|v| v.len() != p.data.len()) {
+                return Err(bad(format!("`{which}.{name}` does not match its weights")));
+            }
+        }
+    }
+    Ok(Checkpoint {
+        step,
+        adam,
+        weights,
+        train,
+        data,
+    })
+}
+
+/// What differs between a checkpoint's run and the one asked to resume it (empty: nothing).
+fn differences(c: &Checkpoint, model: &ModelConfig, cfg: &TrainConfig, data: u64) -> Vec<String> {
+    let mut out = Vec::new();
+    let (a, b) = (&c.weights.config, model);
+    let mut field = |name: &str, then: String, now: String| {
+        if then != now {
+            out.push(format!("{name}: {then} in the checkpoint, {now} now"));
+        }
+    };
+    field("d", a.d.to_string(), b.d.to_string());
+    field("layers", a.layers.to_string(), b.layers.to_string());
+    field("heads", a.heads.to_string(), b.heads.to_string());
+    field(
+        "decoder",
+        format!("{:?}", a.decoder),
+        format!("{:?}", b.decoder),
+    );
+    field(
+        "objective",
+        format!("{:?}", a.objective),
+        format!("{:?}", b.objective),
+    );
+    field(
+        "schedule",
+        format!("{:?}", a.schedule),
+        format!("{:?}", b.schedule),
+    );
+    field(
+        "token mask",
+        format!("{:?}", a.token_mask),
+        format!("{:?}", b.token_mask),
+    );
+    let (x, y) = (&c.train, cfg);
+    field("seed", x.seed.to_string(), y.seed.to_string());
+    field("batch", x.batch.to_string(), y.batch.to_string());
+    field("lr", x.lr.to_string(), y.lr.to_string());
+    field(
+        "augment sigma",
+        x.augment_sigma.to_string(),
+        y.augment_sigma.to_string(),
+    );
+    field(
+        "val every",
+        x.val_every.to_string(),
+        y.val_every.to_string(),
+    );
+    field(
+        "val episodes",
+        x.val_episodes.to_string(),
+        y.val_episodes.to_string(),
+    );
+    field(
+        "training data (fingerprint)",
+        format!("{:016x}", c.data),
+        format!("{data:016x}"),
+    );
+    out
 }
 
 fn read_log(path: &Path, done: u64) -> Vec<LogLine> {
@@ -353,23 +458,88 @@ fn write_log(files: &RunFiles, log: &[LogLine]) -> Result<()> {
     loss_png(&files.plot, &train, &val)
 }
 
-/// Trains `weights` (fresh, or ignored with `resume`, where the run's files are read back) for
-/// `cfg.steps` steps in all. `on_step(step, loss)` reports progress.
+/// How a run starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Start {
+    /// A new run; refused where the files of one are already.
+    New,
+    /// Continue the run from its checkpoint, bit for bit; refused where the checkpoint's run
+    /// differs from this one (model, seed, batch, lr, augmentation, validation, data).
+    Resume,
+    /// A new run over an old one's files.
+    Overwrite,
+}
+
+impl TrainConfig {
+    /// Checks the numbers a run relies on.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: String| Err(Error::InvalidConfig(msg));
+        if self.steps == 0 {
+            return bad("steps is 0: nothing to train".into());
+        }
+        if self.batch == 0 || self.checkpoint_every == 0 || self.val_every == 0 {
+            return bad(format!(
+                "batch {}, checkpoint every {}, validate every {}: each must be at least 1",
+                self.batch, self.checkpoint_every, self.val_every
+            ));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad(format!("lr {}: must be finite and positive", self.lr));
+        }
+        if !(self.augment_sigma.is_finite() && self.augment_sigma >= 0.0) {
+            return bad(format!(
+                "augment sigma {}: must be finite and not negative",
+                self.augment_sigma
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Trains `weights` (fresh; with [`Start::Resume`] the checkpoint's are taken, after checking
+/// that they are of the same model) for `cfg.steps` steps in all. `on_step(step, loss)`
+/// reports progress. The run holds a lock beside its weights file while it writes.
 pub fn train(
     mut weights: Weights,
     data: &TokenDataset,
     val: &TokenDataset,
     cfg: &TrainConfig,
     files: &RunFiles,
-    resume: bool,
+    begin: Start,
     on_step: &mut dyn FnMut(u64, f64),
 ) -> Result<TrainReport> {
-    let (mut adam, start) = if resume {
-        weights = Weights::load(&files.weights)?;
-        load_optimizer(&files.optimizer, cfg.lr)?
-    } else {
-        (Adam::new(cfg.lr), 0)
+    cfg.validate()?;
+    if data.batch.episodes == 0 || val.batch.episodes == 0 {
+        return Err(Error::InvalidConfig(format!(
+            "the training set has {} episodes and the validation set {}: both need some",
+            data.batch.episodes, val.batch.episodes
+        )));
+    }
+    let _lock = crate::io::OutputLock::beside(&files.weights)?;
+    let data_print = fingerprint(data);
+    let (mut adam, start) = match begin {
+        Start::Resume => {
+            let c = load_checkpoint(&files.optimizer, cfg.lr)?;
+            let differ = differences(&c, &weights.config, cfg, data_print);
+            if !differ.is_empty() {
+                return Err(Error::InvalidConfig(format!(
+                    "cannot resume {}: {}",
+                    files.optimizer.display(),
+                    differ.join("; ")
+                )));
+            }
+            weights = c.weights;
+            (c.adam, c.step)
+        }
+        Start::New if files.weights.exists() || files.optimizer.exists() => {
+            return Err(Error::InvalidConfig(format!(
+                "{} already holds a run: --resume continues it, --force starts over",
+                files.weights.display()
+            )));
+        }
+        Start::New | Start::Overwrite => (Adam::new(cfg.lr), 0),
     };
+    let resume = begin == Start::Resume;
     let mut log = if resume {
         read_log(&files.log, start)
     } else {
@@ -435,9 +605,19 @@ pub fn train(
         }
         log.push(line);
         if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
-            weights.save(&files.weights)?;
-            save_optimizer(&files.optimizer, &adam, done, cfg)?;
+            // The log and the weights first, the checkpoint last: a kill in between leaves the
+            // previous checkpoint whole, and a resume from it rewrites the others.
             write_log(files, &log)?;
+            weights.save(&files.weights)?;
+            let checkpoint = Checkpoint {
+                step: done,
+                adam,
+                weights,
+                train: cfg.clone(),
+                data: data_print,
+            };
+            save_checkpoint(&files.optimizer, &checkpoint)?;
+            (adam, weights) = (checkpoint.adam, checkpoint.weights);
         }
         on_step(done, loss);
     }
