@@ -11,6 +11,7 @@ mod bridge;
 mod cli;
 mod common;
 mod elementwise;
+mod fuzz;
 mod gmm;
 mod grad;
 mod linear;

@@ -29,6 +29,22 @@ where
         path: path.to_path_buf(),
         source,
     })?;
+    // npyz multiplies the header's shape out without a check: refuse a shape the bytes
+    // cannot hold before it sees the file.
+    if let Some(shape) = header_shape(&bytes) {
+        let need = shape
+            .iter()
+            .try_fold(std::mem::size_of::<T>() as u64, |n, &d| n.checked_mul(d));
+        if need.is_none_or(|need| need > bytes.len() as u64) {
+            return Err(format(
+                path,
+                format!(
+                    "shape {shape:?} needs more than the file's {} bytes",
+                    bytes.len()
+                ),
+            ));
+        }
+    }
     let file = npyz::NpyFile::new(&bytes[..])
         .map_err(|e| format(path, format!("not a valid .npy file: {e}")))?;
     let shape: Vec<usize> = file
@@ -91,6 +107,22 @@ where
         ));
     }
     Ok(Array { shape, data })
+}
+
+/// The `'shape': (..)` of a `.npy` header, if the header has one that parses (a malformed
+/// header is left to npyz to describe).
+fn header_shape(bytes: &[u8]) -> Option<Vec<u64>> {
+    let text = &bytes[..bytes.len().min(4096)];
+    let text = String::from_utf8_lossy(text);
+    let start = text.find("'shape'")?;
+    let open = start + text[start..].find('(')?;
+    let close = open + text[open..].find(')')?;
+    text[open + 1..close]
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .map(|d| d.trim_end_matches('L').parse::<u64>().ok())
+        .collect()
 }
 
 /// Reads an f32 array and rejects NaN or infinite elements (they would travel on silently).

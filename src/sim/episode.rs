@@ -25,6 +25,10 @@ pub const EPISODES_PER_LAYOUT: usize = 50;
 pub const MAX_FRAMES: usize = 64;
 /// Pixels an object needs in a stage's frames to count as seen there (`gen --stats`).
 pub const VISIBLE_PIXELS: usize = 20;
+/// The largest frame side an episode may ask for, pixels.
+pub const MAX_RESOLUTION: u32 = 4096;
+/// The largest room side (and object size), metres: RoomR's houses are under 20 m.
+pub const MAX_ROOM_SIZE: f64 = 50.0;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -292,6 +296,43 @@ impl Episode {
     /// observation knobs in their domains.
     fn validate(&self) -> std::result::Result<(), String> {
         let room = &self.room;
+        let k = &self.intrinsics;
+        if !(1..=MAX_RESOLUTION).contains(&k.width) || !(1..=MAX_RESOLUTION).contains(&k.height) {
+            return Err(format!(
+                "intrinsics: {} x {} pixels (each side 1 to {MAX_RESOLUTION})",
+                k.width, k.height
+            ));
+        }
+        if ![k.fx, k.fy].iter().all(|f| f.is_finite() && *f > 0.0)
+            || ![k.cx, k.cy].iter().all(|c| c.is_finite())
+        {
+            return Err(format!(
+                "intrinsics: fx {}, fy {} must be finite and positive, cx {}, cy {} finite",
+                k.fx, k.fy, k.cx, k.cy
+            ));
+        }
+        if !room
+            .size
+            .iter()
+            .all(|s| s.is_finite() && (0.5..=MAX_ROOM_SIZE).contains(s))
+        {
+            return Err(format!(
+                "room.size {:?}: each side 0.5 to {MAX_ROOM_SIZE} m",
+                room.size
+            ));
+        }
+        for (i, o) in self.objects.iter().enumerate() {
+            for pose in [&o.goal, &o.start] {
+                let finite = pose.center.iter().chain(&pose.size).all(|v| v.is_finite())
+                    && pose.yaw.is_finite();
+                if !finite || pose.size.iter().any(|&s| s <= 0.0 || s > MAX_ROOM_SIZE) {
+                    return Err(format!(
+                        "objects[{i}] ({}): pose centre {:?}, yaw {}, size {:?} (finite, sizes positive)",
+                        o.name, pose.center, pose.yaw, pose.size
+                    ));
+                }
+            }
+        }
         let first = self.objects.iter().take_while(|o| o.pickupable).count();
         let openables_ok = self.objects.len() - first == room.openables.len()
             && self.objects[first..].iter().enumerate().all(|(j, o)| {

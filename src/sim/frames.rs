@@ -143,6 +143,14 @@ impl StageFrames {
         check("ids.npy", &ids.shape, &[f, h, w])?;
         let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
         check("poses.npy", &poses.shape, &[f, 4, 4])?;
+        for (i, m) in poses.data.chunks(16).enumerate() {
+            if let Err(why) = rigid(m) {
+                return Err(Error::Format {
+                    path: dir.join("poses.npy"),
+                    msg: format!("frame {i}: {why}"),
+                });
+            }
+        }
         Ok(Self {
             frames: f,
             height: h,
@@ -159,6 +167,34 @@ impl StageFrames {
     }
 }
 
+/// How far R^T R of a camera pose may be from the identity.
+const RIGID_TOLERANCE: f32 = 1e-4;
+
+/// Whether a row-major 4x4 camera-to-world matrix is a rigid motion: R^T R = I within
+/// `RIGID_TOLERANCE`, det R = +1, last row (0, 0, 0, 1), finite translation.
+fn rigid(m: &[f32]) -> std::result::Result<(), String> {
+    let r = |i: usize, j: usize| m[i * 4 + j];
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f32 = (0..3).map(|k| r(k, i) * r(k, j)).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            if (dot - want).abs() > RIGID_TOLERANCE {
+                return Err(format!("not a rotation (R^T R [{i}][{j}] = {dot})"));
+            }
+        }
+    }
+    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1))
+        - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
+        + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
+    if det < 0.0 {
+        return Err("a reflection (det R = -1)".into());
+    }
+    if m[12..16] != [0.0, 0.0, 0.0, 1.0] {
+        return Err(format!("last row {:?}, expected [0, 0, 0, 1]", &m[12..16]));
+    }
+    Ok(())
+}
+
 /// The stage's frames of the episode in `dir`: read from `dir/<stage>/` when present, else
 /// rendered from its episode.json; `depth_noise` as [`render_stage`]'s, either way.
 pub fn stage_frames(
@@ -170,6 +206,21 @@ pub fn stage_frames(
     let sub = dir.join(stage.dir_name());
     if sub.join("depth.npy").exists() {
         let mut f = StageFrames::read(&sub)?;
+        let k = &e.intrinsics;
+        if (f.width, f.height) != (k.width as usize, k.height as usize) || f.frames == 0 {
+            return Err(Error::Format {
+                path: sub.join("depth.npy"),
+                msg: format!(
+                    "{} frames of {} x {} pixels; the episode's intrinsics are {} x {}",
+                    f.frames, f.width, f.height, k.width, k.height
+                ),
+            });
+        }
+        if !depth_noise.is_finite() || depth_noise < 0.0 {
+            return Err(Error::InvalidConfig(format!(
+                "depth noise {depth_noise}: must be finite and not negative"
+            )));
+        }
         add_depth_noise(&mut f, e, stage, depth_noise);
         Ok(f)
     } else {
