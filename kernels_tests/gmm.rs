@@ -3,7 +3,7 @@
 
 use crate::common::*;
 use rand::Rng;
-use unshuffle::perception::gmm::{fit, fit_native, EmBatch, EmParams, Mixtures};
+use unshuffle::perception::gmm::{fit, fit_native, scene_offsets, EmBatch, EmParams, Mixtures};
 
 /// `scenes` scenes of `k`-component mixtures with ragged point counts (one scene with three
 /// points, one without any), labels from the true components.
@@ -259,4 +259,20 @@ fn degenerate_clusters_stay_finite_and_empty_components_are_flagged() {
         );
         assert!(m.loglik[0].is_finite());
     }
+}
+
+#[test]
+fn scene_offsets_fold_sorted_ids_and_name_the_first_out_of_order() {
+    assert_eq!(scene_offsets(&[]).unwrap(), vec![0]);
+    // Scene 1 has no points; scene 3 is the last.
+    assert_eq!(
+        scene_offsets(&[0, 0, 2, 3, 3, 3]).unwrap(),
+        vec![0, 2, 2, 3, 6]
+    );
+    assert_eq!(
+        scene_offsets(&[0, 2, 1]).unwrap_err(),
+        "not sorted: entry 2 is 1 after 2"
+    );
+    // A huge id would allocate offsets for every scene below it.
+    assert!(scene_offsets(&[0, u32::MAX]).unwrap_err().contains("at most"));
 }

@@ -8,7 +8,7 @@ use super::step::{reverse_step, NoiseSource, StepCoefficients, STATE};
 use super::{Objective, Schedule};
 use crate::backend::tensor::Tensor;
 use crate::backend::Device;
-use crate::error::{shape_err, Result};
+use crate::error::{shape_err, Error, Result};
 use crate::rng::key_of;
 
 /// The network inside the loop, seen by the sampler: states in, objective outputs out.
@@ -41,6 +41,28 @@ impl Default for SamplerConfig {
             chains: 16,
             seed: 0,
         }
+    }
+}
+
+/// The most chains per episode a sampler takes.
+pub const MAX_CHAINS: usize = 1 << 20;
+
+impl SamplerConfig {
+    /// Checks the settings before anything is allocated for them.
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=MAX_CHAINS).contains(&self.chains) {
+            return Err(Error::InvalidConfig(format!(
+                "chains {}: 1 to {MAX_CHAINS} per episode",
+                self.chains
+            )));
+        }
+        if !(self.eta.is_finite() && self.eta >= 0.0) {
+            return Err(Error::InvalidConfig(format!(
+                "eta {}: must be finite and not negative",
+                self.eta
+            )));
+        }
+        Ok(())
     }
 }
 
@@ -87,12 +109,7 @@ impl Sampler<'_> {
             ));
         }
         let (episodes, tokens, chains) = (s[0], s[1], self.config.chains);
-        if chains == 0 {
-            return Err(shape_err!(
-                "sample",
-                "at least one chain per episode is needed"
-            ));
-        }
+        self.config.validate()?;
         let steps = self.schedule.sample_steps(self.config.sample_steps)?;
         // x_{T-1} = x_T in every chain, no noise: row (e, c, k) of the state is row (e, k) of x_T.
         let rows: Vec<u32> = (0..episodes * chains * tokens)

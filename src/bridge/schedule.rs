@@ -24,6 +24,9 @@ pub enum MtType {
     Sin,
 }
 
+/// The most timesteps a schedule has (the paper uses 1000).
+pub const MAX_TIMESTEPS: usize = 100_000;
+
 /// The schedule's parameters; the defaults are SPEC's (T = 1000, linear, max_var 1).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ScheduleConfig {
@@ -63,9 +66,9 @@ fn linspace(start: f64, stop: f64, n: usize) -> Vec<f64> {
 impl Schedule {
     pub fn new(config: ScheduleConfig) -> Result<Self> {
         let t = config.timesteps;
-        if t < 3 {
+        if !(3..=MAX_TIMESTEPS).contains(&t) {
             return Err(Error::InvalidConfig(format!(
-                "a bridge schedule needs at least 3 timesteps, got {t}"
+                "a bridge schedule has 3 to {MAX_TIMESTEPS} timesteps, got {t}"
             )));
         }
         if !(config.max_var.is_finite() && config.max_var > 0.0) {

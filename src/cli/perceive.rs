@@ -207,6 +207,17 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
     let offsets = gmm::scene_offsets(&scene.data).map_err(|msg| bad("scene.npy", msg))?;
     let b = offsets.len() - 1;
     let k = labels.data.iter().max().map_or(1, |&l| l as usize + 1);
+    if k > gmm::MAX_COMPONENTS {
+        Err(bad(
+            "labels.npy",
+            format!(
+                "label {}: at most {} components a scene",
+                k - 1,
+                gmm::MAX_COMPONENTS
+            ),
+        ))?;
+    }
+
     let pts: Vec<[f32; 3]> = points.data.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
     let batch = EmBatch {
         points: &pts,

@@ -92,6 +92,7 @@ pub fn sample_batch(
     first_episode: usize,
     on_chunk: &mut dyn FnMut(usize),
 ) -> Result<SampleOutput> {
+    config.validate()?;
     let schedule = Schedule::new(model.config.schedule)?;
     let sampler = Sampler {
         schedule: &schedule,

@@ -9,7 +9,7 @@
 //! [`EMPTY_MASS`] keeps weight 0 and covariance reg_covar I and is flagged; it stays empty.
 
 use crate::backend::Device;
-use crate::error::{shape_err, Result};
+use crate::error::{shape_err, Error, Result};
 use crate::gpu::{Access, BufferRange, GpuContext, Kernel};
 use crate::shaders;
 use rayon::prelude::*;
@@ -66,10 +66,19 @@ pub struct Mixtures {
     pub trace: Vec<Vec<f64>>,
 }
 
+/// The most scenes and components per scene one EM batch takes.
+pub const MAX_SCENES: usize = 1 << 20;
+pub const MAX_COMPONENTS: usize = 256;
+/// The largest coordinate EM takes, metres.
+pub const MAX_COORDINATE: f32 = 1e6;
+
 /// The scene offsets `[B + 1]` of points whose scene ids `scene` `[P]` are sorted (B = 1 + the
 /// largest id; a scene without points is empty), as [`EmBatch::offsets`] takes them; the error
 /// names the first entry out of order.
 pub fn scene_offsets(scene: &[u32]) -> std::result::Result<Vec<usize>, String> {
+    if let Some(&s) = scene.iter().find(|&&s| s as usize >= MAX_SCENES) {
+        return Err(format!("scene id {s}: at most {MAX_SCENES} scenes a batch"));
+    }
     if let Some(i) = scene.windows(2).position(|w| w[0] > w[1]) {
         return Err(format!(
             "not sorted: entry {} is {} after {}",
@@ -123,9 +132,21 @@ impl EmBatch<'_> {
         if let Some(i) = self
             .points
             .iter()
-            .position(|x| !x.iter().all(|v| v.is_finite()))
+            .position(|x| !x.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORDINATE))
         {
-            return Err(shape_err!("em", "point {i} is {:?}", self.points[i]));
+            return Err(shape_err!(
+                "em",
+                "point {i} is {:?} (coordinates finite, within {MAX_COORDINATE} m: squares of \
+                 larger ones overflow f32 covariances)",
+                self.points[i]
+            ));
+        }
+        if self.k > MAX_COMPONENTS {
+            return Err(shape_err!(
+                "em",
+                "K = {}: at most {MAX_COMPONENTS} components a scene",
+                self.k
+            ));
         }
         Ok(())
     }
@@ -153,8 +174,13 @@ impl EmBatch<'_> {
 /// Fits every scene of `batch` on `dev`.
 pub fn fit(dev: &Device, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> {
     batch.check()?;
-    if !(p.reg_covar >= 0.0 && p.tol >= 0.0 && p.max_iter >= 1) {
-        return Err(shape_err!("em", "invalid parameters {p:?}"));
+    let reg_ok = p.reg_covar.is_finite() && p.reg_covar > 0.0;
+    if !(reg_ok && p.tol.is_finite() && p.tol >= 0.0 && (1..=100_000).contains(&p.max_iter)) {
+        return Err(Error::InvalidConfig(format!(
+            "EM: reg_covar {} must be finite and positive (a degenerate cluster has no other \
+             floor), tol {} finite and not negative, max_iter {} 1 to 100000",
+            p.reg_covar, p.tol, p.max_iter
+        )));
     }
     match dev {
         Device::Cpu(_) => Ok(fit_native::<f32>(batch, p)),
@@ -654,23 +680,4 @@ fn fit_gpu(ctx: &GpuContext, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> 
         out.converged[s] = states[s].converged != 0;
     }
     Ok(out)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::scene_offsets;
-
-    #[test]
-    fn scene_offsets_fold_sorted_ids_and_name_the_first_out_of_order() {
-        assert_eq!(scene_offsets(&[]).unwrap(), vec![0]);
-        // Scene 1 has no points; scene 3 is the last.
-        assert_eq!(
-            scene_offsets(&[0, 0, 2, 3, 3, 3]).unwrap(),
-            vec![0, 2, 2, 3, 6]
-        );
-        assert_eq!(
-            scene_offsets(&[0, 2, 1]).unwrap_err(),
-            "not sorted: entry 2 is 1 after 2"
-        );
-    }
 }
