@@ -274,5 +274,7 @@ fn scene_offsets_fold_sorted_ids_and_name_the_first_out_of_order() {
         "not sorted: entry 2 is 1 after 2"
     );
     // A huge id would allocate offsets for every scene below it.
-    assert!(scene_offsets(&[0, u32::MAX]).unwrap_err().contains("at most"));
+    assert!(scene_offsets(&[0, u32::MAX])
+        .unwrap_err()
+        .contains("at most"));
 }

@@ -531,7 +531,9 @@ pub fn train(
             weights = c.weights;
             (c.adam, c.step)
         }
-        Start::New if files.weights.exists() || files.optimizer.exists() => {
+        // Every run that got as far as one checkpoint has its checkpoint file; weights without
+        // one are of a run killed before its first checkpoint, which starts over.
+        Start::New if files.optimizer.exists() => {
             return Err(Error::InvalidConfig(format!(
                 "{} already holds a run: --resume continues it, --force starts over",
                 files.weights.display()
