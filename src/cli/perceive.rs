@@ -97,7 +97,8 @@ pub struct PerceiveArgs {
 }
 
 pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
-    let _lock = OutputLock::directory(&a.out)?;
+    // Beside the directory, which is replaced whole at the end.
+    let _lock = OutputLock::beside(&a.out)?;
     let mut dirs = Episode::list(&a.episodes)?;
     dirs.truncate(a.limit.unwrap_or(usize::MAX));
     let bar = progress(dirs.len() as u64, "episodes");

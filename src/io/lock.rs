@@ -21,7 +21,9 @@ impl OutputLock {
             path: dir.to_path_buf(),
             source,
         })?;
-        Self::at(dir.join(LOCK_FILE), dir)
+        let lock = Self::at(dir.join(LOCK_FILE), dir)?;
+        sweep(dir);
+        Ok(lock)
     }
 
     /// Locks the outputs written beside `file` (a training run's weights, optimiser state and
@@ -35,7 +37,13 @@ impl OutputLock {
                 source,
             })?;
         }
-        Self::at(PathBuf::from(name), file)
+        let lock = Self::at(PathBuf::from(name), file)?;
+        sweep(
+            file.parent()
+                .filter(|d| !d.as_os_str().is_empty())
+                .unwrap_or(Path::new(".")),
+        );
+        Ok(lock)
     }
 
     fn at(path: PathBuf, what: &Path) -> Result<Self> {
@@ -80,6 +88,45 @@ impl Drop for OutputLock {
     }
 }
 
+/// Removes what writers that no longer run left in `dir`: their temporaries
+/// (`.NAME.PID.N.tmp` files, `.NAME.PID.N.tmpdir` and `.old` directories; see
+/// `io::write_atomic` and `io::write_dir_atomic`). Best effort.
+fn sweep(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().to_string();
+        let Some(rest) = name.strip_prefix('.') else {
+            continue;
+        };
+        let Some(stem) = [".tmp", ".tmpdir", ".old"]
+            .iter()
+            .find_map(|end| rest.strip_suffix(end))
+        else {
+            continue;
+        };
+        // stem = NAME.PID.N
+        let mut parts = stem.rsplitn(3, '.');
+        let (Some(n), Some(pid), Some(_)) = (parts.next(), parts.next(), parts.next()) else {
+            continue;
+        };
+        if n.parse::<u64>().is_err() {
+            continue;
+        }
+        if let Ok(pid) = pid.parse::<u32>() {
+            if !alive(pid) {
+                let path = entry.path();
+                let _ = if path.is_dir() {
+                    std::fs::remove_dir_all(&path)
+                } else {
+                    std::fs::remove_file(&path)
+                };
+            }
+        }
+    }
+}
+
 /// Whether process `pid` exists (on Linux, by /proc; elsewhere every holder counts as alive).
 fn alive(pid: u32) -> bool {
     if cfg!(target_os = "linux") {
@@ -101,9 +148,18 @@ mod tests {
         assert!(err.contains("another unshuffle run"), "{err}");
         assert!(err.contains(&std::process::id().to_string()), "{err}");
         drop(first);
-        // A lock left by a process that no longer exists (pid beyond Linux's pid_max).
+        // A lock left by a process that no longer exists (pid beyond Linux's pid_max), with
+        // the temporaries it left: taken over, and they are removed; a live one's stay.
         std::fs::write(dir.join(LOCK_FILE), "4194400\n").unwrap();
+        let dead = dir.join(".w.safetensors.4194400.3.tmp");
+        let live = dir.join(format!(".w.safetensors.{}.3.tmp", std::process::id()));
+        std::fs::write(&dead, "half").unwrap();
+        std::fs::write(&live, "half").unwrap();
+        std::fs::create_dir_all(dir.join(".tokens.4194400.0.tmpdir")).unwrap();
         let again = OutputLock::directory(&dir).unwrap();
+        assert!(!dead.exists() && !dir.join(".tokens.4194400.0.tmpdir").exists());
+        assert!(live.exists());
+        std::fs::remove_file(&live).unwrap();
         drop(again);
         assert!(!dir.join(LOCK_FILE).exists());
         std::fs::remove_dir_all(&dir).unwrap();

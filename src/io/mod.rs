@@ -51,3 +51,94 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     }
     Ok(())
 }
+
+/// Writes a directory of files whole: `fill` writes into a fresh sibling `.NAME.PID.N.tmpdir`,
+/// which then takes the place of `dir` (an old `dir` is renamed aside first, then removed). A
+/// kill leaves the old directory or the new one under the name, never a mix (between the two
+/// renames, the old one lies aside as `.NAME.PID.N.old`). An existing `dir` holding files
+/// other than `known` ones (and dot-files) is refused rather than replaced.
+pub fn write_dir_atomic(
+    dir: &Path,
+    known: &[&str],
+    fill: impl FnOnce(&Path) -> Result<()>,
+) -> Result<()> {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Io { path, source }
+    };
+    if dir.exists() {
+        for entry in std::fs::read_dir(dir).map_err(io(dir))? {
+            let name = entry.map_err(io(dir))?.file_name();
+            let name = name.to_string_lossy();
+            if !name.starts_with('.') && !known.contains(&name.as_ref()) {
+                return Err(Error::Format {
+                    path: dir.to_path_buf(),
+                    msg: format!(
+                        "holds `{name}`, which is not one of this output's files; write to an empty or new directory"
+                    ),
+                });
+            }
+        }
+    }
+    let parent = dir
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(io(parent))?;
+    let name = dir
+        .file_name()
+        .map_or("out".into(), |n| n.to_string_lossy());
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let stem = format!(".{name}.{}.{n}", std::process::id());
+    let (tmp, old) = (
+        parent.join(format!("{stem}.tmpdir")),
+        parent.join(format!("{stem}.old")),
+    );
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    if let Err(e) = fill(&tmp) {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    let had_old = dir.exists();
+    if had_old {
+        std::fs::rename(dir, &old).map_err(io(dir))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(io(dir))?;
+    if had_old {
+        let _ = std::fs::remove_dir_all(&old);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_directory_is_replaced_whole_and_a_foreign_one_refused() {
+        let root = std::env::temp_dir().join(format!("unshuffle-dir-{}", std::process::id()));
+        let dir = root.join("set");
+        let files = ["a.npy", "b.npy"];
+        write_dir_atomic(&dir, &files, |t| {
+            write_atomic(&t.join("a.npy"), b"1")?;
+            write_atomic(&t.join("b.npy"), b"1")
+        })
+        .unwrap();
+        // The second set has no b.npy: none of the first's stays beside it.
+        write_dir_atomic(&dir, &files, |t| write_atomic(&t.join("a.npy"), b"2")).unwrap();
+        assert_eq!(std::fs::read(dir.join("a.npy")).unwrap(), b"2");
+        assert!(!dir.join("b.npy").exists());
+        // A failed fill leaves the old set and no temporary.
+        let failed = write_dir_atomic(&dir, &files, |_| Err(Error::InvalidConfig("stop".into())));
+        assert!(failed.is_err());
+        assert_eq!(std::fs::read(dir.join("a.npy")).unwrap(), b"2");
+        assert_eq!(std::fs::read_dir(&root).unwrap().count(), 1);
+        // A directory of someone else's files is not replaced.
+        std::fs::write(dir.join("notes.txt"), "mine").unwrap();
+        let err = write_dir_atomic(&dir, &files, |_| Ok(())).unwrap_err();
+        assert!(err.to_string().contains("notes.txt"), "{err}");
+        assert!(dir.join("notes.txt").exists());
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}

@@ -346,10 +346,23 @@ impl TokenDataset {
         })
     }
 
+    /// Writes the set as one directory, whole or not at all (`io::write_dir_atomic`).
     pub fn write(&self, dir: &Path) -> Result<()> {
         let (b, nq) = (self.batch.episodes, self.batch.query_tokens);
-        self.batch.write(dir)?;
-        npy::write(&dir.join("target.npy"), &[b, nq, 10], &self.target)?;
-        npy::write(&dir.join("pair.npy"), &[b, nq], &self.pair)
+        let files = [
+            "query.npy",
+            "context.npy",
+            "query_mask.npy",
+            "context_mask.npy",
+            "points.npy",
+            "meta.json",
+            "target.npy",
+            "pair.npy",
+        ];
+        crate::io::write_dir_atomic(dir, &files, |tmp| {
+            self.batch.write(tmp)?;
+            npy::write(&tmp.join("target.npy"), &[b, nq, 10], &self.target)?;
+            npy::write(&tmp.join("pair.npy"), &[b, nq], &self.pair)
+        })
     }
 }
