@@ -40,3 +40,19 @@ fn backend_names_parse() {
     }
     assert!("tpu".parse::<BackendKind>().is_err());
 }
+
+/// A GPU fault (here an injected failed map, as a lost device gives) is an error that says
+/// what to do, never a panic; the device stays failed, so later readbacks are refused too.
+#[test]
+fn a_failed_readback_is_an_error_not_a_panic() {
+    let Some(dev) = crate::common::fresh_fallback() else {
+        return;
+    };
+    let t = dev.upload(&[1.0f32, 2.0], &[2]).unwrap();
+    assert_eq!(dev.to_vec(&t).unwrap(), [1.0, 2.0]);
+    dev.gpu().unwrap().inject_map_failure();
+    let err = dev.to_vec(&t).unwrap_err().to_string();
+    assert!(err.contains("injected fault"), "{err}");
+    assert!(err.contains("--backend cpu"), "{err}");
+    assert!(dev.to_vec(&t).is_err());
+}

@@ -277,7 +277,7 @@ impl Device {
                 let bytes = ctx.read(&BufferRange {
                     size: (t.len() * std::mem::size_of::<T>()) as u64,
                     ..range
-                });
+                })?;
                 Ok(bytemuck::pod_collect_to_vec(&bytes))
             }
             (Storage::Gpu(_), Device::Cpu(_)) => Err(Error::WrongDevice {

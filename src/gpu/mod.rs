@@ -57,6 +57,12 @@ pub struct GpuContext {
     max_binding: AtomicU64,
     /// Fill every op output with NaN before the op writes it (tests).
     poison: AtomicBool,
+    /// The first error the device reported outside a readback (a validation error, a lost
+    /// device): every later readback returns it.
+    failure: Arc<Mutex<Option<String>>>,
+    /// Makes the next readback's map fail, as a lost device would (fault injection: lavapipe
+    /// never loses a device).
+    fail_next_map: AtomicBool,
     sync_each_dispatch: bool,
 }
 
@@ -159,7 +165,23 @@ impl GpuContext {
                 period_ns: queue.get_timestamp_period() as f64,
             });
         let pool = BufferPool::new(device.clone());
+        // wgpu's default handlers panic; a GPU fault becomes an error at the next readback.
+        let failure: Arc<Mutex<Option<String>>> = Arc::default();
+        let record = |failure: &Arc<Mutex<Option<String>>>| {
+            let failure = Arc::clone(failure);
+            move |msg: String| {
+                failure.lock().expect("failure lock").get_or_insert(msg);
+            }
+        };
+        let on_error = record(&failure);
+        device.on_uncaptured_error(Arc::new(move |e| on_error(format!("{e}"))));
+        let on_lost = record(&failure);
+        device.set_device_lost_callback(move |reason, msg| {
+            on_lost(format!("the device was lost ({reason:?}): {msg}"))
+        });
         Ok(Self {
+            failure,
+            fail_next_map: AtomicBool::new(false),
             max_binding: AtomicU64::new(limits.max_storage_buffer_binding_size),
             device,
             queue,

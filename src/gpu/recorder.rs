@@ -4,6 +4,7 @@
 
 use super::kernel::{CachedPipeline, Kernel};
 use super::{BufferRange, GpuContext};
+use crate::error::{Error, Result};
 use std::sync::Arc;
 
 /// One recorded command.
@@ -149,16 +150,42 @@ impl GpuContext {
             return None;
         }
         let timer = self.timer.as_ref()?;
-        let ticks = self.read_mapped(&timer.readback, 16);
+        let ticks = self.read_mapped(&timer.readback, 16).ok()?;
         let ticks: &[u64] = bytemuck::cast_slice(&ticks);
         Some(ticks[1].saturating_sub(ticks[0]) as f64 * timer.period_ns * 1e-9)
     }
 
-    /// Blocks until every submitted command has finished.
+    /// Blocks until every submitted command has finished (a failure is kept for the next
+    /// readback to report).
     pub fn wait(&self) {
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .expect("device lost while waiting for the GPU");
+        if let Err(e) = self.device.poll(wgpu::PollType::wait_indefinitely()) {
+            self.fail(format!("waiting for the GPU failed: {e}"));
+        }
+    }
+
+    fn fail(&self, msg: String) {
+        self.failure
+            .lock()
+            .expect("failure lock")
+            .get_or_insert(msg);
+    }
+
+    /// The device's first failure as an error, with what to do about it.
+    fn failed(&self) -> Result<()> {
+        match self.failure.lock().expect("failure lock").as_ref() {
+            None => Ok(()),
+            Some(msg) => Err(Error::Gpu(format!(
+                "{} failed: {msg}. Run again with UNSHUFFLE_GPU_SYNC=1 to find the op, \
+                 or with --backend cpu",
+                self.summary().name
+            ))),
+        }
+    }
+
+    /// Makes the next readback fail as a lost device's would (tests of the error path).
+    pub fn inject_map_failure(&self) {
+        self.fail_next_map
+            .store(true, std::sync::atomic::Ordering::Relaxed);
     }
 
     fn submit_inner(&self, timed: bool) -> bool {
@@ -293,8 +320,9 @@ impl GpuContext {
         Some(buffer)
     }
 
-    /// Copies `range` back to the host after submitting everything recorded.
-    pub fn read(&self, range: &BufferRange) -> Vec<u8> {
+    /// Copies `range` back to the host after submitting everything recorded; an error when
+    /// the device failed since it opened.
+    pub fn read(&self, range: &BufferRange) -> Result<Vec<u8>> {
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("unshuffle.readback"),
             size: range.size.next_multiple_of(4),
@@ -313,22 +341,33 @@ impl GpuContext {
         self.read_mapped(&staging, range.size)
     }
 
-    fn read_mapped(&self, buffer: &wgpu::Buffer, size: u64) -> Vec<u8> {
+    fn read_mapped(&self, buffer: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {
         let slice = buffer.slice(..size);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
         self.wait();
-        rx.recv()
-            .expect("map callback dropped")
-            .expect("mapping a readback buffer failed");
+        let mapped = match rx.recv() {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(format!("mapping a readback buffer failed: {e}")),
+            Err(_) => Err("the readback's map never completed".to_string()),
+        };
+        let injected = self
+            .fail_next_map
+            .swap(false, std::sync::atomic::Ordering::Relaxed);
+        if injected {
+            self.fail("mapping a readback buffer failed (injected fault)".into());
+        } else if let Err(msg) = mapped {
+            self.fail(msg);
+        }
+        self.failed()?;
         let bytes = slice
             .get_mapped_range()
-            .expect("mapped range of a readback buffer")
+            .map_err(|e| Error::Gpu(format!("the mapped range of a readback: {e}")))?
             .to_vec();
         buffer.unmap();
-        bytes
+        Ok(bytes)
     }
 }
 

@@ -632,7 +632,7 @@ fn appended(
     per_point: usize,
 ) -> Result<Vec<[f32; 4]>> {
     let count = u32::from_le_bytes(
-        ctx.read(&BufferRange::whole(counter.buffer(), 4))[..4]
+        ctx.read(&BufferRange::whole(counter.buffer(), 4))?[..4]
             .try_into()
             .expect("4 bytes"),
     ) as usize;
@@ -649,7 +649,7 @@ fn appended(
         buffer: changed.buffer().clone(),
         offset: 0,
         size: (count * 16 * per_point) as u64,
-    })))
+    })?))
 }
 
 /// The occupancy bitset of a dense cloud.

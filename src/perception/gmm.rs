@@ -649,7 +649,8 @@ fn fit_gpu(ctx: &GpuContext, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> 
     let scene_groups = ctx.grid(b as u32);
     let comp_groups = ctx.grid((b * k) as u32);
     ctx.dispatch(&MSTEP, &params(0), &ranges, comp_groups);
-    let read_states = || -> Vec<SceneState> { bytemuck::pod_collect_to_vec(&ctx.read(&ranges[6])) };
+    let read_states =
+        || -> Result<Vec<SceneState>> { Ok(bytemuck::pod_collect_to_vec(&ctx.read(&ranges[6])?)) };
     let mut done = 0;
     while done <= p.max_iter {
         for _ in 0..ITERATIONS_PER_CHECK {
@@ -658,16 +659,16 @@ fn fit_gpu(ctx: &GpuContext, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> 
             ctx.dispatch(&MSTEP, &params(0), &ranges, comp_groups);
         }
         done += ITERATIONS_PER_CHECK;
-        if read_states().iter().all(|s| s.phase != 0) {
+        if read_states()?.iter().all(|s| s.phase != 0) {
             break;
         }
     }
     ctx.dispatch(&ESTEP, &params(1), &ranges, point_groups);
     ctx.dispatch(&LOGLIK, &params(1), &ranges, scene_groups);
-    let states = read_states();
-    let comps: Vec<GpuComponent> = bytemuck::pod_collect_to_vec(&ctx.read(&ranges[3]));
+    let states = read_states()?;
+    let comps: Vec<GpuComponent> = bytemuck::pod_collect_to_vec(&ctx.read(&ranges[3])?);
     let mut out = Mixtures::empty(b, k);
-    out.resp = bytemuck::pod_collect_to_vec(&ctx.read(&ranges[4]));
+    out.resp = bytemuck::pod_collect_to_vec(&ctx.read(&ranges[4])?);
     for s in 0..b {
         for j in 0..k {
             let c = &comps[s * k + j];
