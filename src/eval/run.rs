@@ -314,6 +314,9 @@ pub fn evaluate(
     cfg: &EvalConfig,
     tick: &mut dyn FnMut(),
 ) -> Result<Vec<MethodResult>> {
+    cfg.plans.iter().try_for_each(|p| p.validate())?;
+    cfg.samplers.iter().try_for_each(|s| s.validate())?;
+    cfg.perception.validate()?;
     check_settings(models, cfg)?;
     let with_oracle = methods.contains(&Method::Oracle) && !models.is_empty();
     let Perceptions {

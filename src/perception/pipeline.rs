@@ -7,7 +7,7 @@ use super::fuse::{fuse_dense, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, SidePoints};
 use crate::backend::Device;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::sim::episode::{Episode, Stage};
 use crate::sim::frames::{stage_frames, StageFrames};
 use crate::tokens::OpennessAction;
@@ -69,6 +69,28 @@ impl Record {
 }
 
 impl Settings {
+    /// Checks every setting against its domain (an error names it and its value).
+    pub fn validate(&self) -> Result<()> {
+        let d = &self.diff;
+        let within = |name: &str, v: f32, lo: f32, hi: f32| {
+            if v.is_finite() && (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(Error::InvalidConfig(format!("{name} {v}: must be {lo} to {hi}")))
+            }
+        };
+        within("voxel", d.voxel, 0.002, 1.0)?;
+        within("margin", d.margin, 0.0, 1.0)?;
+        within("margin per metre", d.margin_per_metre, 0.0, 1.0)?;
+        within("depth noise", d.depth_noise, 0.0, 1.0)?;
+        within("colour", d.colour, 0.0, 2.0)?;
+        within("split chroma", self.split_chroma, 0.0, 2.0)?;
+        if self.min_points == 0 {
+            return Err(Error::InvalidConfig("min points 0: at least 1".into()));
+        }
+        Ok(())
+    }
+
     /// Whether two settings make tokens alike: all but the depth noise's share of the margin
     /// (a robustness run may perceive noisy frames with a model of clean ones).
     pub fn same_tokens(&self, other: &Settings) -> bool {
@@ -535,6 +557,12 @@ pub fn perceive(
     batch: usize,
     tick: &mut dyn FnMut(),
 ) -> Result<Perception> {
+    s.validate()?;
+    if !(depth_noise.is_finite() && (0.0..=1.0).contains(&depth_noise)) || batch == 0 {
+        return Err(Error::InvalidConfig(format!(
+            "depth noise {depth_noise} (0 to 1 m) and batch {batch} (at least 1)"
+        )));
+    }
     let mut out = Perception {
         episodes: Vec::with_capacity(dirs.len()),
         perceived: Vec::with_capacity(dirs.len()),

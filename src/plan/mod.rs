@@ -45,6 +45,22 @@ pub struct PlanParams {
     pub placement: Placement,
 }
 
+impl PlanParams {
+    /// Checks the thresholds: finite, not negative, a confidence at most 1.
+    pub fn validate(&self) -> crate::error::Result<()> {
+        let ok = |v: f64| v.is_finite() && v >= 0.0;
+        if !(ok(self.move_threshold) && ok(self.pick_radius) && ok(self.min_confidence))
+            || self.min_confidence > 1.0
+        {
+            return Err(crate::error::Error::InvalidConfig(format!(
+                "move threshold {}, pick radius {} (finite, not negative), min confidence {} (0 to 1)",
+                self.move_threshold, self.pick_radius, self.min_confidence
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// How a picked object is placed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]

@@ -161,6 +161,7 @@ pub fn infer(
     let meta = batch.meta.as_ref().ok_or_else(|| {
         Error::InvalidConfig("plans need the token set's meta.json (episode centres)".into())
     })?;
+    params.validate()?;
     let out = sample_batch(dev, model, batch, sampler, 0, &mut |_| {})?;
     Ok(predictions(batch, &out)
         .iter()
