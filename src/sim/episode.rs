@@ -25,8 +25,9 @@ pub const EPISODES_PER_LAYOUT: usize = 50;
 pub const MAX_FRAMES: usize = 64;
 /// Pixels an object needs in a stage's frames to count as seen there (`gen --stats`).
 pub const VISIBLE_PIXELS: usize = 20;
-/// The largest frame side an episode may ask for, pixels.
-pub const MAX_RESOLUTION: u32 = 4096;
+/// The largest frame side an episode may ask for, pixels: a stage's 64 frames at 1024 x 1024
+/// take 0.7 GB (depth, rgb, ids); RoomR's are 224 x 224.
+pub const MAX_RESOLUTION: u32 = 1024;
 /// The largest room side (and object size), metres: RoomR's houses are under 20 m.
 pub const MAX_ROOM_SIZE: f64 = 50.0;
 
