@@ -78,7 +78,52 @@ fn or_default<T>(given: Vec<T>, default: Vec<T>) -> Vec<T> {
     }
 }
 
+/// Bench arguments in their domains: durations finite and positive, counts 1 to 2^20.
+fn check(what: &Bench) -> CliResult {
+    let named = |name: &'static str, v: &[usize]| v.iter().map(move |&n| (name, n)).collect();
+    let (seconds, counts): (f64, Vec<(&str, usize)>) = match what {
+        Bench::Kernels {
+            min_seconds,
+            batches,
+            ..
+        } => (*min_seconds, named("--batch", batches)),
+        Bench::Chains {
+            min_seconds,
+            chains,
+            ..
+        } => (*min_seconds, named("--chains", chains)),
+        Bench::Perception {
+            episodes, scenes, ..
+        } => (
+            1.0,
+            [named("--episodes", &[*episodes]), named("--scenes", scenes)].concat(),
+        ),
+        Bench::Render {
+            episodes,
+            resolution,
+            ..
+        } => {
+            let max = unshuffle::sim::episode::MAX_RESOLUTION;
+            if !(1..=max).contains(resolution) {
+                return Err(format!("--resolution {resolution}: 1 to {max}").into());
+            }
+            (1.0, named("--episodes", &[*episodes]))
+        }
+        Bench::Train {
+            min_seconds, batch, ..
+        } => (*min_seconds, named("--batch", &[*batch])),
+    };
+    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 3600.0) {
+        return Err(format!("--min-seconds {seconds}: more than 0, at most 3600").into());
+    }
+    if let Some((name, n)) = counts.iter().find(|(_, n)| *n == 0 || *n > 1 << 20) {
+        return Err(format!("{name} {n}: 1 to {}", 1 << 20).into());
+    }
+    Ok(())
+}
+
 pub fn bench(dev: &Device, what: Bench) -> CliResult {
+    check(&what)?;
     match what {
         Bench::Kernels {
             batches,

@@ -76,7 +76,9 @@ impl Settings {
             if v.is_finite() && (lo..=hi).contains(&v) {
                 Ok(())
             } else {
-                Err(Error::InvalidConfig(format!("{name} {v}: must be {lo} to {hi}")))
+                Err(Error::InvalidConfig(format!(
+                    "{name} {v}: must be {lo} to {hi}"
+                )))
             }
         };
         within("voxel", d.voxel, 0.002, 1.0)?;
