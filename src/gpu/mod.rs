@@ -167,17 +167,11 @@ impl GpuContext {
         let pool = BufferPool::new(device.clone());
         // wgpu's default handlers panic; a GPU fault becomes an error at the next readback.
         let failure: Arc<Mutex<Option<String>>> = Arc::default();
-        let record = |failure: &Arc<Mutex<Option<String>>>| {
-            let failure = Arc::clone(failure);
-            move |msg: String| {
-                failure.lock().expect("failure lock").get_or_insert(msg);
-            }
-        };
-        let on_error = record(&failure);
-        device.on_uncaptured_error(Arc::new(move |e| on_error(format!("{e}"))));
-        let on_lost = record(&failure);
+        let on_error = Arc::clone(&failure);
+        device.on_uncaptured_error(Arc::new(move |e| keep_first(&on_error, format!("{e}"))));
+        let on_lost = Arc::clone(&failure);
         device.set_device_lost_callback(move |reason, msg| {
-            on_lost(format!("the device was lost ({reason:?}): {msg}"))
+            keep_first(&on_lost, format!("the device was lost ({reason:?}): {msg}"))
         });
         Ok(Self {
             failure,
@@ -288,4 +282,10 @@ impl GpuContext {
             [n.div_ceil(y), y, 1]
         }
     }
+}
+
+/// Records `msg` as the device's failure unless one is recorded already (the first is the
+/// cause; later ones follow from it).
+fn keep_first(failure: &Mutex<Option<String>>, msg: String) {
+    failure.lock().expect("failure lock").get_or_insert(msg);
 }

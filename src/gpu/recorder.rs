@@ -164,10 +164,7 @@ impl GpuContext {
     }
 
     fn fail(&self, msg: String) {
-        self.failure
-            .lock()
-            .expect("failure lock")
-            .get_or_insert(msg);
+        super::keep_first(&self.failure, msg);
     }
 
     /// The device's first failure as an error, with what to do about it.

@@ -376,62 +376,39 @@ fn load_checkpoint(path: &Path, lr: f64) -> Result<Checkpoint> {
     })
 }
 
-/// What differs between a checkpoint's run and the one asked to resume it (empty: nothing).
+/// What differs between a checkpoint's run and the one asked to resume it (empty: nothing):
+/// every field of the model config and of the training settings (but the steps to reach and
+/// how often to checkpoint, which a resume may change), and the data's fingerprint.
 fn differences(c: &Checkpoint, model: &ModelConfig, cfg: &TrainConfig, data: u64) -> Vec<String> {
-    let mut out = Vec::new();
-    let (a, b) = (&c.weights.config, model);
-    let mut field = |name: &str, then: String, now: String| {
-        if then != now {
-            out.push(format!("{name}: {then} in the checkpoint, {now} now"));
-        }
+    let fields = |v: serde_json::Value| match v {
+        serde_json::Value::Object(m) => m,
+        _ => unreachable!("configs serialise as objects"),
     };
-    field("d", a.d.to_string(), b.d.to_string());
-    field("layers", a.layers.to_string(), b.layers.to_string());
-    field("heads", a.heads.to_string(), b.heads.to_string());
-    field(
-        "decoder",
-        format!("{:?}", a.decoder),
-        format!("{:?}", b.decoder),
-    );
-    field(
-        "objective",
-        format!("{:?}", a.objective),
-        format!("{:?}", b.objective),
-    );
-    field(
-        "schedule",
-        format!("{:?}", a.schedule),
-        format!("{:?}", b.schedule),
-    );
-    field(
-        "token mask",
-        format!("{:?}", a.token_mask),
-        format!("{:?}", b.token_mask),
-    );
-    let (x, y) = (&c.train, cfg);
-    field("seed", x.seed.to_string(), y.seed.to_string());
-    field("batch", x.batch.to_string(), y.batch.to_string());
-    field("lr", x.lr.to_string(), y.lr.to_string());
-    field(
-        "augment sigma",
-        x.augment_sigma.to_string(),
-        y.augment_sigma.to_string(),
-    );
-    field(
-        "val every",
-        x.val_every.to_string(),
-        y.val_every.to_string(),
-    );
-    field(
-        "val episodes",
-        x.val_episodes.to_string(),
-        y.val_episodes.to_string(),
-    );
-    field(
-        "training data (fingerprint)",
-        format!("{:016x}", c.data),
-        format!("{data:016x}"),
-    );
+    let then = [
+        fields(serde_json::to_value(&c.weights.config).expect("config")),
+        fields(serde_json::to_value(&c.train).expect("config")),
+    ];
+    let now = [
+        fields(serde_json::to_value(model).expect("config")),
+        fields(serde_json::to_value(cfg).expect("config")),
+    ];
+    let mut out: Vec<String> = then
+        .iter()
+        .zip(&now)
+        .flat_map(|(a, b)| {
+            a.iter().filter_map(move |(name, was)| {
+                let is = b.get(name).unwrap_or(&serde_json::Value::Null);
+                (was != is && !["steps", "checkpoint_every"].contains(&name.as_str()))
+                    .then(|| format!("{name}: {was} in the checkpoint, {is} now"))
+            })
+        })
+        .collect();
+    if c.data != data {
+        out.push(format!(
+            "training data: fingerprint {:016x} in the checkpoint, {data:016x} now",
+            c.data
+        ));
+    }
     out
 }
 
