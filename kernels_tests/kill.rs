@@ -4,7 +4,7 @@
 
 use crate::common::*;
 use rand::Rng;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 use unshuffle::model::Weights;
@@ -93,7 +93,8 @@ fn train_killed_at_random_moments_resumes_bit_for_bit() {
 }
 
 /// Two `gen` runs into one directory: the second fails at once, naming the first, which
-/// completes; every episode directory it wrote reads back.
+/// completes; while it runs nothing is under the final name (the set appears whole at the
+/// end), and every episode directory it wrote reads back.
 #[test]
 fn a_second_run_into_a_directory_being_written_fails_at_once() {
     let dir = std::env::temp_dir().join(format!("unshuffle-two-{}", std::process::id()));
@@ -115,14 +116,20 @@ fn a_second_run_into_a_directory_being_written_fails_at_once() {
         c
     };
     let first = gen().spawn().unwrap();
-    let lock = dir.join(unshuffle::io::lock::LOCK_FILE);
+    let lock = PathBuf::from(format!("{}.lock", dir.display()));
     let t0 = Instant::now();
     while !lock.exists() && t0.elapsed() < Duration::from_secs(30) {
         std::thread::sleep(Duration::from_millis(5));
     }
+    // At any moment the set is under its name whole (6 episodes) or not at all.
+    let whole_or_absent = || {
+        !dir.exists() || unshuffle::sim::episode::Episode::list(&dir).is_ok_and(|e| e.len() == 6)
+    };
+    let mut half_written = !whole_or_absent();
     let t1 = Instant::now();
     let second = gen().output().unwrap();
     let refused_in = t1.elapsed();
+    half_written |= !whole_or_absent();
     let first = first.wait_with_output().unwrap();
     assert!(
         first.status.success(),
@@ -136,6 +143,7 @@ fn a_second_run_into_a_directory_being_written_fails_at_once() {
         refused_in < Duration::from_secs(2),
         "refused after {refused_in:?}"
     );
+    assert!(!half_written, "the set was visible before it was whole");
     let episodes = unshuffle::sim::episode::Episode::list(&dir).unwrap();
     assert_eq!(episodes.len(), 6);
     for e in &episodes {

@@ -2,8 +2,8 @@
 //! frames) and `export-ply` (a stage's fused point cloud).
 
 use super::{progress, CliResult};
-use std::path::PathBuf;
-use unshuffle::io::OutputLock;
+use std::path::{Path, PathBuf};
+use unshuffle::io::{write_dir_atomic, OutputLock};
 use unshuffle::sim::episode::{
     Episode, Intrinsics, Observation, PoseNoise, Split, Stage, EPISODES_PER_LAYOUT,
 };
@@ -58,7 +58,9 @@ pub fn gen(a: GenArgs) -> CliResult {
     if a.episodes == Some(0) {
         return Err(Error::InvalidConfig("--episodes 0: nothing to generate".into()).into());
     }
-    let _lock = OutputLock::directory(&a.out)?;
+    // The set is written whole or not at all: into a sibling temporary directory that takes
+    // the place of --out at the end (an earlier set there is replaced; other files refuse).
+    let _lock = OutputLock::beside(&a.out)?;
     let observation = Observation {
         frames_per_stage: a.frames_per_stage,
         pose_noise: a.pose_noise.unwrap_or_default(),
@@ -69,14 +71,16 @@ pub fn gen(a: GenArgs) -> CliResult {
     let bar = progress(n as u64, "episodes");
     let intrinsics = Intrinsics::with_fov(224, 224, 90.0);
     let t0 = std::time::Instant::now();
-    // Layouts in turn first, so a small --episodes still covers many rooms.
     let mut visible = Vec::new();
-    let made: Vec<Episode> = (0..n)
-        .map(|i| {
+    let mut made = Vec::with_capacity(n);
+    let an_episode = |p: &Path| p.join("episode.json").is_file();
+    write_dir_atomic(&a.out, an_episode, |out| {
+        // Layouts in turn first, so a small --episodes still covers many rooms.
+        for i in 0..n {
             let (layout, index) = (i % split.layouts(), i / split.layouts());
             let mut e = Episode::generate(split, layout, index, a.houses, intrinsics);
             e.observation = observation;
-            let dir = a.out.join(&e.id);
+            let dir = out.join(&e.id);
             e.write(&dir)?;
             let measure = a.stats && (a.frames || i < a.visibility_sample);
             if a.frames || measure {
@@ -93,10 +97,11 @@ pub fn gen(a: GenArgs) -> CliResult {
                     }
                 }
             }
+            made.push(e);
             bar.inc(1);
-            Ok(e)
-        })
-        .collect::<Result<_, Error>>()?;
+        }
+        Ok(())
+    })?;
     bar.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     eprintln!(

@@ -5,7 +5,7 @@ use super::{progress, CliResult};
 use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
-use unshuffle::io::{npy, OutputLock};
+use unshuffle::io::{npy, one_of, write_dir_atomic, OutputLock};
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::tokens::{TokenBatch, TokenDataset, TOKEN};
 use unshuffle::train::{train, RunFiles, Start, TrainConfig};
@@ -91,36 +91,36 @@ pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
         chains: a.chains,
         seed: a.seed,
     };
-    let _lock = OutputLock::directory(&a.out)?;
+    let _lock = OutputLock::beside(&a.out)?;
     let bar = progress(batch.episodes as u64, "episodes");
     let t0 = std::time::Instant::now();
     let result = model::sample_batch(dev, &model, &batch, config, 0, &mut |done| {
         bar.set_position(done as u64)
     })?;
     bar.finish_and_clear();
-    let (b, c, nq, out) = (batch.episodes, a.chains, batch.query_tokens, &a.out);
-    npy::write(&out.join("x0.npy"), &[b, c, nq, STATE], &result.x0)?;
-    npy::write(&out.join("x0_mean.npy"), &[b, nq, STATE], &result.mean)?;
-    npy::write(&out.join("spread.npy"), &[b, nq], &result.spread)?;
-    let assign = out.join("assign.npy");
-    match &result.assignment {
-        Some(p) => npy::write(&assign, &[b, nq, batch.context_tokens + 1], p)?,
-        // A previous run's assignment (another decoder) must not stay beside these states.
-        None if assign.exists() => {
-            std::fs::remove_file(&assign).map_err(|source| unshuffle::Error::Io {
-                path: assign.clone(),
-                source,
-            })?
+    let (b, c, nq) = (batch.episodes, a.chains, batch.query_tokens);
+    // Written whole: a previous run's assign.npy (another decoder) never stays beside these.
+    let files = ["x0.npy", "x0_mean.npy", "spread.npy", "assign.npy"];
+    write_dir_atomic(&a.out, one_of(&files), |out| {
+        npy::write(&out.join("x0.npy"), &[b, c, nq, STATE], &result.x0)?;
+        npy::write(&out.join("x0_mean.npy"), &[b, nq, STATE], &result.mean)?;
+        npy::write(&out.join("spread.npy"), &[b, nq], &result.spread)?;
+        match &result.assignment {
+            Some(p) => npy::write(
+                &out.join("assign.npy"),
+                &[b, nq, batch.context_tokens + 1],
+                p,
+            ),
+            None => Ok(()),
         }
-        None => {}
-    }
+    })?;
     let secs = t0.elapsed().as_secs_f64();
     eprintln!(
         "{b} episodes x {c} chains x {} steps in {secs:.2} s on {} ({:.0} chain-steps/s); wrote {}",
         a.sample_steps,
         dev.describe(),
         (b * c * a.sample_steps) as f64 / secs,
-        out.display()
+        a.out.display()
     );
     Ok(())
 }

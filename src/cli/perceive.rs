@@ -3,7 +3,7 @@
 
 use super::{progress, CliResult};
 use std::path::{Path, PathBuf};
-use unshuffle::io::{npy, OutputLock};
+use unshuffle::io::{npy, one_of, write_dir_atomic, OutputLock};
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
 use unshuffle::perception::pipeline::{perceive, tokens, Record, Settings};
@@ -226,6 +226,12 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
         labels: &labels.data,
         k,
     };
+    // What is left to check is the points (labels and scenes are checked above).
+    batch.check().map_err(|e| match e {
+        Error::Shape { msg, .. } => bad("points.npy", msg),
+        e => e,
+    })?;
+    let _lock = OutputLock::beside(out)?;
     let t0 = std::time::Instant::now();
     let m = gmm::fit(dev, &batch, &p)?;
     let secs = t0.elapsed().as_secs_f64();
@@ -241,7 +247,22 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
     Ok(())
 }
 
-fn write_mixtures(out: &Path, m: &gmm::Mixtures) -> CliResult {
+/// The mixtures' files, written as one directory (an earlier fit's are replaced whole).
+fn write_mixtures(dir: &Path, m: &gmm::Mixtures) -> CliResult {
+    let files = [
+        "weights.npy",
+        "means.npy",
+        "covariances.npy",
+        "loglik.npy",
+        "iterations.npy",
+        "empty.npy",
+    ];
+    Ok(write_dir_atomic(dir, one_of(&files), |out| {
+        write_mixture_files(out, m)
+    })?)
+}
+
+fn write_mixture_files(out: &Path, m: &gmm::Mixtures) -> unshuffle::Result<()> {
     let (b, k) = (m.scenes, m.k);
     let f32s = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x as f32).collect::<Vec<f32>>();
     let weights = f32s(&mut m.weights.iter().copied());
@@ -254,6 +275,5 @@ fn write_mixtures(out: &Path, m: &gmm::Mixtures) -> CliResult {
     npy::write(&out.join("loglik.npy"), &[b], &loglik)?;
     npy::write(&out.join("iterations.npy"), &[b], &m.iterations)?;
     let empty: Vec<u8> = m.empty.iter().map(|&e| e as u8).collect();
-    npy::write(&out.join("empty.npy"), &[b, k], &empty)?;
-    Ok(())
+    npy::write(&out.join("empty.npy"), &[b, k], &empty)
 }

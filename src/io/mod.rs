@@ -55,11 +55,13 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Writes a directory of files whole: `fill` writes into a fresh sibling `.NAME.PID.N.tmpdir`,
 /// which then takes the place of `dir` (an old `dir` is renamed aside first, then removed). A
 /// kill leaves the old directory or the new one under the name, never a mix (between the two
-/// renames, the old one lies aside as `.NAME.PID.N.old`). An existing `dir` holding files
-/// other than `known` ones (and dot-files) is refused rather than replaced.
+/// renames, the old one lies aside as `.NAME.PID.N.old`). An existing `dir` holding an entry
+/// that is not `known` (and not a dot-file) is refused rather than replaced: it is not an
+/// earlier output of this kind. Lock such an output with `OutputLock::beside(dir)`, not inside
+/// it, since the directory itself is replaced.
 pub fn write_dir_atomic(
     dir: &Path,
-    known: &[&str],
+    known: impl Fn(&Path) -> bool,
     fill: impl FnOnce(&Path) -> Result<()>,
 ) -> Result<()> {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
@@ -69,9 +71,9 @@ pub fn write_dir_atomic(
     };
     if dir.exists() {
         for entry in std::fs::read_dir(dir).map_err(io(dir))? {
-            let name = entry.map_err(io(dir))?.file_name();
-            let name = name.to_string_lossy();
-            if !name.starts_with('.') && !known.contains(&name.as_ref()) {
+            let path = entry.map_err(io(dir))?.path();
+            let name = path.file_name().unwrap_or_default().to_string_lossy();
+            if !name.starts_with('.') && !known(&path) {
                 return Err(Error::Format {
                     path: dir.to_path_buf(),
                     msg: format!(
@@ -111,6 +113,14 @@ pub fn write_dir_atomic(
     Ok(())
 }
 
+/// A `known` test for `write_dir_atomic`: the entry's name is one of `names`.
+pub fn one_of<'a>(names: &'a [&'a str]) -> impl Fn(&Path) -> bool + 'a {
+    move |p| {
+        p.file_name()
+            .is_some_and(|n| names.iter().any(|k| n == std::ffi::OsStr::new(k)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -120,23 +130,28 @@ mod tests {
         let root = std::env::temp_dir().join(format!("unshuffle-dir-{}", std::process::id()));
         let dir = root.join("set");
         let files = ["a.npy", "b.npy"];
-        write_dir_atomic(&dir, &files, |t| {
+        write_dir_atomic(&dir, one_of(&files), |t| {
             write_atomic(&t.join("a.npy"), b"1")?;
             write_atomic(&t.join("b.npy"), b"1")
         })
         .unwrap();
         // The second set has no b.npy: none of the first's stays beside it.
-        write_dir_atomic(&dir, &files, |t| write_atomic(&t.join("a.npy"), b"2")).unwrap();
+        write_dir_atomic(&dir, one_of(&files), |t| {
+            write_atomic(&t.join("a.npy"), b"2")
+        })
+        .unwrap();
         assert_eq!(std::fs::read(dir.join("a.npy")).unwrap(), b"2");
         assert!(!dir.join("b.npy").exists());
         // A failed fill leaves the old set and no temporary.
-        let failed = write_dir_atomic(&dir, &files, |_| Err(Error::InvalidConfig("stop".into())));
+        let failed = write_dir_atomic(&dir, one_of(&files), |_| {
+            Err(Error::InvalidConfig("stop".into()))
+        });
         assert!(failed.is_err());
         assert_eq!(std::fs::read(dir.join("a.npy")).unwrap(), b"2");
         assert_eq!(std::fs::read_dir(&root).unwrap().count(), 1);
         // A directory of someone else's files is not replaced.
         std::fs::write(dir.join("notes.txt"), "mine").unwrap();
-        let err = write_dir_atomic(&dir, &files, |_| Ok(())).unwrap_err();
+        let err = write_dir_atomic(&dir, one_of(&files), |_| Ok(())).unwrap_err();
         assert!(err.to_string().contains("notes.txt"), "{err}");
         assert!(dir.join("notes.txt").exists());
         std::fs::remove_dir_all(&root).unwrap();

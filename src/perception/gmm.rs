@@ -103,7 +103,8 @@ impl EmBatch<'_> {
         self.offsets.len().saturating_sub(1)
     }
 
-    fn check(&self) -> Result<()> {
+    /// Checks offsets, labels, coordinates and sizes against the limits (`fit` calls it).
+    pub fn check(&self) -> Result<()> {
         let p = self.points.len();
         if self.offsets.first() != Some(&0)
             || self.offsets.last() != Some(&p)

@@ -359,7 +359,7 @@ impl TokenDataset {
             "target.npy",
             "pair.npy",
         ];
-        crate::io::write_dir_atomic(dir, &files, |tmp| {
+        crate::io::write_dir_atomic(dir, crate::io::one_of(&files), |tmp| {
             self.batch.write(tmp)?;
             npy::write(&tmp.join("target.npy"), &[b, nq, 10], &self.target)?;
             npy::write(&tmp.join("pair.npy"), &[b, nq], &self.pair)
