@@ -56,3 +56,29 @@ fn a_failed_readback_is_an_error_not_a_panic() {
     assert!(err.contains("--backend cpu"), "{err}");
     assert!(dev.to_vec(&t).is_err());
 }
+
+/// A real validation error (a dispatch of more workgroups than the device allows) is caught
+/// by the submission's error scope: the readback's error names the kernel, and the device
+/// stays failed.
+#[test]
+fn a_refused_dispatch_is_an_error_naming_its_kernel() {
+    use unshuffle::gpu::{Access, BufferRange, Kernel};
+    static FILL: Kernel = Kernel {
+        shader: &unshuffle::shaders::FILL,
+        entry: "fill",
+        bindings: &[Access::ReadWrite],
+    };
+    let Some(dev) = crate::common::fresh_fallback() else {
+        return;
+    };
+    let ctx = dev.gpu().unwrap();
+    let buffer = ctx.lease(1024);
+    let range = BufferRange::whole(buffer.buffer(), 1024);
+    let too_many = ctx.limits().max_compute_workgroups_per_dimension + 1;
+    ctx.dispatch(&FILL, &[256u32, 0], &[range.clone()], [too_many, 1, 1]);
+    let err = ctx.read(&range).unwrap_err().to_string();
+    assert!(err.contains("a submission of"), "{err}");
+    assert!(err.contains("fill"), "{err}");
+    assert!(err.contains("--backend cpu"), "{err}");
+    assert!(ctx.read(&range).is_err());
+}

@@ -164,11 +164,11 @@ impl GpuContext {
                 }),
                 period_ns: queue.get_timestamp_period() as f64,
             });
-        let pool = BufferPool::new(device.clone());
         // wgpu's default handlers panic; a GPU fault becomes an error at the next readback.
         let failure: Arc<Mutex<Option<String>>> = Arc::default();
+        let pool = BufferPool::new(device.clone(), Arc::clone(&failure));
         let on_error = Arc::clone(&failure);
-        device.on_uncaptured_error(Arc::new(move |e| keep_first(&on_error, format!("{e}"))));
+        device.on_uncaptured_error(Arc::new(move |e| keep_first(&on_error, chain(&e))));
         let on_lost = Arc::clone(&failure);
         device.set_device_lost_callback(move |reason, msg| {
             keep_first(&on_lost, format!("the device was lost ({reason:?}): {msg}"))
@@ -288,4 +288,35 @@ impl GpuContext {
 /// cause; later ones follow from it).
 fn keep_first(failure: &Mutex<Option<String>>, msg: String) {
     failure.lock().expect("failure lock").get_or_insert(msg);
+}
+
+/// Runs `f` inside out-of-memory and validation error scopes: an error it causes is recorded as
+/// the device's failure, prefixed by `what` (the pipeline, allocation or submission), so the
+/// next readback names the op instead of wgpu's uncaptured-error handler reporting it without
+/// context. On native backends a scope's errors are known when it is popped.
+fn scoped<T>(
+    device: &wgpu::Device,
+    failure: &Mutex<Option<String>>,
+    what: impl FnOnce() -> String,
+    f: impl FnOnce() -> T,
+) -> T {
+    let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let out = f();
+    let errors = [validation, oom].map(|scope| pollster::block_on(scope.pop()));
+    if let Some(e) = errors.into_iter().flatten().next() {
+        keep_first(failure, format!("{}: {}", what(), chain(&e)));
+    }
+    out
+}
+
+/// wgpu's error text on one line: its "Caused by:" tree joined by colons.
+fn chain(e: &wgpu::Error) -> String {
+    let text = e.to_string();
+    let lines: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty() && *l != "Caused by:")
+        .collect();
+    lines.join(": ")
 }

@@ -32,6 +32,7 @@ pub struct PoolStats {
 
 pub struct BufferPool {
     device: wgpu::Device,
+    failure: Arc<Mutex<Option<String>>>,
     free: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
     stats: Mutex<PoolStats>,
 }
@@ -58,9 +59,11 @@ impl Drop for PooledBuffer {
 }
 
 impl BufferPool {
-    pub fn new(device: wgpu::Device) -> Arc<Self> {
+    /// A pool on `device`; a failed allocation is recorded in `failure` (see `GpuContext`).
+    pub(super) fn new(device: wgpu::Device, failure: Arc<Mutex<Option<String>>>) -> Arc<Self> {
         Arc::new(Self {
             device,
+            failure,
             free: Mutex::new(HashMap::new()),
             stats: Mutex::new(PoolStats::default()),
         })
@@ -84,11 +87,14 @@ impl BufferPool {
             None => {
                 stats.created += 1;
                 stats.bytes += size;
-                self.device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("unshuffle.pool"),
-                    size,
-                    usage: USAGE,
-                    mapped_at_creation: false,
+                let what = || format!("allocating a buffer of {size} bytes");
+                super::scoped(&self.device, &self.failure, what, || {
+                    self.device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some("unshuffle.pool"),
+                        size,
+                        usage: USAGE,
+                        mapped_at_creation: false,
+                    })
                 })
             }
         };
