@@ -2,6 +2,7 @@
 //! against them.
 
 pub mod chains;
+pub mod fuzz;
 pub mod kernels;
 pub mod machine;
 pub mod perception;

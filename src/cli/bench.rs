@@ -1,7 +1,7 @@
 //! `unshuffle bench ...`: every benchmark, its report as a table or JSON.
 
-use super::{print_report, CliResult};
-use unshuffle::bench::{chains, kernels, perception, render, train};
+use super::{print_report, progress, CliResult};
+use unshuffle::bench::{chains, fuzz, kernels, perception, render, train};
 use unshuffle::model::ModelConfig;
 use unshuffle::Device;
 
@@ -67,6 +67,24 @@ pub enum Bench {
         #[arg(long)]
         json: bool,
     },
+    /// Fuzzing of every reader (npy, safetensors, episode.json, token sets, frames): mutations
+    /// of a valid file each, counting panics (0 expected) and the share that still reads.
+    Fuzz {
+        /// Mutations per reader.
+        #[arg(long, default_value_t = 100_000)]
+        cases: usize,
+        /// The seed (a seed and a case number replay a mutation); default from the clock.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Only these readers (repeatable), e.g. `--reader safetensors`.
+        #[arg(long = "reader")]
+        readers: Vec<String>,
+        /// The shipped data directory, whose episodes and token set are mutated.
+        #[arg(long, default_value = "data")]
+        data: std::path::PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 /// `default` where the repeatable option was not given.
@@ -112,6 +130,12 @@ fn check(what: &Bench) -> CliResult {
         Bench::Train {
             min_seconds, batch, ..
         } => (*min_seconds, named("--batch", &[*batch])),
+        Bench::Fuzz { cases, .. } => {
+            if !(1..=10_000_000).contains(cases) {
+                return Err(format!("--cases {cases}: 1 to 10000000").into());
+            }
+            return Ok(());
+        }
     };
     if !(seconds.is_finite() && seconds > 0.0 && seconds <= 3600.0) {
         return Err(format!("--min-seconds {seconds}: more than 0, at most 3600").into());
@@ -184,5 +208,50 @@ pub fn bench(dev: &Device, what: Bench) -> CliResult {
             let report = train::run(&presets, batch, min_seconds)?;
             print_report(json, &report, report.to_table())
         }
+        Bench::Fuzz {
+            cases,
+            seed,
+            readers,
+            data,
+            json,
+        } => run_fuzz(cases, seed, &readers, &data, json),
     }
+}
+
+fn run_fuzz(
+    cases: usize,
+    seed: Option<u64>,
+    readers: &[String],
+    data: &std::path::Path,
+    json: bool,
+) -> CliResult {
+    let targets: Vec<&fuzz::Target> = fuzz::TARGETS
+        .iter()
+        .filter(|t| readers.is_empty() || readers.iter().any(|r| r == t.name))
+        .collect();
+    if let Some(r) = readers
+        .iter()
+        .find(|r| !fuzz::TARGETS.iter().any(|t| t.name == r.as_str()))
+    {
+        let names: Vec<&str> = fuzz::TARGETS.iter().map(|t| t.name).collect();
+        return Err(format!("--reader {r}: not one of {}", names.join(", ")).into());
+    }
+    let seed = seed.unwrap_or_else(|| {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64)
+    });
+    let bar = progress((cases * targets.len()) as u64, "mutations");
+    let outcomes = targets
+        .iter()
+        .map(|t| fuzz::run(t, data, cases, seed, &mut || bar.inc(1)))
+        .collect::<Result<Vec<_>, _>>()?;
+    bar.finish_and_clear();
+    let report = serde_json::json!({ "seed": seed, "readers": outcomes });
+    print_report(json, &report, fuzz::to_table(seed, &outcomes))?;
+    let panics: usize = outcomes.iter().map(|o| o.panics).sum();
+    if panics > 0 {
+        return Err(format!("{panics} mutations panicked (seed {seed})").into());
+    }
+    Ok(())
 }
