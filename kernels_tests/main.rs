@@ -14,6 +14,7 @@ mod elementwise;
 mod fuzz;
 mod gmm;
 mod grad;
+mod hostile;
 mod kill;
 mod linear;
 mod model;

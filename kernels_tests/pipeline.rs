@@ -45,7 +45,7 @@ fn a_model_of_other_perception_settings_is_refused() {
         .unwrap_err()
         .to_string();
     assert!(
-        err.contains("--allow-settings-mismatch") && err.contains("V1"),
+        err.contains("--allow-settings-mismatch") && err.contains("diff.rule: \"v2\" vs \"v1\""),
         "{err}"
     );
     // The same settings as the tokens it was trained on pass (only the noise's margin differs).

@@ -56,6 +56,12 @@ impl SamplerConfig {
                 self.chains
             )));
         }
+        if self.sample_steps < 3 {
+            return Err(Error::InvalidConfig(format!(
+                "sample steps {}: at least 3 (and at most the schedule's T)",
+                self.sample_steps
+            )));
+        }
         if !(self.eta.is_finite() && self.eta >= 0.0) {
             return Err(Error::InvalidConfig(format!(
                 "eta {}: must be finite and not negative",

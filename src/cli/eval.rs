@@ -151,6 +151,9 @@ impl EvalArgs {
 
 /// `unshuffle eval`: the comparison table of SPEC section 8.
 pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
+    if a.limit == Some(0) {
+        return Err("--limit 0: nothing to evaluate".into());
+    }
     let mut dirs = Episode::list(&a.episodes)?;
     dirs.truncate(a.limit.unwrap_or(usize::MAX));
     let models = a

@@ -97,6 +97,9 @@ pub struct PerceiveArgs {
 }
 
 pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
+    if a.limit == Some(0) {
+        return Err("--limit 0: nothing to perceive".into());
+    }
     // Beside the directory, which is replaced whole at the end.
     let _lock = OutputLock::beside(&a.out)?;
     let mut dirs = Episode::list(&a.episodes)?;
@@ -180,6 +183,7 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
         tol: a.tol,
         max_iter: a.max_iter,
     };
+    p.validate()?;
     let points = npy::read_f32(&input.join("points.npy"), 2)?;
     let scene = npy::read::<u32>(&input.join("scene.npy"), 1)?;
     let labels = npy::read::<u32>(&input.join("labels.npy"), 1)?;

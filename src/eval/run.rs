@@ -291,8 +291,9 @@ fn check_settings(models: &[(String, Weights)], cfg: &EvalConfig) -> Result<()> 
         let trained = Record::from_json(w.config.perception.as_ref(), file)?.settings;
         if !trained.same_tokens(&used) {
             let msg = format!(
-                "model {name} was trained on tokens perceived with {:?}, these are perceived with {:?}",
-                trained, used
+                "model {name} was trained on tokens perceived with other settings than these \
+                 (training vs here: {})",
+                trained.differences(&used).join(", ")
             );
             if !cfg.allow_settings_mismatch {
                 return Err(Error::InvalidConfig(format!(
@@ -314,8 +315,26 @@ pub fn evaluate(
     cfg: &EvalConfig,
     tick: &mut dyn FnMut(),
 ) -> Result<Vec<MethodResult>> {
+    if dirs.is_empty() {
+        return Err(Error::InvalidConfig("no episodes to evaluate".into()));
+    }
+    if cfg.batch == 0 {
+        return Err(Error::InvalidConfig(
+            "batch 0: at least 1 episode a batch".into(),
+        ));
+    }
     cfg.plans.iter().try_for_each(|p| p.validate())?;
     cfg.samplers.iter().try_for_each(|s| s.validate())?;
+    // Sampling steps against every model's schedule, before minutes of perception.
+    for (name, w) in models {
+        let schedule = crate::bridge::Schedule::new(w.config.schedule)?;
+        for s in &cfg.samplers {
+            schedule.sample_steps(s.sample_steps).map_err(|e| match e {
+                Error::InvalidConfig(m) => Error::InvalidConfig(format!("model {name}: {m}")),
+                e => e,
+            })?;
+        }
+    }
     cfg.perception.validate()?;
     check_settings(models, cfg)?;
     let with_oracle = methods.contains(&Method::Oracle) && !models.is_empty();

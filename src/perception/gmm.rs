@@ -25,6 +25,26 @@ pub struct EmParams {
     pub max_iter: usize,
 }
 
+impl EmParams {
+    /// Each setting in its domain; an error names the one that is not.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: String| Err(Error::InvalidConfig(format!("EM: {msg}")));
+        if !(self.reg_covar.is_finite() && self.reg_covar > 0.0) {
+            return bad(format!(
+                "reg_covar {} must be finite and positive (a degenerate cluster has no other floor)",
+                self.reg_covar
+            ));
+        }
+        if !(self.tol.is_finite() && self.tol >= 0.0) {
+            return bad(format!("tol {} must be finite and not negative", self.tol));
+        }
+        if !(1..=100_000).contains(&self.max_iter) {
+            return bad(format!("max_iter {}: 1 to 100000", self.max_iter));
+        }
+        Ok(())
+    }
+}
+
 impl Default for EmParams {
     fn default() -> Self {
         Self {
@@ -175,14 +195,7 @@ impl EmBatch<'_> {
 /// Fits every scene of `batch` on `dev`.
 pub fn fit(dev: &Device, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> {
     batch.check()?;
-    let reg_ok = p.reg_covar.is_finite() && p.reg_covar > 0.0;
-    if !(reg_ok && p.tol.is_finite() && p.tol >= 0.0 && (1..=100_000).contains(&p.max_iter)) {
-        return Err(Error::InvalidConfig(format!(
-            "EM: reg_covar {} must be finite and positive (a degenerate cluster has no other \
-             floor), tol {} finite and not negative, max_iter {} 1 to 100000",
-            p.reg_covar, p.tol, p.max_iter
-        )));
-    }
+    p.validate()?;
     match dev {
         Device::Cpu(_) => Ok(fit_native::<f32>(batch, p)),
         Device::Gpu(ctx) => fit_gpu(ctx, batch, p),

@@ -103,6 +103,41 @@ impl Settings {
         };
         strip(self) == strip(other)
     }
+
+    /// The settings that differ between `self` and `other` (the depth noise's share of the
+    /// margin aside, as in `same_tokens`), one `name: a vs b` each, names as in the JSON record.
+    pub fn differences(&self, other: &Settings) -> Vec<String> {
+        fn flat(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, String)>) {
+            match v {
+                serde_json::Value::Object(m) => {
+                    for (k, v) in m {
+                        flat(&format!("{prefix}{k}."), v, out);
+                    }
+                }
+                // Most settings are f32, which JSON values hold widened: shown as f32.
+                serde_json::Value::Number(n) => out.push((
+                    prefix.trim_end_matches('.').to_string(),
+                    n.as_f64().map_or(n.to_string(), |x| (x as f32).to_string()),
+                )),
+                v => out.push((prefix.trim_end_matches('.').to_string(), v.to_string())),
+            }
+        }
+        let fields = |s: &Settings| {
+            let mut out = Vec::new();
+            flat(
+                "",
+                &serde_json::to_value(s).expect("settings serialise"),
+                &mut out,
+            );
+            out
+        };
+        let (a, b) = (fields(self), fields(other));
+        a.iter()
+            .zip(&b)
+            .filter(|((name, x), (_, y))| x != y && name != "diff.depth_noise")
+            .map(|((name, x), (_, y))| format!("{name}: {x} vs {y}"))
+            .collect()
+    }
 }
 
 /// The best measured on the first 200 validation episodes of benchmark v2 (README,

@@ -127,22 +127,31 @@ impl StageFrames {
 
     pub fn read(dir: &Path) -> Result<Self> {
         let depth = npy::read::<f32>(&dir.join("depth.npy"), 3)?;
-        let (f, h, w) = (depth.shape[0], depth.shape[1], depth.shape[2]);
-        let check = |name: &str, got: &[usize], want: &[usize]| {
-            if got != want {
+        let rgb = npy::read::<u8>(&dir.join("rgb.npy"), 4)?;
+        let ids = npy::read::<u32>(&dir.join("ids.npy"), 3)?;
+        let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
+        // The frame count and resolution most of the files agree on; the file that differs
+        // is the one named.
+        let f = majority(&[depth.shape[0], rgb.shape[0], ids.shape[0], poses.shape[0]]);
+        let [h, w] = majority(
+            &[&depth.shape[1..3], &rgb.shape[1..3], &ids.shape[1..3]].map(|s| [s[0], s[1]]),
+        );
+        for (name, got, want) in [
+            ("depth.npy", &depth.shape, vec![f, h, w]),
+            ("rgb.npy", &rgb.shape, vec![f, h, w, 3]),
+            ("ids.npy", &ids.shape, vec![f, h, w]),
+            ("poses.npy", &poses.shape, vec![f, 4, 4]),
+        ] {
+            if *got != want {
                 return Err(Error::Format {
                     path: dir.join(name),
-                    msg: format!("shape {got:?}, expected {want:?} to match depth.npy"),
+                    msg: format!(
+                        "shape {got:?}, expected {want:?} (the frames and resolution of the \
+                         stage's other files)"
+                    ),
                 });
             }
-            Ok(())
-        };
-        let rgb = npy::read::<u8>(&dir.join("rgb.npy"), 4)?;
-        check("rgb.npy", &rgb.shape, &[f, h, w, 3])?;
-        let ids = npy::read::<u32>(&dir.join("ids.npy"), 3)?;
-        check("ids.npy", &ids.shape, &[f, h, w])?;
-        let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
-        check("poses.npy", &poses.shape, &[f, 4, 4])?;
+        }
         for (i, m) in poses.data.chunks(16).enumerate() {
             if let Err(why) = rigid(m) {
                 return Err(Error::Format {
@@ -165,6 +174,18 @@ impl StageFrames {
                 .collect(),
         })
     }
+}
+
+/// The most common of `values` (the first of those tied).
+fn majority<T: PartialEq + Copy>(values: &[T]) -> T {
+    let count = |v: &T| values.iter().filter(|x| *x == v).count();
+    let mut best = values[0];
+    for v in values {
+        if count(v) > count(&best) {
+            best = *v;
+        }
+    }
+    best
 }
 
 /// How far R^T R of a camera pose may be from the identity.

@@ -30,6 +30,45 @@ pub struct BatchMeta {
     pub perception: Option<serde_json::Value>,
 }
 
+impl BatchMeta {
+    /// The version known, the scale positive, every centre and openness action finite.
+    fn check(&self) -> std::result::Result<(), String> {
+        if !(1..=super::TOKENS_VERSION).contains(&self.version) {
+            return Err(format!(
+                "version {}: this build reads token sets of versions 1 to {}",
+                self.version,
+                super::TOKENS_VERSION
+            ));
+        }
+        let s = self.position_scale;
+        if !(s.is_finite() && s > 0.0 && s <= 1000.0) {
+            return Err(format!(
+                "position_scale {s}: metres per token unit, more than 0 and at most 1000"
+            ));
+        }
+        let far = |p: &[f64; 3]| !p.iter().all(|v| v.is_finite() && v.abs() <= 1e6);
+        for (i, e) in self.episodes.iter().enumerate() {
+            if far(&e.centre) {
+                return Err(format!(
+                    "episodes[{i}] ({}): centre {:?} (finite, within 1e6 m)",
+                    e.id, e.centre
+                ));
+            }
+            if let Some(a) = e
+                .openness
+                .iter()
+                .find(|a| far(&a.at) || !(0.0..=1.0).contains(&a.openness))
+            {
+                return Err(format!(
+                    "episodes[{i}] ({}): openness action at {:?} to {} (finite, openness 0 to 1)",
+                    e.id, a.at, a.openness
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeMeta {
     pub id: String,
@@ -114,6 +153,7 @@ impl TokenBatch {
             })?;
             let meta: BatchMeta = serde_json::from_str(&text)
                 .map_err(|e| format(meta_path.clone(), format!("invalid: {e}")))?;
+            meta.check().map_err(|msg| format(meta_path.clone(), msg))?;
             if meta.episodes.len() != b {
                 return Err(format(
                     meta_path,

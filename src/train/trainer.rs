@@ -496,6 +496,14 @@ pub fn train(
     let data_print = fingerprint(data);
     let (mut adam, start) = match begin {
         Start::Resume => {
+            if !files.optimizer.exists() {
+                return Err(Error::Format {
+                    path: files.optimizer.clone(),
+                    msg: "no checkpoint to resume (a run writes its first after \
+                          --checkpoint-every steps); start without --resume"
+                        .into(),
+                });
+            }
             let c = load_checkpoint(&files.optimizer, cfg.lr)?;
             let differ = differences(&c, &weights.config, cfg, data_print);
             if !differ.is_empty() {
