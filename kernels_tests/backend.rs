@@ -75,7 +75,12 @@ fn a_refused_dispatch_is_an_error_naming_its_kernel() {
     let buffer = ctx.lease(1024);
     let range = BufferRange::whole(buffer.buffer(), 1024);
     let too_many = ctx.limits().max_compute_workgroups_per_dimension + 1;
-    ctx.dispatch(&FILL, &[256u32, 0], &[range.clone()], [too_many, 1, 1]);
+    ctx.dispatch(
+        &FILL,
+        &[256u32, 0],
+        std::slice::from_ref(&range),
+        [too_many, 1, 1],
+    );
     let err = ctx.read(&range).unwrap_err().to_string();
     assert!(err.contains("a submission of"), "{err}");
     assert!(err.contains("fill"), "{err}");
