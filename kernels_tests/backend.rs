@@ -87,3 +87,18 @@ fn a_refused_dispatch_is_an_error_naming_its_kernel() {
     assert!(err.contains("--backend cpu"), "{err}");
     assert!(ctx.read(&range).is_err());
 }
+
+/// An allocation the device refuses (a buffer over its largest size) is an error naming the
+/// allocation, at the next readback.
+#[test]
+fn a_refused_allocation_is_an_error_naming_it() {
+    let Some(dev) = crate::common::fresh_fallback() else {
+        return;
+    };
+    let ctx = dev.gpu().unwrap();
+    let too_big = ctx.limits().max_buffer_size + 1;
+    let _buffer = ctx.lease(too_big);
+    let t = dev.upload(&[1.0f32], &[1]).unwrap();
+    let err = dev.to_vec(&t).unwrap_err().to_string();
+    assert!(err.contains("allocating a buffer of"), "{err}");
+}

@@ -16,7 +16,7 @@ fn fuzz_all(names: &[&str]) {
     for name in names {
         let target = TARGETS.iter().find(|t| t.name == *name).unwrap();
         let (_, seed) = rng(&format!("fuzz {name}"));
-        let o = fuzz::run(target, &data, cases, seed, &mut || {}).unwrap();
+        let o = fuzz::run(target, &data, 0..cases, seed, &mut || {}).unwrap();
         assert_eq!(
             o.panics, 0,
             "{name}: {} of {cases} mutations panicked (seed {seed}); the first: {:?}",
@@ -46,12 +46,17 @@ fn episode_files() {
 
 #[test]
 fn token_sets() {
-    fuzz_all(&["meta.json", "query.npy", "query_mask.npy", "points.npy"]);
+    fuzz_all(&[
+        "tokens meta.json",
+        "tokens query.npy",
+        "tokens query_mask.npy",
+        "tokens points.npy",
+    ]);
 }
 
 #[test]
 fn frame_files() {
-    fuzz_all(&["poses.npy", "depth.npy"]);
+    fuzz_all(&["frames poses.npy", "frames depth.npy"]);
 }
 
 /// Every reader is fuzzed by one of the tests above.

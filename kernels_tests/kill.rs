@@ -4,7 +4,7 @@
 
 use crate::common::*;
 use rand::Rng;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 use unshuffle::model::Weights;
@@ -116,9 +116,14 @@ fn a_second_run_into_a_directory_being_written_fails_at_once() {
         c
     };
     let first = gen().spawn().unwrap();
-    let lock = PathBuf::from(format!("{}.lock", dir.display()));
+    // The lock file beside the set holds its run's pid once the lock is taken.
+    let lock = dir.with_file_name(format!(
+        ".{}.lock",
+        dir.file_name().unwrap().to_string_lossy()
+    ));
+    let held = || std::fs::read_to_string(&lock).is_ok_and(|t| !t.trim().is_empty());
     let t0 = Instant::now();
-    while !lock.exists() && t0.elapsed() < Duration::from_secs(30) {
+    while !held() && t0.elapsed() < Duration::from_secs(30) {
         std::thread::sleep(Duration::from_millis(5));
     }
     // At any moment the set is under its name whole (6 episodes) or not at all.
@@ -149,6 +154,7 @@ fn a_second_run_into_a_directory_being_written_fails_at_once() {
     for e in &episodes {
         unshuffle::sim::episode::Episode::read(e).unwrap();
     }
-    assert!(!lock.exists(), "the lock outlived its run");
+    // Released with its run: a third run may take it.
+    drop(unshuffle::io::OutputLock::beside(&dir).unwrap());
     std::fs::remove_dir_all(&dir).unwrap();
 }

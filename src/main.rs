@@ -92,6 +92,6 @@ fn run(cli: Cli) -> CliResult {
         Command::FitGmm(a) => perceive::fit_gmm(&open()?, a),
         Command::Eval(a) => eval::eval(&open()?, &a),
         Command::Run(a) => eval::run(&open()?, a),
-        Command::Bench { what } => bench::bench(&open()?, what),
+        Command::Bench { what } => bench::bench(&open, what),
     }
 }

@@ -83,17 +83,17 @@ pub const TARGETS: &[Target] = &[
             Err(_) => false,
         },
     },
-    tokens("meta.json"),
-    tokens("query.npy"),
-    tokens("query_mask.npy"),
-    tokens("points.npy"),
-    frames("poses.npy"),
-    frames("depth.npy"),
+    tokens("tokens meta.json", "meta.json"),
+    tokens("tokens query.npy", "query.npy"),
+    tokens("tokens query_mask.npy", "query_mask.npy"),
+    tokens("tokens points.npy", "points.npy"),
+    frames("frames poses.npy", "poses.npy"),
+    frames("frames depth.npy", "depth.npy"),
 ];
 
-const fn tokens(file: &'static str) -> Target {
+const fn tokens(name: &'static str, file: &'static str) -> Target {
     Target {
-        name: file,
+        name,
         file,
         setup: |dir, data| {
             let set = data.join("tokens");
@@ -110,9 +110,9 @@ const fn tokens(file: &'static str) -> Target {
     }
 }
 
-const fn frames(file: &'static str) -> Target {
+const fn frames(name: &'static str, file: &'static str) -> Target {
     Target {
-        name: file,
+        name,
         file,
         // A small render of the first shipped episode: two frames of 16 x 12.
         setup: |dir, data| {
@@ -214,13 +214,14 @@ pub fn mutate(seed: u64, case: usize, bytes: &[u8]) -> Vec<u8> {
     b
 }
 
-/// Runs `cases` mutations of `target`'s file in a scratch directory; `tick` is called after
+/// Runs mutations `cases` of `target`'s file in a scratch directory; `tick` is called after
 /// each. A panicking case is counted and the first one's input kept in the temporary
-/// directory (`unshuffle-fuzz-NAME-CASE`) for replay.
+/// directory (`unshuffle-fuzz-kept-NAME-SEED-CASE`) for replay. Panics are caught, but the
+/// panic hook still prints them (a caller that wants quiet installs its own hook).
 pub fn run(
     target: &Target,
     data: &Path,
-    cases: usize,
+    cases: std::ops::Range<usize>,
     seed: u64,
     tick: &mut dyn FnMut(),
 ) -> Result<Outcome> {
@@ -240,7 +241,7 @@ fn run_in(
     target: &Target,
     dir: &Path,
     data: &Path,
-    cases: usize,
+    cases: std::ops::Range<usize>,
     seed: u64,
     tick: &mut dyn FnMut(),
 ) -> Result<Outcome> {
@@ -261,13 +262,13 @@ fn run_in(
     let mut outcome = Outcome {
         target: target.name,
         file: target.file,
-        cases,
+        cases: cases.len(),
         read: 0,
         panics: 0,
         first_panic: None,
         seconds: 0.0,
     };
-    for case in 0..cases {
+    for case in cases {
         let bytes = mutate(seed, case, &original);
         std::fs::write(&path, &bytes).map_err(io)?;
         match std::panic::catch_unwind(|| (target.read)(dir)) {
@@ -276,7 +277,8 @@ fn run_in(
                 outcome.panics += 1;
                 if outcome.first_panic.is_none() {
                     let slug = target.name.replace([' ', '.'], "-");
-                    let keep = std::env::temp_dir().join(format!("unshuffle-fuzz-{slug}-{case}"));
+                    let keep = std::env::temp_dir()
+                        .join(format!("unshuffle-fuzz-kept-{slug}-{seed}-{case}"));
                     std::fs::write(&keep, &bytes).map_err(|source| Error::Io {
                         path: keep.clone(),
                         source,

@@ -76,6 +76,9 @@ pub enum Bench {
         /// The seed (a seed and a case number replay a mutation); default from the clock.
         #[arg(long)]
         seed: Option<u64>,
+        /// Only this case (with --seed: the replay of one mutation; a panic keeps its input).
+        #[arg(long)]
+        case: Option<usize>,
         /// Only these readers (repeatable), e.g. `--reader safetensors`.
         #[arg(long = "reader")]
         readers: Vec<String>,
@@ -146,8 +149,22 @@ fn check(what: &Bench) -> CliResult {
     Ok(())
 }
 
-pub fn bench(dev: &Device, what: Bench) -> CliResult {
+/// Runs a benchmark; `open` opens the device (the fuzzer needs none).
+pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliResult {
     check(&what)?;
+    if let Bench::Fuzz {
+        cases,
+        case,
+        seed,
+        readers,
+        data,
+        json,
+    } = what
+    {
+        let cases = case.map_or(0..cases, |c| c..c + 1);
+        return run_fuzz(cases, seed, &readers, &data, json);
+    }
+    let dev = &open()?;
     match what {
         Bench::Kernels {
             batches,
@@ -208,23 +225,26 @@ pub fn bench(dev: &Device, what: Bench) -> CliResult {
             let report = train::run(&presets, batch, min_seconds)?;
             print_report(json, &report, report.to_table())
         }
-        Bench::Fuzz {
-            cases,
-            seed,
-            readers,
-            data,
-            json,
-        } => run_fuzz(cases, seed, &readers, &data, json),
+        Bench::Fuzz { .. } => unreachable!("run above"),
     }
 }
 
 fn run_fuzz(
-    cases: usize,
+    cases: std::ops::Range<usize>,
     seed: Option<u64>,
     readers: &[String],
     data: &std::path::Path,
     json: bool,
 ) -> CliResult {
+    for sub in ["episodes", "tokens"] {
+        if !data.join(sub).is_dir() {
+            return Err(format!(
+                "--data {}: no {sub}/ in it (the shipped data directory, `data` in the repository)",
+                data.display()
+            )
+            .into());
+        }
+    }
     let targets: Vec<&fuzz::Target> = fuzz::TARGETS
         .iter()
         .filter(|t| readers.is_empty() || readers.iter().any(|r| r == t.name))
@@ -241,11 +261,16 @@ fn run_fuzz(
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64)
     });
-    let bar = progress((cases * targets.len()) as u64, "mutations");
+    let bar = progress((cases.len() * targets.len()) as u64, "mutations");
+    // Panics are counted, not printed one by one (the first's input is kept).
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
     let outcomes = targets
         .iter()
-        .map(|t| fuzz::run(t, data, cases, seed, &mut || bar.inc(1)))
-        .collect::<Result<Vec<_>, _>>()?;
+        .map(|t| fuzz::run(t, data, cases.clone(), seed, &mut || bar.inc(1)))
+        .collect::<Result<Vec<_>, _>>();
+    std::panic::set_hook(hook);
+    let outcomes = outcomes?;
     bar.finish_and_clear();
     let report = serde_json::json!({ "seed": seed, "readers": outcomes });
     print_report(json, &report, fuzz::to_table(seed, &outcomes))?;

@@ -5,7 +5,7 @@ use super::{progress, CliResult};
 use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
-use unshuffle::io::{npy, one_of, write_dir_atomic, OutputLock};
+use unshuffle::io::{check_replaceable, npy, one_of, write_dir_atomic, OutputLock};
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::tokens::{TokenBatch, TokenDataset, TOKEN};
 use unshuffle::train::{train, RunFiles, Start, TrainConfig};
@@ -91,7 +91,10 @@ pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
         chains: a.chains,
         seed: a.seed,
     };
+    // Written whole: a previous run's assign.npy (another decoder) never stays beside these.
+    const FILES: [&str; 4] = ["x0.npy", "x0_mean.npy", "spread.npy", "assign.npy"];
     let _lock = OutputLock::beside(&a.out)?;
+    check_replaceable(&a.out, one_of(&FILES))?;
     let bar = progress(batch.episodes as u64, "episodes");
     let t0 = std::time::Instant::now();
     let result = model::sample_batch(dev, &model, &batch, config, 0, &mut |done| {
@@ -99,9 +102,7 @@ pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
     })?;
     bar.finish_and_clear();
     let (b, c, nq) = (batch.episodes, a.chains, batch.query_tokens);
-    // Written whole: a previous run's assign.npy (another decoder) never stays beside these.
-    let files = ["x0.npy", "x0_mean.npy", "spread.npy", "assign.npy"];
-    write_dir_atomic(&a.out, one_of(&files), |out| {
+    write_dir_atomic(&a.out, one_of(&FILES), |out| {
         npy::write(&out.join("x0.npy"), &[b, c, nq, STATE], &result.x0)?;
         npy::write(&out.join("x0_mean.npy"), &[b, nq, STATE], &result.mean)?;
         npy::write(&out.join("spread.npy"), &[b, nq], &result.spread)?;

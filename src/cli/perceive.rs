@@ -3,12 +3,13 @@
 
 use super::{progress, CliResult};
 use std::path::{Path, PathBuf};
-use unshuffle::io::{npy, one_of, write_dir_atomic, OutputLock};
+use unshuffle::io::{check_replaceable, npy, one_of, write_dir_atomic, OutputLock};
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
 use unshuffle::perception::pipeline::{perceive, tokens, Record, Settings};
 use unshuffle::perception::quality::Quality;
 use unshuffle::sim::episode::Episode;
+use unshuffle::tokens::TokenDataset;
 use unshuffle::{Device, Error};
 
 /// Perception settings (SPEC section 4 defaults).
@@ -100,8 +101,10 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
     if a.limit == Some(0) {
         return Err("--limit 0: nothing to perceive".into());
     }
-    // Beside the directory, which is replaced whole at the end.
+    // Beside the directory, which is replaced whole at the end (refused now, not after the
+    // work, when it holds other files).
     let _lock = OutputLock::beside(&a.out)?;
+    check_replaceable(&a.out, one_of(&TokenDataset::FILES))?;
     let mut dirs = Episode::list(&a.episodes)?;
     dirs.truncate(a.limit.unwrap_or(usize::MAX));
     let bar = progress(dirs.len() as u64, "episodes");
@@ -230,12 +233,12 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
         labels: &labels.data,
         k,
     };
-    // What is left to check is the points (labels and scenes are checked above).
-    batch.check().map_err(|e| match e {
+    batch.check_points().map_err(|e| match e {
         Error::Shape { msg, .. } => bad("points.npy", msg),
         e => e,
     })?;
     let _lock = OutputLock::beside(out)?;
+    check_replaceable(out, one_of(&MIXTURE_FILES))?;
     let t0 = std::time::Instant::now();
     let m = gmm::fit(dev, &batch, &p)?;
     let secs = t0.elapsed().as_secs_f64();
@@ -251,17 +254,19 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
     Ok(())
 }
 
+/// The files of fit-gmm's output directory.
+const MIXTURE_FILES: [&str; 6] = [
+    "weights.npy",
+    "means.npy",
+    "covariances.npy",
+    "loglik.npy",
+    "iterations.npy",
+    "empty.npy",
+];
+
 /// The mixtures' files, written as one directory (an earlier fit's are replaced whole).
 fn write_mixtures(dir: &Path, m: &gmm::Mixtures) -> CliResult {
-    let files = [
-        "weights.npy",
-        "means.npy",
-        "covariances.npy",
-        "loglik.npy",
-        "iterations.npy",
-        "empty.npy",
-    ];
-    Ok(write_dir_atomic(dir, one_of(&files), |out| {
+    Ok(write_dir_atomic(dir, one_of(&MIXTURE_FILES), |out| {
         write_mixture_files(out, m)
     })?)
 }

@@ -290,7 +290,7 @@ fn keep_first(failure: &Mutex<Option<String>>, msg: String) {
     failure.lock().expect("failure lock").get_or_insert(msg);
 }
 
-/// Runs `f` inside out-of-memory and validation error scopes: an error it causes is recorded as
+/// Runs `f` inside out-of-memory, validation and internal error scopes: an error it causes is recorded as
 /// the device's failure, prefixed by `what` (the pipeline, allocation or submission), so the
 /// next readback names the op instead of wgpu's uncaptured-error handler reporting it without
 /// context. On native backends a scope's errors are known when it is popped.
@@ -302,8 +302,11 @@ fn scoped<T>(
 ) -> T {
     let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
     let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    // A backend's own shader compilation failure is an internal error.
+    let internal = device.push_error_scope(wgpu::ErrorFilter::Internal);
     let out = f();
-    let errors = [validation, oom].map(|scope| pollster::block_on(scope.pop()));
+    // Scopes pop innermost first (another order is a wgpu panic).
+    let errors = [internal, validation, oom].map(|scope| pollster::block_on(scope.pop()));
     if let Some(e) = errors.into_iter().flatten().next() {
         keep_first(failure, format!("{}: {}", what(), chain(&e)));
     }

@@ -200,69 +200,73 @@ impl GpuContext {
         }
         let what = || format!("a submission of {}", describe(&commands));
         super::scoped(&self.device, &self.failure, what, || {
-            let uniform_buffer = self.uniform_arena(&uniforms);
-            let mut encoder = self
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("unshuffle.recording"),
-                });
-            let timer = self.timer.as_ref().filter(|_| timed);
-            let passes = count_passes(&commands);
-            let mut pass_index = 0;
-            let mut i = 0;
-            while i < commands.len() {
-                match &commands[i] {
-                    Command::Copy {
-                        src,
-                        src_offset,
-                        dst,
-                        dst_offset,
-                        size,
-                    } => {
-                        encoder.copy_buffer_to_buffer(src, *src_offset, dst, *dst_offset, *size);
-                        i += 1;
-                    }
-                    Command::Clear { buffer, size } => {
-                        encoder.clear_buffer(buffer, 0, Some(*size));
-                        i += 1;
-                    }
-                    Command::Dispatch { .. } => {
-                        let timestamp_writes = timer.map(|t| wgpu::ComputePassTimestampWrites {
-                            query_set: &t.queries,
-                            beginning_of_pass_write_index: (pass_index == 0).then_some(0),
-                            end_of_pass_write_index: (pass_index + 1 == passes).then_some(1),
-                        });
-                        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                            label: Some("unshuffle.pass"),
-                            timestamp_writes,
-                        });
-                        while let Some(Command::Dispatch {
-                            pipeline,
-                            uniform_offset,
-                            uniform_size,
-                            buffers,
-                            groups,
-                        }) = commands.get(i)
-                        {
-                            let uniform = uniform_buffer.as_ref().expect("uniform arena");
-                            let bind_group =
-                                self.bind_group(pipeline, uniform, *uniform_size, buffers);
-                            pass.set_pipeline(&pipeline.pipeline);
-                            pass.set_bind_group(0, &bind_group, &[*uniform_offset]);
-                            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
-                            i += 1;
-                        }
-                        pass_index += 1;
-                    }
-                }
-            }
-            if let Some(t) = timer {
-                encoder.resolve_query_set(&t.queries, 0..2, &t.resolve, 0);
-                encoder.copy_buffer_to_buffer(&t.resolve, 0, &t.readback, 0, 16);
-            }
-            self.queue.submit([encoder.finish()]);
+            self.encode(&commands, &uniforms, timed)
         });
         self.timer.is_some() && timed
+    }
+
+    /// Encodes `commands` (parameters in `uniforms`) into one command buffer and submits it.
+    fn encode(&self, commands: &[Command], uniforms: &[u8], timed: bool) {
+        let uniform_buffer = self.uniform_arena(uniforms);
+        let mut encoder = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("unshuffle.recording"),
+            });
+        let timer = self.timer.as_ref().filter(|_| timed);
+        let passes = count_passes(commands);
+        let mut pass_index = 0;
+        let mut i = 0;
+        while i < commands.len() {
+            match &commands[i] {
+                Command::Copy {
+                    src,
+                    src_offset,
+                    dst,
+                    dst_offset,
+                    size,
+                } => {
+                    encoder.copy_buffer_to_buffer(src, *src_offset, dst, *dst_offset, *size);
+                    i += 1;
+                }
+                Command::Clear { buffer, size } => {
+                    encoder.clear_buffer(buffer, 0, Some(*size));
+                    i += 1;
+                }
+                Command::Dispatch { .. } => {
+                    let timestamp_writes = timer.map(|t| wgpu::ComputePassTimestampWrites {
+                        query_set: &t.queries,
+                        beginning_of_pass_write_index: (pass_index == 0).then_some(0),
+                        end_of_pass_write_index: (pass_index + 1 == passes).then_some(1),
+                    });
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("unshuffle.pass"),
+                        timestamp_writes,
+                    });
+                    while let Some(Command::Dispatch {
+                        pipeline,
+                        uniform_offset,
+                        uniform_size,
+                        buffers,
+                        groups,
+                    }) = commands.get(i)
+                    {
+                        let uniform = uniform_buffer.as_ref().expect("uniform arena");
+                        let bind_group = self.bind_group(pipeline, uniform, *uniform_size, buffers);
+                        pass.set_pipeline(&pipeline.pipeline);
+                        pass.set_bind_group(0, &bind_group, &[*uniform_offset]);
+                        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+                        i += 1;
+                    }
+                    pass_index += 1;
+                }
+            }
+        }
+        if let Some(t) = timer {
+            encoder.resolve_query_set(&t.queries, 0..2, &t.resolve, 0);
+            encoder.copy_buffer_to_buffer(&t.resolve, 0, &t.readback, 0, 16);
+        }
+        self.queue.submit([encoder.finish()]);
     }
 
     fn bind_group(
@@ -381,6 +385,9 @@ fn describe(commands: &[Command]) -> String {
                 kernels.push(&pipeline.label);
             }
         }
+    }
+    if kernels.is_empty() {
+        return format!("{} copies and clears", commands.len());
     }
     let shown = kernels.len().min(8);
     let more = if kernels.len() > shown { ", ..." } else { "" };

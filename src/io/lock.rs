@@ -1,133 +1,127 @@
-//! A lock on an output: a second run writing into a directory another run is writing fails at
-//! once, naming the run that holds it, instead of interleaving its files with the first's.
+//! A lock on an output: a second run writing an output another run is writing fails at once,
+//! naming the run that holds it, instead of interleaving its files with the first's.
+//!
+//! The lock is the operating system's (`File::try_lock`, flock on Unix) on a file beside the
+//! output, `.NAME.lock`: it is released when its process ends however it ends, so a killed
+//! run's lock never needs taking over, and the file itself stays (deleting it would let two
+//! runs lock two different files of one name).
 
 use crate::error::{Error, Result};
-use std::io::Write;
+use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
-/// Held while a run writes its output; released (the lock file removed) on drop.
+/// Held while a run writes its output; released on drop (or when the process ends).
 #[derive(Debug)]
 pub struct OutputLock {
-    path: PathBuf,
+    _file: std::fs::File,
 }
-
-/// The lock file's name inside an output directory.
-pub const LOCK_FILE: &str = ".unshuffle.lock";
 
 impl OutputLock {
-    /// Locks the output directory `dir` (created if missing) through `dir/.unshuffle.lock`.
-    pub fn directory(dir: &Path) -> Result<Self> {
-        std::fs::create_dir_all(dir).map_err(|source| Error::Io {
-            path: dir.to_path_buf(),
+    /// Locks the output `out` (a file, or a directory written whole) through `.NAME.lock` in
+    /// its parent directory, which is created if missing; then removes what dead writers left
+    /// there (see [`sweep`]).
+    pub fn beside(out: &Path) -> Result<Self> {
+        let (parent, name) = split(out)?;
+        std::fs::create_dir_all(&parent).map_err(|source| Error::Io {
+            path: parent.clone(),
             source,
         })?;
-        let lock = Self::at(dir.join(LOCK_FILE), dir)?;
-        sweep(dir);
-        Ok(lock)
-    }
-
-    /// Locks the outputs written beside `file` (a training run's weights, optimiser state and
-    /// log) through `file.lock`.
-    pub fn beside(file: &Path) -> Result<Self> {
-        let mut name = file.as_os_str().to_owned();
-        name.push(".lock");
-        if let Some(dir) = file.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|source| Error::Io {
-                path: dir.to_path_buf(),
-                source,
-            })?;
-        }
-        let lock = Self::at(PathBuf::from(name), file)?;
-        sweep(
-            file.parent()
-                .filter(|d| !d.as_os_str().is_empty())
-                .unwrap_or(Path::new(".")),
-        );
-        Ok(lock)
-    }
-
-    fn at(path: PathBuf, what: &Path) -> Result<Self> {
-        // Two tries: the second after removing a lock whose run is gone (killed).
-        for _ in 0..2 {
-            match std::fs::File::create_new(&path) {
-                Ok(mut f) => {
-                    let _ = writeln!(f, "{}", std::process::id());
-                    return Ok(Self { path });
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                    let holder = std::fs::read_to_string(&path).unwrap_or_default();
-                    match holder.trim().parse::<u32>() {
-                        Ok(pid) if !alive(pid) => {
-                            let _ = std::fs::remove_file(&path);
-                        }
-                        _ => {
-                            return Err(Error::Busy {
-                                path: what.to_path_buf(),
-                                msg: format!(
-                                    "another unshuffle run (pid {}) is writing it (lock {}); wait for that run, or remove the lock if it is gone",
-                                    holder.trim(),
-                                    path.display()
-                                ),
-                            })
-                        }
-                    }
-                }
-                Err(source) => return Err(Error::Io { path, source }),
+        let path = parent.join(format!(".{name}.lock"));
+        let io = |source| Error::Io {
+            path: path.clone(),
+            source,
+        };
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io)?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                return Err(Error::Busy {
+                    path: out.to_path_buf(),
+                    msg: format!(
+                        "another unshuffle run (pid {}) is writing it (lock {}); wait for that run to end",
+                        holder.trim(),
+                        path.display()
+                    ),
+                });
             }
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
         }
-        Err(Error::Busy {
-            path: what.to_path_buf(),
-            msg: format!("could not take the lock {}", path.display()),
-        })
+        // The holder's pid, for the message a second run prints.
+        let wrote = file
+            .set_len(0)
+            .and_then(|()| file.rewind())
+            .and_then(|()| writeln!(file, "{}", std::process::id()));
+        wrote.map_err(io)?;
+        sweep(&parent);
+        Ok(Self { _file: file })
     }
 }
 
-impl Drop for OutputLock {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.path);
-    }
+/// The directory holding `out` ("." for a bare name) and `out`'s name, whatever trailing
+/// slash or `.` component it was given with.
+fn split(out: &Path) -> Result<(PathBuf, String)> {
+    let name = out.file_name().ok_or_else(|| Error::Io {
+        path: out.to_path_buf(),
+        source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file name"),
+    })?;
+    let parent = out
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    Ok((parent.to_path_buf(), name.to_string_lossy().to_string()))
 }
 
-/// Removes what writers that no longer run left in `dir`: their temporaries
-/// (`.NAME.PID.N.tmp` files, `.NAME.PID.N.tmpdir` and `.old` directories; see
-/// `io::write_atomic` and `io::write_dir_atomic`). Best effort.
+/// A writer's temporary, by its name: `.NAME.PID.N.tmp` (a file of `io::write_atomic`),
+/// `.NAME.PID.N.tmpdir` or `.NAME.PID.N.old` (directories of `io::write_dir_atomic`). Returns
+/// NAME, the writer's pid and the kind.
+pub(crate) fn temporary(name: &str) -> Option<(&str, u32, &'static str)> {
+    let rest = name.strip_prefix('.')?;
+    let (stem, kind) = [".tmp", ".tmpdir", ".old"]
+        .iter()
+        .find_map(|end| rest.strip_suffix(end).map(|s| (s, *end)))?;
+    let mut parts = stem.rsplitn(3, '.');
+    let (n, pid, target) = (parts.next()?, parts.next()?, parts.next()?);
+    n.parse::<u64>().ok()?;
+    Some((target, pid.parse().ok()?, kind))
+}
+
+/// Removes what writers that no longer run left in `dir`: their temporary files and
+/// directories. An old directory set aside (`.NAME.PID.N.old`) whose NAME is missing is put
+/// back instead: the writer died between its two renames, and that is the last whole copy.
+/// Best effort.
 fn sweep(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().to_string();
-        let Some(rest) = name.strip_prefix('.') else {
+        let Some((target, pid, kind)) = temporary(&name) else {
             continue;
         };
-        let Some(stem) = [".tmp", ".tmpdir", ".old"]
-            .iter()
-            .find_map(|end| rest.strip_suffix(end))
-        else {
-            continue;
-        };
-        // stem = NAME.PID.N
-        let mut parts = stem.rsplitn(3, '.');
-        let (Some(n), Some(pid), Some(_)) = (parts.next(), parts.next(), parts.next()) else {
-            continue;
-        };
-        if n.parse::<u64>().is_err() {
+        if alive(pid) {
             continue;
         }
-        if let Ok(pid) = pid.parse::<u32>() {
-            if !alive(pid) {
-                let path = entry.path();
-                let _ = if path.is_dir() {
-                    std::fs::remove_dir_all(&path)
-                } else {
-                    std::fs::remove_file(&path)
-                };
-            }
+        let path = entry.path();
+        if kind == ".old" && !dir.join(target).exists() {
+            let _ = std::fs::rename(&path, dir.join(target));
+        } else if path.is_dir() {
+            let _ = std::fs::remove_dir_all(&path);
+        } else {
+            let _ = std::fs::remove_file(&path);
         }
     }
 }
 
-/// Whether process `pid` exists (on Linux, by /proc; elsewhere every holder counts as alive).
+/// Whether process `pid` exists (on Linux, by /proc; elsewhere every writer counts as alive,
+/// so nothing is swept).
 fn alive(pid: u32) -> bool {
     if cfg!(target_os = "linux") {
         Path::new(&format!("/proc/{pid}")).exists()
@@ -141,27 +135,39 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_second_lock_fails_and_a_dead_holders_lock_is_taken_over() {
-        let dir = std::env::temp_dir().join(format!("unshuffle-lock-{}", std::process::id()));
-        let first = OutputLock::directory(&dir).unwrap();
-        let err = OutputLock::directory(&dir).unwrap_err().to_string();
+    fn a_second_lock_fails_and_a_dead_writers_temporaries_are_swept() {
+        let root = std::env::temp_dir().join(format!("unshuffle-lock-{}", std::process::id()));
+        let out = root.join("set");
+        let first = OutputLock::beside(&out).unwrap();
+        // Another handle on the file is another lock (as another process's would be).
+        let err = OutputLock::beside(&root.join("set/"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("another unshuffle run"), "{err}");
         assert!(err.contains(&std::process::id().to_string()), "{err}");
         drop(first);
-        // A lock left by a process that no longer exists (pid beyond Linux's pid_max), with
-        // the temporaries it left: taken over, and they are removed; a live one's stay.
-        std::fs::write(dir.join(LOCK_FILE), "4194400\n").unwrap();
-        let dead = dir.join(".w.safetensors.4194400.3.tmp");
-        let live = dir.join(format!(".w.safetensors.{}.3.tmp", std::process::id()));
+        // Temporaries of a process that no longer exists (a pid beyond Linux's pid_max) are
+        // removed, a live one's stay, and a set left aside between two renames is put back.
+        let dead = root.join(".w.safetensors.4194400.3.tmp");
+        let live = root.join(format!(".w.safetensors.{}.3.tmp", std::process::id()));
         std::fs::write(&dead, "half").unwrap();
         std::fs::write(&live, "half").unwrap();
-        std::fs::create_dir_all(dir.join(".tokens.4194400.0.tmpdir")).unwrap();
-        let again = OutputLock::directory(&dir).unwrap();
-        assert!(!dead.exists() && !dir.join(".tokens.4194400.0.tmpdir").exists());
+        std::fs::create_dir_all(root.join(".tokens.4194400.0.tmpdir")).unwrap();
+        std::fs::create_dir_all(root.join(".episodes.4194400.1.old")).unwrap();
+        std::fs::write(root.join(".episodes.4194400.1.old/a"), "whole").unwrap();
+        let again = OutputLock::beside(&out).unwrap();
+        assert!(!dead.exists() && !root.join(".tokens.4194400.0.tmpdir").exists());
         assert!(live.exists());
-        std::fs::remove_file(&live).unwrap();
+        assert_eq!(std::fs::read(root.join("episodes/a")).unwrap(), b"whole");
         drop(again);
-        assert!(!dir.join(LOCK_FILE).exists());
-        std::fs::remove_dir_all(&dir).unwrap();
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn temporaries_are_told_by_name() {
+        assert_eq!(temporary(".a.npy.12.3.tmp"), Some(("a.npy", 12, ".tmp")));
+        assert_eq!(temporary(".set.7.0.old"), Some(("set", 7, ".old")));
+        assert_eq!(temporary(".git"), None);
+        assert_eq!(temporary(".notes.tmp"), None);
     }
 }

@@ -52,13 +52,43 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// Checks that `dir`, if it exists, holds only `known` entries and writers' temporaries, so
+/// that replacing it loses nothing of anyone's: an error naming the first other entry
+/// (dot-files included). Outputs written whole call it before their work, then again in
+/// `write_dir_atomic`.
+pub fn check_replaceable(dir: &Path, known: impl Fn(&Path) -> bool) -> Result<()> {
+    let io = |source| Error::Io {
+        path: dir.to_path_buf(),
+        source,
+    };
+    if !dir.exists() {
+        return Ok(());
+    }
+    for entry in std::fs::read_dir(dir).map_err(io)? {
+        let path = entry.map_err(io)?.path();
+        let name = path.file_name().unwrap_or_default().to_string_lossy();
+        // A lock of version 1's outputs, inside them.
+        let ours = lock::temporary(&name).is_some() || name == ".unshuffle.lock";
+        if !ours && !known(&path) {
+            return Err(Error::Format {
+                path: dir.to_path_buf(),
+                msg: format!(
+                    "holds `{name}`, which is not one of this output's files; write to an empty or new directory"
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
 /// Writes a directory of files whole: `fill` writes into a fresh sibling `.NAME.PID.N.tmpdir`,
 /// which then takes the place of `dir` (an old `dir` is renamed aside first, then removed). A
 /// kill leaves the old directory or the new one under the name, never a mix (between the two
-/// renames, the old one lies aside as `.NAME.PID.N.old`). An existing `dir` holding an entry
-/// that is not `known` (and not a dot-file) is refused rather than replaced: it is not an
-/// earlier output of this kind. Lock such an output with `OutputLock::beside(dir)`, not inside
-/// it, since the directory itself is replaced.
+/// renames the old one lies aside as `.NAME.PID.N.old`, which the next lock in that parent puts
+/// back). A failure at any step leaves the old directory in place and no temporary. An
+/// existing `dir` holding other entries than `known` ones is refused (`check_replaceable`).
+/// Lock such an output with `OutputLock::beside(dir)`, not inside it: the directory itself is
+/// replaced.
 pub fn write_dir_atomic(
     dir: &Path,
     known: impl Fn(&Path) -> bool,
@@ -69,20 +99,7 @@ pub fn write_dir_atomic(
         let path = path.to_path_buf();
         move |source| Error::Io { path, source }
     };
-    if dir.exists() {
-        for entry in std::fs::read_dir(dir).map_err(io(dir))? {
-            let path = entry.map_err(io(dir))?.path();
-            let name = path.file_name().unwrap_or_default().to_string_lossy();
-            if !name.starts_with('.') && !known(&path) {
-                return Err(Error::Format {
-                    path: dir.to_path_buf(),
-                    msg: format!(
-                        "holds `{name}`, which is not one of this output's files; write to an empty or new directory"
-                    ),
-                });
-            }
-        }
-    }
+    check_replaceable(dir, known)?;
     let parent = dir
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
@@ -98,15 +115,25 @@ pub fn write_dir_atomic(
         parent.join(format!("{stem}.old")),
     );
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-    if let Err(e) = fill(&tmp) {
+    let give_up = |e: Error| {
         let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
+        Err(e)
+    };
+    if let Err(e) = fill(&tmp) {
+        return give_up(e);
     }
     let had_old = dir.exists();
     if had_old {
-        std::fs::rename(dir, &old).map_err(io(dir))?;
+        if let Err(e) = std::fs::rename(dir, &old) {
+            return give_up(io(dir)(e));
+        }
     }
-    std::fs::rename(&tmp, dir).map_err(io(dir))?;
+    if let Err(e) = std::fs::rename(&tmp, dir) {
+        if had_old {
+            let _ = std::fs::rename(&old, dir);
+        }
+        return give_up(io(dir)(e));
+    }
     if had_old {
         let _ = std::fs::remove_dir_all(&old);
     }
@@ -154,6 +181,17 @@ mod tests {
         let err = write_dir_atomic(&dir, one_of(&files), |_| Ok(())).unwrap_err();
         assert!(err.to_string().contains("notes.txt"), "{err}");
         assert!(dir.join("notes.txt").exists());
+        // Nor one with dot-files that are not a writer's temporaries.
+        std::fs::remove_file(dir.join("notes.txt")).unwrap();
+        std::fs::create_dir(dir.join(".git")).unwrap();
+        let err = write_dir_atomic(&dir, one_of(&files), |_| Ok(())).unwrap_err();
+        assert!(err.to_string().contains(".git"), "{err}");
+        std::fs::remove_dir(dir.join(".git")).unwrap();
+        std::fs::write(dir.join(".a.npy.4194400.0.tmp"), "half").unwrap();
+        write_dir_atomic(&dir, one_of(&files), |t| {
+            write_atomic(&t.join("a.npy"), b"3")
+        })
+        .unwrap();
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -28,20 +28,16 @@ pub struct EmParams {
 impl EmParams {
     /// Each setting in its domain; an error names the one that is not.
     pub fn validate(&self) -> Result<()> {
-        let bad = |msg: String| Err(Error::InvalidConfig(format!("EM: {msg}")));
-        if !(self.reg_covar.is_finite() && self.reg_covar > 0.0) {
-            return bad(format!(
-                "reg_covar {} must be finite and positive (a degenerate cluster has no other floor)",
-                self.reg_covar
-            ));
-        }
-        if !(self.tol.is_finite() && self.tol >= 0.0) {
-            return bad(format!("tol {} must be finite and not negative", self.tol));
-        }
-        if !(1..=100_000).contains(&self.max_iter) {
-            return bad(format!("max_iter {}: 1 to 100000", self.max_iter));
-        }
-        Ok(())
+        let msg = if !(self.reg_covar.is_finite() && self.reg_covar > 0.0) {
+            format!("reg_covar {} must be finite and positive (a degenerate cluster has no other floor)", self.reg_covar)
+        } else if !(self.tol.is_finite() && self.tol >= 0.0) {
+            format!("tol {} must be finite and not negative", self.tol)
+        } else if !(1..=100_000).contains(&self.max_iter) {
+            format!("max_iter {}: 1 to 100000", self.max_iter)
+        } else {
+            return Ok(());
+        };
+        Err(Error::InvalidConfig(format!("EM: {msg}")))
     }
 }
 
@@ -123,6 +119,23 @@ impl EmBatch<'_> {
         self.offsets.len().saturating_sub(1)
     }
 
+    /// Checks that every coordinate is finite and within `MAX_COORDINATE`.
+    pub fn check_points(&self) -> Result<()> {
+        if let Some(i) = self
+            .points
+            .iter()
+            .position(|x| !x.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORDINATE))
+        {
+            return Err(shape_err!(
+                "em",
+                "point {i} is {:?} (coordinates finite, within {MAX_COORDINATE} m: squares of \
+                 larger ones overflow f32 covariances)",
+                self.points[i]
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks offsets, labels, coordinates and sizes against the limits (`fit` calls it).
     pub fn check(&self) -> Result<()> {
         let p = self.points.len();
@@ -150,18 +163,7 @@ impl EmBatch<'_> {
                 self.k
             ));
         }
-        if let Some(i) = self
-            .points
-            .iter()
-            .position(|x| !x.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORDINATE))
-        {
-            return Err(shape_err!(
-                "em",
-                "point {i} is {:?} (coordinates finite, within {MAX_COORDINATE} m: squares of \
-                 larger ones overflow f32 covariances)",
-                self.points[i]
-            ));
-        }
+        self.check_points()?;
         if self.k > MAX_COMPONENTS {
             return Err(shape_err!(
                 "em",

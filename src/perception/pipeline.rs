@@ -114,10 +114,13 @@ impl Settings {
                         flat(&format!("{prefix}{k}."), v, out);
                     }
                 }
-                // Most settings are f32, which JSON values hold widened: shown as f32.
+                // f32 settings are held widened to f64: shown as f32 when that is exact.
                 serde_json::Value::Number(n) => out.push((
                     prefix.trim_end_matches('.').to_string(),
-                    n.as_f64().map_or(n.to_string(), |x| (x as f32).to_string()),
+                    match n.as_f64() {
+                        Some(x) if x as f32 as f64 == x => (x as f32).to_string(),
+                        _ => n.to_string(),
+                    },
                 )),
                 v => out.push((prefix.trim_end_matches('.').to_string(), v.to_string())),
             }

@@ -386,20 +386,22 @@ impl TokenDataset {
         })
     }
 
+    /// The files of a token data set's directory.
+    pub const FILES: [&str; 8] = [
+        "query.npy",
+        "context.npy",
+        "query_mask.npy",
+        "context_mask.npy",
+        "points.npy",
+        "meta.json",
+        "target.npy",
+        "pair.npy",
+    ];
+
     /// Writes the set as one directory, whole or not at all (`io::write_dir_atomic`).
     pub fn write(&self, dir: &Path) -> Result<()> {
         let (b, nq) = (self.batch.episodes, self.batch.query_tokens);
-        let files = [
-            "query.npy",
-            "context.npy",
-            "query_mask.npy",
-            "context_mask.npy",
-            "points.npy",
-            "meta.json",
-            "target.npy",
-            "pair.npy",
-        ];
-        crate::io::write_dir_atomic(dir, crate::io::one_of(&files), |tmp| {
+        crate::io::write_dir_atomic(dir, crate::io::one_of(&Self::FILES), |tmp| {
             self.batch.write(tmp)?;
             npy::write(&tmp.join("target.npy"), &[b, nq, 10], &self.target)?;
             npy::write(&tmp.join("pair.npy"), &[b, nq], &self.pair)
