@@ -338,3 +338,52 @@ fn eval_prints_the_table_and_dumps_every_episode() {
     }
     std::fs::remove_dir_all(&dump).unwrap();
 }
+
+/// A run split in shards (`--skip/--limit`, a dump each) and merged gives the whole run's
+/// metrics, diffusion included (its noise is keyed by the episode's index in the whole set);
+/// overlapping shards are refused.
+#[test]
+fn sharded_runs_merge_into_the_whole_runs_table() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("data");
+    let root = std::env::temp_dir().join(format!("unshuffle-cli-merge-{}", std::process::id()));
+    let d = |name: &str| data.join(name).to_string_lossy().to_string();
+    let dump = |name: &str| root.join(name).to_string_lossy().to_string();
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval".to_string(),
+            "--episodes".into(),
+            d("episodes"),
+            "--tokens".into(),
+            d("tokens"),
+            "--weights".into(),
+            d("pointer.safetensors"),
+            "--chains".into(),
+            "2".into(),
+            "--sample-steps".into(),
+            "5".into(),
+            "--json".into(),
+        ];
+        for m in ["diffusion", "direct", "km-geometry"] {
+            args.extend(["--method".to_string(), m.to_string()]);
+        }
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        serde_json::from_str::<serde_json::Value>(&ok(&args)).unwrap()
+    };
+    let whole = eval(&["--limit", "5"]);
+    eval(&["--limit", "3", "--dump", &dump("a")]);
+    eval(&["--skip", "3", "--limit", "2", "--dump", &dump("b")]);
+    let merged: serde_json::Value =
+        serde_json::from_str(&ok(&["merge", &dump("b"), &dump("a"), "--json"])).unwrap();
+    let (whole, merged) = (whole.as_array().unwrap(), merged.as_array().unwrap());
+    assert_eq!(whole.len(), merged.len());
+    for (w, m) in whole.iter().zip(merged) {
+        assert_eq!(w["method"], m["method"]);
+        assert_eq!(w["summary"], m["summary"], "{}", w["method"]);
+        assert_eq!(m["episodes"], 5);
+    }
+    let out = unshuffle(&["merge", &dump("a"), &dump("a")]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("shards must not overlap"));
+    std::fs::remove_dir_all(&root).unwrap();
+}

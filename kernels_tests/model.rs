@@ -406,6 +406,39 @@ fn sampled_chains_agree_on_cpu_and_fallback() {
     assert!(a.spread.iter().all(|s| s.is_finite() && *s >= 0.0));
 }
 
+/// With the pointer decoder the sampler keeps each chain's own choice: with one chain, the
+/// argmax of the (chain-averaged) assignment probabilities, a partner or the stay column.
+#[test]
+fn each_chain_choice_is_its_own_argmax() {
+    use unshuffle::bridge::SamplerConfig;
+    let (mut rng, seed) = rng("chain choices");
+    let config = ModelConfig {
+        decoder: Decoder::Pointer,
+        ..tiny()
+    };
+    let w = Weights::init(config, rng.random()).unwrap();
+    let (e, nq, nc) = (3, 4, 5);
+    let b = random_batch(&mut rng, e, nq, nc);
+    let sampler = SamplerConfig {
+        sample_steps: 5,
+        eta: 1.0,
+        chains: 1,
+        seed: rng.random(),
+    };
+    let dev = cpu();
+    let model = Transformer::new(&dev, &w).unwrap();
+    let out = unshuffle::model::sample_batch(&dev, &model, &b, sampler, 0, &mut |_| {}).unwrap();
+    let (p, choices) = (out.assignment.unwrap(), out.choices.unwrap());
+    assert_eq!(choices.len(), e * nq, "seed {seed}");
+    for (row, &choice) in p.chunks(nc + 1).zip(&choices) {
+        let best = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        assert_eq!(
+            row[choice as usize], best,
+            "seed {seed}: {row:?} chose {choice}"
+        );
+    }
+}
+
 /// The whole model's parameter gradients (the training backward pass) against central finite
 /// differences of the f64 composition above, at 3 random coordinates of every tensor. The loss
 /// is the mean squared error over real query tokens; h = 1e-2 on the weights; tolerance 2e-3 of

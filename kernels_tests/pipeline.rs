@@ -29,6 +29,7 @@ fn small_run() -> EvalConfig {
         batch: 1,
         tokens: None,
         allow_settings_mismatch: false,
+        first_episode: 0,
     }
 }
 

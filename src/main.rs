@@ -4,7 +4,7 @@
 mod cli;
 
 use clap::{Parser, Subcommand};
-use cli::{bench, data, eval, info, model, perceive, CliResult};
+use cli::{bench, data, eval, info, model, perceive, results, CliResult};
 use std::process::ExitCode;
 use unshuffle::{BackendKind, Device};
 
@@ -59,6 +59,8 @@ enum Command {
     Eval(eval::EvalArgs),
     /// The main job: `eval` on the shipped test subset (data/episodes) with the shipped models.
     Run(eval::RunArgs),
+    /// The table of a run split over episode ranges: `eval --skip/--limit --dump` shards merged.
+    Merge(results::MergeArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -92,6 +94,7 @@ fn run(cli: Cli) -> CliResult {
         Command::FitGmm(a) => perceive::fit_gmm(&open()?, a),
         Command::Eval(a) => eval::eval(&open()?, &a),
         Command::Run(a) => eval::run(&open()?, a),
+        Command::Merge(a) => results::merge(a),
         Command::Bench { what } => bench::bench(&open, what),
     }
 }

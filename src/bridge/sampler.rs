@@ -166,6 +166,9 @@ pub struct SampleOutput {
     /// With the pointer decoder: the chain-averaged assignment probabilities of the final step
     /// `[episodes, tokens, contexts + 1]` (last column: stay).
     pub assignment: Option<Vec<f32>>,
+    /// With the pointer decoder: each chain's own choice at the final step, the argmax of its
+    /// probabilities `[episodes, chains, tokens]` (`contexts`: stay).
+    pub choices: Option<Vec<u32>>,
 }
 
 impl SampleOutput {
@@ -202,6 +205,7 @@ impl SampleOutput {
             mean,
             spread,
             assignment: None,
+            choices: None,
         }
     }
 }

@@ -2,15 +2,14 @@
 //! section 8) and `unshuffle run` (the main job: eval on the shipped data).
 
 use super::perceive::PerceptionArgs;
+use super::results::{metrics_table, paired_table, write_dump, Row};
 use super::{progress, CliResult};
 use std::path::PathBuf;
-use unshuffle::bench::table;
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::baselines::GeometryCost;
-use unshuffle::eval::metrics::{paired, Estimate};
-use unshuffle::eval::run::{evaluate, EvalConfig, Method, MethodResult};
+use unshuffle::eval::run::{evaluate, EvalConfig, Method};
 use unshuffle::model::Weights;
-use unshuffle::plan::{Placement, PlanParams};
+use unshuffle::plan::{Confidence, Placement, PlanParams};
 use unshuffle::sim::episode::Episode;
 use unshuffle::Device;
 
@@ -30,20 +29,25 @@ pub struct EvalArgs {
     /// the first).
     #[arg(long = "sample-steps", default_values_t = [200])]
     sample_steps: Vec<usize>,
-    #[arg(long, default_value_t = 16)]
-    chains: usize,
+    /// Chains per episode (repeatable: a sweep, a diffusion row each; the oracle row uses the
+    /// first).
+    #[arg(long = "chains", default_values_t = [16])]
+    chains: Vec<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// At most this many episodes (in name order).
     #[arg(long)]
     limit: Option<usize>,
+    /// Leave out the first N episodes (in name order) before --limit: one shard of a run too
+    /// long for one go, each with its own --dump, made one table by `unshuffle merge`.
+    #[arg(long, default_value_t = 0)]
+    skip: usize,
     #[command(flatten)]
     perception: PerceptionArgs,
     /// Moves shorter than this are not made, metres (repeatable: a sweep, one row each).
     #[arg(long = "move-threshold", default_values_t = [PlanParams::default().move_threshold])]
     move_threshold: Vec<f64>,
-    /// Predictions less confident than this (share of chains agreeing) are not acted on
-    /// (repeatable: a sweep).
+    /// Predictions less confident than this are not acted on (repeatable: a sweep).
     #[arg(long = "min-confidence", default_values_t = [PlanParams::default().min_confidence])]
     min_confidence: Vec<f64>,
     /// How a moved object is placed (repeatable: a comparison, one row each): `aligned` moves
@@ -51,6 +55,11 @@ pub struct EvalArgs {
     /// not align), `mean` by SPEC's rule alone (box centre at the partner's mean).
     #[arg(long = "placement", value_enum, default_values_t = [PlanParams::default().placement])]
     placement: Vec<Placement>,
+    /// The confidence that --min-confidence applies to (repeatable: a comparison, one row
+    /// each): `probability`, the chain-averaged probability of the chosen partner (SPEC), or
+    /// `agreement`, the share of chains that chose it.
+    #[arg(long = "confidence", value_enum, default_values_t = [PlanParams::default().confidence])]
+    confidence: Vec<Confidence>,
     #[arg(long, default_value_t = PlanParams::default().pick_radius)]
     pick_radius: f64,
     /// The geometry + colour baseline's cost weights RGB,SHAPE,COUNT,STAY (repeatable: a sweep).
@@ -67,7 +76,7 @@ pub struct EvalArgs {
     /// settings than these episodes are; refused without it.
     #[arg(long)]
     allow_settings_mismatch: bool,
-    /// Write one JSON per episode and method here.
+    /// Write one JSON per episode and method here (METHOD/ID.json, with rows.json), whole.
     #[arg(long)]
     dump: Option<PathBuf>,
     #[arg(long)]
@@ -94,13 +103,15 @@ pub fn run(dev: &Device, a: RunArgs) -> CliResult {
         ],
         methods: Vec::new(),
         sample_steps: vec![200],
-        chains: 16,
+        chains: vec![16],
         seed: 0,
         limit: None,
+        skip: 0,
         perception: PerceptionArgs::defaults(),
         move_threshold: vec![plan.move_threshold],
         min_confidence: vec![plan.min_confidence],
         placement: vec![plan.placement],
+        confidence: vec![plan.confidence],
         pick_radius: plan.pick_radius,
         geometry_cost: vec![GeometryCost::default()],
         batch: 64,
@@ -118,11 +129,13 @@ impl EvalArgs {
             samplers: self
                 .sample_steps
                 .iter()
-                .map(|&sample_steps| SamplerConfig {
-                    sample_steps,
-                    eta: 1.0,
-                    chains: self.chains,
-                    seed: self.seed,
+                .flat_map(|&sample_steps| {
+                    self.chains.iter().map(move |&chains| SamplerConfig {
+                        sample_steps,
+                        eta: 1.0,
+                        chains,
+                        seed: self.seed,
+                    })
                 })
                 .collect(),
             plans: self
@@ -130,11 +143,14 @@ impl EvalArgs {
                 .iter()
                 .flat_map(|&move_threshold| {
                     self.min_confidence.iter().flat_map(move |&min_confidence| {
-                        self.placement.iter().map(move |&placement| PlanParams {
-                            move_threshold,
-                            min_confidence,
-                            pick_radius: self.pick_radius,
-                            placement,
+                        self.placement.iter().flat_map(move |&placement| {
+                            self.confidence.iter().map(move |&confidence| PlanParams {
+                                move_threshold,
+                                min_confidence,
+                                pick_radius: self.pick_radius,
+                                placement,
+                                confidence,
+                            })
                         })
                     })
                 })
@@ -145,6 +161,7 @@ impl EvalArgs {
             batch: self.batch,
             tokens: self.tokens.clone(),
             allow_settings_mismatch: self.allow_settings_mismatch,
+            first_episode: self.skip,
         }
     }
 }
@@ -154,8 +171,21 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
     if a.limit == Some(0) {
         return Err("--limit 0: nothing to evaluate".into());
     }
-    let mut dirs = Episode::list(&a.episodes)?;
-    dirs.truncate(a.limit.unwrap_or(usize::MAX));
+    let all = Episode::list(&a.episodes)?;
+    if a.skip >= all.len() {
+        return Err(format!(
+            "--skip {}: {} has {} episodes",
+            a.skip,
+            a.episodes.display(),
+            all.len()
+        )
+        .into());
+    }
+    let dirs: Vec<PathBuf> = all
+        .into_iter()
+        .skip(a.skip)
+        .take(a.limit.unwrap_or(usize::MAX))
+        .collect();
     let models = a
         .weights
         .iter()
@@ -183,90 +213,32 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
     })?;
     bar.finish_and_clear();
     if let Some(dump) = &a.dump {
-        for r in &rows {
-            let sub = dump.join(r.method.replace([' ', '(', ')', '+', ','], "_"));
-            for e in &r.episodes {
-                let text = serde_json::to_string_pretty(e)?;
-                unshuffle::io::write_atomic(&sub.join(format!("{}.json", e.id)), text.as_bytes())?;
-            }
-        }
+        write_dump(dump, &rows)?;
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
-    let steps: Vec<String> = a.sample_steps.iter().map(|s| s.to_string()).collect();
+    let list = |v: &[usize]| {
+        v.iter()
+            .map(|s| s.to_string())
+            .collect::<Vec<_>>()
+            .join("/")
+    };
     println!(
         "{} episodes on {}, {} chains x {} steps{}",
         dirs.len(),
         dev.describe(),
-        a.chains,
-        steps.join("/"),
+        list(&a.chains),
+        list(&a.sample_steps),
         a.tokens
             .as_ref()
             .map_or(String::new(), |t| format!(", tokens from {}", t.display()))
     );
+    let rows: Vec<Row> = rows.iter().map(Row::from).collect();
     println!("{}", metrics_table(&rows));
     if let Some(diffs) = paired_table(&rows) {
         println!("\n{diffs}");
     }
     Ok(())
-}
-
-/// Every row's metrics with their 95% intervals, and its speed.
-fn metrics_table(rows: &[MethodResult]) -> String {
-    let ci = |e: &Estimate, pct: f64| {
-        format!("{:.1} [{:.1}, {:.1}]", pct * e.mean, pct * e.lo, pct * e.hi)
-    };
-    let ci3 = |e: &Estimate| format!("{:.3} [{:.3}, {:.3}]", e.mean, e.lo, e.hi);
-    let cells: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            vec![
-                r.method.clone(),
-                ci(&r.summary.success, 100.0),
-                ci(&r.summary.fixed_strict, 100.0),
-                ci3(&r.summary.misplaced),
-                ci3(&r.summary.energy),
-                format!("{:.2}", r.episodes_per_s),
-                format!("{:.0}", r.latency_ms),
-            ]
-        })
-        .collect();
-    let header = [
-        "method",
-        "Success %",
-        "Fixed Strict %",
-        "Misplaced",
-        "Energy",
-        "episodes/s",
-        "latency ms",
-    ];
-    table(&header, &cells)
-}
-
-/// The first row minus each other row on the same episodes (paired bootstrap intervals).
-fn paired_table(rows: &[MethodResult]) -> Option<String> {
-    let (first, others) = rows.split_first().filter(|(_, o)| !o.is_empty())?;
-    let metrics = |r: &MethodResult| -> Vec<_> { r.episodes.iter().map(|e| e.metrics).collect() };
-    let ci_pts = |e: &Estimate| {
-        format!(
-            "{:+.1} [{:+.1}, {:+.1}]",
-            100.0 * e.mean,
-            100.0 * e.lo,
-            100.0 * e.hi
-        )
-    };
-    let cells: Vec<Vec<String>> = others
-        .iter()
-        .map(|r| {
-            let [s, f] = paired(&metrics(first), &metrics(r));
-            vec![r.method.clone(), ci_pts(&s), ci_pts(&f)]
-        })
-        .collect();
-    Some(format!(
-        "paired differences, {} minus each row, points (same episodes):\n{}",
-        first.method,
-        table(&["method", "Success", "Fixed Strict"], &cells)
-    ))
 }

@@ -61,6 +61,9 @@ pub struct EvalConfig {
     /// Warn instead of refusing when a model was trained on tokens of other perception
     /// settings than these episodes are perceived with.
     pub allow_settings_mismatch: bool,
+    /// The index of the first episode in the whole set evaluated: the sampler's noise is keyed
+    /// by it, so the shards of a run (`eval --skip`) give the whole run's results.
+    pub first_episode: usize,
 }
 
 /// One row of the table.
@@ -144,8 +147,9 @@ fn diffusion(
     model: &Transformer,
     batch: &TokenBatch,
     cfg: &SamplerConfig,
+    first_episode: usize,
 ) -> Result<Vec<Vec<Prediction>>> {
-    let out = sample_batch(dev, model, batch, *cfg, 0, &mut |_| {})?;
+    let out = sample_batch(dev, model, batch, *cfg, first_episode, &mut |_| {})?;
     Ok(predictions(batch, &out))
 }
 
@@ -392,8 +396,8 @@ pub fn evaluate(
                 rows.push(MethodResult {
                     method: if sweep {
                         format!(
-                            "{name} (move > {} m, confidence >= {}, {:?} placement)",
-                            pp.move_threshold, pp.min_confidence, pp.placement
+                            "{name} (move > {} m, {:?} >= {}, {:?} placement)",
+                            pp.move_threshold, pp.confidence, pp.min_confidence, pp.placement
                         )
                     } else {
                         name.clone()
@@ -414,9 +418,12 @@ pub fn evaluate(
                     let model = Transformer::new(dev, w)?;
                     for sampler in &cfg.samplers {
                         let t = Instant::now();
-                        let p = diffusion(dev, &model, &batch, sampler)?;
+                        let p = diffusion(dev, &model, &batch, sampler, cfg.first_episode)?;
                         let name = if cfg.samplers.len() > 1 {
-                            format!("diffusion {name}, {} steps", sampler.sample_steps)
+                            format!(
+                                "diffusion {name}, {} chains x {} steps",
+                                sampler.chains, sampler.sample_steps
+                            )
                         } else {
                             format!("diffusion {name}")
                         };
@@ -463,7 +470,8 @@ pub fn evaluate(
                 if let (Some((name, w)), Some(ob), Some(sampler)) =
                     (models.first(), &oracle_batch, cfg.samplers.first())
                 {
-                    let p = diffusion(dev, &Transformer::new(dev, w)?, ob, sampler)?;
+                    let model = Transformer::new(dev, w)?;
+                    let p = diffusion(dev, &model, ob, sampler, cfg.first_episode)?;
                     let label = |m: &str| format!("oracle perception, {m}");
                     add(
                         label(&format!("diffusion {name}")),

@@ -102,6 +102,7 @@ pub fn sample_batch(
     let (nq, width) = (batch.query_tokens, batch.context_tokens + 1);
     let mut x0 = Vec::with_capacity(batch.episodes * config.chains * nq * STATE);
     let mut assignment: Option<Vec<f32>> = None;
+    let mut choices: Option<Vec<u32>> = None;
     for start in (0..batch.episodes).step_by(step) {
         let part = batch.slice(start..(start + step).min(batch.episodes));
         let denoiser = BatchDenoiser::new(dev, model, &part, config.chains)?;
@@ -114,6 +115,21 @@ pub fn sample_batch(
             // Chain average of p: [E*C*Nq, Nc+1] -> [E, Nq, Nc+1].
             let p = dev.to_vec(&p)?;
             let c_n = config.chains;
+            // Each chain's own choice: the argmax of its p (first of ties), [E, C, Nq].
+            choices
+                .get_or_insert_with(Vec::new)
+                .extend(p.chunks(width).map(|row| {
+                    row.iter()
+                        .enumerate()
+                        .fold((0, f32::NEG_INFINITY), |best, (j, &v)| {
+                            if v > best.1 {
+                                (j, v)
+                            } else {
+                                best
+                            }
+                        })
+                        .0 as u32
+                }));
             let out = assignment.get_or_insert_with(Vec::new);
             for e in 0..part.episodes {
                 for k in 0..nq {
@@ -134,5 +150,6 @@ pub fn sample_batch(
         .map_or(model.config.position_scale, |m| m.position_scale);
     let mut out = SampleOutput::aggregate(x0, [batch.episodes, config.chains, nq], scale);
     out.assignment = assignment;
+    out.choices = choices;
     Ok(out)
 }

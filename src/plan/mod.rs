@@ -24,8 +24,13 @@ pub struct Prediction {
     /// The predicted goal-side mean mu~_i and covariance Sigma~_i.
     pub to: [f64; 3],
     pub to_covariance: [[f64; 3]; 3],
-    /// 0..1; baselines that pair deterministically give 1.
+    /// 0..1: with the pointer decoder the chain-averaged probability of the chosen partner
+    /// (SPEC section 7); baselines that pair deterministically give 1.
     pub confidence: f64,
+    /// 0..1: the share of chains that chose this partner themselves (the regress decoder:
+    /// that land within 10 cm of the chains' mean); 1 for the baselines.
+    #[serde(default = "one")]
+    pub agreement: f64,
     /// The motion carrying the component's points onto its partner's, when they aligned: the
     /// picked object's box is moved by it (else SPEC's rule places it at `to`).
     #[serde(default)]
@@ -43,6 +48,34 @@ pub struct PlanParams {
     pub pick_radius: f64,
     /// How a picked object is placed.
     pub placement: Placement,
+    /// Which of a prediction's scores `min_confidence` applies to (and moves are ordered by).
+    #[serde(default)]
+    pub confidence: Confidence,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// The score that decides whether to act on a prediction.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Confidence {
+    /// The chain-averaged probability of the chosen partner (SPEC section 7).
+    #[default]
+    Probability,
+    /// The share of chains that chose that partner.
+    Agreement,
+}
+
+impl Prediction {
+    /// The prediction's score under `c`.
+    pub fn score(&self, c: Confidence) -> f64 {
+        match c {
+            Confidence::Probability => self.confidence,
+            Confidence::Agreement => self.agreement,
+        }
+    }
 }
 
 impl PlanParams {
@@ -82,6 +115,7 @@ impl Default for PlanParams {
             min_confidence: 0.1,
             pick_radius: 0.3,
             placement: Placement::Aligned,
+            confidence: Confidence::Probability,
         }
     }
 }
@@ -128,11 +162,11 @@ pub fn plan(predictions: &[Prediction], p: &PlanParams) -> Vec<Prediction> {
                 .map(|a| (q.to[a] - q.from[a]).powi(2))
                 .sum::<f64>()
                 .sqrt();
-            d > p.move_threshold && q.confidence >= p.min_confidence
+            d > p.move_threshold && q.score(p.confidence) >= p.min_confidence
         })
         .copied()
         .collect();
-    moves.sort_by(|a, b| b.confidence.total_cmp(&a.confidence));
+    moves.sort_by(|a, b| b.score(p.confidence).total_cmp(&a.score(p.confidence)));
     moves
 }
 
@@ -324,6 +358,37 @@ mod tests {
     use crate::sim::episode::{Intrinsics, Split};
 
     #[test]
+    fn the_chosen_confidence_decides_and_orders_the_moves() {
+        let at = |x: f64, confidence: f64, agreement: f64| Prediction {
+            from: [0.0; 3],
+            to: [x, 0.0, 0.0],
+            to_covariance: [[0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, 0.0, 0.01]],
+            confidence,
+            agreement,
+            align: None,
+        };
+        // Far enough, each strong on one score and weak on the other; one too short to move.
+        let preds = [at(1.0, 0.9, 0.2), at(2.0, 0.3, 0.8), at(0.01, 1.0, 1.0)];
+        let by = |confidence| {
+            let p = PlanParams {
+                min_confidence: 0.5,
+                confidence,
+                ..PlanParams::default()
+            };
+            plan(&preds, &p).iter().map(|q| q.to[0]).collect::<Vec<_>>()
+        };
+        assert_eq!(by(Confidence::Probability), [1.0]);
+        assert_eq!(by(Confidence::Agreement), [2.0]);
+        let all = PlanParams {
+            min_confidence: 0.0,
+            confidence: Confidence::Agreement,
+            ..PlanParams::default()
+        };
+        let order: Vec<f64> = plan(&preds, &all).iter().map(|q| q.to[0]).collect();
+        assert_eq!(order, [2.0, 1.0]);
+    }
+
+    #[test]
     fn elongated_covariances_turn_the_long_side_along_their_major_axis() {
         // Variance along x: a box longer in x keeps yaw 0 (or 180); longer in z turns 90.
         let along_x = [[0.04, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, 0.0, 0.01]];
@@ -372,6 +437,7 @@ mod tests {
                     to: g.center,
                     to_covariance: [[1e-3, 0.0, 0.0], [0.0, 1e-3, 0.0], [0.0, 0.0, 1e-3]],
                     confidence: 1.0,
+                    agreement: 1.0,
                     align: Some(Alignment {
                         yaw,
                         shift: std::array::from_fn(|a| g.center[a] - turned[a]),
@@ -405,6 +471,7 @@ mod tests {
                 to: e.objects[k].goal.center,
                 to_covariance: [[1e-3, 0.0, 0.0], [0.0, 1e-3, 0.0], [0.0, 0.0, 1e-3]],
                 confidence: 1.0,
+                agreement: 1.0,
                 align: None,
             })
             .collect();

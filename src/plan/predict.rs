@@ -62,6 +62,7 @@ pub fn paired(batch: &TokenBatch, e: usize, pairs: &[Option<usize>]) -> Vec<Pred
                 to,
                 to_covariance: cov,
                 confidence: 1.0,
+                agreement: 1.0,
                 align: p.and_then(|j| align_pair(batch, e, i, j)),
             }
         })
@@ -70,9 +71,9 @@ pub fn paired(batch: &TokenBatch, e: usize, pairs: &[Option<usize>]) -> Vec<Pred
 
 /// Every episode's predictions from the sampler's output on `batch`. With the pointer decoder
 /// the chain-averaged assignment probabilities of the last step give each move's partner,
-/// one to one by Kuhn-Munkres on -ln p (a stay column per query), and its confidence; with
-/// the regress decoder the chains' mean state, confidence the share of chains that agree
-/// with it.
+/// one to one by Kuhn-Munkres on -ln p (a stay column per query), its confidence (that p)
+/// and its agreement (the share of chains whose own argmax it is); with the regress decoder
+/// the chains' mean state, confidence and agreement the share of chains that land near it.
 pub fn predictions(batch: &TokenBatch, out: &SampleOutput) -> Vec<Vec<Prediction>> {
     let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
     let (nq, nc, c) = (batch.query_tokens, batch.context_tokens, out.chains);
@@ -101,11 +102,18 @@ pub fn predictions(batch: &TokenBatch, out: &SampleOutput) -> Vec<Vec<Prediction
                     .enumerate()
                     .map(|(q, ((&i, u), pair))| {
                         let (to, cov) = pair.map_or(*u, |j| goal[j]);
+                        let chosen = pair.unwrap_or(nc) as u32;
+                        let agree = out.choices.as_ref().map_or(0, |ch| {
+                            (0..c)
+                                .filter(|&k| ch[(e * c + k) * nq + i] == chosen)
+                                .count()
+                        });
                         Prediction {
                             from: u.0,
                             to,
                             to_covariance: cov,
                             confidence: prob(i, pair.unwrap_or(nc)),
+                            agreement: agree as f64 / c as f64,
                             align: pair.and_then(|j| align_pair(batch, e, q, j)),
                         }
                     })
@@ -132,6 +140,7 @@ pub fn predictions(batch: &TokenBatch, out: &SampleOutput) -> Vec<Vec<Prediction
                         to,
                         to_covariance: cov,
                         confidence: agree as f64 / c as f64,
+                        agreement: agree as f64 / c as f64,
                         align: None,
                     }
                 })

@@ -1,0 +1,269 @@
+//! What `eval` prints and dumps, and `unshuffle merge`: the tables of a run split over
+//! episode ranges (`eval --skip/--limit --dump`, one dump a shard) made from the dumps.
+
+use super::CliResult;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use unshuffle::bench::table;
+use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, Summary};
+use unshuffle::eval::run::MethodResult;
+use unshuffle::Error;
+
+/// One row of a table: a method's metrics per episode (in episode order) and its speed.
+pub struct Row {
+    pub method: String,
+    pub summary: Summary,
+    pub episodes_per_s: f64,
+    pub latency_ms: f64,
+    /// (episode id, metrics), sorted by id.
+    pub episodes: Vec<(String, EpisodeMetrics)>,
+}
+
+impl From<&MethodResult> for Row {
+    fn from(r: &MethodResult) -> Self {
+        Self {
+            method: r.method.clone(),
+            summary: r.summary,
+            episodes_per_s: r.episodes_per_s,
+            latency_ms: r.latency_ms,
+            episodes: r
+                .episodes
+                .iter()
+                .map(|e| (e.id.clone(), e.metrics))
+                .collect(),
+        }
+    }
+}
+
+/// Every row's metrics with their 95% intervals, and its speed.
+pub fn metrics_table(rows: &[Row]) -> String {
+    let ci = |e: &Estimate, pct: f64| {
+        format!("{:.1} [{:.1}, {:.1}]", pct * e.mean, pct * e.lo, pct * e.hi)
+    };
+    let ci3 = |e: &Estimate| format!("{:.3} [{:.3}, {:.3}]", e.mean, e.lo, e.hi);
+    let cells: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.method.clone(),
+                ci(&r.summary.success, 100.0),
+                ci(&r.summary.fixed_strict, 100.0),
+                ci3(&r.summary.misplaced),
+                ci3(&r.summary.energy),
+                format!("{:.2}", r.episodes_per_s),
+                format!("{:.0}", r.latency_ms),
+            ]
+        })
+        .collect();
+    let header = [
+        "method",
+        "Success %",
+        "Fixed Strict %",
+        "Misplaced",
+        "Energy",
+        "episodes/s",
+        "latency ms",
+    ];
+    table(&header, &cells)
+}
+
+/// The first row minus each other row on the same episodes (paired bootstrap intervals).
+pub fn paired_table(rows: &[Row]) -> Option<String> {
+    let (first, others) = rows.split_first().filter(|(_, o)| !o.is_empty())?;
+    let metrics = |r: &Row| -> Vec<_> { r.episodes.iter().map(|e| e.1).collect() };
+    let ci_pts = |e: &Estimate| {
+        format!(
+            "{:+.1} [{:+.1}, {:+.1}]",
+            100.0 * e.mean,
+            100.0 * e.lo,
+            100.0 * e.hi
+        )
+    };
+    let cells: Vec<Vec<String>> = others
+        .iter()
+        .map(|r| {
+            let [s, f] = paired(&metrics(first), &metrics(r));
+            vec![r.method.clone(), ci_pts(&s), ci_pts(&f)]
+        })
+        .collect();
+    Some(format!(
+        "paired differences, {} minus each row, points (same episodes):\n{}",
+        first.method,
+        table(&["method", "Success", "Fixed Strict"], &cells)
+    ))
+}
+
+/// `rows.json` of a dump: the rows in table order, where their episodes are, their speed.
+#[derive(Serialize, Deserialize)]
+struct RowRecord {
+    method: String,
+    dir: String,
+    episodes: usize,
+    latency_ms: f64,
+}
+
+const ROWS_FILE: &str = "rows.json";
+
+/// Writes `dir` whole: `rows.json` and one JSON per episode and method (`METHOD/ID.json`).
+pub fn write_dump(dir: &Path, rows: &[MethodResult]) -> CliResult {
+    let slug = |m: &str| m.replace([' ', '(', ')', '+', ',', '>', '=', '/'], "_");
+    let records: Vec<RowRecord> = rows
+        .iter()
+        .map(|r| RowRecord {
+            method: r.method.clone(),
+            dir: slug(&r.method),
+            episodes: r.episodes.len(),
+            latency_ms: r.latency_ms,
+        })
+        .collect();
+    let known = |p: &Path| p.is_dir() || p.file_name().is_some_and(|n| n == ROWS_FILE);
+    unshuffle::io::write_dir_atomic(dir, known, |tmp| {
+        for (r, rec) in rows.iter().zip(&records) {
+            for e in &r.episodes {
+                let text = serde_json::to_string_pretty(e).expect("episode results serialise");
+                let file = tmp.join(&rec.dir).join(format!("{}.json", e.id));
+                unshuffle::io::write_atomic(&file, text.as_bytes())?;
+            }
+        }
+        let text = serde_json::to_string_pretty(&records).expect("rows serialise");
+        unshuffle::io::write_atomic(&tmp.join(ROWS_FILE), text.as_bytes())
+    })?;
+    Ok(())
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> unshuffle::Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|e| Error::Format {
+        path: path.to_path_buf(),
+        msg: format!("invalid: {e}"),
+    })
+}
+
+/// The rows of several dumps (shards of one run over disjoint episodes) as one table's: the
+/// same rows in every dump, no episode twice, every row on the same episodes.
+pub fn merge_dumps(dumps: &[PathBuf]) -> unshuffle::Result<Vec<Row>> {
+    #[derive(Deserialize)]
+    struct Dumped {
+        id: String,
+        metrics: EpisodeMetrics,
+    }
+    let bad = |path: &Path, msg: String| Error::Format {
+        path: path.to_path_buf(),
+        msg,
+    };
+    let mut order: Option<Vec<String>> = None;
+    let mut rows: BTreeMap<String, (Vec<(String, EpisodeMetrics)>, f64)> = BTreeMap::new();
+    let mut seen: BTreeMap<(String, String), PathBuf> = BTreeMap::new();
+    for dump in dumps {
+        let records: Vec<RowRecord> = read_json(&dump.join(ROWS_FILE))?;
+        let methods: Vec<String> = records.iter().map(|r| r.method.clone()).collect();
+        match &order {
+            None => order = Some(methods),
+            Some(o) if *o != methods => {
+                return Err(bad(
+                    &dump.join(ROWS_FILE),
+                    format!("rows {methods:?}, but the first dump has {o:?}"),
+                ))
+            }
+            Some(_) => {}
+        }
+        for rec in &records {
+            let dir = dump.join(&rec.dir);
+            let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+                .map_err(|source| Error::Io {
+                    path: dir.clone(),
+                    source,
+                })?
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == "json"))
+                .collect();
+            files.sort();
+            if files.len() != rec.episodes {
+                return Err(bad(
+                    &dir,
+                    format!(
+                        "{} episode files, rows.json says {}",
+                        files.len(),
+                        rec.episodes
+                    ),
+                ));
+            }
+            let row = rows.entry(rec.method.clone()).or_default();
+            row.1 += rec.latency_ms * rec.episodes as f64;
+            for f in files {
+                let d: Dumped = read_json(&f)?;
+                if let Some(first) = seen.insert((rec.method.clone(), d.id.clone()), f.clone()) {
+                    return Err(bad(
+                        &f,
+                        format!(
+                            "episode {} is also in {}: shards must not overlap",
+                            d.id,
+                            first.display()
+                        ),
+                    ));
+                }
+                row.0.push((d.id, d.metrics));
+            }
+        }
+    }
+    let order = order.ok_or_else(|| Error::InvalidConfig("no dumps to merge".into()))?;
+    let mut out: Vec<Row> = Vec::new();
+    for method in order {
+        let (mut episodes, latency_sum) = rows.remove(&method).unwrap_or_default();
+        episodes.sort_by(|a, b| a.0.cmp(&b.0));
+        if let Some(first) = out.first() {
+            let ids =
+                |r: &[(String, EpisodeMetrics)]| r.iter().map(|e| e.0.clone()).collect::<Vec<_>>();
+            if ids(&first.episodes) != ids(&episodes) {
+                return Err(Error::InvalidConfig(format!(
+                    "rows `{}` and `{method}` are not on the same episodes",
+                    first.method
+                )));
+            }
+        }
+        let n = episodes.len().max(1) as f64;
+        let metrics: Vec<EpisodeMetrics> = episodes.iter().map(|e| e.1).collect();
+        out.push(Row {
+            summary: Summary::of(&metrics),
+            episodes_per_s: 1e3 * n / latency_sum.max(f64::MIN_POSITIVE),
+            latency_ms: latency_sum / n,
+            method,
+            episodes,
+        });
+    }
+    Ok(out)
+}
+
+#[derive(clap::Args)]
+pub struct MergeArgs {
+    /// The dumps of the shards (`eval --dump`), in any order.
+    #[arg(required = true)]
+    dumps: Vec<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+/// `unshuffle merge`: the table of the shards' episodes together.
+pub fn merge(a: MergeArgs) -> CliResult {
+    let rows = merge_dumps(&a.dumps)?;
+    if a.json {
+        let out: Vec<_> = rows
+            .iter()
+            .map(|r| serde_json::json!({ "method": r.method, "summary": r.summary, "episodes": r.episodes.len() }))
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    let n = rows.first().map_or(0, |r| r.episodes.len());
+    println!("{n} episodes from {} dumps", a.dumps.len());
+    println!("{}", metrics_table(&rows));
+    if let Some(diffs) = paired_table(&rows) {
+        println!("\n{diffs}");
+    }
+    Ok(())
+}
