@@ -221,3 +221,54 @@ fn infer_plans_the_shipped_tokens_as_evaluate_does() {
         assert_eq!(planned, moved, "episode {e}");
     }
 }
+
+/// A regressed mean a few centimetres off its partner is taken to that partner (the shipped
+/// token set's true pairs): the nearest-partner rule gives the predictions of the true pairing,
+/// alignment included, and keeps each prediction's confidence.
+#[test]
+fn nearest_partners_recover_a_pairing_from_noisy_means() {
+    use unshuffle::plan::{nearest_partners, paired};
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data");
+    let set = unshuffle::tokens::TokenDataset::read(&data.join("tokens")).unwrap();
+    let (b, nq) = (set.batch.episodes, set.batch.query_tokens);
+    let (mut rng, seed) = rng("nearest partners");
+    let mut truth = Vec::new();
+    let mut noisy = Vec::new();
+    for e in 0..b {
+        let real: Vec<usize> = (0..nq)
+            .filter(|&i| set.batch.query_mask[e * nq + i] == 1)
+            .collect();
+        // pair.npy: the context index of each query's partner, -1 where it stays.
+        let pairs: Vec<Option<usize>> = real
+            .iter()
+            .map(|&i| usize::try_from(set.pair[e * nq + i]).ok())
+            .collect();
+        let p = paired(&set.batch, e, &pairs);
+        noisy.push(
+            p.iter()
+                .map(|q| {
+                    let mut q = *q;
+                    for a in 0..3 {
+                        q.to[a] += 0.02 * (rand::Rng::random::<f64>(&mut rng) - 0.5);
+                    }
+                    q.confidence = 0.7;
+                    q.align = None;
+                    q
+                })
+                .collect::<Vec<_>>(),
+        );
+        truth.push(p);
+    }
+    let near = nearest_partners(&set.batch, &noisy);
+    for (e, (t, n)) in truth.iter().zip(&near).enumerate() {
+        for (q, (a, b)) in t.iter().zip(n).enumerate() {
+            assert_eq!(a.to, b.to, "seed {seed}: episode {e} query {q}");
+            assert_eq!(
+                a.align.is_some(),
+                b.align.is_some(),
+                "episode {e} query {q}"
+            );
+            assert_eq!(b.confidence, 0.7);
+        }
+    }
+}

@@ -91,6 +91,10 @@ pub struct RunArgs {
     json: bool,
 }
 
+/// The main job's sampling steps and chains.
+const RUN_STEPS: usize = 20;
+const RUN_CHAINS: usize = 8;
+
 /// The main job: every method on the shipped episodes with the shipped models, perceived with
 /// the defaults the models' training tokens were perceived with.
 pub fn run(dev: &Device, a: RunArgs) -> CliResult {
@@ -99,11 +103,14 @@ pub fn run(dev: &Device, a: RunArgs) -> CliResult {
         episodes: a.data.join("episodes"),
         weights: vec![
             a.data.join("pointer.safetensors"),
+            a.data.join("regress.safetensors"),
             a.data.join("coordinates.safetensors"),
         ],
         methods: Vec::new(),
-        sample_steps: vec![200],
-        chains: vec![16],
+        // Chosen on 200 validation episodes (README, "Results v2"): 10 to 200 steps and 1 to
+        // 64 chains give the same Success within half a point; 8 x 20 keeps `run` under 30 s.
+        sample_steps: vec![RUN_STEPS],
+        chains: vec![RUN_CHAINS],
         seed: 0,
         limit: None,
         skip: 0,

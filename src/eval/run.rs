@@ -6,13 +6,13 @@ use super::metrics::{score, EpisodeMetrics, Summary};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
-use crate::model::{sample_batch, Transformer, Weights};
+use crate::model::{sample_batch, Decoder, Transformer, Weights};
 use crate::perception::pipeline::{
     fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
 };
 use crate::plan::{
-    execute, paired, plan, predictions, Execution, Move, Opened, OpennessAction, PlanParams,
-    Prediction,
+    execute, nearest_partners, paired, plan, predictions, Execution, Move, Opened, OpennessAction,
+    PlanParams, Prediction,
 };
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::frames::{stage_frames, VISIBLE_PIXELS};
@@ -427,7 +427,14 @@ pub fn evaluate(
                         } else {
                             format!("diffusion {name}")
                         };
-                        add(name, p, &openness, t.elapsed().as_secs_f64());
+                        // A regressing decoder's states also taken to their nearest partners.
+                        let near = (w.config.decoder == Decoder::Regress)
+                            .then(|| nearest_partners(&batch, &p));
+                        let secs = t.elapsed().as_secs_f64();
+                        add(name.clone(), p, &openness, secs);
+                        if let Some(near) = near {
+                            add(format!("{name}, nearest partner"), near, &openness, secs);
+                        }
                     }
                 }
             }

@@ -7,7 +7,7 @@ pub mod align;
 pub mod assign;
 pub mod predict;
 
-pub use predict::{infer, paired, predictions, Plan};
+pub use predict::{infer, nearest_partners, paired, predictions, Plan};
 
 use crate::sim::episode::{Episode, Pose, Stage};
 use crate::sim::geometry::{angle_between_yaws, OrientedBox};

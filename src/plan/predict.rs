@@ -69,6 +69,48 @@ pub fn paired(batch: &TokenBatch, e: usize, pairs: &[Option<usize>]) -> Vec<Pred
         .collect()
 }
 
+/// Each prediction's goal taken to the goal side's component nearest its predicted mean, one
+/// to one by Kuhn-Munkres on the distance (a stay at the distance to where the component is
+/// now), with that partner's covariance and alignment; confidence and agreement kept. This is
+/// how a decoder that regresses states (`regress`) gets the pointer decoder's use of what
+/// perception found: a regressed mean a few centimetres off is a miss, its nearest partner
+/// often a hit.
+pub fn nearest_partners(batch: &TokenBatch, preds: &[Vec<Prediction>]) -> Vec<Vec<Prediction>> {
+    let dist =
+        |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt();
+    preds
+        .iter()
+        .enumerate()
+        .map(|(e, ps)| {
+            let (goal, now) = (token_gaussians(batch, e, 0), token_gaussians(batch, e, 1));
+            let cost: Vec<f64> = ps
+                .iter()
+                .flat_map(|p| goal.iter().map(move |g| dist(&p.to, &g.0)))
+                .collect();
+            let stay: Vec<f64> = ps
+                .iter()
+                .zip(&now)
+                .map(|(p, u)| dist(&p.to, &u.0))
+                .collect();
+            let pairs = assign_with_stay(&cost, ps.len(), goal.len(), &stay);
+            ps.iter()
+                .zip(&now)
+                .zip(pairs)
+                .enumerate()
+                .map(|(q, ((p, u), pair))| {
+                    let (to, to_covariance) = pair.map_or(*u, |j| goal[j]);
+                    Prediction {
+                        to,
+                        to_covariance,
+                        align: pair.and_then(|j| align_pair(batch, e, q, j)),
+                        ..*p
+                    }
+                })
+                .collect()
+        })
+        .collect()
+}
+
 /// Every episode's predictions from the sampler's output on `batch`. With the pointer decoder
 /// the chain-averaged assignment probabilities of the last step give each move's partner,
 /// one to one by Kuhn-Munkres on -ln p (a stay column per query), its confidence (that p)
