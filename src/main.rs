@@ -27,6 +27,8 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+// Parsed once per process: the size of the largest variant (eval's arguments) costs nothing.
+#[allow(clippy::large_enum_variant)]
 enum Command {
     /// Backends and adapters found on this machine.
     Info(info::InfoArgs),
