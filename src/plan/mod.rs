@@ -107,7 +107,8 @@ pub enum Placement {
 
 /// Chosen on 200 validation episodes (README, "Results"): of move thresholds 0.05 / 0.1 / 0.2 m
 /// and confidences 0.1 / 0.3 / 0.5, the smallest of each gave the shipped model the highest
-/// Success and Fixed Strict.
+/// Success and Fixed Strict; acting on the probability beat acting on the chains' agreement by
+/// 4.5 points at 1 to 64 chains ("Results v2").
 impl Default for PlanParams {
     fn default() -> Self {
         Self {
