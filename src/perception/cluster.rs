@@ -3,6 +3,7 @@
 //! index, so the order never depends on thread scheduling.
 
 use super::difference::Grid;
+use super::gmm::MAX_COMPONENTS;
 
 /// Components of one side's changed points.
 #[derive(Clone, Debug, PartialEq)]
@@ -142,6 +143,31 @@ pub fn components_by_colour(
             noise_components += 1;
         }
     }
+    // More components than a mixture may hold (a misregistered pair of stages gives hundreds
+    // of slivers): the largest are kept, in their order, and the rest count as noise.
+    if sizes.len() > MAX_COMPONENTS {
+        let mut by_size: Vec<usize> = (0..sizes.len()).collect();
+        by_size.sort_by(|&a, &b| sizes[b].cmp(&sizes[a]).then(a.cmp(&b)));
+        let mut keep = vec![false; sizes.len()];
+        by_size[..MAX_COMPONENTS]
+            .iter()
+            .for_each(|&c| keep[c] = true);
+        let mut renumber = vec![None; sizes.len()];
+        let mut kept_sizes = Vec::with_capacity(MAX_COMPONENTS);
+        for (c, &n) in sizes.iter().enumerate() {
+            if keep[c] {
+                renumber[c] = Some(kept_sizes.len() as u32);
+                kept_sizes.push(n);
+            } else {
+                noise_points += n;
+                noise_components += 1;
+            }
+        }
+        for slot in id.iter_mut() {
+            *slot = slot.and_then(|c| renumber[c as usize]);
+        }
+        sizes = kept_sizes;
+    }
     Components {
         label: point_root.iter().map(|&r| id[r as usize]).collect(),
         sizes,
@@ -153,6 +179,36 @@ pub fn components_by_colour(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn beyond_the_mixture_limit_the_largest_components_are_kept() {
+        // 300 isolated voxels on a 2-voxel lattice, component i holding 1 + i % 7 points.
+        let grid = Grid::covering(&[[[0.0; 3], [4.0; 3]]], 0.1).unwrap();
+        let mut pts = Vec::new();
+        for i in 0..300usize {
+            let v = [(i % 20) * 2, (i / 20) * 2, 0].map(|x| x as f32 * 0.1 + 0.05);
+            pts.extend(std::iter::repeat_n(v, 1 + i % 7));
+        }
+        let got = components(&grid, &pts, 1);
+        assert_eq!(got.count(), MAX_COMPONENTS);
+        let mut all: Vec<usize> = (0..300).map(|i| 1 + i % 7).collect();
+        all.sort_unstable_by(|a, b| b.cmp(a));
+        let mut kept = got.sizes.clone();
+        kept.sort_unstable_by(|a, b| b.cmp(a));
+        assert_eq!(kept, all[..MAX_COMPONENTS]);
+        let dropped: usize = all[MAX_COMPONENTS..].iter().sum();
+        assert_eq!(
+            (got.noise_components, got.noise_points),
+            (300 - MAX_COMPONENTS, dropped)
+        );
+        // Labels stay dense and agree with the sizes.
+        for (c, &n) in got.sizes.iter().enumerate() {
+            assert_eq!(
+                got.label.iter().filter(|l| **l == Some(c as u32)).count(),
+                n
+            );
+        }
+    }
 
     #[test]
     fn components_join_diagonal_neighbours_and_drop_small_ones() {
