@@ -57,6 +57,14 @@ pub enum Error {
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
+impl Error {
+    /// An I/O failure on `path`, for `map_err`: `std::fs::read(p).map_err(Error::io(p))`.
+    pub fn io(path: impl Into<std::path::PathBuf>) -> impl FnOnce(std::io::Error) -> Error {
+        let path = path.into();
+        move |source| Error::Io { path, source }
+    }
+}
+
 /// Builds an [`Error::Shape`] with a formatted message.
 macro_rules! shape_err {
     ($op:expr, $($arg:tt)*) => {

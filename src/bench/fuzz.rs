@@ -97,10 +97,7 @@ const fn tokens(name: &'static str, file: &'static str) -> Target {
         file,
         setup: |dir, data| {
             let set = data.join("tokens");
-            let entries = std::fs::read_dir(&set).map_err(|source| Error::Io {
-                path: set.clone(),
-                source,
-            })?;
+            let entries = std::fs::read_dir(&set).map_err(Error::io(&set))?;
             for entry in entries.flatten() {
                 copy(&entry.path(), &dir.join(entry.file_name()))?;
             }
@@ -130,12 +127,7 @@ fn first_episode(data: &Path) -> Result<PathBuf> {
 }
 
 fn copy(from: &Path, to: &Path) -> Result<()> {
-    std::fs::copy(from, to)
-        .map(drop)
-        .map_err(|source| Error::Io {
-            path: from.to_path_buf(),
-            source,
-        })
+    std::fs::copy(from, to).map(drop).map_err(Error::io(from))
 }
 
 /// What one target's run found.
@@ -228,10 +220,7 @@ pub fn run(
     let slug = target.name.replace([' ', '.'], "-");
     let dir = std::env::temp_dir().join(format!("unshuffle-fuzz-{slug}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).map_err(|source| Error::Io {
-        path: dir.clone(),
-        source,
-    })?;
+    std::fs::create_dir_all(&dir).map_err(Error::io(&dir))?;
     let result = run_in(target, &dir, data, cases, seed, tick);
     let _ = std::fs::remove_dir_all(&dir);
     result
@@ -279,10 +268,7 @@ fn run_in(
                     let slug = target.name.replace([' ', '.'], "-");
                     let keep = std::env::temp_dir()
                         .join(format!("unshuffle-fuzz-kept-{slug}-{seed}-{case}"));
-                    std::fs::write(&keep, &bytes).map_err(|source| Error::Io {
-                        path: keep.clone(),
-                        source,
-                    })?;
+                    std::fs::write(&keep, &bytes).map_err(Error::io(&keep))?;
                     outcome.first_panic = Some((case, keep));
                 }
             }

@@ -152,19 +152,6 @@ fn check(what: &Bench) -> CliResult {
 /// Runs a benchmark; `open` opens the device (the fuzzer needs none).
 pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliResult {
     check(&what)?;
-    if let Bench::Fuzz {
-        cases,
-        case,
-        seed,
-        readers,
-        data,
-        json,
-    } = what
-    {
-        let cases = case.map_or(0..cases, |c| c..c + 1);
-        return run_fuzz(cases, seed, &readers, &data, json);
-    }
-    let dev = &open()?;
     match what {
         Bench::Kernels {
             batches,
@@ -178,7 +165,7 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
                 ops,
                 ..kernels::Options::default()
             };
-            let report = kernels::run(dev, &opts)?;
+            let report = kernels::run(&open()?, &opts)?;
             print_report(json, &report, report.to_table())
         }
         Bench::Chains {
@@ -191,7 +178,7 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
                 min_seconds,
                 ..chains::Options::default()
             };
-            let report = chains::run(dev, &opts)?;
+            let report = chains::run(&open()?, &opts)?;
             print_report(json, &report, report.to_table())
         }
         Bench::Perception {
@@ -200,7 +187,7 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
             json,
         } => {
             let scenes = or_default(scenes, vec![1, 64, 1024]);
-            let report = perception::run(dev, episodes, &scenes)?;
+            let report = perception::run(&open()?, episodes, &scenes)?;
             print_report(json, &report, report.to_table())
         }
         Bench::Render {
@@ -225,7 +212,17 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
             let report = train::run(&presets, batch, min_seconds)?;
             print_report(json, &report, report.to_table())
         }
-        Bench::Fuzz { .. } => unreachable!("run above"),
+        Bench::Fuzz {
+            cases,
+            case,
+            seed,
+            readers,
+            data,
+            json,
+        } => {
+            let cases = case.map_or(0..cases, |c| c..c + 1);
+            run_fuzz(cases, seed, &readers, &data, json)
+        }
     }
 }
 

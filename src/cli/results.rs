@@ -133,10 +133,7 @@ pub fn write_dump(dir: &Path, rows: &[MethodResult]) -> CliResult {
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> unshuffle::Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(Error::io(path))?;
     serde_json::from_str(&text).map_err(|e| Error::Format {
         path: path.to_path_buf(),
         msg: format!("invalid: {e}"),
@@ -174,10 +171,7 @@ pub fn merge_dumps(dumps: &[PathBuf]) -> unshuffle::Result<Vec<Row>> {
         for rec in &records {
             let dir = dump.join(&rec.dir);
             let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-                .map_err(|source| Error::Io {
-                    path: dir.clone(),
-                    source,
-                })?
+                .map_err(Error::io(&dir))?
                 .flatten()
                 .map(|e| e.path())
                 .filter(|p| p.extension().is_some_and(|x| x == "json"))

@@ -22,10 +22,7 @@ impl OutputLock {
     /// there (see [`sweep`]).
     pub fn beside(out: &Path) -> Result<Self> {
         let (parent, name) = split(out)?;
-        std::fs::create_dir_all(&parent).map_err(|source| Error::Io {
-            path: parent.clone(),
-            source,
-        })?;
+        std::fs::create_dir_all(&parent).map_err(Error::io(&parent))?;
         let path = parent.join(format!(".{name}.lock"));
         let io = |source| Error::Io {
             path: path.clone(),

@@ -25,10 +25,7 @@ pub fn read<T>(path: &Path, rank: usize) -> Result<Array<T>>
 where
     T: npyz::Deserialize + npyz::AutoSerialize,
 {
-    let bytes = std::fs::read(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(Error::io(path))?;
     // npyz multiplies the header's shape out without a check: refuse a shape the bytes
     // cannot hold before it sees the file.
     if let Some(shape) = header_shape(&bytes) {

@@ -76,10 +76,7 @@ impl Weights {
     /// Loads and checks a weights file: its config, then every expected tensor's presence,
     /// dtype, shape and finiteness, and no tensor beyond them.
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let bytes = std::fs::read(path).map_err(Error::io(path))?;
         Self::from_safetensors(path, &bytes, "")
     }
 

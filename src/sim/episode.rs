@@ -519,10 +519,7 @@ impl Episode {
         } else {
             path.to_path_buf()
         };
-        let text = std::fs::read_to_string(&file).map_err(|source| Error::Io {
-            path: file.clone(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(&file).map_err(Error::io(&file))?;
         let e: Episode = serde_json::from_str(&text).map_err(|err| Error::Format {
             path: file.clone(),
             msg: format!("invalid episode: {err}"),

@@ -147,10 +147,7 @@ impl TokenBatch {
         let context_mask = read_mask(&dir.join("context_mask.npy"), b, nc)?;
         let meta_path = dir.join("meta.json");
         let meta = if meta_path.exists() {
-            let text = std::fs::read_to_string(&meta_path).map_err(|source| Error::Io {
-                path: meta_path.clone(),
-                source,
-            })?;
+            let text = std::fs::read_to_string(&meta_path).map_err(Error::io(&meta_path))?;
             let meta: BatchMeta = serde_json::from_str(&text)
                 .map_err(|e| format(meta_path.clone(), format!("invalid: {e}")))?;
             meta.check().map_err(|msg| format(meta_path.clone(), msg))?;
@@ -207,12 +204,7 @@ impl TokenBatch {
         match &self.points {
             Some(p) => npy::write(&points, &[b, nq + nc, PLACEMENT_POINTS, 3], p)?,
             // A stale one of an earlier set would be read back as this set's.
-            None if points.exists() => {
-                std::fs::remove_file(&points).map_err(|source| Error::Io {
-                    path: points.clone(),
-                    source,
-                })?
-            }
+            None if points.exists() => std::fs::remove_file(&points).map_err(Error::io(&points))?,
             None => {}
         }
         if let Some(meta) = &self.meta {

@@ -329,10 +329,7 @@ fn load_checkpoint(path: &Path, lr: f64) -> Result<Checkpoint> {
         path: path.into(),
         msg,
     };
-    let bytes = std::fs::read(path).map_err(|source| Error::Io {
-        path: path.into(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(Error::io(path))?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| bad(format!("not a checkpoint: {e}")))?;
     let (_, meta) =
