@@ -30,6 +30,7 @@ fn small_run() -> EvalConfig {
         tokens: None,
         allow_settings_mismatch: false,
         first_episode: 0,
+        condition: Default::default(),
     }
 }
 

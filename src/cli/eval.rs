@@ -2,11 +2,12 @@
 //! section 8) and `unshuffle run` (the main job: eval on the shipped data).
 
 use super::perceive::PerceptionArgs;
-use super::results::{metrics_table, paired_table, write_dump, Row};
+use super::results::{condition_table, metrics_table, paired_table, write_dump, Row};
 use super::{progress, CliResult};
 use std::path::PathBuf;
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::baselines::GeometryCost;
+use unshuffle::eval::condition::Condition;
 use unshuffle::eval::run::{evaluate, EvalConfig, Method};
 use unshuffle::model::Weights;
 use unshuffle::plan::{Confidence, Placement, PlanParams};
@@ -79,6 +80,12 @@ pub struct EvalArgs {
     /// Write one JSON per episode and method here (METHOD/ID.json, with rows.json), whole.
     #[arg(long)]
     dump: Option<PathBuf>,
+    /// Conditions of the observations (repeatable: each a pass over the same episodes, every
+    /// row prefixed with its name): `clean`, or `+`-joined `frames=N` (the exploration
+    /// budget), `depth=METRES` (depth noise), `pose=POSITION_M,YAW_DEG,HORIZON_DEG` (camera
+    /// pose noise), `register` (pose registration before fusion); e.g. `pose=0.01,1,1+register`.
+    #[arg(long = "condition")]
+    conditions: Vec<Condition>,
     #[arg(long)]
     json: bool,
 }
@@ -125,6 +132,7 @@ pub fn run(dev: &Device, a: RunArgs) -> CliResult {
         tokens: None,
         allow_settings_mismatch: false,
         dump: None,
+        conditions: Vec::new(),
         json: a.json,
     };
     eval(dev, &args)
@@ -169,6 +177,7 @@ impl EvalArgs {
             tokens: self.tokens.clone(),
             allow_settings_mismatch: self.allow_settings_mismatch,
             first_episode: self.skip,
+            condition: Condition::default(),
         }
     }
 }
@@ -214,16 +223,36 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
     } else {
         a.methods.clone()
     };
-    let bar = progress(dirs.len() as u64, "episodes perceived");
-    let rows = evaluate(dev, &dirs, &models, &methods, &a.config(), &mut || {
-        bar.inc(1)
-    })?;
-    bar.finish_and_clear();
+    let conditions = if a.conditions.is_empty() {
+        vec![None]
+    } else {
+        a.conditions.iter().map(Some).collect()
+    };
+    let base = a.config();
+    // Every condition's configuration first: a bad one fails before minutes of perception.
+    let configs = conditions
+        .iter()
+        .map(|c| c.map_or(Ok(base.clone()), |c| c.config(&base)))
+        .collect::<Result<Vec<_>, unshuffle::Error>>()?;
+    let mut rows = Vec::new();
+    for (condition, cfg) in conditions.iter().zip(&configs) {
+        let what = condition.map_or("episodes perceived".into(), |c| format!("{c}: episodes"));
+        let bar = progress(dirs.len() as u64, &what);
+        let mut these = evaluate(dev, &dirs, &models, &methods, cfg, &mut || bar.inc(1))?;
+        bar.finish_and_clear();
+        if let Some(c) = condition {
+            for r in &mut these {
+                r.method = format!("{c}: {}", r.method);
+            }
+        }
+        rows.push(these);
+    }
+    let all: Vec<_> = rows.iter().flatten().cloned().collect();
     if let Some(dump) = &a.dump {
-        write_dump(dump, &rows)?;
+        write_dump(dump, &all)?;
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        println!("{}", serde_json::to_string_pretty(&all)?);
         return Ok(());
     }
     let list = |v: &[usize]| {
@@ -242,10 +271,15 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
             .as_ref()
             .map_or(String::new(), |t| format!(", tokens from {}", t.display()))
     );
-    let rows: Vec<Row> = rows.iter().map(Row::from).collect();
-    println!("{}", metrics_table(&rows));
-    if let Some(diffs) = paired_table(&rows) {
-        println!("\n{diffs}");
+    for these in &rows {
+        let these: Vec<Row> = these.iter().map(Row::from).collect();
+        println!("{}", metrics_table(&these));
+        if let Some(diffs) = paired_table(&these) {
+            println!("\n{diffs}");
+        }
+    }
+    if rows.len() > 1 {
+        println!("\n{}", condition_table(&a.conditions, &rows));
     }
     Ok(())
 }

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use unshuffle::bench::table;
+use unshuffle::eval::condition::Condition;
 use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, Summary};
 use unshuffle::eval::run::MethodResult;
 use unshuffle::Error;
@@ -94,6 +95,61 @@ pub fn paired_table(rows: &[Row]) -> Option<String> {
     ))
 }
 
+/// One line per condition, one column per method: Success % (Fixed Strict %); then what each
+/// condition costs each method against the first condition (paired, same episodes).
+pub fn condition_table(conditions: &[Condition], rows: &[Vec<MethodResult>]) -> String {
+    let strip = |c: &Condition, m: &str| m.strip_prefix(&format!("{c}: ")).unwrap_or(m).to_string();
+    let methods: Vec<String> = rows[0]
+        .iter()
+        .map(|r| strip(&conditions[0], &r.method))
+        .collect();
+    let metrics = |r: &MethodResult| -> Vec<EpisodeMetrics> {
+        r.episodes.iter().map(|e| e.metrics).collect()
+    };
+    let header: Vec<&str> = std::iter::once("condition")
+        .chain(methods.iter().map(String::as_str))
+        .collect();
+    let level = conditions
+        .iter()
+        .zip(rows)
+        .map(|(c, these)| {
+            std::iter::once(c.to_string())
+                .chain(these.iter().map(|r| {
+                    format!(
+                        "{:.1} ({:.1})",
+                        100.0 * r.summary.success.mean,
+                        100.0 * r.summary.fixed_strict.mean
+                    )
+                }))
+                .collect()
+        })
+        .collect::<Vec<Vec<String>>>();
+    let cost = conditions
+        .iter()
+        .zip(rows)
+        .skip(1)
+        .map(|(c, these)| {
+            std::iter::once(c.to_string())
+                .chain(these.iter().zip(&rows[0]).map(|(r, base)| {
+                    let [s, _] = paired(&metrics(r), &metrics(base));
+                    format!(
+                        "{:+.1} [{:+.1}, {:+.1}]",
+                        100.0 * s.mean,
+                        100.0 * s.lo,
+                        100.0 * s.hi
+                    )
+                }))
+                .collect()
+        })
+        .collect::<Vec<Vec<String>>>();
+    format!(
+        "Success % (Fixed Strict %) by condition:\n{}\nSuccess points against {} (paired):\n{}",
+        table(&header, &level),
+        conditions[0],
+        table(&header, &cost)
+    )
+}
+
 /// `rows.json` of a dump: the rows in table order, where their episodes are, their speed.
 #[derive(Serialize, Deserialize)]
 struct RowRecord {
@@ -107,7 +163,7 @@ const ROWS_FILE: &str = "rows.json";
 
 /// Writes `dir` whole: `rows.json` and one JSON per episode and method (`METHOD/ID.json`).
 pub fn write_dump(dir: &Path, rows: &[MethodResult]) -> CliResult {
-    let slug = |m: &str| m.replace([' ', '(', ')', '+', ',', '>', '=', '/'], "_");
+    let slug = |m: &str| m.replace([' ', '(', ')', '+', ',', '>', '=', '/', ':'], "_");
     let records: Vec<RowRecord> = rows
         .iter()
         .map(|r| RowRecord {

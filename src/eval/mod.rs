@@ -2,5 +2,6 @@
 //! episodes, their plans executed in the simulator, and the RoomR metrics with intervals.
 
 pub mod baselines;
+pub mod condition;
 pub mod metrics;
 pub mod run;

@@ -2,6 +2,7 @@
 //! predictions, plans, execution and metrics (SPEC section 8's comparison table).
 
 use super::baselines::{direct, km_embedding, km_geometry, Embeddings, GeometryCost};
+use super::condition::Condition;
 use super::metrics::{score, EpisodeMetrics, Summary};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
@@ -64,6 +65,8 @@ pub struct EvalConfig {
     /// The index of the first episode in the whole set evaluated: the sampler's noise is keyed
     /// by it, so the shards of a run (`eval --skip`) give the whole run's results.
     pub first_episode: usize,
+    /// The observations' condition (`Condition::config` sets the perception it implies).
+    pub condition: Condition,
 }
 
 /// One row of the table.
@@ -234,7 +237,8 @@ fn perceive_all(
             for chunk in dirs.chunks(cfg.batch.max(1)) {
                 let mut observed: Vec<Observed> = Vec::new();
                 for dir in chunk {
-                    let e = Episode::read(dir)?;
+                    let mut e = Episode::read(dir)?;
+                    cfg.condition.observe(dir, &mut e)?;
                     let [w, u] = [Stage::Walkthrough, Stage::Unshuffle]
                         .map(|s| stage_frames(dir, &e, s, cfg.depth_noise));
                     let (w, u) = (w?, u?);
