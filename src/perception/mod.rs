@@ -11,4 +11,3 @@ pub mod gmm;
 pub mod openness;
 pub mod pipeline;
 pub mod quality;
-pub mod register;

@@ -3,10 +3,9 @@
 
 use super::cluster::components_by_colour;
 use super::difference::{difference, DiffParams, SEEN_THROUGH};
-use super::fuse::{fuse_posed, Bounds};
+use super::fuse::{fuse_dense, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, SidePoints};
-use super::register::register;
 use crate::backend::Device;
 use crate::error::{Error, Result};
 use crate::sim::episode::{Episode, Stage};
@@ -28,10 +27,6 @@ pub struct Settings {
     /// different components (0: 26-connectivity alone, version 1).
     #[serde(default)]
     pub split_chroma: f32,
-    /// Refine the camera poses of both stages against each other before fusion
-    /// (`perception::register`): for recorded poses that are not exact.
-    #[serde(default)]
-    pub register: bool,
 }
 
 /// What a token set and a model's weights record of the perception their tokens came from.
@@ -52,7 +47,6 @@ impl Record {
                 min_points: 25,
                 em: EmParams::default(),
                 split_chroma: 0.0,
-                register: false,
             },
             depth_noise: 0.0,
         }
@@ -100,13 +94,11 @@ impl Settings {
     }
 
     /// Whether two settings make tokens alike: all but the depth noise's share of the margin
-    /// and pose registration (a robustness run may perceive noisy frames, or noisy poses
-    /// registered, with a model of clean ones).
+    /// (a robustness run may perceive noisy frames with a model of clean ones).
     pub fn same_tokens(&self, other: &Settings) -> bool {
         let strip = |s: &Settings| {
             let mut s = *s;
             s.diff.depth_noise = 0.0;
-            s.register = false;
             s
         };
         strip(self) == strip(other)
@@ -145,9 +137,7 @@ impl Settings {
         let (a, b) = (fields(self), fields(other));
         a.iter()
             .zip(&b)
-            .filter(|((name, x), (_, y))| {
-                x != y && name != "diff.depth_noise" && name != "register"
-            })
+            .filter(|((name, x), (_, y))| x != y && name != "diff.depth_noise")
             .map(|((name, x), (_, y))| format!("{name}: {x} vs {y}"))
             .collect()
     }
@@ -162,7 +152,6 @@ impl Default for Settings {
             min_points: 25,
             em: EmParams::default(),
             split_chroma: 0.04,
-            register: false,
         }
     }
 }
@@ -205,14 +194,9 @@ pub fn observe(
     frames: [&StageFrames; 2],
     s: &Settings,
 ) -> Result<Observed> {
-    let poses = if s.register {
-        register(frames, &e.intrinsics)
-    } else {
-        frames.map(|f| f.poses.clone())
-    };
     let fused = [
-        fuse_posed(dev, frames[0], &poses[0], &e.intrinsics)?,
-        fuse_posed(dev, frames[1], &poses[1], &e.intrinsics)?,
+        fuse_dense(dev, frames[0], &e.intrinsics)?,
+        fuse_dense(dev, frames[1], &e.intrinsics)?,
     ];
     let change = difference(dev, [&fused[0], &fused[1]], &s.diff)?;
     let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {
