@@ -19,6 +19,10 @@ pub struct GenArgs {
     /// The multi-room house set (2-4 rooms with doors) instead of single rooms.
     #[arg(long)]
     houses: bool,
+    /// Scenes with several identical objects: the same layouts, each object after the first
+    /// an exact copy (category, colour, size) of one already placed with chance 1/2.
+    #[arg(long)]
+    twins: bool,
     /// At most this many episodes (layouts in turn, then episodes within each layout).
     #[arg(long)]
     episodes: Option<usize>,
@@ -78,7 +82,7 @@ pub fn gen(a: GenArgs) -> CliResult {
         // Layouts in turn first, so a small --episodes still covers many rooms.
         for i in 0..n {
             let (layout, index) = (i % split.layouts(), i / split.layouts());
-            let mut e = Episode::generate(split, layout, index, a.houses, intrinsics);
+            let mut e = Episode::generate_with(split, layout, index, a.houses, a.twins, intrinsics);
             e.observation = observation;
             let dir = out.join(&e.id);
             e.write(&dir)?;

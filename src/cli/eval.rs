@@ -83,7 +83,7 @@ pub struct EvalArgs {
     /// Conditions of the observations (repeatable: each a pass over the same episodes, every
     /// row prefixed with its name): `clean`, or `+`-joined `frames=N` (the exploration
     /// budget), `depth=METRES` (depth noise), `pose=POSITION_M,YAW_DEG,HORIZON_DEG` (camera
-    /// pose noise); e.g. `frames=16+depth=0.02`.
+    /// pose noise), `register` (pose registration before fusion); e.g. `pose=0.01,1,1+register`.
     #[arg(long = "condition")]
     conditions: Vec<Condition>,
     #[arg(long)]

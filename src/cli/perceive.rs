@@ -43,6 +43,10 @@ pub struct PerceptionArgs {
     /// margins grow by three of it.
     #[arg(long, default_value_t = 0.0)]
     pub depth_noise: f64,
+    /// Refine the camera poses of both stages against each other before fusion (for recorded
+    /// poses that are not exact; README, "Hard conditions").
+    #[arg(long)]
+    pub register: bool,
 }
 
 impl PerceptionArgs {
@@ -58,6 +62,7 @@ impl PerceptionArgs {
             split_chroma: s.split_chroma,
             min_points: s.min_points,
             depth_noise: 0.0,
+            register: s.register,
         }
     }
 
@@ -74,6 +79,7 @@ impl PerceptionArgs {
             min_points: self.min_points,
             em: EmParams::default(),
             split_chroma: self.split_chroma,
+            register: self.register,
         }
     }
 }

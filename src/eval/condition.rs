@@ -1,6 +1,7 @@
 //! The hard conditions of the results issue as one `eval` invocation: each condition changes
 //! the observations of the same episodes before perception (the exploration budget, depth
-//! noise, camera pose noise), so its rows are paired with every other condition's.
+//! noise, camera pose noise) and how perception treats them (pose registration), so its rows
+//! are paired with every other condition's.
 
 use super::run::EvalConfig;
 use crate::error::{Error, Result};
@@ -16,11 +17,13 @@ pub struct Condition {
     pub depth_noise: Option<f64>,
     /// Camera pose noise on the poses perception is given.
     pub pose_noise: Option<PoseNoise>,
+    /// Pose registration before fusion (`--register`).
+    pub register: Option<bool>,
 }
 
 /// `clean`, or `+`-joined parts: `frames=N`, `depth=METRES`, `pose=POSITION_M,YAW_DEG,
-/// HORIZON_DEG`. `clean` is no change at all: the episodes as they were made and the command
-/// line's perception.
+/// HORIZON_DEG`, `register`. `clean` is no change at all: the episodes as they were made
+/// and the command line's perception.
 impl std::str::FromStr for Condition {
     type Err = String;
 
@@ -48,9 +51,10 @@ impl std::str::FromStr for Condition {
                     c.depth_noise = Some(d);
                 }
                 "pose" => c.pose_noise = Some(value.parse().map_err(|e: String| bad(&e))?),
+                "register" if value.is_empty() => c.register = Some(true),
                 _ => {
                     return Err(bad(
-                        "expected clean, or frames=N, depth=M, pose=P,Y,H joined by +",
+                        "expected clean, or frames=N, depth=M, pose=P,Y,H, register joined by +",
                     ))
                 }
             }
@@ -71,6 +75,9 @@ impl std::fmt::Display for Condition {
         if let Some(p) = self.pose_noise {
             parts.push(format!("pose={},{},{}", p.position, p.yaw, p.horizon));
         }
+        if self.register == Some(true) {
+            parts.push("register".into());
+        }
         if parts.is_empty() {
             return write!(f, "clean");
         }
@@ -84,8 +91,8 @@ impl Condition {
         self.frames.is_some() || self.pose_noise.is_some()
     }
 
-    /// `cfg` under this condition: its depth noise (and the margins' share of it). A token set
-    /// cannot be perceived again, so conditions refuse one.
+    /// `cfg` under this condition: its depth noise (and the margins' share of it) and
+    /// registration. A token set cannot be perceived again, so conditions refuse one.
     pub fn config(&self, cfg: &EvalConfig) -> Result<EvalConfig> {
         if cfg.tokens.is_some() && *self != Condition::default() {
             return Err(Error::InvalidConfig(format!(
@@ -98,6 +105,9 @@ impl Condition {
         if let Some(d) = self.depth_noise {
             out.depth_noise = d;
             out.perception.diff.depth_noise = d as f32;
+        }
+        if let Some(r) = self.register {
+            out.perception.register = r;
         }
         Ok(out)
     }
@@ -138,16 +148,15 @@ mod tests {
             "clean",
             "frames=16",
             "depth=0.02",
-            "pose=0.01,1,1",
-            "frames=16+pose=0.02,2,2",
+            "pose=0.01,1,1+register",
             "frames=32+depth=0.01",
         ] {
             let c: Condition = text.parse().unwrap();
             assert_eq!(c.to_string(), text);
         }
-        let c: Condition = "pose=0.02,2,1+depth=0.01".parse().unwrap();
-        assert_eq!(c.pose_noise.unwrap().horizon, 1.0);
-        assert_eq!(c.depth_noise, Some(0.01));
+        let c: Condition = "pose=0.02,2,2+register".parse().unwrap();
+        assert_eq!(c.pose_noise.unwrap().yaw, 2.0);
+        assert_eq!(c.register, Some(true));
         for bad in [
             "frames=0",
             "frames=65",
@@ -155,7 +164,7 @@ mod tests {
             "depth=nan",
             "pose=1,2",
             "noise=3",
-            "register",
+            "register=1",
             "",
         ] {
             let err = bad.parse::<Condition>().unwrap_err();

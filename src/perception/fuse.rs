@@ -101,10 +101,10 @@ pub(crate) fn dot4(a: &[f32; 4], b: &[f32; 4]) -> f32 {
 }
 
 /// Rows 0..2 of each camera-to-world pose, and of its inverse (R^T, -R^T t).
-fn pose_rows(frames: &StageFrames) -> (Vec<[f32; 4]>, Vec<[f32; 4]>) {
-    let mut to_world = Vec::with_capacity(frames.frames * 3);
-    let mut to_cam = Vec::with_capacity(frames.frames * 3);
-    for m in &frames.poses {
+fn pose_rows(poses: &[[[f32; 4]; 4]]) -> (Vec<[f32; 4]>, Vec<[f32; 4]>) {
+    let mut to_world = Vec::with_capacity(poses.len() * 3);
+    let mut to_cam = Vec::with_capacity(poses.len() * 3);
+    for m in poses {
         to_world.extend_from_slice(&m[..3]);
         for r in 0..3 {
             let t: f32 = -(0..3).map(|c| m[c][r] * m[c][3]).sum::<f32>();
@@ -116,13 +116,24 @@ fn pose_rows(frames: &StageFrames) -> (Vec<[f32; 4]>, Vec<[f32; 4]>) {
 
 /// Fuses one stage's frames on `dev`.
 pub fn fuse_dense(dev: &Device, frames: &StageFrames, intr: &Intrinsics) -> Result<Fused> {
+    fuse_posed(dev, frames, &frames.poses, intr)
+}
+
+/// Fuses one stage's frames on `dev` with other camera-to-world poses than theirs (as
+/// `perception::register` refined them).
+pub fn fuse_posed(
+    dev: &Device,
+    frames: &StageFrames,
+    poses: &[[[f32; 4]; 4]],
+    intr: &Intrinsics,
+) -> Result<Fused> {
     let (f, h, w) = (frames.frames, frames.height, frames.width);
-    if (w, h) != (intr.width as usize, intr.height as usize) || frames.poses.len() != f {
+    if (w, h) != (intr.width as usize, intr.height as usize) || poses.len() != f {
         return Err(Error::Shape {
             op: "fuse",
             msg: format!(
                 "frames are {f} x {h} x {w} with {} poses; intrinsics say {} x {}",
-                frames.poses.len(),
+                poses.len(),
                 intr.height,
                 intr.width
             ),
@@ -134,11 +145,10 @@ pub fn fuse_dense(dev: &Device, frames: &StageFrames, intr: &Intrinsics) -> Resu
         intr.cx as f32,
         intr.cy as f32,
     ];
-    let (to_world, to_cam) = pose_rows(frames);
+    let (to_world, to_cam) = pose_rows(poses);
     let depth = dev.upload(&frames.depth, &[f, h * w])?;
     let rgb = dev.upload(&pack_rgb(&frames.rgb), &[f * h * w])?;
-    let cameras = frames
-        .poses
+    let cameras = poses
         .iter()
         .map(|m| Camera {
             centre: [m[0][3], m[1][3], m[2][3]],

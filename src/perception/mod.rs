@@ -11,3 +11,4 @@ pub mod gmm;
 pub mod openness;
 pub mod pipeline;
 pub mod quality;
+pub mod register;

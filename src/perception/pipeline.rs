@@ -3,9 +3,10 @@
 
 use super::cluster::components_by_colour;
 use super::difference::{difference, DiffParams, SEEN_THROUGH};
-use super::fuse::{fuse_dense, Bounds};
+use super::fuse::{fuse_posed, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, SidePoints};
+use super::register::register;
 use crate::backend::Device;
 use crate::error::{Error, Result};
 use crate::sim::episode::{Episode, Stage};
@@ -27,6 +28,10 @@ pub struct Settings {
     /// different components (0: 26-connectivity alone, version 1).
     #[serde(default)]
     pub split_chroma: f32,
+    /// Refine the camera poses of both stages against each other before fusion
+    /// (`perception::register`): for recorded poses that are not exact.
+    #[serde(default)]
+    pub register: bool,
 }
 
 /// What a token set and a model's weights record of the perception their tokens came from.
@@ -47,6 +52,7 @@ impl Record {
                 min_points: 25,
                 em: EmParams::default(),
                 split_chroma: 0.0,
+                register: false,
             },
             depth_noise: 0.0,
         }
@@ -94,11 +100,13 @@ impl Settings {
     }
 
     /// Whether two settings make tokens alike: all but the depth noise's share of the margin
-    /// (a robustness run may perceive noisy frames with a model of clean ones).
+    /// and pose registration (a robustness run may perceive noisy frames, or noisy poses
+    /// registered, with a model of clean ones).
     pub fn same_tokens(&self, other: &Settings) -> bool {
         let strip = |s: &Settings| {
             let mut s = *s;
             s.diff.depth_noise = 0.0;
+            s.register = false;
             s
         };
         strip(self) == strip(other)
@@ -137,7 +145,9 @@ impl Settings {
         let (a, b) = (fields(self), fields(other));
         a.iter()
             .zip(&b)
-            .filter(|((name, x), (_, y))| x != y && name != "diff.depth_noise")
+            .filter(|((name, x), (_, y))| {
+                x != y && name != "diff.depth_noise" && name != "register"
+            })
             .map(|((name, x), (_, y))| format!("{name}: {x} vs {y}"))
             .collect()
     }
@@ -152,6 +162,7 @@ impl Default for Settings {
             min_points: 25,
             em: EmParams::default(),
             split_chroma: 0.04,
+            register: false,
         }
     }
 }
@@ -194,9 +205,14 @@ pub fn observe(
     frames: [&StageFrames; 2],
     s: &Settings,
 ) -> Result<Observed> {
+    let poses = if s.register {
+        register(frames, &e.intrinsics)
+    } else {
+        frames.map(|f| f.poses.clone())
+    };
     let fused = [
-        fuse_dense(dev, frames[0], &e.intrinsics)?,
-        fuse_dense(dev, frames[1], &e.intrinsics)?,
+        fuse_posed(dev, frames[0], &poses[0], &e.intrinsics)?,
+        fuse_posed(dev, frames[1], &poses[1], &e.intrinsics)?,
     ];
     let change = difference(dev, [&fused[0], &fused[1]], &s.diff)?;
     let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {

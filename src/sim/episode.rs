@@ -221,11 +221,24 @@ impl Episode {
         house: bool,
         intrinsics: Intrinsics,
     ) -> Self {
+        Self::generate_with(split, layout, index, house, false, intrinsics)
+    }
+
+    /// `generate`, with `twins`: the same layouts with about half the objects exact copies of
+    /// others (several identical objects a scene; `gen --twins`).
+    pub fn generate_with(
+        split: Split,
+        layout: usize,
+        index: usize,
+        house: bool,
+        twins: bool,
+        intrinsics: Intrinsics,
+    ) -> Self {
         let layout_seed = split.base_seed() + layout as u64 + if house { 500_000 } else { 0 };
         let room = if house {
-            generate_house(layout_seed)
+            generate_house(layout_seed, twins)
         } else {
-            generate(RoomType::ALL[layout % 4], layout_seed)
+            generate(RoomType::ALL[layout % 4], layout_seed, twins)
         };
         let seed = layout_seed * 1000 + index as u64;
         let s = shuffle(&room, seed);

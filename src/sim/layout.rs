@@ -20,8 +20,8 @@ pub const WALL_THICKNESS: f64 = 0.1;
 /// Door openings: width and height.
 const DOOR: (f64, f64) = (0.9, 2.1);
 
-/// Generates the single room of `seed`.
-pub fn generate(kind: RoomType, seed: u64) -> Room {
+/// Generates the single room of `seed`; with `twins`, objects that copy others (`furnish`).
+pub fn generate(kind: RoomType, seed: u64, twins: bool) -> Room {
     let mut draw = Draw::new(seed, 1);
     let (lo, hi) = kind.floor();
     let size = [draw.range(lo, hi), draw.range(lo, hi)];
@@ -30,12 +30,12 @@ pub fn generate(kind: RoomType, seed: u64) -> Room {
         lo: [0.0; 2],
         hi: size,
     };
-    furnish(size, vec![region], Vec::new(), &[], &mut draw)
+    furnish(size, vec![region], Vec::new(), &[], twins, &mut draw)
 }
 
 /// Generates the house of `seed`: 2-4 rooms of distinct types side by side (two in a row, one
 /// beside two stacked, or a 2x2 grid), each shared wall with one door.
-pub fn generate_house(seed: u64) -> Room {
+pub fn generate_house(seed: u64, twins: bool) -> Room {
     let mut draw = Draw::new(seed, 1);
     let count = 2 + draw.index(3);
     let mut kinds = RoomType::ALL.to_vec();
@@ -130,7 +130,7 @@ pub fn generate_house(seed: u64) -> Room {
         keep.size[axis] += 1.6;
         doors.push(keep);
     }
-    furnish(size, regions, walls, &doors, &mut draw)
+    furnish(size, regions, walls, &doors, twins, &mut draw)
 }
 
 /// Share of openables open in the goal state (the rest closed), of a room's pickupables from
@@ -141,14 +141,20 @@ const OPEN_AT_GOAL: f64 = 0.3;
 /// the room gives about 0.40 of the moves.)
 const FLAT_SHARE: f64 = 0.32;
 const LOW_CONTRAST: f64 = 0.35;
+/// With twins, each object after the first copies one already placed with this chance.
+const TWIN_SHARE: f64 = 0.5;
 
 /// Places the receptacles of every region, clear of `keep_out`, draws the openables' goal
-/// openness, and puts 7-18 objects (a house: 7-24) on the surfaces that are open then.
+/// openness, and puts 7-18 objects (a house: 7-24) on the surfaces that are open then. With
+/// `twins` (the results issue's scenes of several identical objects), each object after the
+/// first is, at `TWIN_SHARE`, an exact copy of one already placed (category, colour, size)
+/// put elsewhere; without, the draws are those of the benchmark as it was made.
 fn furnish(
     size: [f64; 2],
     regions: Vec<Region>,
     walls: Vec<OrientedBox>,
     keep_out: &[OrientedBox],
+    twins: bool,
     draw: &mut Draw,
 ) -> Room {
     let mut room = Room {
@@ -300,37 +306,45 @@ fn furnish(
                 pick <= 0.0
             })
             .unwrap_or(&open[open.len() - 1]);
-        let region = room.receptacles[rect.receptacle].region;
-        let (bulky, flat) = room.regions[region].kind.categories();
-        // Flat by quota rather than by coin: every room holds its share, so a split of 20
-        // layouts does too.
-        let flats = room.objects.iter().filter(|o| is_flat(o.pose.size)).count();
-        let flat_quota = (flats as f64) < FLAT_SHARE * (room.objects.len() + 1) as f64;
-        let names = if flat_quota { flat } else { bulky };
-        let cat = category(names[draw.index(names.len())]);
-        let colour = if flat_quota && draw.unit() < LOW_CONTRAST {
-            let base = room.surface_colour(*surface);
-            base.map(|c| (c + draw.range(-0.05, 0.05) as f32).clamp(0.0, 1.0))
-        } else {
-            cat.colours[draw.index(cat.colours.len())]
+        let twin = (twins && !room.objects.is_empty() && draw.unit() < TWIN_SHARE)
+            .then(|| room.objects[draw.index(room.objects.len())].clone());
+        let (name, shape, colour, size) = match twin {
+            Some(t) => (t.category, t.shape, t.colour, t.pose.size),
+            None => {
+                let region = room.receptacles[rect.receptacle].region;
+                let (bulky, flat) = room.regions[region].kind.categories();
+                // Flat by quota rather than by coin: every room holds its share, so a split
+                // of 20 layouts does too.
+                let flats = room.objects.iter().filter(|o| is_flat(o.pose.size)).count();
+                let flat_quota = (flats as f64) < FLAT_SHARE * (room.objects.len() + 1) as f64;
+                let names = if flat_quota { flat } else { bulky };
+                let cat = category(names[draw.index(names.len())]);
+                let colour = if flat_quota && draw.unit() < LOW_CONTRAST {
+                    let base = room.surface_colour(*surface);
+                    base.map(|c| (c + draw.range(-0.05, 0.05) as f32).clamp(0.0, 1.0))
+                } else {
+                    cat.colours[draw.index(cat.colours.len())]
+                };
+                let scale = draw.range(0.95, 1.05);
+                (
+                    cat.name.to_string(),
+                    cat.shape,
+                    colour,
+                    cat.size.map(|v| v * scale),
+                )
+            }
         };
-        let scale = draw.range(0.95, 1.05);
-        let size = cat.size.map(|v| v * scale);
         let yaw = draw.range(0.0, 360.0);
         let obstacles = room.objects.iter().map(|o| o.pose);
         if !room.in_view(rect, size) {
             continue;
         }
         if let Some(pose) = place_among(rect, size, yaw, draw, obstacles) {
-            let n = room
-                .objects
-                .iter()
-                .filter(|o| o.category == cat.name)
-                .count();
+            let n = room.objects.iter().filter(|o| o.category == name).count();
             room.objects.push(RoomObject {
-                name: format!("{}_{}", cat.name, n),
-                category: cat.name.to_string(),
-                shape: cat.shape,
+                name: format!("{name}_{n}"),
+                category: name,
+                shape,
                 colour,
                 pose,
                 surface: *surface,

@@ -64,9 +64,9 @@ mod tests {
     fn rooms() -> impl Iterator<Item = (u64, Room)> {
         (0..90u64).map(|seed| {
             let room = if seed < 60 {
-                generate(RoomType::ALL[seed as usize % 4], 1000 + seed)
+                generate(RoomType::ALL[seed as usize % 4], 1000 + seed, false)
             } else {
-                generate_house(1000 + seed)
+                generate_house(1000 + seed, false)
             };
             (seed, room)
         })
@@ -213,7 +213,7 @@ mod tests {
     fn every_room_of_a_house_is_reachable() {
         use super::navigation::{every_region_reachable, largest_walkable_part};
         for seed in 0..30u64 {
-            let house = generate_house(5000 + seed);
+            let house = generate_house(5000 + seed, false);
             assert!((2..=4).contains(&house.regions.len()));
             assert!(every_region_reachable(&house), "seed {seed}");
             // Not by luck: closing the doors (lintels down to the floor) cuts the house apart.
@@ -303,12 +303,49 @@ mod tests {
 
     #[test]
     fn the_same_seed_gives_the_same_room_and_shuffle() {
-        let a = generate(RoomType::Kitchen, 5);
-        assert_eq!(a, generate(RoomType::Kitchen, 5));
-        assert_ne!(a, generate(RoomType::Kitchen, 6));
+        let a = generate(RoomType::Kitchen, 5, false);
+        assert_eq!(a, generate(RoomType::Kitchen, 5, false));
+        assert_ne!(a, generate(RoomType::Kitchen, 6, false));
         assert_eq!(shuffle(&a, 9), shuffle(&a, 9));
-        let h = generate_house(5);
-        assert_eq!(h, generate_house(5));
-        assert_ne!(h, generate_house(6));
+        let h = generate_house(5, false);
+        assert_eq!(h, generate_house(5, false));
+        assert_ne!(h, generate_house(6, false));
+    }
+
+    /// Twins keep the layout (size, furniture) and make several identical objects: over 20
+    /// layouts, at least a third of the objects have an exact copy in their room, against
+    /// almost none without.
+    #[test]
+    fn twins_keep_the_layout_and_copy_objects() {
+        let copies = |r: &Room| {
+            r.objects
+                .iter()
+                .enumerate()
+                .filter(|(i, o)| {
+                    r.objects.iter().enumerate().any(|(j, p)| {
+                        *i != j
+                            && (o.category.as_str(), o.colour, o.pose.size)
+                                == (p.category.as_str(), p.colour, p.pose.size)
+                    })
+                })
+                .count()
+        };
+        let (mut with, mut without, mut all) = (0, 0, 0);
+        for seed in 0..20u64 {
+            let kind = RoomType::ALL[seed as usize % 4];
+            let (a, b) = (
+                generate(kind, 7000 + seed, false),
+                generate(kind, 7000 + seed, true),
+            );
+            assert_eq!((a.size, &a.receptacles), (b.size, &b.receptacles));
+            assert_eq!(b, generate(kind, 7000 + seed, true));
+            with += copies(&b);
+            without += copies(&a);
+            all += b.objects.len();
+        }
+        assert!(
+            3 * with >= all && without * 20 < all,
+            "{with} and {without} of {all}"
+        );
     }
 }

@@ -1,0 +1,643 @@
+//! Camera pose refinement before fusion (`--register`): every frame of both stages aligned
+//! with every frame that sees the same surfaces, so that noisy recorded poses do not turn the
+//! whole room into change. Differencing compares each point with what the other stage's
+//! frames saw at its place; a frame whose pose is 1 degree off moves its surfaces 5 cm at
+//! 3 m, wider than the margins, and a room of such frames differs everywhere.
+//!
+//! The method is a joint point-to-plane alignment (a small bundle adjustment): each frame is
+//! sampled on a pixel grid with normals; each pair of frames that overlap gives constraints
+//! (a point of one frame projected into the other lands on a surface point there, and should
+//! lie on its tangent plane); Gauss-Newton solves for all frames' small motions at once
+//! (6 unknowns a frame, one dense system), with Huber weights against what moved between the
+//! stages and a weak prior that keeps each pose near what was recorded. Pairs are associated
+//! anew each iteration with a shrinking outlier threshold, and at the end all frames are
+//! moved as one body to where the recorded poses are on average (the constraints fix poses
+//! relative to each other only). Registering each frame alone to a map of the others does not
+//! work here: a frame's nearest neighbour is its twin in the other stage, so it copies its
+//! twin's error. The partner's surface is taken at the pixel of the projection, at full
+//! resolution: snapping to its sample grid instead left 0.2 degrees of bias, and on 20 test
+//! episodes that took clean-pose Success from 85% to 35%. Host f64, 800 points a frame.
+//!
+//! Measured on five 224 x 224 test rooms: 1 cm / 1 degree noise (1.2-1.3 degrees, 1.5 cm off
+//! on average) is brought to 0.07-0.13 degrees and 5-6 mm; clean poses move by 0.02 degrees
+//! and 1 mm.
+
+use crate::sim::episode::Intrinsics;
+use crate::sim::frames::StageFrames;
+use rayon::prelude::*;
+
+type V3 = [f64; 3];
+type M3 = [[f64; 3]; 3];
+
+/// Outlier thresholds of the Gauss-Newton iterations, metres: the first catches offsets of
+/// a decimetre, the last fits to millimetres.
+const THRESHOLDS: [f64; 7] = [0.2, 0.1, 0.05, 0.03, 0.02, 0.01, 0.01];
+/// About this many points a frame is sampled to (a regular pixel grid).
+const POINTS_PER_FRAME: usize = 800;
+/// A frame is paired with at most this many others, those that see most of what it sees.
+const PARTNERS: usize = 12;
+/// ... and only with those that see at least this share of its points.
+const MIN_OVERLAP: f64 = 0.2;
+/// A frame's direction of motion whose information is under this share of its best
+/// direction's is left alone.
+const DEGENERATE: f64 = 0.01;
+/// The largest step a frame takes in one iteration: radians and metres.
+const MAX_TURN: f64 = 2.0 * std::f64::consts::PI / 180.0;
+const MAX_SHIFT: f64 = 0.05;
+/// A point's weight: 1 / sigma^2 for sigma = 1 cm, shared by the `POINTS_PER_FRAME / 200`
+/// points of a frame around it (neighbouring points' errors are not independent: a pose
+/// error moves them alike), so that a frame counts as about 200 measurements against its
+/// prior.
+const SIGMA: f64 = 0.01;
+/// Huber's threshold, metres: residuals beyond it weigh less (what moved between stages).
+const HUBER: f64 = 0.01;
+const WEIGHT: f64 = 200.0 / (POINTS_PER_FRAME as f64 * SIGMA * SIGMA);
+/// The prior's standard deviations on a frame's correction: a recorded pose is trusted to
+/// about this much (weak against a frame's points; it decides only what they leave free).
+const PRIOR_POSITION: f64 = 0.05;
+const PRIOR_ANGLE: f64 = 5.0 * std::f64::consts::PI / 180.0;
+
+fn add(a: V3, b: V3) -> V3 {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+fn sub(a: V3, b: V3) -> V3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+fn scale(a: V3, s: f64) -> V3 {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+fn dot(a: V3, b: V3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn cross(a: V3, b: V3) -> V3 {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+fn norm(a: V3) -> f64 {
+    dot(a, a).sqrt()
+}
+fn mul(m: &M3, v: V3) -> V3 {
+    [dot(m[0], v), dot(m[1], v), dot(m[2], v)]
+}
+fn matmul(a: &M3, b: &M3) -> M3 {
+    std::array::from_fn(|r| std::array::from_fn(|c| (0..3).map(|k| a[r][k] * b[k][c]).sum()))
+}
+fn transpose(m: &M3) -> M3 {
+    std::array::from_fn(|r| std::array::from_fn(|c| m[c][r]))
+}
+
+/// The rotation by the vector `w` (axis times angle, radians): Rodrigues' formula.
+fn exp_rotation(w: V3) -> M3 {
+    let theta = norm(w);
+    if theta < 1e-12 {
+        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    }
+    let k = scale(w, 1.0 / theta);
+    let (s, c) = theta.sin_cos();
+    std::array::from_fn(|r| {
+        std::array::from_fn(|col| {
+            let skew = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]][r][col];
+            let id = if r == col { 1.0 } else { 0.0 };
+            id * c + s * skew + (1.0 - c) * k[r] * k[col]
+        })
+    })
+}
+
+/// The axis-angle vector of a rotation near the identity (exact for angles under 180 deg).
+fn log_rotation(m: &M3) -> V3 {
+    let v = [m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]];
+    let s = 0.5 * norm(v);
+    let c = 0.5 * (m[0][0] + m[1][1] + m[2][2] - 1.0);
+    let theta = s.atan2(c);
+    if s < 1e-12 {
+        return [0.0; 3];
+    }
+    scale(v, 0.5 * theta / s)
+}
+
+/// A camera-to-world pose: world = r * camera + t (t is the camera's centre).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Pose {
+    r: M3,
+    t: V3,
+}
+
+impl Pose {
+    fn from_matrix(m: &[[f32; 4]; 4]) -> Self {
+        Self {
+            r: std::array::from_fn(|i| std::array::from_fn(|j| m[i][j] as f64)),
+            t: std::array::from_fn(|i| m[i][3] as f64),
+        }
+    }
+
+    fn matrix(&self) -> [[f32; 4]; 4] {
+        let mut m = [[0.0f32; 4]; 4];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = self.r[i][j] as f32;
+            }
+            m[i][3] = self.t[i] as f32;
+        }
+        m[3][3] = 1.0;
+        m
+    }
+
+    fn apply(&self, p: V3) -> V3 {
+        add(mul(&self.r, p), self.t)
+    }
+}
+
+/// A frame: its depth image, and a sample of it on a pixel grid (every `stride` pixels):
+/// per grid cell the point and normal (camera frame, normals facing the camera), `None`
+/// where the depth is missing or at an edge.
+struct FramePoints {
+    depth: Vec<f32>,
+    width: usize,
+    height: usize,
+    k: [f64; 4],
+    cells: Vec<Option<(V3, V3)>>,
+}
+
+/// Neighbours this many pixels away give a point's normal.
+const NORMAL_SPAN: usize = 2;
+
+impl FramePoints {
+    fn points(&self) -> impl Iterator<Item = &(V3, V3)> {
+        self.cells.iter().flatten()
+    }
+
+    fn point(&self, u: usize, v: usize) -> Option<V3> {
+        let d = self.depth[v * self.width + u] as f64;
+        let [fx, fy, cx, cy] = self.k;
+        (d.is_finite() && d > 0.0).then(|| {
+            [
+                (u as f64 + 0.5 - cx) / fx * d,
+                -((v as f64 + 0.5 - cy) / fy) * d,
+                d,
+            ]
+        })
+    }
+
+    /// Pixel (u, v)'s point and normal, from its neighbours `NORMAL_SPAN` away; none at a
+    /// depth edge (a neighbour more than 5% nearer or farther) or the image's border.
+    fn surface(&self, u: usize, v: usize) -> Option<(V3, V3)> {
+        let s = NORMAL_SPAN;
+        if u < s || v < s || u + s >= self.width || v + s >= self.height {
+            return None;
+        }
+        let p = self.point(u, v)?;
+        let r = self.point(u + s, v)?;
+        let l = self.point(u - s, v)?;
+        let d = self.point(u, v + s)?;
+        let t = self.point(u, v - s)?;
+        if [r, l, d, t]
+            .iter()
+            .any(|q| (q[2] - p[2]).abs() > 0.05 * p[2])
+        {
+            return None;
+        }
+        let n = cross(sub(r, l), sub(t, d));
+        let len = norm(n);
+        (len > 1e-12).then(|| (p, scale(n, if dot(n, p) > 0.0 { -1.0 } else { 1.0 } / len)))
+    }
+
+    /// The surface at the pixel holding image position (u, v) (pixel centres at + 0.5).
+    fn at(&self, u: f64, v: f64) -> Option<(V3, V3)> {
+        if u < 0.0 || v < 0.0 || u >= self.width as f64 || v >= self.height as f64 {
+            return None;
+        }
+        self.surface(u as usize, v as usize)
+    }
+}
+
+/// Frame `f` and its sample every `stride` pixels, about `POINTS_PER_FRAME` points.
+fn frame_points(frames: &StageFrames, f: usize, intr: &Intrinsics) -> FramePoints {
+    let (w, h) = (frames.width, frames.height);
+    let stride = (((w * h) as f64 / POINTS_PER_FRAME as f64).sqrt() as usize).max(1);
+    let mut fp = FramePoints {
+        depth: frames.depth[f * w * h..(f + 1) * w * h].to_vec(),
+        width: w,
+        height: h,
+        k: [intr.fx, intr.fy, intr.cx, intr.cy],
+        cells: Vec::new(),
+    };
+    let (columns, rows) = (w / stride, h / stride);
+    fp.cells = (0..rows * columns)
+        .map(|i| {
+            fp.surface(
+                stride / 2 + stride * (i % columns),
+                stride / 2 + stride * (i / columns),
+            )
+        })
+        .collect();
+    fp
+}
+
+/// Where frame `b` (pose `pb`) saw the world point `x`: its surface point and normal
+/// there, world frame, if `x` projects into its image onto a surface.
+fn seen(x: V3, fb: &FramePoints, pb: &Pose, intr: &Intrinsics) -> Option<(V3, V3)> {
+    let c = mul(&transpose(&pb.r), sub(x, pb.t));
+    if c[2] < 0.1 {
+        return None;
+    }
+    let u = c[0] / c[2] * intr.fx + intr.cx;
+    let v = intr.cy - c[1] / c[2] * intr.fy;
+    let (q, n) = fb.at(u, v)?;
+    Some((pb.apply(q), mul(&pb.r, n)))
+}
+
+/// The frames each frame is paired with: those that see the same surfaces (within 0.3 m) for
+/// at least `MIN_OVERLAP` of its points (every fourth tested), the `PARTNERS` best, as
+/// (partner, share). Pairs are kept once, from the lower index.
+fn partners(points: &[FramePoints], poses: &[Pose], intr: &Intrinsics) -> Vec<Vec<usize>> {
+    (0..points.len())
+        .into_par_iter()
+        .map(|a| {
+            let sample: Vec<V3> = points[a]
+                .points()
+                .step_by(4)
+                .map(|(p, _)| poses[a].apply(*p))
+                .collect();
+            let mut share: Vec<(usize, f64)> = (a + 1..points.len())
+                .map(|b| {
+                    let hits = sample
+                        .iter()
+                        .filter(|&&x| {
+                            seen(x, &points[b], &poses[b], intr)
+                                .is_some_and(|(q, _)| norm(sub(x, q)) < 0.3)
+                        })
+                        .count();
+                    (b, hits as f64 / sample.len().max(1) as f64)
+                })
+                .filter(|&(_, s)| s >= MIN_OVERLAP)
+                .collect();
+            share.sort_by(|x, y| y.1.total_cmp(&x.1).then(x.0.cmp(&y.0)));
+            share.truncate(PARTNERS);
+            share.into_iter().map(|(b, _)| b).collect()
+        })
+        .collect()
+}
+
+/// The normal equations of one pair (a, b): [a's 6 unknowns, b's 6] (12 x 12, and the
+/// gradient), from a's points against b's surfaces and b's against a's.
+fn pair_system(
+    (a, b): (usize, usize),
+    points: &[FramePoints],
+    poses: &[Pose],
+    intr: &Intrinsics,
+    threshold: f64,
+) -> ([[f64; 12]; 12], [f64; 12]) {
+    let mut h = [[0.0f64; 12]; 12];
+    let mut g = [0.0f64; 12];
+    for (from, to, sign) in [(a, b, 1.0), (b, a, -1.0)] {
+        let (pf, pt) = (&poses[from], &poses[to]);
+        for (p, n_own) in points[from].points() {
+            let x = pf.apply(*p);
+            let Some((q, n)) = seen(x, &points[to], pt, intr) else {
+                continue;
+            };
+            // The same surface, seen from both: normals within 30 degrees.
+            let r = dot(n, sub(x, q));
+            if r.abs() > threshold || dot(n, mul(&pf.r, *n_own)) < 0.87 {
+                continue;
+            }
+            let weight = if r.abs() <= HUBER {
+                1.0
+            } else {
+                HUBER / r.abs()
+            } * WEIGHT;
+            let (ja, jb) = (cross(sub(x, pf.t), n), cross(sub(q, pt.t), n));
+            // r grows with `from`'s motion, shrinks with `to`'s; `sign` puts them in (a, b).
+            let j_from = [ja[0], ja[1], ja[2], n[0], n[1], n[2]];
+            let j_to = [-jb[0], -jb[1], -jb[2], -n[0], -n[1], -n[2]];
+            let (ja, jb) = if sign > 0.0 {
+                (j_from, j_to)
+            } else {
+                (j_to, j_from)
+            };
+            let j: [f64; 12] = std::array::from_fn(|i| if i < 6 { ja[i] } else { jb[i - 6] });
+            for i in 0..12 {
+                g[i] += weight * j[i] * r;
+                for k in 0..=i {
+                    h[i][k] += weight * j[i] * j[k];
+                }
+            }
+        }
+    }
+    for i in 0..12 {
+        for k in i + 1..12 {
+            h[i][k] = h[k][i];
+        }
+    }
+    (h, g)
+}
+
+/// Eigenvalues and unit eigenvectors (rows) of a symmetric 6 x 6 matrix (cyclic Jacobi).
+fn eigen6(m: &[[f64; 6]; 6]) -> ([f64; 6], [[f64; 6]; 6]) {
+    let mut a = *m;
+    let mut v = [[0.0f64; 6]; 6];
+    for i in 0..6 {
+        v[i][i] = 1.0;
+    }
+    for _sweep in 0..30 {
+        let off: f64 = (0..6)
+            .flat_map(|i| (0..6).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| a[i][j] * a[i][j])
+            .sum();
+        if off < 1e-22 * (0..6).map(|i| a[i][i] * a[i][i]).sum::<f64>() {
+            break;
+        }
+        for p in 0..6 {
+            for q in p + 1..6 {
+                if a[p][q] == 0.0 {
+                    continue;
+                }
+                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+                let sign = if theta < 0.0 { -1.0 } else { 1.0 };
+                let t = sign / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for k in 0..6 {
+                    let (akp, akq) = (a[k][p], a[k][q]);
+                    a[k][p] = c * akp - s * akq;
+                    a[k][q] = s * akp + c * akq;
+                }
+                for k in 0..6 {
+                    let (apk, aqk) = (a[p][k], a[q][k]);
+                    a[p][k] = c * apk - s * aqk;
+                    a[q][k] = s * apk + c * aqk;
+                }
+                for k in 0..6 {
+                    let (vpk, vqk) = (v[p][k], v[q][k]);
+                    v[p][k] = c * vpk - s * vqk;
+                    v[q][k] = s * vpk + c * vqk;
+                }
+            }
+        }
+    }
+    (std::array::from_fn(|i| a[i][i]), v)
+}
+
+/// Solves the symmetric positive definite system `a x = b` in place of `b` (Cholesky, `a`
+/// overwritten by its factor); `None` if `a` is not positive definite.
+fn solve(a: &mut [f64], b: &mut [f64]) -> Option<()> {
+    let n = b.len();
+    for j in 0..n {
+        let d = a[j * n + j] - (0..j).map(|k| a[j * n + k] * a[j * n + k]).sum::<f64>();
+        if d <= 0.0 {
+            return None;
+        }
+        let d = d.sqrt();
+        a[j * n + j] = d;
+        let (done, rest) = a.split_at_mut((j + 1) * n);
+        let row_j = &done[j * n..j * n + j];
+        rest.par_chunks_mut(n).for_each(|row| {
+            let s: f64 = (0..j).map(|k| row[k] * row_j[k]).sum();
+            row[j] = (row[j] - s) / d;
+        });
+    }
+    for i in 0..n {
+        b[i] = (b[i] - (0..i).map(|k| a[i * n + k] * b[k]).sum::<f64>()) / a[i * n + i];
+    }
+    for i in (0..n).rev() {
+        b[i] = (b[i] - (i + 1..n).map(|k| a[k * n + i] * b[k]).sum::<f64>()) / a[i * n + i];
+    }
+    Some(())
+}
+
+/// One Gauss-Newton step of every frame at once: each moves by exp(w) (x - c) + c + v about
+/// its camera centre c, (w, v) solving the pairs' normal equations plus the prior on its
+/// correction from the recorded pose.
+fn step(
+    pairs: &[(usize, usize)],
+    points: &[FramePoints],
+    poses: &[Pose],
+    recorded: &[Pose],
+    intr: &Intrinsics,
+    threshold: f64,
+) -> Vec<Pose> {
+    let n = 6 * poses.len();
+    let systems: Vec<_> = pairs
+        .par_iter()
+        .map(|&pair| pair_system(pair, points, poses, intr, threshold))
+        .collect();
+    let mut h = vec![0.0f64; n * n];
+    let mut g = vec![0.0f64; n];
+    for (&(a, b), (ph, pg)) in pairs.iter().zip(&systems) {
+        let at = |i: usize| if i < 6 { 6 * a + i } else { 6 * b + i - 6 };
+        for i in 0..12 {
+            g[at(i)] -= pg[i];
+            for k in 0..12 {
+                h[at(i) * n + at(k)] += ph[i][k];
+            }
+        }
+    }
+    // Each frame's own information from the data, before the prior: its update is kept only
+    // along the directions it constrains (a frame facing one wall cannot say how far along
+    // it it stands, and an outlier or two would decide it).
+    let constrained: Vec<Vec<[f64; 6]>> = (0..poses.len())
+        .map(|f| {
+            let block: [[f64; 6]; 6] =
+                std::array::from_fn(|i| std::array::from_fn(|k| h[(6 * f + i) * n + 6 * f + k]));
+            let (values, vectors) = eigen6(&block);
+            let top = values.iter().cloned().fold(0.0, f64::max);
+            (0..6)
+                .filter(|&i| values[i] > DEGENERATE * top)
+                .map(|i| vectors[i])
+                .collect()
+        })
+        .collect();
+    let (pa, pv) = (PRIOR_ANGLE.powi(-2), PRIOR_POSITION.powi(-2));
+    for (f, (pose, rec)) in poses.iter().zip(recorded).enumerate() {
+        let w0 = log_rotation(&matmul(&pose.r, &transpose(&rec.r)));
+        let v0 = sub(pose.t, rec.t);
+        for i in 0..3 {
+            h[(6 * f + i) * n + 6 * f + i] += pa;
+            g[6 * f + i] -= pa * w0[i];
+            h[(6 * f + 3 + i) * n + 6 * f + 3 + i] += pv;
+            g[6 * f + 3 + i] -= pv * v0[i];
+        }
+    }
+    if solve(&mut h, &mut g).is_none() {
+        return poses.to_vec();
+    }
+    poses
+        .iter()
+        .enumerate()
+        .map(|(f, p)| {
+            // A trust region: a frame seen along few directions may still be asked to move
+            // far along the others; it moves at most so far an iteration.
+            let clamp = |v: V3, max: f64| scale(v, (max / norm(v).max(1e-30)).min(1.0));
+            let mut d = [0.0f64; 6];
+            for e in &constrained[f] {
+                let along: f64 = (0..6).map(|i| e[i] * g[6 * f + i]).sum();
+                for i in 0..6 {
+                    d[i] += along * e[i];
+                }
+            }
+            let w = clamp([d[0], d[1], d[2]], MAX_TURN);
+            let v = clamp([d[3], d[4], d[5]], MAX_SHIFT);
+            Pose {
+                r: matmul(&exp_rotation(w), &p.r),
+                t: add(p.t, v),
+            }
+        })
+        .collect()
+}
+
+/// `poses` moved as one rigid body to where the recorded ones are on average: the pairs fix
+/// the frames' poses relative to each other, not where the room is, and zero-mean noise
+/// leaves the recorded poses' mean at the truth. The motion is the mean of the frames'
+/// corrections (recorded pose times registered inverse), taken about the mean camera centre.
+fn regauge(poses: &[Pose], recorded: &[Pose]) -> Vec<Pose> {
+    let n = poses.len().max(1) as f64;
+    let centre = scale(poses.iter().fold([0.0; 3], |s, p| add(s, p.t)), 1.0 / n);
+    let (mut w, mut v) = ([0.0; 3], [0.0; 3]);
+    for (p, r) in poses.iter().zip(recorded) {
+        let turn = matmul(&r.r, &transpose(&p.r));
+        w = add(w, log_rotation(&turn));
+        v = add(v, sub(sub(r.t, centre), mul(&turn, sub(p.t, centre))));
+    }
+    let (turn, shift) = (exp_rotation(scale(w, 1.0 / n)), scale(v, 1.0 / n));
+    poses
+        .iter()
+        .map(|p| Pose {
+            r: matmul(&turn, &p.r),
+            t: add(add(mul(&turn, sub(p.t, centre)), centre), shift),
+        })
+        .collect()
+}
+
+/// Every frame's pose after the Gauss-Newton iterations (one a threshold).
+fn refine(points: &[FramePoints], recorded: &[Pose], intr: &Intrinsics) -> Vec<Pose> {
+    let pairs: Vec<(usize, usize)> = partners(points, recorded, intr)
+        .into_iter()
+        .enumerate()
+        .flat_map(|(a, bs)| bs.into_iter().map(move |b| (a, b)))
+        .collect();
+    let mut poses = recorded.to_vec();
+    for threshold in THRESHOLDS {
+        poses = step(&pairs, points, &poses, recorded, intr, threshold);
+    }
+    regauge(&poses, recorded)
+}
+
+/// Refined camera-to-world poses of both stages' frames (`stages[s].poses`' order).
+pub fn register(stages: [&StageFrames; 2], intr: &Intrinsics) -> [Vec<[[f32; 4]; 4]>; 2] {
+    let frames: Vec<(usize, usize)> = (0..2)
+        .flat_map(|s| (0..stages[s].frames).map(move |f| (s, f)))
+        .collect();
+    let points: Vec<FramePoints> = frames
+        .par_iter()
+        .map(|&(s, f)| frame_points(stages[s], f, intr))
+        .collect();
+    let recorded: Vec<Pose> = frames
+        .iter()
+        .map(|&(s, f)| Pose::from_matrix(&stages[s].poses[f]))
+        .collect();
+    let poses = refine(&points, &recorded, intr);
+    let mut out = [Vec::new(), Vec::new()];
+    for (&(s, _), pose) in frames.iter().zip(&poses) {
+        out[s].push(pose.matrix());
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::episode::{Episode, Split, Stage, MAX_FRAMES};
+    use crate::sim::explore::trajectory;
+    use crate::sim::frames::render_stage;
+
+    /// Rotation angle (degrees) and centre distance (metres) between two poses.
+    fn error(a: &[[f32; 4]; 4], b: &[[f32; 4]; 4]) -> (f64, f64) {
+        let (a, b) = (Pose::from_matrix(a), Pose::from_matrix(b));
+        let w = log_rotation(&matmul(&a.r, &transpose(&b.r)));
+        (norm(w).to_degrees(), norm(sub(a.t, b.t)))
+    }
+
+    #[test]
+    fn eigen_decomposition_reconstructs_the_matrix() {
+        let m: [[f64; 6]; 6] = std::array::from_fn(|i| {
+            std::array::from_fn(|j| {
+                if i == j {
+                    10.0 + i as f64
+                } else {
+                    1.0 / (1 + i + j) as f64
+                }
+            })
+        });
+        let (values, vectors) = eigen6(&m);
+        for i in 0..6 {
+            for j in 0..6 {
+                let back: f64 = (0..6)
+                    .map(|k| values[k] * vectors[k][i] * vectors[k][j])
+                    .sum();
+                assert!(
+                    (back - m[i][j]).abs() < 1e-10,
+                    "{i},{j}: {back} vs {}",
+                    m[i][j]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn rotations_round_trip() {
+        for w in [[0.01, -0.02, 0.03], [0.0, 0.0, 0.0], [0.5, 0.1, -0.3]] {
+            let back = log_rotation(&exp_rotation(w));
+            assert!(
+                (0..3).all(|i| (back[i] - w[i]).abs() < 1e-12),
+                "{w:?} -> {back:?}"
+            );
+        }
+    }
+
+    /// The episode's frames rendered with 2 cm / 2 degree pose noise: registered poses are
+    /// much nearer the true ones than the recorded ones are (measured: 2.5 deg and 3.1 cm off
+    /// on average before, 0.14 deg and 7.7 mm after), and on clean poses registration moves
+    /// nothing by more than a few millimetres or a tenth of a degree.
+    #[test]
+    fn registration_removes_most_of_the_pose_noise() {
+        let intr = Intrinsics::with_fov(112, 112, 90.0);
+        let mut e = Episode::generate(Split::Val, 3, 0, false, intr);
+        let truth: Vec<[[f32; 4]; 4]> = trajectory(&e.goal_room(), MAX_FRAMES)
+            .iter()
+            .map(|c| c.matrix())
+            .collect();
+        let mean = |errs: &[(f64, f64)]| {
+            let n = errs.len() as f64;
+            (
+                errs.iter().map(|e| e.0).sum::<f64>() / n,
+                errs.iter().map(|e| e.1).sum::<f64>() / n,
+            )
+        };
+        let errors = |poses: &[[[f32; 4]; 4]]| -> Vec<(f64, f64)> {
+            poses.iter().zip(&truth).map(|(p, t)| error(p, t)).collect()
+        };
+        // Clean: nothing to correct.
+        let clean = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
+        let [w, u] = register([&clean[0], &clean[1]], &e.intrinsics);
+        let (deg, m) = mean(&[errors(&w), errors(&u)].concat());
+        // What moved between the stages and the frames that see one wall leave a little:
+        // measured 0.06 degrees and 1.4 mm on average at 112 x 112 pixels.
+        assert!(
+            deg < 0.1 && m < 0.003,
+            "clean poses moved by {deg} deg, {m} m"
+        );
+        // Noisy.
+        e.observation.pose_noise = "0.02,2,2".parse().unwrap();
+        let noisy = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
+        let before = mean(&[errors(&noisy[0].poses), errors(&noisy[1].poses)].concat());
+        let [w, u] = register([&noisy[0], &noisy[1]], &e.intrinsics);
+        let after = mean(&[errors(&w), errors(&u)].concat());
+        assert!(
+            after.0 < 0.1 * before.0 && after.1 < 0.4 * before.1,
+            "recorded {before:?} (deg, m) from the truth, registered {after:?}"
+        );
+    }
+}
