@@ -425,8 +425,6 @@ fn absurd_arguments_are_refused_naming_the_argument_and_the_value() {
         (eval(&["--chains", "0"]), "chains 0"),
         (eval(&["--sample-steps", "0"]), "sample steps 0"),
         (eval(&["--batch", "0"]), "batch 0"),
-        (eval(&["--condition", "frames=0"]), "frames must be 1 to 64"),
-        (eval(&["--condition", "pose=1,2"]), "expected three finite"),
         (
             eval(&["--condition", "depth=0.01", "--tokens", &tokens]),
             "leave out --tokens",

@@ -232,7 +232,7 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
     // Every condition's configuration first: a bad one fails before minutes of perception.
     let configs = conditions
         .iter()
-        .map(|c| c.map_or(Ok(base.clone()), |c| c.config(&base)))
+        .map(|c| c.map_or(Ok(base.clone()), |c| base.under(c)))
         .collect::<Result<Vec<_>, unshuffle::Error>>()?;
     let mut rows = Vec::new();
     for (condition, cfg) in conditions.iter().zip(&configs) {

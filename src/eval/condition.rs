@@ -3,7 +3,6 @@
 //! noise, camera pose noise) and how perception treats them (pose registration), so its rows
 //! are paired with every other condition's.
 
-use super::run::EvalConfig;
 use crate::error::{Error, Result};
 use crate::sim::episode::{Episode, PoseNoise, Stage, MAX_FRAMES};
 use std::path::Path;
@@ -89,27 +88,6 @@ impl Condition {
     /// Whether the condition changes the episodes' observations (not only perception).
     fn observes(&self) -> bool {
         self.frames.is_some() || self.pose_noise.is_some()
-    }
-
-    /// `cfg` under this condition: its depth noise (and the margins' share of it) and
-    /// registration. A token set cannot be perceived again, so conditions refuse one.
-    pub fn config(&self, cfg: &EvalConfig) -> Result<EvalConfig> {
-        if cfg.tokens.is_some() && *self != Condition::default() {
-            return Err(Error::InvalidConfig(format!(
-                "condition {self}: tokens read from a token set are not perceived again; \
-                 leave out --tokens"
-            )));
-        }
-        let mut out = cfg.clone();
-        out.condition = *self;
-        if let Some(d) = self.depth_noise {
-            out.depth_noise = d;
-            out.perception.diff.depth_noise = d as f32;
-        }
-        if let Some(r) = self.register {
-            out.perception.register = r;
-        }
-        Ok(out)
     }
 
     /// Episode `e` (read from `dir`) as observed under this condition. Frames stored on disk

@@ -69,6 +69,29 @@ pub struct EvalConfig {
     pub condition: Condition,
 }
 
+impl EvalConfig {
+    /// This configuration under `c`: its depth noise (and the margins' share of it) and
+    /// registration. A token set cannot be perceived again, so conditions refuse one.
+    pub fn under(&self, c: &Condition) -> Result<EvalConfig> {
+        if self.tokens.is_some() && *c != Condition::default() {
+            return Err(Error::InvalidConfig(format!(
+                "condition {c}: tokens read from a token set are not perceived again; \
+                 leave out --tokens"
+            )));
+        }
+        let mut out = self.clone();
+        out.condition = *c;
+        if let Some(d) = c.depth_noise {
+            out.depth_noise = d;
+            out.perception.diff.depth_noise = d as f32;
+        }
+        if let Some(r) = c.register {
+            out.perception.register = r;
+        }
+        Ok(out)
+    }
+}
+
 /// One row of the table.
 #[derive(Clone, Debug, Serialize)]
 pub struct MethodResult {
