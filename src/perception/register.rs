@@ -44,13 +44,13 @@ const DEGENERATE: f64 = 0.01;
 /// The largest step a frame takes in one iteration: radians and metres.
 const MAX_TURN: f64 = 2.0 * std::f64::consts::PI / 180.0;
 const MAX_SHIFT: f64 = 0.05;
+/// Huber's threshold, metres: residuals beyond it weigh less (what moved between stages).
+const HUBER: f64 = 0.01;
 /// A point's weight: 1 / sigma^2 for sigma = 1 cm, shared by the `POINTS_PER_FRAME / 200`
 /// points of a frame around it (neighbouring points' errors are not independent: a pose
 /// error moves them alike), so that a frame counts as about 200 measurements against its
 /// prior.
 const SIGMA: f64 = 0.01;
-/// Huber's threshold, metres: residuals beyond it weigh less (what moved between stages).
-const HUBER: f64 = 0.01;
 const WEIGHT: f64 = 200.0 / (POINTS_PER_FRAME as f64 * SIGMA * SIGMA);
 /// The prior's standard deviations on a frame's correction: a recorded pose is trusted to
 /// about this much (weak against a frame's points; it decides only what they leave free).
@@ -250,8 +250,8 @@ fn seen(x: V3, fb: &FramePoints, pb: &Pose, intr: &Intrinsics) -> Option<(V3, V3
 }
 
 /// The frames each frame is paired with: those that see the same surfaces (within 0.3 m) for
-/// at least `MIN_OVERLAP` of its points (every fourth tested), the `PARTNERS` best, as
-/// (partner, share). Pairs are kept once, from the lower index.
+/// at least `MIN_OVERLAP` of its points (every fourth tested), the `PARTNERS` best. Pairs are
+/// kept once, from the lower index.
 fn partners(points: &[FramePoints], poses: &[Pose], intr: &Intrinsics) -> Vec<Vec<usize>> {
     (0..points.len())
         .into_par_iter()
