@@ -16,8 +16,8 @@ pub struct Condition {
     pub depth_noise: Option<f64>,
     /// Camera pose noise on the poses perception is given.
     pub pose_noise: Option<PoseNoise>,
-    /// Pose registration before fusion (`--register`).
-    pub register: Option<bool>,
+    /// Pose registration before fusion (`--register`; off keeps the command line's).
+    pub register: bool,
 }
 
 /// `clean`, or `+`-joined parts: `frames=N`, `depth=METRES`, `pose=POSITION_M,YAW_DEG,
@@ -50,7 +50,7 @@ impl std::str::FromStr for Condition {
                     c.depth_noise = Some(d);
                 }
                 "pose" => c.pose_noise = Some(value.parse().map_err(|e: String| bad(&e))?),
-                "register" if value.is_empty() => c.register = Some(true),
+                "register" if value.is_empty() => c.register = true,
                 _ => {
                     return Err(bad(
                         "expected clean, or frames=N, depth=M, pose=P,Y,H, register joined by +",
@@ -74,7 +74,7 @@ impl std::fmt::Display for Condition {
         if let Some(p) = self.pose_noise {
             parts.push(format!("pose={},{},{}", p.position, p.yaw, p.horizon));
         }
-        if self.register == Some(true) {
+        if self.register {
             parts.push("register".into());
         }
         if parts.is_empty() {
@@ -134,7 +134,7 @@ mod tests {
         }
         let c: Condition = "pose=0.02,2,2+register".parse().unwrap();
         assert_eq!(c.pose_noise.unwrap().yaw, 2.0);
-        assert_eq!(c.register, Some(true));
+        assert!(c.register);
         for bad in [
             "frames=0",
             "frames=65",

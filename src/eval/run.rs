@@ -85,9 +85,7 @@ impl EvalConfig {
             out.depth_noise = d;
             out.perception.diff.depth_noise = d as f32;
         }
-        if let Some(r) = c.register {
-            out.perception.register = r;
-        }
+        out.perception.register |= c.register;
         Ok(out)
     }
 }
