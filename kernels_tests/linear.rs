@@ -5,7 +5,8 @@
 
 use crate::common::*;
 use rand::Rng;
-use unshuffle::ops::linear::reference;
+use unshuffle::ops::linear::{reference, Fused};
+use unshuffle::ops::norm;
 use unshuffle::{Activation, Device};
 
 const TOL: f64 = 1e-5;
@@ -20,6 +21,9 @@ const SHAPES: &[[usize; 3]] = &[
     [16, 384, 128],
     [33, 128, 512],
     [200, 70, 129],
+    // k past the native GEMM's 256-wide chunks: partial sums wait in y between chunks.
+    [29, 40, 600],
+    [13, 33, 1031],
 ];
 
 fn check(dev: &Device, name: &str, [m, n, k]: [usize; 3], bias: bool, act: Activation) {
@@ -88,6 +92,110 @@ fn linear_fallback_chunked_under_a_small_binding_limit() {
     dev.gpu().unwrap().set_max_binding(4096);
     check(&dev, "chunked", [200, 24, 32], true, Activation::Gelu);
     check(&dev, "chunked", [131, 8, 64], false, Activation::None);
+}
+
+/// `act(LayerNorm(x) W^T + b) + r`, the fused form the encoder layers use: the reference is
+/// the f64 LayerNorm of x, then the f64 linear layer on its rounded rows, then + r. Tolerance
+/// as above, the LayerNorm's own f32 error (about 1e-6 of its unit-scale rows) included.
+fn check_fused(dev: &Device, name: &str, [m, n, k]: [usize; 3], act: Activation) {
+    let (mut rng, seed) = rng(&format!("linear fused {name} {m}x{n}x{k} {act:?}"));
+    let x: Vec<f32> = normal(&mut rng, m * k, 2.0)
+        .iter()
+        .map(|v| v + 3.0)
+        .collect();
+    let gamma = normal(&mut rng, k, 1.0);
+    let beta = normal(&mut rng, k, 0.5);
+    let w = normal(&mut rng, n * k, 1.0 / (k as f32).sqrt());
+    let b = normal(&mut rng, n, 0.5);
+    let r = normal(&mut rng, m * n, 1.0);
+    let up = |v: &[f32], shape: &[usize]| dev.upload(v, shape).unwrap();
+    let (gt, bt) = (up(&gamma, &[k]), up(&beta, &[k]));
+    let rt = up(&r, &[m, n]);
+    let fused = Fused {
+        norm: Some((&gt, &bt, 1e-5)),
+        residual: Some(&rt),
+    };
+    let y = dev
+        .linear_fused(
+            &up(&x, &[m, k]),
+            &up(&w, &[n, k]),
+            Some(&up(&b, &[n])),
+            act,
+            fused,
+        )
+        .unwrap();
+    let got = dev.to_vec(&y).unwrap();
+    let normed: Vec<f32> = norm::reference(&x, &gamma, &beta, k, 1e-5)
+        .iter()
+        .map(|&v| v as f32)
+        .collect();
+    let lin = reference(&normed, &w, Some(&b), [m, n, k], act);
+    let want: Vec<f64> = lin.iter().zip(&r).map(|(&l, &r)| l + r as f64).collect();
+    let abs = |v: &[f32]| v.iter().map(|a| a.abs()).collect::<Vec<f32>>();
+    let scale: Vec<f64> = reference(
+        &abs(&normed),
+        &abs(&w),
+        Some(&abs(&b)),
+        [m, n, k],
+        Activation::None,
+    )
+    .iter()
+    .zip(&r)
+    .map(|(&s, &r)| s + r.abs() as f64)
+    .collect();
+    assert_close_scaled(
+        &format!("linear fused {name} {m}x{n}x{k}"),
+        seed,
+        &got,
+        &want,
+        &scale,
+        TOL,
+    );
+}
+
+#[test]
+fn linear_fused_with_norm_and_residual_matches_reference() {
+    let devices: Vec<(&str, Device)> = std::iter::once(("cpu", cpu()))
+        .chain(fallback().map(|d| ("fallback", d)))
+        .collect();
+    for (name, dev) in &devices {
+        for (i, &shape) in [[1, 1, 3], [67, 45, 33], [16, 384, 128], [29, 40, 600]]
+            .iter()
+            .enumerate()
+        {
+            let act = if i % 2 == 0 {
+                Activation::Gelu
+            } else {
+                Activation::None
+            };
+            check_fused(dev, name, shape, act);
+        }
+    }
+}
+
+#[test]
+fn linear_fused_rejects_mismatched_norm_and_residual() {
+    let dev = cpu();
+    let x = dev.upload(&[0.0; 6], &[2, 3]).unwrap();
+    let w = dev.upload(&[0.0; 12], &[4, 3]).unwrap();
+    let g = dev.upload(&[1.0; 4], &[4]).unwrap();
+    let fused = Fused {
+        norm: Some((&g, &g, 1e-5)),
+        residual: None,
+    };
+    let err = dev
+        .linear_fused(&x, &w, None, Activation::None, fused)
+        .unwrap_err();
+    assert!(err.to_string().contains("should be [3]"), "{err}");
+    let r = dev.upload(&[0.0; 6], &[2, 3]).unwrap();
+    let fused = Fused {
+        norm: None,
+        residual: Some(&r),
+    };
+    let err = dev
+        .linear_fused(&x, &w, None, Activation::None, fused)
+        .unwrap_err();
+    assert!(err.to_string().contains("residual [2, 3]"), "{err}");
 }
 
 #[test]

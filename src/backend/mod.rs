@@ -124,14 +124,16 @@ impl CpuDevice {
         }
     }
 
+    /// Returns a scratch allocation to the pool.
+    pub(crate) fn recycle<T: Element>(&self, v: Vec<T>) {
+        self.pool.give_back(v)
+    }
+
     /// Wraps an op's output so its allocation returns to the pool when the tensor drops.
     pub(crate) fn tensor(&self, shape: Vec<usize>, data: Vec<f32>) -> Tensor {
         Tensor::new(
             shape,
-            Storage::Cpu(Arc::new(HostVec {
-                data,
-                pool: Some(Arc::clone(&self.pool)),
-            })),
+            Storage::Cpu(Arc::new(HostVec::new(data, Some(Arc::clone(&self.pool))))),
         )
     }
 }
@@ -258,7 +260,7 @@ impl Device {
                 check_len("upload", shape, data.len())?;
                 Ok(Tensor::new(
                     shape.to_vec(),
-                    Storage::Cpu(Arc::new(HostVec { data, pool: None })),
+                    Storage::Cpu(Arc::new(HostVec::new(data, None))),
                 ))
             }
             Device::Gpu(_) => self.upload(&data, shape),

@@ -23,6 +23,19 @@ pub(crate) enum Storage<T: Element> {
 pub(crate) struct HostVec<T: Element> {
     pub data: Vec<T>,
     pub pool: Option<Arc<crate::backend::HostPool>>,
+    /// A form derived from the data on first use and kept with it, on tensors that own their
+    /// storage (the native GEMM's packed weights).
+    pub derived: std::sync::OnceLock<Box<dyn std::any::Any + Send + Sync>>,
+}
+
+impl<T: Element> HostVec<T> {
+    pub fn new(data: Vec<T>, pool: Option<Arc<crate::backend::HostPool>>) -> Self {
+        Self {
+            data,
+            pool,
+            derived: std::sync::OnceLock::new(),
+        }
+    }
 }
 
 impl<T: Element> std::ops::Deref for HostVec<T> {
@@ -120,6 +133,15 @@ impl<T: Element> Tensor<T> {
         match self.storage {
             Storage::Cpu(_) => "cpu",
             Storage::Gpu(_) => "gpu",
+        }
+    }
+
+    /// The host storage of a tensor that owns it (uploaded, not an op's pooled output): the
+    /// long-lived tensors, such as weights, that may keep derived forms.
+    pub(crate) fn owned_host(&self) -> Option<&HostVec<T>> {
+        match &self.storage {
+            Storage::Cpu(v) if v.pool.is_none() => Some(v),
+            _ => None,
         }
     }
 

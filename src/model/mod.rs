@@ -14,16 +14,18 @@ pub use weights::Weights;
 use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::bridge::{Denoiser, Objective, SampleOutput, Sampler, SamplerConfig, Schedule, STATE};
-use crate::error::Result;
+use crate::error::{shape_err, Result};
 use crate::tokens::TokenBatch;
 use std::cell::RefCell;
 
 /// The transformer over a token batch's episodes, each repeated over `chains` chains: the
-/// sampler's [`Denoiser`]. With the pointer decoder it keeps the assignment probabilities of
-/// the last call at t = 0 (the sampler's final step).
+/// sampler's [`Denoiser`]. The episodes are run in parts of [`episodes_per_chunk`] (one part
+/// on a GPU; parts whose activations stay in cache on the native backend). With the pointer
+/// decoder it keeps the assignment probabilities of the last call at t = 0 (the sampler's final
+/// step).
 pub struct BatchDenoiser<'a> {
     model: &'a Transformer,
-    scenes: Scenes,
+    parts: Vec<Scenes>,
     final_assignment: RefCell<Option<Tensor>>,
 }
 
@@ -34,9 +36,18 @@ impl<'a> BatchDenoiser<'a> {
         batch: &TokenBatch,
         chains: usize,
     ) -> Result<Self> {
+        let step = episodes_per_chunk(dev, model, batch, chains);
+        let parts = if step >= batch.episodes {
+            vec![model.scenes(dev, batch, chains)?]
+        } else {
+            (0..batch.episodes)
+                .step_by(step)
+                .map(|e| model.scenes(dev, &batch.slice(e..(e + step).min(batch.episodes)), chains))
+                .collect::<Result<_>>()?
+        };
         Ok(Self {
             model,
-            scenes: model.scenes(dev, batch, chains)?,
+            parts,
             final_assignment: RefCell::new(None),
         })
     }
@@ -53,7 +64,40 @@ impl Denoiser for BatchDenoiser<'_> {
     }
 
     fn predict(&self, dev: &Device, x_t: &Tensor, t: usize) -> Result<Tensor> {
-        let (out, p) = self.model.forward(dev, &self.scenes, x_t, t)?;
+        let (out, p) = match &self.parts[..] {
+            [scenes] => self.model.forward(dev, scenes, x_t, t)?,
+            parts => {
+                // Each part's rows of x_t in, its outputs appended (states are episode-major).
+                let x = dev.to_vec(x_t)?;
+                let (mut out, mut p) = (Vec::with_capacity(x.len()), Vec::new());
+                let mut offset = 0;
+                for scenes in parts {
+                    let shape = [scenes.episodes, scenes.chains, scenes.queries, STATE];
+                    let len = shape.iter().product::<usize>();
+                    let part = x.get(offset..offset + len).ok_or_else(|| {
+                        shape_err!(
+                            "predict",
+                            "states {:?} are fewer than the scenes",
+                            x_t.shape()
+                        )
+                    })?;
+                    let (o, q) = self
+                        .model
+                        .forward(dev, scenes, &dev.upload(part, &shape)?, t)?;
+                    out.extend(dev.to_vec(&o)?);
+                    if let Some(q) = q {
+                        p.extend(dev.to_vec(&q)?);
+                    }
+                    offset += len;
+                }
+                let width = self.parts[0].contexts + 1;
+                let p = match self.model.config.decoder {
+                    Decoder::Pointer => Some(dev.from_vec(p, &[out.len() / STATE, width])?),
+                    Decoder::Regress => None,
+                };
+                (dev.from_vec(out, x_t.shape())?, p)
+            }
+        };
         if t == 0 {
             *self.final_assignment.borrow_mut() = p;
         }
@@ -65,8 +109,14 @@ impl Denoiser for BatchDenoiser<'_> {
 /// binding, whichever is smaller).
 const CHUNK_BYTES: u64 = 1 << 30;
 
-/// Episodes per chunk so that the widest activation, the feed-forward hidden layer
-/// `[episodes * chains * tokens, 4d]`, fits one binding (and CHUNK_BYTES).
+/// Token rows per thread that one part of the native backend's batch holds: its activations
+/// (the widest is `[rows, 4d]`) stay in the caches between ops. Measured on the AVX-512 Xeon,
+/// the GEMM runs at 140-150 GFLOP/s a thread for 1024-4096 rows and 100 for 16384.
+const CPU_ROWS_PER_THREAD: usize = 1024;
+
+/// Episodes per chunk: on a GPU so that the widest activation, the feed-forward hidden layer
+/// `[episodes * chains * tokens, 4d]`, fits one binding (and CHUNK_BYTES); on the native
+/// backend so that a chunk's activations stay in cache.
 pub fn episodes_per_chunk(
     dev: &Device,
     model: &Transformer,
@@ -74,6 +124,10 @@ pub fn episodes_per_chunk(
     chains: usize,
 ) -> usize {
     let tokens = (batch.query_tokens + batch.context_tokens).max(1);
+    if dev.gpu().is_none() {
+        let rows = CPU_ROWS_PER_THREAD * rayon::current_num_threads();
+        return (rows / (chains * tokens).max(1)).max(1);
+    }
     let per_episode = (chains * tokens * 4 * model.config.d * 4) as u64;
     let budget = dev
         .gpu()

@@ -8,6 +8,7 @@ use super::config::{Decoder, ModelConfig};
 use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::error::Result;
+use crate::ops::linear::Fused;
 use crate::ops::Activation;
 use crate::tokens::TOKEN;
 
@@ -292,6 +293,8 @@ impl Mlp<Tensor> {
 
 impl EncoderLayer<Tensor> {
     /// x + attention(norm1(x)), then + feed-forward(norm2(.)): x `[B, N, d]`, mask `[B, N]`.
+    /// Each LayerNorm is fused into the linear layer that reads it and each residual add into
+    /// the one that produces it.
     pub fn forward(
         &self,
         dev: &Device,
@@ -299,14 +302,35 @@ impl EncoderLayer<Tensor> {
         mask: &Tensor<u32>,
         heads: usize,
     ) -> Result<Tensor> {
-        let a = self.norm1.forward(dev, x)?;
-        let qkv = self.in_proj.forward(dev, &a, Activation::None)?;
+        fn normed(n: &Norm<Tensor>) -> Fused<'_> {
+            Fused {
+                norm: Some((&n.weight, &n.bias, LN_EPS)),
+                residual: None,
+            }
+        }
+        let plus = |r| Fused {
+            norm: None,
+            residual: Some(r),
+        };
+        let (attn_in, ffn_in) = (&self.in_proj, &self.linear1);
+        let qkv = dev.linear_fused(
+            x,
+            &attn_in.weight,
+            Some(&attn_in.bias),
+            Activation::None,
+            normed(&self.norm1),
+        )?;
         let att = dev.attention(&qkv, mask, heads)?;
-        let o = self.out_proj.forward(dev, &att, Activation::None)?;
-        let x = dev.add(x, &o)?;
-        let a = self.norm2.forward(dev, &x)?;
-        let f = self.linear1.forward(dev, &a, Activation::Gelu)?;
-        let f = self.linear2.forward(dev, &f, Activation::None)?;
-        dev.add(&x, &f)
+        let o = &self.out_proj;
+        let x = dev.linear_fused(&att, &o.weight, Some(&o.bias), Activation::None, plus(x))?;
+        let f = dev.linear_fused(
+            &x,
+            &ffn_in.weight,
+            Some(&ffn_in.bias),
+            Activation::Gelu,
+            normed(&self.norm2),
+        )?;
+        let out = &self.linear2;
+        dev.linear_fused(&f, &out.weight, Some(&out.bias), Activation::None, plus(&x))
     }
 }

@@ -11,6 +11,8 @@ use crate::backend::{device_rows, host};
 use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
+use crate::ops::elementwise::exp_f32;
+use crate::ops::gemm::Isa;
 use crate::shaders;
 use rayon::prelude::*;
 
@@ -96,9 +98,13 @@ pub(crate) fn run(dev: &Device, qkv: &Tensor, mask: &Tensor<u32>, heads: usize) 
             let (q, m) = (host("attention", qkv)?, host("attention", mask)?);
             let mut out = cpu.alloc::<f32>(batch * n * d);
             if n * d > 0 {
-                out.par_chunks_mut(n * d).enumerate().for_each(|(b, o)| {
-                    native_scene(dm, &q[b * n * 3 * d..][..n * 3 * d], &m[b * n..][..n], o)
-                });
+                out.par_chunks_mut(n * d).enumerate().for_each_init(
+                    Scratch::default,
+                    |scratch, (b, o)| {
+                        let (q, m) = (&q[b * n * 3 * d..][..n * 3 * d], &m[b * n..][..n]);
+                        native_scene(dm, q, m, o, scratch)
+                    },
+                );
             }
             Ok(cpu.tensor(out_shape, out))
         }
@@ -134,37 +140,132 @@ pub(crate) fn run(dev: &Device, qkv: &Tensor, mask: &Tensor<u32>, heads: usize) 
     }
 }
 
-/// One scene on the native backend: qkv `[n, 3d]`, mask `[n]`, out `[n, d]`.
-fn native_scene(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32]) {
+/// Per-thread scratch of the native attention: one head's keys transposed, one query's scores.
+#[derive(Default)]
+struct Scratch {
+    keys: Vec<usize>,
+    kt: Vec<f32>,
+    p: Vec<f32>,
+}
+
+/// One scene on the native backend: qkv `[n, 3d]`, mask `[n]`, out `[n, d]`, compiled for the
+/// widest vector unit (the loops vectorise over keys and over head channels; the operations
+/// and their order are the same in every build).
+fn native_scene(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], scratch: &mut Scratch) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scratch) {
+            scene_body(dm, qkv, mask, out, s)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scratch) {
+            scene_body(dm, qkv, mask, out, s)
+        }
+        // SAFETY: each variant runs only where its features were detected.
+        match Isa::detect() {
+            Isa::Avx512 => return unsafe { avx512(dm, qkv, mask, out, scratch) },
+            Isa::Avx2 => return unsafe { avx2(dm, qkv, mask, out, scratch) },
+            Isa::Portable => {}
+        }
+    }
+    scene_body(dm, qkv, mask, out, scratch)
+}
+
+/// Keys (and head channels) a register block of the native attention holds.
+const LANES: usize = 16;
+/// Queries that go through the score and output loops together (independent accumulator
+/// chains).
+const QUERIES: usize = 4;
+
+// The group loops index the queries' accumulators, scores and rows by one index.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+fn scene_body(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scratch) {
     let (n, d, dh) = (dm.tokens, dm.d, dm.head_dim());
     let scale = 1.0 / (dh as f32).sqrt();
-    let keys: Vec<usize> = (0..n).filter(|&j| mask[j] != 0).collect();
-    let mut p = vec![0.0f32; keys.len()];
-    for i in 0..n {
-        let o = &mut out[i * d..][..d];
-        o.fill(0.0);
-        if mask[i] == 0 || keys.is_empty() {
-            continue;
+    out.fill(0.0);
+    s.keys.clear();
+    s.keys.extend((0..n).filter(|&j| mask[j] != 0));
+    let nk = s.keys.len();
+    if nk == 0 {
+        return;
+    }
+    // Keys padded to whole blocks; the padding's scores are never read.
+    let padded = nk.div_ceil(LANES) * LANES;
+    s.kt.clear();
+    s.kt.resize(dh * padded, 0.0);
+    s.p.resize(QUERIES * padded, 0.0);
+    let at = |token: usize, part: usize, h: usize| &qkv[token * 3 * d + part * d + h * dh..][..dh];
+    for h in 0..dm.heads {
+        // kt[c][j] = k_j[c] of this head.
+        for (j, &key) in s.keys.iter().enumerate() {
+            for (c, &v) in at(key, 1, h).iter().enumerate() {
+                s.kt[c * padded + j] = v;
+            }
         }
-        for h in 0..dm.heads {
-            let q = &qkv[i * 3 * d + h * dh..][..dh];
-            let mut max = f32::NEG_INFINITY;
-            for (pj, &j) in p.iter_mut().zip(&keys) {
-                let k = &qkv[j * 3 * d + d + h * dh..][..dh];
-                *pj = q.iter().zip(k).map(|(a, b)| a * b).sum::<f32>() * scale;
-                max = max.max(*pj);
+        // The real queries, QUERIES at a time (the last group repeats its first query).
+        for group in s.keys.chunks(QUERIES) {
+            let qi: [usize; QUERIES] = std::array::from_fn(|g| group[g.min(group.len() - 1)]);
+            let q: [&[f32]; QUERIES] = std::array::from_fn(|g| at(qi[g], 0, h));
+            // Scores, a block of 16 keys at a time, summed over channels in order.
+            for b in 0..padded / LANES {
+                let mut acc = [[0.0f32; LANES]; QUERIES];
+                for (c, kc) in s.kt.chunks_exact(padded).enumerate() {
+                    let kc = &kc[b * LANES..][..LANES];
+                    for g in 0..QUERIES {
+                        let qc = q[g][c];
+                        for l in 0..LANES {
+                            acc[g][l] += qc * kc[l];
+                        }
+                    }
+                }
+                for (g, a) in acc.iter().enumerate() {
+                    s.p[g * padded + b * LANES..][..LANES].copy_from_slice(a);
+                }
             }
-            let mut sum = 0.0;
-            for pj in p.iter_mut() {
-                *pj = (*pj - max).exp();
-                sum += *pj;
+            // Softmax weights p_j / sum over the real keys.
+            for p in s.p.chunks_exact_mut(padded) {
+                let p = &mut p[..nk];
+                let mut max = f32::NEG_INFINITY;
+                for pj in p.iter_mut() {
+                    *pj *= scale;
+                    max = if *pj > max { *pj } else { max };
+                }
+                for pj in p.iter_mut() {
+                    *pj = exp_f32(*pj - max);
+                }
+                let sum: f32 = p.iter().sum();
+                for pj in p.iter_mut() {
+                    *pj /= sum;
+                }
             }
-            let oh = &mut o[h * dh..][..dh];
-            for (&pj, &j) in p.iter().zip(&keys) {
-                let v = &qkv[j * 3 * d + 2 * d + h * dh..][..dh];
-                let w = pj / sum;
-                for (oc, &vc) in oh.iter_mut().zip(v) {
-                    *oc += w * vc;
+            // o = sum_j w_j v_j, in key order, 16 channels at a time, then the channels past
+            // the last whole block (out starts at zero).
+            let whole = dh - dh % LANES;
+            for c0 in (0..whole).step_by(LANES) {
+                let mut acc = [[0.0f32; LANES]; QUERIES];
+                for (j, &key) in s.keys.iter().enumerate() {
+                    let v = &at(key, 2, h)[c0..][..LANES];
+                    for g in 0..QUERIES {
+                        let w = s.p[g * padded + j];
+                        for l in 0..LANES {
+                            acc[g][l] += w * v[l];
+                        }
+                    }
+                }
+                for (g, a) in acc.iter().enumerate().take(group.len()) {
+                    out[qi[g] * d + h * dh + c0..][..LANES].copy_from_slice(a);
+                }
+            }
+            for (g, &i) in qi.iter().enumerate().take(group.len()) {
+                for (j, &key) in s.keys.iter().enumerate() {
+                    let w = s.p[g * padded + j];
+                    let v = &at(key, 2, h)[whole..];
+                    let o = &mut out[i * d + h * dh + whole..][..dh - whole];
+                    for (oc, &vc) in o.iter_mut().zip(v) {
+                        *oc += w * vc;
+                    }
                 }
             }
         }

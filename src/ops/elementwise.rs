@@ -136,7 +136,7 @@ pub(crate) fn run(dev: &Device, op: Op, a: &Tensor, b: Option<&Tensor>) -> Resul
 /// degree-6 Taylor polynomial (truncation r^7/7! < 5e-8 relative) and 2^n from exponent bits.
 /// Results below e^-87 flush to zero.
 #[inline(always)]
-fn exp_f32(x: f32) -> f32 {
+pub(crate) fn exp_f32(x: f32) -> f32 {
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
@@ -150,7 +150,8 @@ fn exp_f32(x: f32) -> f32 {
     let r = (xc - n * LN2_HI) - n * LN2_LO;
     let p = 1.0
         + r * (1.0
-            + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r / 720.0)))));
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
     let scale = f32::from_bits(n_int.wrapping_add(127) << 23);
     if x < -87.0 {
         0.0

@@ -8,9 +8,18 @@ use crate::backend::{CpuDevice, Device};
 use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, GpuContext, Kernel};
-use crate::ops::elementwise::gelu_in_place;
+use crate::ops::gemm::{gemm, Epilogue, Isa, PackedWeight, Rows};
 use crate::shaders;
-use rayon::prelude::*;
+
+/// What a linear layer is fused with: the native backend does it in the GEMM's packing and
+/// epilogue, wgpu runs the LayerNorm and the add as their own kernels.
+#[derive(Clone, Copy, Default)]
+pub struct Fused<'a> {
+    /// LayerNorm of x first: gamma `[k]`, beta `[k]`, eps.
+    pub norm: Option<(&'a Tensor, &'a Tensor, f32)>,
+    /// Added after the activation; y's shape.
+    pub residual: Option<&'a Tensor>,
+}
 
 pub(crate) fn run(
     dev: &Device,
@@ -18,6 +27,7 @@ pub(crate) fn run(
     w: &Tensor,
     b: Option<&Tensor>,
     act: Activation,
+    fused: Fused,
 ) -> Result<Tensor> {
     let (m, k) = (x.rows(), x.last_dim());
     if w.shape().len() != 2 || w.shape()[1] != k {
@@ -35,20 +45,49 @@ pub(crate) fn run(
         }
     }
     let shape = with_last(x.shape(), n);
+    if let Some((gamma, beta, _)) = fused.norm {
+        if gamma.shape() != [k] || beta.shape() != [k] {
+            return Err(shape_err!(
+                "linear",
+                "norm gamma {:?} and beta {:?} should be [{k}]",
+                gamma.shape(),
+                beta.shape()
+            ));
+        }
+    }
+    if let Some(r) = fused.residual {
+        if r.shape() != shape {
+            return Err(shape_err!(
+                "linear",
+                "residual {:?} should be the output's {shape:?}",
+                r.shape()
+            ));
+        }
+    }
     match dev {
         Device::Cpu(cpu) => {
-            let bias = b.map(|b| host("linear", b)).transpose()?;
-            let y = native(
-                cpu,
-                host("linear", x)?,
-                host("linear", w)?,
-                bias,
-                [m, n, k],
-                act,
-            );
+            let y = native(cpu, x, w, b, act, fused, [m, n, k])?;
             Ok(cpu.tensor(shape, y))
         }
-        Device::Gpu(ctx) => gpu(ctx, x, w, b, [m, n, k], act, shape),
+        Device::Gpu(ctx) => {
+            let normed = match fused.norm {
+                Some((gamma, beta, eps)) => Some(dev.layer_norm(x, gamma, beta, eps)?),
+                None => None,
+            };
+            let y = gpu(
+                ctx,
+                normed.as_ref().unwrap_or(x),
+                w,
+                b,
+                [m, n, k],
+                act,
+                shape,
+            )?;
+            match fused.residual {
+                Some(r) => dev.add(&y, r),
+                None => Ok(y),
+            }
+        }
     }
 }
 
@@ -112,205 +151,43 @@ fn gpu(
 }
 
 // ---------------------------------------------------------------------------------------------
-// Native twin: a register-blocked GEMM. W is packed once per call into panels of NR columns so
-// the microkernel reads NR contiguous weights per k; each MR x NR block of y is accumulated over
-// the whole of k in registers by exactly one thread, one fused multiply-add per k in ascending
-// order. So every element is the same sequence of FMAs whatever the thread count and whatever
-// the panel width (AVX2 and AVX-512 machines agree bit for bit); only CPUs without FMA differ.
-
-/// Rows of the microkernel's block.
-const MR: usize = 6;
-/// Rows and columns of one parallel task (multiples of MR and of both panel widths).
-const TASK_ROWS: usize = 48;
-const TASK_COLS: usize = 128;
-
-/// acc[i][j] = sum_kk rows[i][kk] * panel[kk][j], in ascending kk.
-type Microkernel<const NR: usize> = fn(&[&[f32]; MR], &[f32], usize) -> [[f32; NR]; MR];
+// Native twin: the GEMM of `gemm.rs`, with the weight packed once and kept on its tensor.
 
 fn native(
     cpu: &CpuDevice,
-    x: &[f32],
-    w: &[f32],
-    b: Option<&[f32]>,
-    mnk: [usize; 3],
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
     act: Activation,
-) -> Vec<f32> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY (all three): the features the kernels are compiled for were detected.
-            return gemm::<32>(
-                cpu,
-                |r, p, k| unsafe { microkernel_avx512(r, p, k) },
-                x,
-                w,
-                b,
-                mnk,
-                act,
-            );
-        }
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            return gemm::<16>(
-                cpu,
-                |r, p, k| unsafe { microkernel_avx2(r, p, k) },
-                x,
-                w,
-                b,
-                mnk,
-                act,
-            );
-        }
-    }
-    gemm::<16>(cpu, microkernel_body::<16, false>, x, w, b, mnk, act)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn gemm<const NR: usize>(
-    cpu: &CpuDevice,
-    kernel: Microkernel<NR>,
-    x: &[f32],
-    w: &[f32],
-    b: Option<&[f32]>,
+    fused: Fused,
     [m, n, k]: [usize; 3],
-    act: Activation,
-) -> Vec<f32> {
+) -> Result<Vec<f32>> {
+    let xs = host("linear", x)?;
+    let rows = match fused.norm {
+        Some((gamma, beta, eps)) => Rows::Normed {
+            x: xs,
+            gamma: host("linear", gamma)?,
+            beta: host("linear", beta)?,
+            eps,
+        },
+        None => Rows::Plain(xs),
+    };
+    let epi = Epilogue {
+        bias: b.map(|b| host("linear", b)).transpose()?,
+        gelu: act == Activation::Gelu,
+        residual: fused.residual.map(|r| host("linear", r)).transpose()?,
+    };
     let mut y = cpu.alloc::<f32>(m * n);
-    if m == 0 || n == 0 {
-        return y;
+    let pack = || PackedWeight::new(host("linear", w).expect("checked"), n, k, Isa::detect());
+    // A tensor that owns its storage (a weight) keeps its packing for every later call.
+    let kept = w
+        .owned_host()
+        .and_then(|v| v.derived.get_or_init(|| Box::new(pack())).downcast_ref());
+    match kept {
+        Some(packed) => gemm(cpu, rows, m, packed, epi, &mut y),
+        None => gemm(cpu, rows, m, &pack(), epi, &mut y),
     }
-    // packed[p][kk][j] = w[p*NR + j][kk], zero-padded past n.
-    let panels = n.div_ceil(NR);
-    let mut packed = vec![0.0f32; panels * k * NR];
-    if k > 0 {
-        packed
-            .par_chunks_mut(k * NR)
-            .enumerate()
-            .for_each(|(p, panel)| {
-                for j in 0..NR.min(n - p * NR) {
-                    let row = &w[(p * NR + j) * k..][..k];
-                    for (kk, &v) in row.iter().enumerate() {
-                        panel[kk * NR + j] = v;
-                    }
-                }
-            });
-    }
-    let zeros = vec![0.0f32; k];
-    let tasks_n = n.div_ceil(TASK_COLS);
-    let tasks = m.div_ceil(TASK_ROWS) * tasks_n;
-    let out = SharedOut(y.as_mut_ptr());
-    (0..tasks).into_par_iter().for_each(|task| {
-        let r0 = (task / tasks_n) * TASK_ROWS;
-        let c0 = (task % tasks_n) * TASK_COLS;
-        for p in (c0 / NR)..((c0 + TASK_COLS).min(n)).div_ceil(NR) {
-            let panel = &packed[p * k * NR..][..k * NR];
-            let cols = NR.min(n - p * NR);
-            for i0 in (r0..(r0 + TASK_ROWS).min(m)).step_by(MR) {
-                let rows: [&[f32]; MR] = std::array::from_fn(|i| {
-                    if i0 + i < m {
-                        &x[(i0 + i) * k..][..k]
-                    } else {
-                        &zeros[..]
-                    }
-                });
-                let mut acc = kernel(&rows, panel, k);
-                for (i, acc_row) in acc.iter_mut().enumerate().take(m - i0) {
-                    let acc_row = &mut acc_row[..cols];
-                    if let Some(b) = b {
-                        for (a, &bias) in acc_row.iter_mut().zip(&b[p * NR..]) {
-                            *a += bias;
-                        }
-                    }
-                    if act == Activation::Gelu {
-                        gelu_in_place(acc_row);
-                    }
-                    // SAFETY: task (r0, c0) is the only writer of rows r0.. and columns c0..
-                    // of its tile, and row i0 + i, columns p*NR.. lie inside it and inside y.
-                    unsafe { out.write_row((i0 + i) * n + p * NR, acc_row) };
-                }
-            }
-        }
-    });
-    y
-}
-
-/// y's base pointer, shared by tasks that write disjoint tiles.
-struct SharedOut(*mut f32);
-// SAFETY: tasks write disjoint elements (see the call site) and y outlives the parallel loop.
-unsafe impl Sync for SharedOut {}
-unsafe impl Send for SharedOut {}
-
-impl SharedOut {
-    /// # Safety
-    /// `start..start + v.len()` is inside y and no other thread writes those elements.
-    unsafe fn write_row(&self, start: usize, v: &[f32]) {
-        unsafe { std::ptr::copy_nonoverlapping(v.as_ptr(), self.0.add(start), v.len()) }
-    }
-}
-
-/// The microkernel, written once; the wrappers below compile it for each instruction set. The
-/// accumulators are a local array so they stay in registers (6 x NR/8 or NR/16 vectors).
-#[inline(always)]
-fn microkernel_body<const NR: usize, const FMA: bool>(
-    rows: &[&[f32]; MR],
-    panel: &[f32],
-    k: usize,
-) -> [[f32; NR]; MR] {
-    let panel = &panel[..k * NR];
-    let rows: [&[f32]; MR] = std::array::from_fn(|i| &rows[i][..k]);
-    let mut acc = [[0.0f32; NR]; MR];
-    for (kk, wv) in panel.chunks_exact(NR).enumerate() {
-        for i in 0..MR {
-            let a = rows[i][kk];
-            for j in 0..NR {
-                acc[i][j] = if FMA {
-                    a.mul_add(wv[j], acc[i][j])
-                } else {
-                    acc[i][j] + a * wv[j]
-                };
-            }
-        }
-    }
-    acc
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn microkernel_avx2(rows: &[&[f32]; MR], panel: &[f32], k: usize) -> [[f32; 16]; MR] {
-    microkernel_body::<16, true>(rows, panel, k)
-}
-
-/// The AVX-512 build with intrinsics: LLVM prefers 256-bit vectors on these CPUs and would not
-/// use the zmm registers from the generic body. Same FMA sequence per element as the others.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn microkernel_avx512(rows: &[&[f32]; MR], panel: &[f32], k: usize) -> [[f32; 32]; MR] {
-    use std::arch::x86_64::*;
-    let panel = &panel[..k * 32];
-    let rows: [&[f32]; MR] = std::array::from_fn(|i| &rows[i][..k]);
-    let mut c = [[_mm512_setzero_ps(); 2]; MR];
-    for (kk, wv) in panel.chunks_exact(32).enumerate() {
-        // SAFETY: `wv` holds 32 f32, read as two unaligned 16-lane vectors.
-        let (w0, w1) = unsafe {
-            (
-                _mm512_loadu_ps(wv.as_ptr()),
-                _mm512_loadu_ps(wv.as_ptr().add(16)),
-            )
-        };
-        for i in 0..MR {
-            let a = _mm512_set1_ps(rows[i][kk]);
-            c[i][0] = _mm512_fmadd_ps(a, w0, c[i][0]);
-            c[i][1] = _mm512_fmadd_ps(a, w1, c[i][1]);
-        }
-    }
-    let mut out = [[0.0f32; 32]; MR];
-    for (o, ci) in out.iter_mut().zip(&c) {
-        // SAFETY: each output row holds 32 f32.
-        unsafe {
-            _mm512_storeu_ps(o.as_mut_ptr(), ci[0]);
-            _mm512_storeu_ps(o.as_mut_ptr().add(16), ci[1]);
-        }
-    }
-    out
+    Ok(y)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -353,23 +230,10 @@ pub struct LinearGrads {
     pub db: Vec<f32>,
 }
 
-/// `[rows, cols]` -> `[cols, rows]`.
-pub fn transpose(a: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut t = vec![0.0f32; a.len()];
-    if rows == 0 || cols == 0 {
-        return t;
-    }
-    t.par_chunks_mut(rows).enumerate().for_each(|(c, out)| {
-        for (r, o) in out.iter_mut().enumerate() {
-            *o = a[r * cols + c];
-        }
-    });
-    t
-}
-
 /// Backward of [`Device::linear`] on host data: `z` is the pre-activation x W^T + b (needed
 /// for GELU, ignored otherwise), `dy` the gradient of the output. The products run on the
-/// native GEMM: dx = dz W, dW = dz^T x, db = column sums of dz (in fixed row order).
+/// native GEMM without transposing anything: dx = dz W, dW = dz^T x, db = column sums of dz (in
+/// fixed row order).
 pub fn backward(
     x: &[f32],
     w: &[f32],
@@ -387,21 +251,26 @@ pub fn backward(
             .collect(),
     };
     let cpu = CpuDevice::default();
-    let dx = native(
+    let isa = Isa::detect();
+    let mut dx = vec![0.0f32; m * k];
+    let w_cols = PackedWeight::from_columns(w, k, n, isa);
+    gemm(
         &cpu,
-        &dz,
-        &transpose(w, n, k),
-        None,
-        [m, k, n],
-        Activation::None,
+        Rows::Plain(&dz),
+        m,
+        &w_cols,
+        Epilogue::default(),
+        &mut dx,
     );
-    let dw = native(
+    let mut dw = vec![0.0f32; n * k];
+    let x_cols = PackedWeight::from_columns(x, k, m, isa);
+    gemm(
         &cpu,
-        &transpose(&dz, m, n),
-        &transpose(x, m, k),
-        None,
-        [n, k, m],
-        Activation::None,
+        Rows::Columns(&dz),
+        n,
+        &x_cols,
+        Epilogue::default(),
+        &mut dw,
     );
     let mut db = vec![0.0f32; n];
     for row in dz.chunks(n.max(1)) {

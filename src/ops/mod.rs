@@ -8,6 +8,7 @@
 pub mod attention;
 pub mod elementwise;
 mod fill;
+pub mod gemm;
 pub mod linear;
 pub mod norm;
 pub mod rows;
@@ -50,7 +51,20 @@ impl Device {
         b: Option<&Tensor>,
         act: Activation,
     ) -> Result<Tensor> {
-        linear::run(self, x, w, b, act)
+        linear::run(self, x, w, b, act, linear::Fused::default())
+    }
+
+    /// [`Device::linear`] fused with a LayerNorm of its input and a residual added last:
+    /// `act(norm(x) W^T + b) + residual`.
+    pub fn linear_fused(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: Option<&Tensor>,
+        act: Activation,
+        fused: linear::Fused,
+    ) -> Result<Tensor> {
+        linear::run(self, x, w, b, act, fused)
     }
 
     /// LayerNorm over the last axis. x `[.., d]`, gamma and beta `[d]`.

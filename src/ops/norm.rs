@@ -7,6 +7,7 @@ use crate::backend::{device_range, device_rows, host};
 use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
+use crate::ops::gemm::norm_stats;
 use crate::shaders;
 use rayon::prelude::*;
 
@@ -53,11 +54,8 @@ pub(crate) fn run(
             if d > 0 {
                 y.par_chunks_mut(d).enumerate().for_each(|(r, yr)| {
                     let xr = &xv[r * d..][..d];
-                    // Shifted by the row's first element, as norm.wgsl: see there.
-                    let shift = xr[0];
-                    let mean = shift + xr.iter().map(|&v| v - shift).sum::<f32>() / d as f32;
-                    let var = xr.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-                    let inv = 1.0 / (var + eps).sqrt();
+                    // The statistics of the GEMM's fused LayerNorm, so both give the same rows.
+                    let (mean, inv) = norm_stats(xr, eps);
                     for c in 0..d {
                         yr[c] = (xr[c] - mean) * inv * g[c] + b[c];
                     }
@@ -135,10 +133,7 @@ pub fn backward(x: &[f32], gamma: &[f32], dy: &[f32], d: usize, eps: f32) -> Nor
             for (r, dxr) in dxc.chunks_mut(d).enumerate() {
                 let row = chunk * GRAD_ROWS + r;
                 let (xr, gr) = (&x[row * d..][..d], &dy[row * d..][..d]);
-                let shift = xr[0];
-                let mean = shift + xr.iter().map(|&v| v - shift).sum::<f32>() / d as f32;
-                let var = xr.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-                let inv = 1.0 / (var + eps).sqrt();
+                let (mean, inv) = norm_stats(xr, eps);
                 let (mut m1, mut m2) = (0.0f32, 0.0f32);
                 for c in 0..d {
                     let xhat = (xr[c] - mean) * inv;
