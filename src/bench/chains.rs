@@ -21,10 +21,62 @@ pub struct Options {
     /// Query and context tokens per episode (16 tokens a scene in all).
     pub queries: usize,
     pub contexts: usize,
-    pub configs: Vec<(&'static str, ModelConfig)>,
+    pub configs: Vec<(String, ModelConfig)>,
     pub min_seconds: f64,
     /// Skip cases whose estimated step takes longer than this on the backend.
     pub max_seconds_per_step: f64,
+    /// Every token real (what the PyTorch script times); otherwise some queries and contexts
+    /// of each scene are padding, as in real batches.
+    pub unpadded: bool,
+    /// Runs `../shared/bench/pytorch_chains.py` (or another path) with this Python for every
+    /// case, in the same run.
+    pub pytorch: Option<PyTorch>,
+}
+
+/// The PyTorch side of the comparison.
+#[derive(Clone, Debug)]
+pub struct PyTorch {
+    pub python: std::path::PathBuf,
+    pub script: std::path::PathBuf,
+    /// `cpu` or `cuda`.
+    pub device: String,
+}
+
+/// What the PyTorch script measured for one case.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct PyTorchRow {
+    pub chain_steps_per_s: f64,
+    pub threads: usize,
+    pub torch: String,
+    pub device: String,
+}
+
+impl PyTorch {
+    fn run(&self, config: &str, chains: usize, seconds: f64) -> Result<PyTorchRow> {
+        let failed = |why: String| {
+            crate::error::Error::InvalidConfig(format!(
+                "{} {}: {why}",
+                self.python.display(),
+                self.script.display()
+            ))
+        };
+        let out = std::process::Command::new(&self.python)
+            .arg(&self.script)
+            .args(["--config", config, "--chains", &chains.to_string()])
+            .args(["--device", &self.device, "--seconds", &seconds.to_string()])
+            .arg("--json")
+            .output()
+            .map_err(|e| failed(e.to_string()))?;
+        if !out.status.success() {
+            let err = String::from_utf8_lossy(&out.stderr);
+            let last = err.lines().last().unwrap_or("no message").to_string();
+            return Err(failed(format!("exited with {}: {last}", out.status)));
+        }
+        let text = String::from_utf8_lossy(&out.stdout);
+        let line = text.lines().rev().find(|l| l.starts_with('{'));
+        line.and_then(|l| serde_json::from_str(l).ok())
+            .ok_or_else(|| failed(format!("no JSON result in its output: {text}")))
+    }
 }
 
 impl Default for Options {
@@ -35,11 +87,13 @@ impl Default for Options {
             queries: 8,
             contexts: 8,
             configs: vec![
-                ("small", ModelConfig::small()),
-                ("paper", ModelConfig::paper()),
+                ("small".to_string(), ModelConfig::small()),
+                ("paper".to_string(), ModelConfig::paper()),
             ],
             min_seconds: 2.0,
             max_seconds_per_step: 5.0,
+            unpadded: false,
+            pytorch: None,
         }
     }
 }
@@ -51,7 +105,10 @@ pub struct Row {
     pub episodes: usize,
     pub steps_timed: usize,
     pub step_ms: f64,
+    /// Whole steps: transformer, reverse step and the rest.
     pub chain_steps_per_s: f64,
+    /// The transformer alone (token assembly and forward pass): what the PyTorch script times.
+    pub transformer_chain_steps_per_s: f64,
     /// FLOPs of one forward pass over all chains, per second of transformer time.
     pub transformer_gflops: f64,
     pub transformer_share: f64,
@@ -59,6 +116,8 @@ pub struct Row {
     pub other_share: f64,
     /// `gpu-timestamps` for the two parts (the whole step is always wall-clock) or `wall`.
     pub timing: &'static str,
+    /// The same case in PyTorch, run just after.
+    pub pytorch: Option<PyTorchRow>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -67,6 +126,9 @@ pub struct Report {
     pub device: String,
     pub rows: Vec<Row>,
     pub skipped: Vec<String>,
+    pub unpadded: bool,
+    /// The CPU's name and the vector extensions used, for the record.
+    pub host: String,
 }
 
 /// FLOPs of one forward pass: per token and layer 24 d^2 (qkv, out, two feed-forward) plus
@@ -77,8 +139,9 @@ pub fn forward_flops(c: &ModelConfig, scenes: usize, nq: usize, nc: usize) -> f6
     scenes as f64 * (n * per_token + nq as f64 * 2.0 * (d * d + 10.0 * d))
 }
 
-/// A deterministic synthetic batch: benchmark inputs only need plausible magnitudes.
-fn synthetic_batch(episodes: usize, nq: usize, nc: usize) -> TokenBatch {
+/// A deterministic synthetic batch: benchmark inputs only need plausible magnitudes. Padded:
+/// up to two queries and one context of a scene are padding.
+fn synthetic_batch(episodes: usize, nq: usize, nc: usize, unpadded: bool) -> TokenBatch {
     let value =
         |i: usize, salt: usize| (((i * 7919 + salt * 104_729) % 2001) as f32 / 1000.0 - 1.0) * 0.5;
     TokenBatch {
@@ -88,10 +151,10 @@ fn synthetic_batch(episodes: usize, nq: usize, nc: usize) -> TokenBatch {
         query: (0..episodes * nq * TOKEN).map(|i| value(i, 1)).collect(),
         context: (0..episodes * nc * TOKEN).map(|i| value(i, 2)).collect(),
         query_mask: (0..episodes * nq)
-            .map(|i| (i % nq < nq - (i / nq) % 3) as u8)
+            .map(|i| (unpadded || i % nq < nq - (i / nq) % 3) as u8)
             .collect(),
         context_mask: (0..episodes * nc)
-            .map(|i| (i % nc < nc - (i / nc) % 2) as u8)
+            .map(|i| (unpadded || i % nc < nc - (i / nc) % 2) as u8)
             .collect(),
         meta: None,
         points: None,
@@ -142,7 +205,7 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
             eprintln!("  {name}, {total} chains ({episodes} episodes x {chains})");
             let weights = Weights::init(config.clone(), 1)?;
             let model = Transformer::new(dev, &weights)?;
-            let batch = synthetic_batch(episodes, nq, nc);
+            let batch = synthetic_batch(episodes, nq, nc, opts.unpadded);
             let denoiser = BatchDenoiser::new(dev, &model, &batch, chains)?;
             let schedule = Schedule::new(config.schedule)?;
             let x_big_t = dev.upload(&batch.x_big_t(), &[episodes, nq, STATE])?;
@@ -181,6 +244,13 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
             let (kernel, _) = time_per_call(dev, k, &mut || {
                 reverse_step(dev, coef, noise, &x0, &out, &x_big_t, &mask).map(drop)
             })?;
+            let pytorch = match &opts.pytorch {
+                Some(py) => {
+                    eprintln!("  ... the same in PyTorch on {}", py.device);
+                    Some(py.run(name, episodes * chains, opts.min_seconds)?)
+                }
+                None => None,
+            };
             rows.push(Row {
                 config: name.to_string(),
                 chains: episodes * chains,
@@ -188,11 +258,13 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
                 steps_timed: k,
                 step_ms: step * 1e3,
                 chain_steps_per_s: (episodes * chains) as f64 / step,
+                transformer_chain_steps_per_s: (episodes * chains) as f64 / transformer,
                 transformer_gflops: flops / transformer / 1e9,
                 transformer_share: transformer / step,
                 step_kernel_share: kernel / step,
                 other_share: (1.0 - (transformer + kernel) / step).max(0.0),
                 timing: if gpu_timed { "gpu-timestamps" } else { "wall" },
+                pytorch,
             });
         }
     }
@@ -201,6 +273,8 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
         device: dev.describe(),
         rows,
         skipped,
+        unpadded: opts.unpadded,
+        host: super::machine::host_description(),
     })
 }
 
@@ -213,6 +287,7 @@ impl Report {
             "steps",
             "ms/step",
             "chain-steps/s",
+            "transformer chain-steps/s",
             "transformer GFLOP/s",
             "transformer %",
             "step kernel %",
@@ -230,6 +305,7 @@ impl Report {
                     r.steps_timed.to_string(),
                     format!("{:.2}", r.step_ms),
                     format!("{:.0}", r.chain_steps_per_s),
+                    format!("{:.0}", r.transformer_chain_steps_per_s),
                     format!("{:.1}", r.transformer_gflops),
                     format!("{:.1}", 100.0 * r.transformer_share),
                     format!("{:.1}", 100.0 * r.step_kernel_share),
@@ -238,8 +314,53 @@ impl Report {
                 ]
             })
             .collect();
-        let mut out = format!("backend: {}\n\n", self.device);
+        let scenes = if self.unpadded {
+            "unpadded scenes"
+        } else {
+            "padded scenes"
+        };
+        let mut out = format!(
+            "backend: {}
+host: {}
+{scenes}
+
+",
+            self.device, self.host
+        );
         out.push_str(&table(&header, &rows));
+        let against: Vec<Vec<String>> = self
+            .rows
+            .iter()
+            .filter_map(|r| {
+                let py = r.pytorch.as_ref()?;
+                Some(vec![
+                    r.config.clone(),
+                    r.chains.to_string(),
+                    format!("{:.0}", r.transformer_chain_steps_per_s),
+                    format!("{:.0}", py.chain_steps_per_s),
+                    format!(
+                        "{:.2}x",
+                        r.transformer_chain_steps_per_s / py.chain_steps_per_s
+                    ),
+                    format!(
+                        "PyTorch {} on {}, {} threads",
+                        py.torch, py.device, py.threads
+                    ),
+                ])
+            })
+            .collect();
+        if !against.is_empty() {
+            out.push_str("\n\nthe forward pass against PyTorch eager, same shapes, same run:\n");
+            let header = [
+                "config",
+                "chains",
+                "unshuffle",
+                "PyTorch",
+                "ratio",
+                "PyTorch side",
+            ];
+            out.push_str(&table(&header, &against));
+        }
         for s in &self.skipped {
             out.push_str(&format!("\nskipped: {s}"));
         }

@@ -134,3 +134,40 @@ pub fn copy_bandwidth_gbs() -> f64 {
     }
     best
 }
+
+/// The CPU's model name (from /proc/cpuinfo where there is one), its vector extensions as
+/// detected at run time, and the threads in use: what a benchmark figure is recorded with.
+pub fn host_description() -> String {
+    let name = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| {
+            info.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|n| n.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let mut features: Vec<&str> = Vec::new();
+    #[cfg(target_arch = "x86_64")]
+    {
+        for (have, name) in [
+            (is_x86_feature_detected!("avx2"), "avx2"),
+            (is_x86_feature_detected!("fma"), "fma"),
+            (is_x86_feature_detected!("avx512f"), "avx512f"),
+            (is_x86_feature_detected!("avx512bf16"), "avx512bf16"),
+        ] {
+            if have {
+                features.push(name);
+            }
+        }
+    }
+    format!(
+        "{name} ({}; {} threads)",
+        if features.is_empty() {
+            "no vector extensions detected".to_string()
+        } else {
+            features.join(", ")
+        },
+        rayon::current_num_threads()
+    )
+}

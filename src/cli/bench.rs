@@ -30,6 +30,22 @@ pub enum Bench {
         /// Time each case over at least this many seconds of steps.
         #[arg(long, default_value_t = 2.0)]
         min_seconds: f64,
+        /// small or paper (repeatable); default both.
+        #[arg(long = "config")]
+        configs: Vec<String>,
+        /// Every token real (as PyTorch's script times); implied by --against-pytorch.
+        #[arg(long)]
+        unpadded: bool,
+        /// Runs the PyTorch script with this Python after each case, on unpadded scenes, and
+        /// prints both forward-pass rates and their ratio.
+        #[arg(long, value_name = "PYTHON")]
+        against_pytorch: Option<std::path::PathBuf>,
+        /// The PyTorch script.
+        #[arg(long, default_value = "../shared/bench/pytorch_chains.py")]
+        pytorch_script: std::path::PathBuf,
+        /// PyTorch's device: cpu or cuda.
+        #[arg(long, default_value = "cpu")]
+        pytorch_device: String,
         #[arg(long)]
         json: bool,
     },
@@ -171,11 +187,30 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
         Bench::Chains {
             chains: counts,
             min_seconds,
+            configs,
+            unpadded,
+            against_pytorch,
+            pytorch_script,
+            pytorch_device,
             json,
         } => {
             let opts = chains::Options {
                 chains: or_default(counts, vec![64, 1024, 8192]),
                 min_seconds,
+                configs: if configs.is_empty() {
+                    chains::Options::default().configs
+                } else {
+                    configs
+                        .iter()
+                        .map(|c| Ok((c.clone(), ModelConfig::preset(c)?)))
+                        .collect::<unshuffle::Result<_>>()?
+                },
+                unpadded: unpadded || against_pytorch.is_some(),
+                pytorch: against_pytorch.map(|python| chains::PyTorch {
+                    python,
+                    script: pytorch_script,
+                    device: pytorch_device,
+                }),
                 ..chains::Options::default()
             };
             let report = chains::run(&open()?, &opts)?;

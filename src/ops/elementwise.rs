@@ -189,6 +189,7 @@ pub fn gelu_f32(x: f32) -> f32 {
 }
 
 /// d gelu / dx = Phi(x) + x phi(x), with Phi(x) = erfc(-x/sqrt 2)/2.
+#[inline(always)]
 pub fn gelu_grad_f32(x: f32) -> f32 {
     const INV_SQRT_2PI: f32 = 0.398_942_3;
     0.5 * erfc_f32(-std::f32::consts::FRAC_1_SQRT_2 * x) + x * INV_SQRT_2PI * exp_f32(-0.5 * x * x)
@@ -219,6 +220,47 @@ pub(crate) fn gelu_in_place(v: &mut [f32]) {
         }
     }
     body(v)
+}
+
+/// GELU of every element of a host slice, on all threads, vectorised (the training tape's).
+pub fn gelu_vec(z: &[f32]) -> Vec<f32> {
+    let mut out = z.to_vec();
+    out.par_chunks_mut(CHUNK).for_each(gelu_in_place);
+    out
+}
+
+/// `dy * gelu'(z)` element-wise, on all threads, vectorised: the backward of GELU.
+pub fn gelu_backward(dy: &[f32], z: &[f32]) -> Vec<f32> {
+    #[inline(always)]
+    fn body(o: &mut [f32], z: &[f32]) {
+        o.iter_mut()
+            .zip(z)
+            .for_each(|(g, &v)| *g *= gelu_grad_f32(v));
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn avx512(o: &mut [f32], z: &[f32]) {
+        body(o, z)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn avx2(o: &mut [f32], z: &[f32]) {
+        body(o, z)
+    }
+    let mut out = dy.to_vec();
+    out.par_chunks_mut(CHUNK)
+        .zip(z.par_chunks(CHUNK))
+        .for_each(|(o, z)| {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: each variant runs only where its features were detected.
+            match crate::ops::gemm::Isa::detect() {
+                crate::ops::gemm::Isa::Avx512 => return unsafe { avx512(o, z) },
+                crate::ops::gemm::Isa::Avx2 => return unsafe { avx2(o, z) },
+                crate::ops::gemm::Isa::Portable => {}
+            }
+            body(o, z)
+        });
+    out
 }
 
 /// Exact-erf GELU in f64 (the reference): x/2 erfc(-x/sqrt 2).

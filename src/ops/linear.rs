@@ -244,11 +244,7 @@ pub fn backward(
 ) -> LinearGrads {
     let dz: Vec<f32> = match act {
         Activation::None => dy.to_vec(),
-        Activation::Gelu => dy
-            .iter()
-            .zip(z)
-            .map(|(&g, &v)| g * crate::ops::elementwise::gelu_grad_f32(v))
-            .collect(),
+        Activation::Gelu => crate::ops::elementwise::gelu_backward(dy, z),
     };
     let cpu = CpuDevice::default();
     let isa = Isa::detect();

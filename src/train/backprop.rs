@@ -13,7 +13,7 @@ use crate::model::net::{Linear, Net, Norm, PointerHead, LN_EPS, POINTER_RESIDUAL
 use crate::model::transformer::step_embedding;
 use crate::model::weights::Param;
 use crate::model::{ModelConfig, Weights};
-use crate::ops::{attention, elementwise::gelu_f32, linear, norm, rows, Activation};
+use crate::ops::{attention, elementwise::gelu_vec, linear, norm, rows, Activation};
 use crate::tokens::{ANCHOR, TOKEN};
 use std::collections::BTreeMap;
 
@@ -140,7 +140,7 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     // Encoder MLP, then type and per-scene step embeddings.
     let enc = &net.encoder;
     let h1_pre = host.linear(&enc.hidden, &batch.tokens, rows_all, Activation::None)?;
-    let h1: Vec<f32> = h1_pre.iter().map(|&v| gelu_f32(v)).collect();
+    let h1 = gelu_vec(&h1_pre);
     let mut x = host.linear(&enc.out, &h1, rows_all, Activation::None)?;
     let steps = step_embedding(c.schedule.timesteps, d);
     let types = &net.types.data;
@@ -167,7 +167,7 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
         add(&mut x_mid, &o);
         let a2 = host.norm(&layer.norm2, &x_mid, d)?;
         let f1_pre = host.linear(&layer.linear1, &a2, rows_all, Activation::None)?;
-        let f1: Vec<f32> = f1_pre.iter().map(|&v| gelu_f32(v)).collect();
+        let f1 = gelu_vec(&f1_pre);
         let f2 = host.linear(&layer.linear2, &f1, rows_all, Activation::None)?;
         let mut x_out = x_mid.clone();
         add(&mut x_out, &f2);
@@ -193,7 +193,7 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     let q_rows = b_n * nq;
     let dec = &net.decoder;
     let dz_pre = host.linear(&dec.hidden, &hq, q_rows, Activation::None)?;
-    let dh: Vec<f32> = dz_pre.iter().map(|&v| gelu_f32(v)).collect();
+    let dh = gelu_vec(&dz_pre);
     let y = host.linear(&dec.out, &dh, q_rows, Activation::None)?;
 
     let pointer_tape = match &net.pointer {
