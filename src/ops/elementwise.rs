@@ -252,11 +252,14 @@ pub fn gelu_backward(dy: &[f32], z: &[f32]) -> Vec<f32> {
         .zip(z.par_chunks(CHUNK))
         .for_each(|(o, z)| {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: each variant runs only where its features were detected.
-            match crate::ops::gemm::Isa::detect() {
-                crate::ops::gemm::Isa::Avx512 => return unsafe { avx512(o, z) },
-                crate::ops::gemm::Isa::Avx2 => return unsafe { avx2(o, z) },
-                crate::ops::gemm::Isa::Portable => {}
+            {
+                // SAFETY: each variant runs only where its features were detected.
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    return unsafe { avx512(o, z) };
+                }
+                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                    return unsafe { avx2(o, z) };
+                }
             }
             body(o, z)
         });
