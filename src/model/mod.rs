@@ -16,6 +16,7 @@ use crate::backend::Device;
 use crate::bridge::{Denoiser, Objective, SampleOutput, Sampler, SamplerConfig, Schedule, STATE};
 use crate::error::{shape_err, Result};
 use crate::tokens::TokenBatch;
+use rayon::prelude::*;
 use std::cell::RefCell;
 
 /// The transformer over a token batch's episodes, each repeated over `chains` chains: the
@@ -69,26 +70,37 @@ impl Denoiser for BatchDenoiser<'_> {
             parts => {
                 // Each part's rows of x_t in, its outputs appended (states are episode-major).
                 let x = dev.to_vec(x_t)?;
+                let lens: Vec<usize> = parts
+                    .iter()
+                    .map(|s| s.episodes * s.chains * s.queries * STATE)
+                    .collect();
+                if lens.iter().sum::<usize>() != x.len() {
+                    return Err(shape_err!(
+                        "predict",
+                        "states {:?} do not match the scenes",
+                        x_t.shape()
+                    ));
+                }
+                let starts: Vec<usize> = lens
+                    .iter()
+                    .scan(0, |o, &l| Some(std::mem::replace(o, *o + l)))
+                    .collect();
+                // The parts run side by side, each op of each part on all threads as well.
+                let results = parts
+                    .par_iter()
+                    .zip(starts)
+                    .map(|(scenes, start)| {
+                        let shape = [scenes.episodes, scenes.chains, scenes.queries, STATE];
+                        let len = shape.iter().product::<usize>();
+                        let x_part = dev.upload(&x[start..start + len], &shape)?;
+                        let (o, q) = self.model.forward(dev, scenes, &x_part, t)?;
+                        Ok((dev.to_vec(&o)?, q.map(|q| dev.to_vec(&q)).transpose()?))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
                 let (mut out, mut p) = (Vec::with_capacity(x.len()), Vec::new());
-                let mut offset = 0;
-                for scenes in parts {
-                    let shape = [scenes.episodes, scenes.chains, scenes.queries, STATE];
-                    let len = shape.iter().product::<usize>();
-                    let part = x.get(offset..offset + len).ok_or_else(|| {
-                        shape_err!(
-                            "predict",
-                            "states {:?} are fewer than the scenes",
-                            x_t.shape()
-                        )
-                    })?;
-                    let (o, q) = self
-                        .model
-                        .forward(dev, scenes, &dev.upload(part, &shape)?, t)?;
-                    out.extend(dev.to_vec(&o)?);
-                    if let Some(q) = q {
-                        p.extend(dev.to_vec(&q)?);
-                    }
-                    offset += len;
+                for (o, q) in results {
+                    out.extend(o);
+                    p.extend(q.unwrap_or_default());
                 }
                 let width = self.parts[0].contexts + 1;
                 let p = match self.model.config.decoder {
@@ -109,10 +121,11 @@ impl Denoiser for BatchDenoiser<'_> {
 /// binding, whichever is smaller).
 const CHUNK_BYTES: u64 = 1 << 30;
 
-/// Token rows per thread that one part of the native backend's batch holds: its activations
-/// (the widest is `[rows, 4d]`) stay in the caches between ops. Measured on the AVX-512 Xeon,
-/// the GEMM runs at 140-150 GFLOP/s a thread for 1024-4096 rows and 100 for 16384.
-const CPU_ROWS_PER_THREAD: usize = 1024;
+/// Token rows of one part of the native backend's batch (whole episodes, at least one): the
+/// parts run side by side, each small enough that its activations stay near its core. Measured
+/// on the 2-core AVX-512 Xeon (small model, 1024 chains): 512 rows gave 6,500 chain-steps/s,
+/// 2048 gave 6,100, one part of 16384 rows 4,800.
+const CPU_PART_ROWS: usize = 512;
 
 /// Episodes per chunk: on a GPU so that the widest activation, the feed-forward hidden layer
 /// `[episodes * chains * tokens, 4d]`, fits one binding (and CHUNK_BYTES); on the native
@@ -125,8 +138,7 @@ pub fn episodes_per_chunk(
 ) -> usize {
     let tokens = (batch.query_tokens + batch.context_tokens).max(1);
     if dev.gpu().is_none() {
-        let rows = CPU_ROWS_PER_THREAD * rayon::current_num_threads();
-        return (rows / (chains * tokens).max(1)).max(1);
+        return (CPU_PART_ROWS / (chains * tokens).max(1)).max(1);
     }
     let per_episode = (chains * tokens * 4 * model.config.d * 4) as u64;
     let budget = dev

@@ -216,7 +216,7 @@ fn scene_body(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scra
                     for g in 0..QUERIES {
                         let qc = q[g][c];
                         for l in 0..LANES {
-                            acc[g][l] += qc * kc[l];
+                            acc[g][l] = qc.mul_add(kc[l], acc[g][l]);
                         }
                     }
                 }
@@ -250,7 +250,7 @@ fn scene_body(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scra
                     for g in 0..QUERIES {
                         let w = s.p[g * padded + j];
                         for l in 0..LANES {
-                            acc[g][l] += w * v[l];
+                            acc[g][l] = w.mul_add(v[l], acc[g][l]);
                         }
                     }
                 }
