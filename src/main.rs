@@ -71,6 +71,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    unshuffle::backend::keep_freed_memory();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

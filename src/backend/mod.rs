@@ -15,6 +15,22 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use tensor::{HostVec, Storage};
 
+/// Asks the C allocator to keep freed memory for reuse rather than hand it back to the system:
+/// glibc returns every freed block over its mmap threshold (and trims the heap top) at once, so
+/// a training step that frees and allocates the same few megabyte-sized activations faults
+/// every page in again and stalls both cores on TLB shootdowns (a fifth of a paper-config step
+/// on the 2-core Xeon). Blocks up to 32 MiB, glibc's largest threshold, stay in the heap. A
+/// no-op on other C libraries. Call it once, before threads start.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes the allocator's tuning parameters; it is called before any
+    // other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 /// The backend a command asks for.
 #[derive(
     Clone,

@@ -10,6 +10,7 @@ use crate::error::Result;
 use crate::gpu::{Access, GpuContext, Kernel};
 use crate::ops::gemm::{gemm, Epilogue, Isa, PackedWeight, Rows};
 use crate::shaders;
+use rayon::prelude::*;
 
 /// What a linear layer is fused with: the native backend does it in the GEMM's packing and
 /// epilogue, wgpu runs the LayerNorm and the add as their own kernels.
@@ -242,9 +243,13 @@ pub fn backward(
     [m, n, k]: [usize; 3],
     act: Activation,
 ) -> LinearGrads {
-    let dz: Vec<f32> = match act {
-        Activation::None => dy.to_vec(),
-        Activation::Gelu => crate::ops::elementwise::gelu_backward(dy, z),
+    let gelu_dz;
+    let dz: &[f32] = match act {
+        Activation::None => dy,
+        Activation::Gelu => {
+            gelu_dz = crate::ops::elementwise::gelu_backward(dy, z);
+            &gelu_dz
+        }
     };
     let cpu = CpuDevice::default();
     let isa = Isa::detect();
@@ -252,7 +257,7 @@ pub fn backward(
     let w_cols = PackedWeight::from_columns(w, k, n, isa);
     gemm(
         &cpu,
-        Rows::Plain(&dz),
+        Rows::Plain(dz),
         m,
         &w_cols,
         Epilogue::default(),
@@ -262,17 +267,20 @@ pub fn backward(
     let x_cols = PackedWeight::from_columns(x, k, m, isa);
     gemm(
         &cpu,
-        Rows::Columns(&dz),
+        Rows::Columns(dz),
         n,
         &x_cols,
         Epilogue::default(),
         &mut dw,
     );
+    // Column sums, each column over the rows in order (columns split across threads).
     let mut db = vec![0.0f32; n];
-    for row in dz.chunks(n.max(1)) {
-        for (b, &g) in db.iter_mut().zip(row) {
-            *b += g;
+    db.par_chunks_mut(64).enumerate().for_each(|(c, db)| {
+        for row in dz.chunks(n.max(1)) {
+            for (b, &g) in db.iter_mut().zip(&row[c * 64..]) {
+                *b += g;
+            }
         }
-    }
+    });
     LinearGrads { dx, dw, db }
 }

@@ -2,7 +2,11 @@
 
 use super::Grads;
 use crate::model::Weights;
+use rayon::prelude::*;
 use std::collections::BTreeMap;
+
+/// Parameters per parallel task of an update.
+const CHUNK: usize = 1 << 15;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Adam {
@@ -51,11 +55,19 @@ impl Adam {
                 .v
                 .entry(name.clone())
                 .or_insert_with(|| vec![0.0; g.len()]);
-            for i in 0..g.len() {
-                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                p[i] -= step * m[i] / (v[i].sqrt() / c2_sqrt + self.eps as f32);
-            }
+            let eps = self.eps as f32;
+            // Element-wise, so splitting the tensor across threads changes no result.
+            p.par_chunks_mut(CHUNK)
+                .zip(m.par_chunks_mut(CHUNK))
+                .zip(v.par_chunks_mut(CHUNK))
+                .zip(g.par_chunks(CHUNK))
+                .for_each(|(((p, m), v), g)| {
+                    for i in 0..g.len() {
+                        m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                        v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                        p[i] -= step * m[i] / (v[i].sqrt() / c2_sqrt + eps);
+                    }
+                });
         }
     }
 }

@@ -15,6 +15,7 @@ use crate::model::weights::Param;
 use crate::model::{ModelConfig, Weights};
 use crate::ops::{attention, elementwise::gelu_vec, linear, norm, rows, Activation};
 use crate::tokens::{ANCHOR, TOKEN};
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 
 /// One training batch: B scenes of Nq query and Nc context tokens (queries first), each at its
@@ -97,7 +98,10 @@ struct LayerTape {
 }
 
 fn add(a: &mut [f32], b: &[f32]) {
-    a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+    // Element-wise: the split across threads changes no result.
+    a.par_chunks_mut(1 << 14)
+        .zip(b.par_chunks(1 << 14))
+        .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(x, y)| *x += y));
 }
 
 impl Linear<&Param> {
