@@ -198,6 +198,42 @@ fn linear_fused_rejects_mismatched_norm_and_residual() {
     assert!(err.to_string().contains("residual [2, 3]"), "{err}");
 }
 
+/// The native backend keeps a weight's packing with its storage; a reshaped view of the same
+/// storage is another weight and must not reuse it, and a GPU weight is an error, not a panic.
+#[test]
+fn linear_cpu_packs_a_reshaped_weight_afresh() {
+    let dev = cpu();
+    let w: Vec<f32> = (0..12).map(|i| i as f32 * 0.25 - 1.0).collect();
+    let wt = dev.upload(&w, &[4, 3]).unwrap();
+    let x = dev.upload(&[1.0, 2.0, 3.0], &[1, 3]).unwrap();
+    let y = dev
+        .to_vec(&dev.linear(&x, &wt, None, Activation::None).unwrap())
+        .unwrap();
+    let want = reference(&[1.0, 2.0, 3.0], &w, None, [1, 4, 3], Activation::None);
+    assert_close("linear [4, 3]", 0, &y, &want, TOL);
+    let x2: Vec<f32> = (0..6).map(|i| i as f32).collect();
+    let w2 = wt.reshape(&[2, 6]).unwrap();
+    let y2 = dev.linear(
+        &dev.upload(&x2, &[1, 6]).unwrap(),
+        &w2,
+        None,
+        Activation::None,
+    );
+    let want2 = reference(&x2, &w, None, [1, 2, 6], Activation::None);
+    assert_close(
+        "linear [2, 6] view",
+        0,
+        &dev.to_vec(&y2.unwrap()).unwrap(),
+        &want2,
+        TOL,
+    );
+    if let Some(gpu) = fallback() {
+        let on_gpu = gpu.upload(&w, &[4, 3]).unwrap();
+        let err = dev.linear(&x, &on_gpu, None, Activation::None).unwrap_err();
+        assert!(err.to_string().contains("gpu"), "{err}");
+    }
+}
+
 #[test]
 fn linear_cpu_is_independent_of_thread_count() {
     let (mut rng, _) = rng("linear threads");

@@ -522,3 +522,47 @@ fn model_gradients(decoder: Decoder, objective: Objective) {
         }
     }
 }
+
+/// The first prediction of fresh weights over a batch of many parts, on many threads: the
+/// weights are packed while other parts already want them. A packing that waited inside the
+/// cache cell's initialiser could pick up another part's call on the same cell and hang (it did,
+/// within 15-60 rounds on 16 threads); a watchdog turns a hang into a failure.
+#[test]
+fn many_parts_pack_fresh_weights_without_hanging() {
+    use unshuffle::bridge::{Denoiser, STATE};
+    use unshuffle::model::BatchDenoiser;
+    let (done_tx, done_rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let (mut rng, _) = rng("many parts");
+        let config = ModelConfig {
+            d: 128,
+            layers: 1,
+            heads: 4,
+            decoder: Decoder::Pointer,
+            ..ModelConfig::small()
+        };
+        let w = Weights::init(config, 4).unwrap();
+        let (episodes, nq, nc) = (640, 4, 4);
+        let batch = random_batch(&mut rng, episodes, nq, nc);
+        let x = normal(&mut rng, episodes * nq * STATE, 1.0);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(16)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let dev = Device::cpu();
+            let xt = dev.upload(&x, &[episodes, 1, nq, STATE]).unwrap();
+            for _ in 0..50 {
+                let model = Transformer::new(&dev, &w).unwrap();
+                let denoiser = BatchDenoiser::new(&dev, &model, &batch, 1).unwrap();
+                denoiser.predict(&dev, &xt, 0).unwrap();
+            }
+        });
+        done_tx.send(()).unwrap();
+    });
+    let finished = done_rx.recv_timeout(std::time::Duration::from_secs(120));
+    assert!(
+        finished.is_ok(),
+        "the first predictions over many parts hung"
+    );
+}

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use std::cell::RefCell;
 
 /// The transformer over a token batch's episodes, each repeated over `chains` chains: the
-/// sampler's [`Denoiser`]. The episodes are run in parts of [`episodes_per_chunk`] (one part
+/// sampler's [`Denoiser`]. The episodes are run in parts of [`episodes_per_part`] (one part
 /// on a GPU; parts whose activations stay in cache on the native backend). With the pointer
 /// decoder it keeps the assignment probabilities of the last call at t = 0 (the sampler's final
 /// step).
@@ -37,7 +37,7 @@ impl<'a> BatchDenoiser<'a> {
         batch: &TokenBatch,
         chains: usize,
     ) -> Result<Self> {
-        let step = episodes_per_chunk(dev, model, batch, chains);
+        let step = episodes_per_part(dev, batch, chains);
         let parts = if step >= batch.episodes {
             vec![model.scenes(dev, batch, chains)?]
         } else {
@@ -127,9 +127,18 @@ const CHUNK_BYTES: u64 = 1 << 30;
 /// 2048 gave 6,100, one part of 16384 rows 4,800.
 const CPU_PART_ROWS: usize = 512;
 
-/// Episodes per chunk: on a GPU so that the widest activation, the feed-forward hidden layer
-/// `[episodes * chains * tokens, 4d]`, fits one binding (and CHUNK_BYTES); on the native
-/// backend so that a chunk's activations stay in cache.
+/// Episodes per part of a [`BatchDenoiser`]: all of them on a GPU, [`CPU_PART_ROWS`] token
+/// rows' worth on the native backend.
+pub fn episodes_per_part(dev: &Device, batch: &TokenBatch, chains: usize) -> usize {
+    if dev.gpu().is_some() {
+        return batch.episodes.max(1);
+    }
+    let tokens = (batch.query_tokens + batch.context_tokens).max(1);
+    (CPU_PART_ROWS / (chains * tokens).max(1)).max(1)
+}
+
+/// Episodes per chunk of the sampler so that the widest activation, the feed-forward hidden
+/// layer `[episodes * chains * tokens, 4d]`, fits one binding (and CHUNK_BYTES).
 pub fn episodes_per_chunk(
     dev: &Device,
     model: &Transformer,
@@ -137,9 +146,6 @@ pub fn episodes_per_chunk(
     chains: usize,
 ) -> usize {
     let tokens = (batch.query_tokens + batch.context_tokens).max(1);
-    if dev.gpu().is_none() {
-        return (CPU_PART_ROWS / (chains * tokens).max(1)).max(1);
-    }
     let per_episode = (chains * tokens * 4 * model.config.d * 4) as u64;
     let budget = dev
         .gpu()

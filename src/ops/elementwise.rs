@@ -230,7 +230,14 @@ pub fn gelu_vec(z: &[f32]) -> Vec<f32> {
 }
 
 /// `dy * gelu'(z)` element-wise, on all threads, vectorised: the backward of GELU.
+/// # Panics
+/// If the two are not of one length.
 pub fn gelu_backward(dy: &[f32], z: &[f32]) -> Vec<f32> {
+    assert_eq!(
+        dy.len(),
+        z.len(),
+        "gelu_backward: gradient and pre-activation lengths"
+    );
     #[inline(always)]
     fn body(o: &mut [f32], z: &[f32]) {
         o.iter_mut()

@@ -2,11 +2,12 @@
 //!
 //! W is packed once into panels of NR columns ([`PackedWeight`], cached on a weight tensor by
 //! `linear`), A is packed per call into blocks of MR interleaved rows, optionally through a
-//! LayerNorm on the way ([`Rows::Normed`]), and each MR x NR block of y is accumulated over the
-//! whole of k in registers by one thread, one fused multiply-add per k in ascending order, then
-//! finished in registers: `+ bias`, GELU, `+ residual`, in that order. So every element is the
-//! same sequence of operations whatever the thread count and whatever the block shape (AVX2 and
-//! AVX-512 machines agree bit for bit); only CPUs without FMA differ.
+//! LayerNorm on the way ([`Rows::Normed`]), and each MR x NR block of y is accumulated by one
+//! thread, one fused multiply-add per k in ascending order (in registers, k in chunks of `KC`
+//! whose partial sums wait in y), then finished in registers: `+ bias`, GELU, `+ residual`, in
+//! that order. So every element is the same sequence of operations whatever the thread count
+//! and whatever the block shape (AVX2 and AVX-512 machines agree bit for bit); only CPUs without
+//! FMA differ.
 
 use super::elementwise::gelu_f32;
 use crate::backend::CpuDevice;
@@ -40,6 +41,22 @@ impl Isa {
             }
             Isa::Portable
         })
+    }
+
+    /// Whether this CPU has the features of `self`'s kernels.
+    pub fn runs_here(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            match self {
+                Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+                Isa::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+                Isa::Portable => true,
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self == Isa::Portable
+        }
     }
 
     /// Rows of a block.
@@ -80,7 +97,10 @@ fn aligned_zeros(len: usize) -> (Vec<f32>, usize) {
 }
 
 impl PackedWeight {
+    /// # Panics
+    /// If this CPU does not run `isa`'s kernels, or `w` is not `n * k` long.
     pub fn new(w: &[f32], n: usize, k: usize, isa: Isa) -> Self {
+        assert!(isa.runs_here(), "{isa:?} kernels on a CPU without them");
         assert_eq!(w.len(), n * k, "weight length");
         let nr = isa.nr();
         let len = n.div_ceil(nr) * k * nr;
@@ -110,6 +130,7 @@ impl PackedWeight {
     /// The same packing of W from its transpose `wt [k, n]` (W's columns as rows): each
     /// panel row is a contiguous copy.
     pub fn from_columns(wt: &[f32], n: usize, k: usize, isa: Isa) -> Self {
+        assert!(isa.runs_here(), "{isa:?} kernels on a CPU without them");
         assert_eq!(wt.len(), n * k, "weight length");
         let nr = isa.nr();
         let len = n.div_ceil(nr) * k * nr;
@@ -597,8 +618,7 @@ mod tests {
     /// (the portable build has no FMA and is checked against the f64 reference instead).
     #[test]
     fn avx512_and_avx2_agree_bit_for_bit() {
-        let have = |isa| Isa::detect() == isa || (isa == Isa::Avx2 && Isa::detect() == Isa::Avx512);
-        if !have(Isa::Avx512) {
+        if !(Isa::Avx512.runs_here() && Isa::Avx2.runs_here()) {
             return;
         }
         for [m, n, k] in [[1, 1, 1], [13, 33, 7], [25, 70, 300], [40, 16, 600]] {

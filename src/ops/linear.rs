@@ -178,12 +178,20 @@ fn native(
         gelu: act == Activation::Gelu,
         residual: fused.residual.map(|r| host("linear", r)).transpose()?,
     };
+    let ws = host("linear", w)?;
+    let pack = || PackedWeight::new(ws, n, k, Isa::detect());
     let mut y = cpu.alloc::<f32>(m * n);
-    let pack = || PackedWeight::new(host("linear", w).expect("checked"), n, k, Isa::detect());
-    // A tensor that owns its storage (a weight) keeps its packing for every later call.
-    let kept = w
-        .owned_host()
-        .and_then(|v| v.derived.get_or_init(|| Box::new(pack())).downcast_ref());
+    // A tensor that owns its storage (a weight) keeps its packing for every later call. The
+    // packing runs outside the cell (it is parallel, and a thread waiting inside an
+    // initialiser could pick up another call's wait on the same cell); a reshaped view of the
+    // same storage packs afresh.
+    let fits = |p: &&PackedWeight| p.n() == n && p.k() == k;
+    let kept = w.owned_host().and_then(|v| {
+        if v.derived.get().is_none() {
+            let _ = v.derived.set(Box::new(pack()));
+        }
+        v.derived.get()?.downcast_ref::<PackedWeight>().filter(fits)
+    });
     match kept {
         Some(packed) => gemm(cpu, rows, m, packed, epi, &mut y),
         None => gemm(cpu, rows, m, &pack(), epi, &mut y),
