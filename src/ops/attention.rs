@@ -12,7 +12,7 @@ use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
 use crate::ops::elementwise::exp_f32;
-use crate::ops::gemm::Isa;
+use crate::ops::isa::Isa;
 use crate::shaders;
 use rayon::prelude::*;
 

@@ -212,11 +212,10 @@ pub(crate) fn gelu_in_place(v: &mut [f32]) {
             body(v)
         }
         // SAFETY: each variant runs only where its features were detected.
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return unsafe { avx512(v) };
-        }
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            return unsafe { avx2(v) };
+        match crate::ops::isa::Isa::detect() {
+            crate::ops::isa::Isa::Avx512 => return unsafe { avx512(v) },
+            crate::ops::isa::Isa::Avx2 => return unsafe { avx2(v) },
+            crate::ops::isa::Isa::Portable => {}
         }
     }
     body(v)
@@ -261,11 +260,10 @@ pub fn gelu_backward(dy: &[f32], z: &[f32]) -> Vec<f32> {
             #[cfg(target_arch = "x86_64")]
             {
                 // SAFETY: each variant runs only where its features were detected.
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    return unsafe { avx512(o, z) };
-                }
-                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                    return unsafe { avx2(o, z) };
+                match crate::ops::isa::Isa::detect() {
+                    crate::ops::isa::Isa::Avx512 => return unsafe { avx512(o, z) },
+                    crate::ops::isa::Isa::Avx2 => return unsafe { avx2(o, z) },
+                    crate::ops::isa::Isa::Portable => {}
                 }
             }
             body(o, z)

@@ -10,55 +10,12 @@
 //! FMA differ.
 
 use super::elementwise::gelu_f32;
+pub use super::isa::Isa;
 use crate::backend::CpuDevice;
 use rayon::prelude::*;
-use std::sync::OnceLock;
 
-/// The instruction set the kernels run on, detected once.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
-    /// 12 x 32 blocks: 24 zmm accumulators.
-    Avx512,
-    /// 6 x 16 blocks: 12 ymm accumulators.
-    Avx2,
-    /// 6 x 16 blocks, plain multiply and add.
-    Portable,
-}
-
+/// The block shape of each instruction set's microkernel.
 impl Isa {
-    /// The widest this CPU runs.
-    pub fn detect() -> Self {
-        static ISA: OnceLock<Isa> = OnceLock::new();
-        *ISA.get_or_init(|| {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    return Isa::Avx512;
-                }
-                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                    return Isa::Avx2;
-                }
-            }
-            Isa::Portable
-        })
-    }
-
-    /// Whether this CPU has the features of `self`'s kernels.
-    pub fn runs_here(self) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            match self {
-                Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
-                Isa::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
-                Isa::Portable => true,
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            self == Isa::Portable
-        }
-    }
-
     /// Rows of a block.
     pub fn mr(self) -> usize {
         match self {
@@ -100,52 +57,46 @@ impl PackedWeight {
     /// # Panics
     /// If this CPU does not run `isa`'s kernels, or `w` is not `n * k` long.
     pub fn new(w: &[f32], n: usize, k: usize, isa: Isa) -> Self {
-        assert!(isa.runs_here(), "{isa:?} kernels on a CPU without them");
         assert_eq!(w.len(), n * k, "weight length");
-        let nr = isa.nr();
-        let len = n.div_ceil(nr) * k * nr;
-        let (mut data, start) = aligned_zeros(len);
-        if k > 0 {
-            let panels = &mut data[start..][..len];
-            panels
-                .par_chunks_mut(k * nr)
-                .enumerate()
-                .for_each(|(p, panel)| {
-                    for j in 0..nr.min(n - p * nr) {
-                        for (kk, &v) in w[(p * nr + j) * k..][..k].iter().enumerate() {
-                            panel[kk * nr + j] = v;
-                        }
-                    }
-                });
-        }
-        Self {
-            n,
-            k,
-            isa,
-            data,
-            start,
-        }
+        Self::with_panels(n, k, isa, |p, cols, panel| {
+            let nr = isa.nr();
+            for j in 0..cols {
+                for (kk, &v) in w[(p * nr + j) * k..][..k].iter().enumerate() {
+                    panel[kk * nr + j] = v;
+                }
+            }
+        })
     }
 
     /// The same packing of W from its transpose `wt [k, n]` (W's columns as rows): each
     /// panel row is a contiguous copy.
     pub fn from_columns(wt: &[f32], n: usize, k: usize, isa: Isa) -> Self {
-        assert!(isa.runs_here(), "{isa:?} kernels on a CPU without them");
         assert_eq!(wt.len(), n * k, "weight length");
+        Self::with_panels(n, k, isa, |p, cols, panel| {
+            let nr = isa.nr();
+            for (kk, dst) in panel.chunks_exact_mut(nr).enumerate() {
+                dst[..cols].copy_from_slice(&wt[kk * n + p * nr..][..cols]);
+            }
+        })
+    }
+
+    /// Zeroed, aligned panels, each filled in parallel by `fill(p, cols, panel)` (`cols`: the
+    /// real columns of panel p).
+    fn with_panels(
+        n: usize,
+        k: usize,
+        isa: Isa,
+        fill: impl Fn(usize, usize, &mut [f32]) + Sync,
+    ) -> Self {
+        assert!(isa.runs_here(), "{isa:?} kernels on a CPU without them");
         let nr = isa.nr();
         let len = n.div_ceil(nr) * k * nr;
         let (mut data, start) = aligned_zeros(len);
         if k > 0 {
-            let panels = &mut data[start..][..len];
-            panels
+            data[start..][..len]
                 .par_chunks_mut(k * nr)
                 .enumerate()
-                .for_each(|(p, panel)| {
-                    let cols = nr.min(n - p * nr);
-                    for (kk, dst) in panel.chunks_exact_mut(nr).enumerate() {
-                        dst[..cols].copy_from_slice(&wt[kk * n + p * nr..][..cols]);
-                    }
-                });
+                .for_each(|(p, panel)| fill(p, nr.min(n - p * nr), panel));
         }
         Self {
             n,

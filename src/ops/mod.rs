@@ -9,6 +9,7 @@ pub mod attention;
 pub mod elementwise;
 mod fill;
 pub mod gemm;
+pub mod isa;
 pub mod linear;
 pub mod norm;
 pub mod rows;
