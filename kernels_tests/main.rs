@@ -22,6 +22,7 @@ mod norm;
 mod perception;
 mod pipeline;
 mod random;
+mod recorded;
 mod rows;
 mod shaders;
 mod structure;

@@ -7,7 +7,7 @@ use unshuffle::perception::difference::{
     difference, near_occupied, occupancy, DiffParams, Grid, Rule, SEEN_THROUGH,
 };
 use unshuffle::perception::fuse::{fuse_dense, Fused};
-use unshuffle::perception::pipeline::{observe, Settings};
+use unshuffle::perception::pipeline::{observe, Scene, Settings};
 use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stage};
 use unshuffle::sim::frames::{render_stage, StageFrames};
 use unshuffle::sim::render::CameraPose;
@@ -295,7 +295,7 @@ fn a_moved_flat_object_is_found_by_colour_and_the_revealed_surface_dropped() {
         diff: v2(),
         ..Settings::default()
     };
-    let o = observe(&dev, &e, [&frames[0], &frames[1]], &s).unwrap();
+    let o = observe(&dev, &Scene::of(&e), [&frames[0], &frames[1]], &s).unwrap();
     for side in &o.sides {
         assert_eq!(side.components, 1, "{} components", side.components);
         let of_id = side.ids.iter().filter(|&&i| i == id).count();
@@ -359,7 +359,13 @@ fn openness_changes_become_actions_and_leave_no_components() {
     let dev = cpu();
     for (e, k) in openness_changes(96, 96) {
         let frames = stages(&e);
-        let o = observe(&dev, &e, [&frames[0], &frames[1]], &Settings::default()).unwrap();
+        let o = observe(
+            &dev,
+            &Scene::of(&e),
+            [&frames[0], &frames[1]],
+            &Settings::default(),
+        )
+        .unwrap();
         let what = format!(
             "{} ({}: goal {:?}, start {:?})",
             e.id, e.objects[k].category, e.objects[k].goal.openness, e.objects[k].start.openness
@@ -510,7 +516,7 @@ fn moving_one_object_changes_exactly_its_two_footprints() {
         split_chroma: 0.0,
         ..Settings::default()
     };
-    let o = observe(&dev, &e, [&frames[0], &frames[1]], &v1).unwrap();
+    let o = observe(&dev, &Scene::of(&e), [&frames[0], &frames[1]], &v1).unwrap();
     assert_eq!([o.sides[0].components, o.sides[1].components], [1, 1]);
 }
 

@@ -4,7 +4,7 @@
 mod cli;
 
 use clap::{Parser, Subcommand};
-use cli::{bench, data, eval, info, model, perceive, results, CliResult};
+use cli::{bench, data, eval, info, model, perceive, plan, results, CliResult};
 use std::process::ExitCode;
 use unshuffle::{BackendKind, Device};
 
@@ -59,6 +59,9 @@ enum Command {
     FitGmm(perceive::FitGmmArgs),
     /// Rearranges every episode with each method and prints the RoomR metrics table.
     Eval(eval::EvalArgs),
+    /// Plans from two recorded walkthroughs (depth, rgb and camera poses of each stage, and
+    /// the intrinsics): plan.json with the moves and openness actions, no simulator needed.
+    Plan(plan::PlanArgs),
     /// The main job: `eval` on the shipped test subset (data/episodes) with the shipped models.
     Run(eval::RunArgs),
     /// The table of a run split over episode ranges: `eval --skip/--limit --dump` shards merged.
@@ -96,6 +99,7 @@ fn run(cli: Cli) -> CliResult {
         Command::Perceive(a) => perceive::run_perceive(&open()?, a),
         Command::FitGmm(a) => perceive::fit_gmm(&open()?, a),
         Command::Eval(a) => eval::eval(&open()?, &a),
+        Command::Plan(a) => plan::plan(&open()?, a),
         Command::Run(a) => eval::run(&open()?, a),
         Command::Merge(a) => results::merge(a),
         Command::Bench { what } => bench::bench(&open, what),

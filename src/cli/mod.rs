@@ -7,6 +7,7 @@ pub mod eval;
 pub mod info;
 pub mod model;
 pub mod perceive;
+pub mod plan;
 pub mod results;
 
 use indicatif::{ProgressBar, ProgressStyle};

@@ -9,7 +9,7 @@ use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
 use crate::model::{sample_batch, Decoder, Transformer, Weights};
 use crate::perception::pipeline::{
-    fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
+    fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Scene, Settings,
 };
 use crate::plan::{
     execute, nearest_partners, paired, plan, predictions, Execution, Move, Opened, OpennessAction,
@@ -263,7 +263,7 @@ fn perceive_all(
                     let [w, u] = [Stage::Walkthrough, Stage::Unshuffle]
                         .map(|s| stage_frames(dir, &e, s, cfg.depth_noise));
                     let (w, u) = (w?, u?);
-                    let o = observe(dev, &e, [&w, &u], &cfg.perception)?;
+                    let o = observe(dev, &Scene::of(&e), [&w, &u], &cfg.perception)?;
                     if with_oracle {
                         let counts = [w, u].map(|f| f.pixel_counts(e.objects.len()));
                         oracles.push(oracle(&e, &counts, o.centre));

@@ -9,8 +9,10 @@ use super::openness::{recognise, SidePoints};
 use super::register::register;
 use crate::backend::Device;
 use crate::error::{Error, Result};
+use crate::sim::camera::Intrinsics;
 use crate::sim::episode::{Episode, Stage};
 use crate::sim::frames::{stage_frames, StageFrames};
+use crate::sim::room::Openable;
 use crate::tokens::OpennessAction;
 use crate::tokens::{
     features, state, BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, ANCHOR, FEATURES,
@@ -197,22 +199,44 @@ pub struct Observed {
 /// metres (the renderer's depth is exact; this leaves room for a real camera's few mm).
 pub const OPENABLE_TOLERANCE: f64 = 0.01;
 
-/// Fuses, differences and clusters one episode's two stages on `dev`, and recognises which
+/// What perception knows of a scene besides its frames: a name, the camera, and the openable
+/// parts near which an openness change may be recognised (what RoomR's `open` action asks of
+/// AI2-THOR; none for recordings that come without them, whose openness changes are then
+/// components like any other).
+#[derive(Clone, Copy, Debug)]
+pub struct Scene<'a> {
+    pub id: &'a str,
+    pub intrinsics: &'a Intrinsics,
+    pub openables: &'a [Openable],
+}
+
+impl<'a> Scene<'a> {
+    /// A simulator episode's scene.
+    pub fn of(e: &'a Episode) -> Self {
+        Self {
+            id: &e.id,
+            intrinsics: &e.intrinsics,
+            openables: &e.room.openables,
+        }
+    }
+}
+
+/// Fuses, differences and clusters one scene's two stages on `dev`, and recognises which
 /// components are openness changes (they leave the sides and become actions).
 pub fn observe(
     dev: &Device,
-    e: &Episode,
+    scene: &Scene,
     frames: [&StageFrames; 2],
     s: &Settings,
 ) -> Result<Observed> {
     let poses = if s.register {
-        register(frames, &e.intrinsics)
+        register(frames, scene.intrinsics)
     } else {
         frames.map(|f| f.poses.clone())
     };
     let fused = [
-        fuse_posed(dev, frames[0], &poses[0], &e.intrinsics)?,
-        fuse_posed(dev, frames[1], &poses[1], &e.intrinsics)?,
+        fuse_posed(dev, frames[0], &poses[0], scene.intrinsics)?,
+        fuse_posed(dev, frames[1], &poses[1], scene.intrinsics)?,
     ];
     let change = difference(dev, [&fused[0], &fused[1]], &s.diff)?;
     let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {
@@ -263,7 +287,7 @@ pub fn observe(
         components: components[side].count(),
     });
     let tolerance = OPENABLE_TOLERANCE + 3.0 * s.diff.depth_noise as f64;
-    let recognised = recognise(&e.room.openables, [&points[0], &points[1]], tolerance);
+    let recognised = recognise(scene.openables, [&points[0], &points[1]], tolerance);
     let sides = [0, 1].map(|side| {
         let (f, c) = (frames[side], &components[side]);
         // The components left once the openables' are removed, numbered anew.
@@ -292,7 +316,7 @@ pub fn observe(
         out
     });
     Ok(Observed {
-        id: e.id.clone(),
+        id: scene.id.to_string(),
         centre,
         sides,
         openness: recognised.actions,
@@ -638,7 +662,7 @@ pub fn perceive(
             let changed: Vec<usize> = e.changed().collect();
             out.seen
                 .push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
-            let o = observe(dev, &e, [&w, &u], s)?;
+            let o = observe(dev, &Scene::of(&e), [&w, &u], s)?;
             out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
             out.openable_components += o.sides.iter().map(|s| s.openable_components).sum::<usize>();
             observed.push(o);

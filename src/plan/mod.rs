@@ -6,6 +6,7 @@
 pub mod align;
 pub mod assign;
 pub mod predict;
+pub mod recorded;
 
 pub use predict::{infer, nearest_partners, paired, predictions, Plan};
 

@@ -15,7 +15,33 @@ pub struct Intrinsics {
     pub cy: f64,
 }
 
+/// The largest frame side read or rendered, pixels: a stage's 64 frames at 1024 x 1024 take
+/// 0.7 GB (depth, rgb, ids); RoomR's are 224 x 224.
+pub const MAX_RESOLUTION: u32 = 1024;
+
 impl Intrinsics {
+    /// Checks the intrinsics: 1 to `MAX_RESOLUTION` pixels a side, fx and fy finite and
+    /// positive, cx and cy finite (the message names what is wrong).
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if !(1..=MAX_RESOLUTION).contains(&self.width)
+            || !(1..=MAX_RESOLUTION).contains(&self.height)
+        {
+            return Err(format!(
+                "intrinsics: {} x {} pixels (each side 1 to {MAX_RESOLUTION})",
+                self.width, self.height
+            ));
+        }
+        if ![self.fx, self.fy].iter().all(|f| f.is_finite() && *f > 0.0)
+            || ![self.cx, self.cy].iter().all(|c| c.is_finite())
+        {
+            return Err(format!(
+                "intrinsics: fx {}, fy {} must be finite and positive, cx {}, cy {} finite",
+                self.fx, self.fy, self.cx, self.cy
+            ));
+        }
+        Ok(())
+    }
+
     /// A square-pixel camera with horizontal field of view `fov_deg`.
     pub fn with_fov(width: u32, height: u32, fov_deg: f64) -> Self {
         let f = 0.5 * width as f64 / (0.5 * fov_deg.to_radians()).tan();

@@ -25,9 +25,7 @@ pub const EPISODES_PER_LAYOUT: usize = 50;
 pub const MAX_FRAMES: usize = 64;
 /// Pixels an object needs in a stage's frames to count as seen there (`gen --stats`).
 pub const VISIBLE_PIXELS: usize = 20;
-/// The largest frame side an episode may ask for, pixels: a stage's 64 frames at 1024 x 1024
-/// take 0.7 GB (depth, rgb, ids); RoomR's are 224 x 224.
-pub const MAX_RESOLUTION: u32 = 1024;
+pub use super::camera::MAX_RESOLUTION;
 /// The largest room side (and object size), metres: RoomR's houses are under 20 m.
 pub const MAX_ROOM_SIZE: f64 = 50.0;
 
@@ -310,21 +308,7 @@ impl Episode {
     /// observation knobs in their domains.
     fn validate(&self) -> std::result::Result<(), String> {
         let room = &self.room;
-        let k = &self.intrinsics;
-        if !(1..=MAX_RESOLUTION).contains(&k.width) || !(1..=MAX_RESOLUTION).contains(&k.height) {
-            return Err(format!(
-                "intrinsics: {} x {} pixels (each side 1 to {MAX_RESOLUTION})",
-                k.width, k.height
-            ));
-        }
-        if ![k.fx, k.fy].iter().all(|f| f.is_finite() && *f > 0.0)
-            || ![k.cx, k.cy].iter().all(|c| c.is_finite())
-        {
-            return Err(format!(
-                "intrinsics: fx {}, fy {} must be finite and positive, cx {}, cy {} finite",
-                k.fx, k.fy, k.cx, k.cy
-            ));
-        }
+        self.intrinsics.validate()?;
         if !room
             .size
             .iter()

@@ -125,23 +125,39 @@ impl StageFrames {
         npy::write(&dir.join("poses.npy"), &[f, 4, 4], &poses)
     }
 
+    /// Reads a stage folder. `ids.npy` may be absent (recorded frames know no object ids):
+    /// every pixel is then id 0.
     pub fn read(dir: &Path) -> Result<Self> {
         let depth = npy::read::<f32>(&dir.join("depth.npy"), 3)?;
         let rgb = npy::read::<u8>(&dir.join("rgb.npy"), 4)?;
-        let ids = npy::read::<u32>(&dir.join("ids.npy"), 3)?;
+        let ids_file = dir.join("ids.npy");
+        let ids = ids_file
+            .exists()
+            .then(|| npy::read::<u32>(&ids_file, 3))
+            .transpose()?;
         let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
         // The frame count and resolution most of the files agree on; the file that differs
         // is the one named.
-        let f = majority(&[depth.shape[0], rgb.shape[0], ids.shape[0], poses.shape[0]]);
-        let [h, w] = majority(
-            &[&depth.shape[1..3], &rgb.shape[1..3], &ids.shape[1..3]].map(|s| [s[0], s[1]]),
-        );
-        for (name, got, want) in [
+        let mut counts = vec![depth.shape[0], rgb.shape[0], poses.shape[0]];
+        let mut sizes = vec![
+            [depth.shape[1], depth.shape[2]],
+            [rgb.shape[1], rgb.shape[2]],
+        ];
+        if let Some(ids) = &ids {
+            counts.push(ids.shape[0]);
+            sizes.push([ids.shape[1], ids.shape[2]]);
+        }
+        let f = majority(&counts);
+        let [h, w] = majority(&sizes);
+        let mut checks = vec![
             ("depth.npy", &depth.shape, vec![f, h, w]),
             ("rgb.npy", &rgb.shape, vec![f, h, w, 3]),
-            ("ids.npy", &ids.shape, vec![f, h, w]),
             ("poses.npy", &poses.shape, vec![f, 4, 4]),
-        ] {
+        ];
+        if let Some(ids) = &ids {
+            checks.push(("ids.npy", &ids.shape, vec![f, h, w]));
+        }
+        for (name, got, want) in checks {
             if *got != want {
                 return Err(Error::Format {
                     path: dir.join(name),
@@ -166,7 +182,7 @@ impl StageFrames {
             width: w,
             depth: depth.data,
             rgb: rgb.data,
-            ids: ids.data,
+            ids: ids.map_or_else(|| vec![0; f * h * w], |ids| ids.data),
             poses: poses
                 .data
                 .chunks(16)

@@ -1,0 +1,128 @@
+//! `unshuffle plan`: two recorded walkthroughs in, `plan.json` out (SPEC section 9).
+
+use super::CliResult;
+use std::path::PathBuf;
+use unshuffle::bridge::SamplerConfig;
+use unshuffle::io::{write_atomic, OutputLock};
+use unshuffle::model::Weights;
+use unshuffle::perception::pipeline::Scene;
+use unshuffle::plan::recorded::{
+    check_frames, plan_recorded, read_intrinsics, read_openables, PlanFile,
+};
+use unshuffle::plan::{Confidence, PlanParams};
+use unshuffle::sim::frames::StageFrames;
+use unshuffle::Device;
+
+#[derive(clap::Args)]
+pub struct PlanArgs {
+    /// The goal stage's folder: depth.npy [F,H,W] (z-depth, metres), rgb.npy [F,H,W,3] u8,
+    /// poses.npy [F,4,4] (camera to world, AI2-THOR's frame).
+    #[arg(long)]
+    walkthrough: PathBuf,
+    /// The shuffled stage's folder, as --walkthrough.
+    #[arg(long)]
+    unshuffle: PathBuf,
+    /// {"width", "height", "fx", "fy", "cx", "cy"} in pixels.
+    #[arg(long)]
+    intrinsics: PathBuf,
+    #[arg(long)]
+    weights: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    /// The scene's openable parts (a JSON list as episode.json's room.openables): openness
+    /// changes near them become openness actions; without it they plan as moves.
+    #[arg(long)]
+    openables: Option<PathBuf>,
+    /// Refine the camera poses of both stages against each other first (recorded poses that
+    /// are not exact).
+    #[arg(long)]
+    register: bool,
+    #[arg(long, default_value_t = SamplerConfig::default().sample_steps)]
+    sample_steps: usize,
+    #[arg(long, default_value_t = SamplerConfig::default().chains)]
+    chains: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = PlanParams::default().move_threshold)]
+    move_threshold: f64,
+    #[arg(long, default_value_t = PlanParams::default().min_confidence)]
+    min_confidence: f64,
+    #[arg(long, value_enum, default_value_t = PlanParams::default().confidence)]
+    confidence: Confidence,
+    /// Print plan.json on stdout too.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
+    let _lock = OutputLock::beside(&a.out)?;
+    let intrinsics = read_intrinsics(&a.intrinsics)?;
+    let openables = a
+        .openables
+        .as_deref()
+        .map(read_openables)
+        .transpose()?
+        .unwrap_or_else(|| {
+            eprintln!(
+                "warning: no --openables: an opened or closed drawer or door plans as a move"
+            );
+            Vec::new()
+        });
+    let frames = [
+        StageFrames::read(&a.walkthrough)?,
+        StageFrames::read(&a.unshuffle)?,
+    ];
+    check_frames(
+        [&frames[0], &frames[1]],
+        &intrinsics,
+        [&a.walkthrough, &a.unshuffle],
+    )?;
+    let weights = Weights::load(&a.weights)?;
+    let id = a
+        .unshuffle
+        .parent()
+        .and_then(|p| p.file_name())
+        .map_or("recording".into(), |n| n.to_string_lossy().to_string());
+    let scene = Scene {
+        id: &id,
+        intrinsics: &intrinsics,
+        openables: &openables,
+    };
+    let sampler = SamplerConfig {
+        sample_steps: a.sample_steps,
+        chains: a.chains,
+        seed: a.seed,
+        ..SamplerConfig::default()
+    };
+    let params = PlanParams {
+        move_threshold: a.move_threshold,
+        min_confidence: a.min_confidence,
+        confidence: a.confidence,
+        ..PlanParams::default()
+    };
+    let t0 = std::time::Instant::now();
+    let p = plan_recorded(
+        dev,
+        &weights,
+        &scene,
+        [&frames[0], &frames[1]],
+        a.register,
+        sampler,
+        &params,
+    )?;
+    let file = PlanFile::of(&p);
+    let text = file.to_json();
+    write_atomic(&a.out, text.as_bytes())?;
+    if a.json {
+        println!("{text}");
+    }
+    eprintln!(
+        "{} moves and {} openness actions on {} in {:.1} s; wrote {}",
+        file.moves.len(),
+        file.openness.len(),
+        dev.describe(),
+        t0.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(())
+}
