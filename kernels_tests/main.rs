@@ -25,5 +25,6 @@ mod random;
 mod recorded;
 mod rows;
 mod shaders;
+mod shard;
 mod structure;
 mod train;

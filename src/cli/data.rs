@@ -3,7 +3,7 @@
 
 use super::{progress, CliResult};
 use std::path::{Path, PathBuf};
-use unshuffle::io::{write_dir_atomic, OutputLock};
+use unshuffle::io::{write_dir_atomic, OutputLock, Shard};
 use unshuffle::sim::episode::{
     Episode, Intrinsics, Observation, PoseNoise, Split, Stage, EPISODES_PER_LAYOUT,
 };
@@ -26,6 +26,10 @@ pub struct GenArgs {
     /// At most this many episodes (layouts in turn, then episodes within each layout).
     #[arg(long)]
     episodes: Option<usize>,
+    /// Generate shard I of N (0-based): the I-th of N contiguous ranges of the episodes'
+    /// indices, into its own --out (the same episodes as the whole run's).
+    #[arg(long)]
+    shard: Option<Shard>,
     /// Also render and write every episode's frames (walkthrough/ and unshuffle/ with
     /// depth, rgb, ids and poses .npy): about 70 MB an episode at 224x224.
     #[arg(long)]
@@ -72,15 +76,19 @@ pub fn gen(a: GenArgs) -> CliResult {
     let split = a.split;
     let total = split.layouts() * EPISODES_PER_LAYOUT;
     let n = a.episodes.unwrap_or(total).min(total);
-    let bar = progress(n as u64, "episodes");
+    let indices = a.shard.map_or(0..n, |s| s.range(n));
+    if indices.is_empty() {
+        return Err(format!("--shard {}: no episodes in this shard", a.shard.unwrap()).into());
+    }
+    let bar = progress(indices.len() as u64, "episodes");
     let intrinsics = Intrinsics::with_fov(224, 224, 90.0);
     let t0 = std::time::Instant::now();
     let mut visible = Vec::new();
-    let mut made = Vec::with_capacity(n);
+    let mut made = Vec::with_capacity(indices.len());
     let an_episode = |p: &Path| p.join("episode.json").is_file();
     write_dir_atomic(&a.out, an_episode, |out| {
         // Layouts in turn first, so a small --episodes still covers many rooms.
-        for i in 0..n {
+        for i in indices.clone() {
             let (layout, index) = (i % split.layouts(), i / split.layouts());
             let mut e = Episode::generate_with(split, layout, index, a.houses, a.twins, intrinsics);
             e.observation = observation;
@@ -109,8 +117,9 @@ pub fn gen(a: GenArgs) -> CliResult {
     bar.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     eprintln!(
-        "{n} episodes in {secs:.2} s ({:.0} episodes/s); wrote {}",
-        n as f64 / secs,
+        "{} episodes in {secs:.2} s ({:.0} episodes/s); wrote {}",
+        made.len(),
+        made.len() as f64 / secs,
         a.out.display()
     );
     if a.stats {

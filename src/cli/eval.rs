@@ -9,6 +9,7 @@ use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::baselines::GeometryCost;
 use unshuffle::eval::condition::Condition;
 use unshuffle::eval::run::{evaluate, EvalConfig, Method};
+use unshuffle::io::Shard;
 use unshuffle::model::Weights;
 use unshuffle::plan::{Confidence, Placement, PlanParams};
 use unshuffle::sim::episode::Episode;
@@ -43,6 +44,10 @@ pub struct EvalArgs {
     /// long for one go, each with its own --dump, made one table by `unshuffle merge`.
     #[arg(long, default_value_t = 0)]
     skip: usize,
+    /// Evaluate shard I of N (0-based): the I-th of N contiguous ranges of the episodes, with
+    /// its own --dump (instead of --skip and --limit); `unshuffle merge` makes one table.
+    #[arg(long, conflicts_with_all = ["skip", "limit"])]
+    shard: Option<Shard>,
     #[command(flatten)]
     perception: PerceptionArgs,
     /// Moves shorter than this are not made, metres (repeatable: a sweep, one row each).
@@ -121,6 +126,7 @@ pub fn run(dev: &Device, a: RunArgs) -> CliResult {
         seed: 0,
         limit: None,
         skip: 0,
+        shard: None,
         perception: PerceptionArgs::defaults(),
         move_threshold: vec![plan.move_threshold],
         min_confidence: vec![plan.min_confidence],
@@ -188,6 +194,22 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
         return Err("--limit 0: nothing to evaluate".into());
     }
     let all = Episode::list(&a.episodes)?;
+    let (skip, limit) = match a.shard {
+        Some(s) => {
+            let r = s.range(all.len());
+            if r.is_empty() {
+                return Err(format!("--shard {s}: no episodes in this shard").into());
+            }
+            (r.start, Some(r.len()))
+        }
+        None => (a.skip, a.limit),
+    };
+    let a = &EvalArgs {
+        skip,
+        limit,
+        shard: None,
+        ..a.clone()
+    };
     if a.skip >= all.len() {
         return Err(format!(
             "--skip {}: {} has {} episodes",

@@ -3,7 +3,7 @@
 
 use super::{progress, CliResult};
 use std::path::{Path, PathBuf};
-use unshuffle::io::{check_replaceable, npy, one_of, write_dir_atomic, OutputLock};
+use unshuffle::io::{check_replaceable, npy, one_of, write_dir_atomic, OutputLock, Shard};
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
 use unshuffle::perception::pipeline::{perceive, tokens, Record, Settings};
@@ -92,6 +92,10 @@ pub struct PerceiveArgs {
     /// At most this many episodes (in name order).
     #[arg(long)]
     limit: Option<usize>,
+    /// Perceive shard I of N (0-based): the I-th of N contiguous ranges of the episodes
+    /// (after --limit); `unshuffle merge` makes the shards' sets the whole run's.
+    #[arg(long)]
+    shard: Option<Shard>,
     #[arg(long)]
     out: PathBuf,
     #[command(flatten)]
@@ -113,6 +117,12 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
     check_replaceable(&a.out, one_of(&TokenDataset::FILES))?;
     let mut dirs = Episode::list(&a.episodes)?;
     dirs.truncate(a.limit.unwrap_or(usize::MAX));
+    if let Some(shard) = a.shard {
+        dirs = dirs[shard.range(dirs.len())].to_vec();
+        if dirs.is_empty() {
+            return Err(format!("--shard {shard}: no episodes in this shard").into());
+        }
+    }
     let bar = progress(dirs.len() as u64, "episodes");
     let t0 = std::time::Instant::now();
     let settings = a.perception.settings();

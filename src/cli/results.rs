@@ -9,6 +9,7 @@ use unshuffle::bench::table;
 use unshuffle::eval::condition::Condition;
 use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, Summary};
 use unshuffle::eval::run::MethodResult;
+use unshuffle::tokens::TokenDataset;
 use unshuffle::Error;
 
 /// One row of a table: a method's metrics per episode (in episode order) and its speed.
@@ -289,17 +290,57 @@ pub fn merge_dumps(dumps: &[PathBuf]) -> unshuffle::Result<Vec<Row>> {
     Ok(out)
 }
 
+/// Token sets of shards as one, in the order of their first episodes' ids (the order of
+/// `perceive`'s episodes, which are listed by name).
+pub fn merge_token_sets(dirs: &[PathBuf]) -> unshuffle::Result<TokenDataset> {
+    let mut parts = dirs
+        .iter()
+        .map(|d| Ok((d.clone(), TokenDataset::read(d)?)))
+        .collect::<unshuffle::Result<Vec<_>>>()?;
+    let first = |p: &TokenDataset| {
+        p.batch
+            .meta
+            .as_ref()
+            .and_then(|m| m.episodes.first().map(|e| e.id.clone()))
+    };
+    parts.sort_by_key(|(_, p)| first(p));
+    unshuffle::tokens::merge::concat(&parts)
+}
+
 #[derive(clap::Args)]
 pub struct MergeArgs {
-    /// The dumps of the shards (`eval --dump`), in any order.
+    /// The shards' outputs, in any order: eval dumps (`eval --dump`), or token sets
+    /// (`perceive --shard I/N`).
     #[arg(required = true)]
     dumps: Vec<PathBuf>,
+    /// Token sets: the merged set's directory.
+    #[arg(long)]
+    out: Option<PathBuf>,
     #[arg(long)]
     json: bool,
 }
 
-/// `unshuffle merge`: the table of the shards' episodes together.
+/// `unshuffle merge`: token sets into one set, or the table of the dumps' episodes together.
 pub fn merge(a: MergeArgs) -> CliResult {
+    if a.dumps[0].join("meta.json").is_file() {
+        let Some(out) = &a.out else {
+            return Err("merging token sets needs --out DIR".into());
+        };
+        let _lock = unshuffle::io::OutputLock::beside(out)?;
+        unshuffle::io::check_replaceable(out, unshuffle::io::one_of(&TokenDataset::FILES))?;
+        let set = merge_token_sets(&a.dumps)?;
+        set.write(out)?;
+        eprintln!(
+            "{} episodes from {} token sets; wrote {}",
+            set.batch.episodes,
+            a.dumps.len(),
+            out.display()
+        );
+        return Ok(());
+    }
+    if a.out.is_some() {
+        return Err("--out is for token sets; dumps merge into a table".into());
+    }
     let rows = merge_dumps(&a.dumps)?;
     if a.json {
         let out: Vec<_> = rows

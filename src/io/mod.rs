@@ -3,8 +3,10 @@
 
 pub mod lock;
 pub mod npy;
+pub mod shard;
 
 pub use lock::OutputLock;
+pub use shard::Shard;
 
 use crate::error::{Error, Result};
 use std::io::Write;

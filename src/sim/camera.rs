@@ -42,6 +42,21 @@ impl Intrinsics {
         Ok(())
     }
 
+    /// AI2-THOR's camera: `field_of_view` is its `fieldOfView` (Unity's vertical field of view,
+    /// degrees; the horizontal one follows from the aspect ratio), square pixels, the principal
+    /// point at the frame's centre.
+    pub fn from_thor(width: u32, height: u32, field_of_view: f64) -> Self {
+        let f = 0.5 * height as f64 / (0.5 * field_of_view.to_radians()).tan();
+        Self {
+            width,
+            height,
+            fx: f,
+            fy: f,
+            cx: 0.5 * width as f64,
+            cy: 0.5 * height as f64,
+        }
+    }
+
     /// A square-pixel camera with horizontal field of view `fov_deg`.
     pub fn with_fov(width: u32, height: u32, fov_deg: f64) -> Self {
         let f = 0.5 * width as f64 / (0.5 * fov_deg.to_radians()).tan();
@@ -65,6 +80,19 @@ pub struct CameraPose {
 }
 
 impl CameraPose {
+    /// AI2-THOR's camera pose: `camera_position` is the event's `metadata["cameraPosition"]`
+    /// (the agent's position raised to its eye), `rotation_y` the agent's
+    /// `rotation["y"]` (degrees, clockwise seen from above, 0 looking along +z) and `horizon`
+    /// its `cameraHorizon` (degrees, positive looks down). AI2-THOR's world frame is SPEC's, so
+    /// nothing is flipped.
+    pub fn from_thor(camera_position: [f64; 3], rotation_y: f64, horizon: f64) -> Self {
+        Self {
+            position: camera_position,
+            yaw: rotation_y,
+            horizon,
+        }
+    }
+
     /// Camera-to-world rotation applied to a camera-frame direction.
     pub fn to_world(&self, v: [f64; 3]) -> [f64; 3] {
         let (sp, cp) = self.horizon.to_radians().sin_cos();
@@ -88,5 +116,52 @@ impl CameraPose {
             [x[2] as f32, y[2] as f32, z[2] as f32, p[2] as f32],
             [0.0, 0.0, 0.0, 1.0],
         ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: &[f32], b: &[f32]) -> bool {
+        a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6)
+    }
+
+    /// Hand-worked AI2-THOR cases: RoomR's 224 x 224 frames at fieldOfView 90 have f = 112; a
+    /// 300 x 200 frame at 60 degrees has f = 100 / tan 30 = 173.205 (81.8 degrees across).
+    #[test]
+    fn thor_field_of_view_is_vertical() {
+        let k = Intrinsics::from_thor(224, 224, 90.0);
+        assert!((k.fx - 112.0).abs() < 1e-9 && (k.fy - 112.0).abs() < 1e-9);
+        assert_eq!((k.cx, k.cy), (112.0, 112.0));
+        let k = Intrinsics::from_thor(300, 200, 60.0);
+        assert!((k.fy - 173.205_080_756_887_7).abs() < 1e-9 && k.fx == k.fy);
+        assert_eq!((k.cx, k.cy), (150.0, 100.0));
+        let across = 2.0 * (150.0 / k.fx).atan().to_degrees();
+        assert!((across - 81.787).abs() < 1e-3, "{across}");
+    }
+
+    /// Rotation 0, horizon 0 is the identity; rotation 90 looks along +x with its right along
+    /// -z (clockwise from above in the left-handed frame); horizon 30 tilts the view axis down
+    /// to (0, -1/2, sqrt 3 / 2) and the up axis forward.
+    #[test]
+    fn thor_poses_follow_unity_conventions() {
+        let col = |m: &[[f32; 4]; 4], c: usize| [m[0][c], m[1][c], m[2][c]];
+        let m = CameraPose::from_thor([1.0, 1.5, -2.0], 0.0, 0.0).matrix();
+        for c in 0..3 {
+            let mut e = [0.0; 3];
+            e[c] = 1.0;
+            assert!(close(&col(&m, c), &e), "{m:?}");
+        }
+        assert_eq!(col(&m, 3), [1.0, 1.5, -2.0]);
+        let m = CameraPose::from_thor([0.0; 3], 90.0, 0.0).matrix();
+        assert!(close(&col(&m, 2), &[1.0, 0.0, 0.0]), "{m:?}");
+        assert!(close(&col(&m, 0), &[0.0, 0.0, -1.0]), "{m:?}");
+        let h = 0.5 * 3f32.sqrt();
+        let m = CameraPose::from_thor([0.0; 3], 0.0, 30.0).matrix();
+        assert!(close(&col(&m, 2), &[0.0, -0.5, h]), "{m:?}");
+        assert!(close(&col(&m, 1), &[0.0, h, 0.5]), "{m:?}");
+        let m = CameraPose::from_thor([0.0; 3], 90.0, 30.0).matrix();
+        assert!(close(&col(&m, 2), &[h, -0.5, 0.0]), "{m:?}");
     }
 }

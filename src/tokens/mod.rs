@@ -8,6 +8,7 @@
 
 pub mod assemble;
 pub mod batch;
+pub mod merge;
 pub mod state;
 
 pub use assemble::{anchors, assemble};
