@@ -6,9 +6,9 @@ use std::path::{Path, PathBuf};
 use unshuffle::io::{check_replaceable, npy, one_of, write_dir_atomic, OutputLock, Shard};
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
-use unshuffle::perception::pipeline::{perceive, tokens, Record, Settings};
+use unshuffle::perception::pipeline::{Record, Settings};
 use unshuffle::perception::quality::Quality;
-use unshuffle::sim::episode::Episode;
+use unshuffle::perception::set::{perceive_set, select_episodes};
 use unshuffle::tokens::TokenDataset;
 use unshuffle::{Device, Error};
 
@@ -115,35 +115,17 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
     // work, when it holds other files).
     let _lock = OutputLock::beside(&a.out)?;
     check_replaceable(&a.out, one_of(&TokenDataset::FILES))?;
-    let mut dirs = Episode::list(&a.episodes)?;
-    dirs.truncate(a.limit.unwrap_or(usize::MAX));
-    if let Some(shard) = a.shard {
-        dirs = dirs[shard.range(dirs.len())].to_vec();
-        if dirs.is_empty() {
-            return Err(format!("--shard {shard}: no episodes in this shard").into());
-        }
-    }
+    let dirs = select_episodes(&a.episodes, a.limit, a.shard)?;
     let bar = progress(dirs.len() as u64, "episodes");
     let t0 = std::time::Instant::now();
-    let settings = a.perception.settings();
-    let depth_noise = a.perception.depth_noise;
-    let p = perceive(dev, &dirs, &settings, depth_noise, a.batch, &mut || {
-        bar.inc(1)
-    })?;
+    let record = Record {
+        settings: a.perception.settings(),
+        depth_noise: a.perception.depth_noise,
+    };
+    let (set, q) = perceive_set(dev, &dirs, &record, a.batch, &mut || bar.inc(1))?;
     bar.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
-    let mut set = tokens(&p.perceived);
-    if let Some(meta) = set.batch.meta.as_mut() {
-        meta.perception = Some(
-            Record {
-                settings,
-                depth_noise,
-            }
-            .to_json(),
-        );
-    }
     set.write(&a.out)?;
-    let q = p.quality();
     if a.json {
         println!("{}", serde_json::to_string_pretty(&q)?);
     } else {

@@ -75,7 +75,10 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
     check_frames(
         [&frames[0], &frames[1]],
         &intrinsics,
-        [&a.walkthrough, &a.unshuffle],
+        [
+            &a.walkthrough.join("depth.npy"),
+            &a.unshuffle.join("depth.npy"),
+        ],
     )?;
     let weights = Weights::load(&a.weights)?;
     let id = a

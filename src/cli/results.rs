@@ -290,23 +290,6 @@ pub fn merge_dumps(dumps: &[PathBuf]) -> unshuffle::Result<Vec<Row>> {
     Ok(out)
 }
 
-/// Token sets of shards as one, in the order of their first episodes' ids (the order of
-/// `perceive`'s episodes, which are listed by name).
-pub fn merge_token_sets(dirs: &[PathBuf]) -> unshuffle::Result<TokenDataset> {
-    let mut parts = dirs
-        .iter()
-        .map(|d| Ok((d.clone(), TokenDataset::read(d)?)))
-        .collect::<unshuffle::Result<Vec<_>>>()?;
-    let first = |p: &TokenDataset| {
-        p.batch
-            .meta
-            .as_ref()
-            .and_then(|m| m.episodes.first().map(|e| e.id.clone()))
-    };
-    parts.sort_by_key(|(_, p)| first(p));
-    unshuffle::tokens::merge::concat(&parts)
-}
-
 #[derive(clap::Args)]
 pub struct MergeArgs {
     /// The shards' outputs, in any order: eval dumps (`eval --dump`), or token sets
@@ -328,7 +311,7 @@ pub fn merge(a: MergeArgs) -> CliResult {
         };
         let _lock = unshuffle::io::OutputLock::beside(out)?;
         unshuffle::io::check_replaceable(out, unshuffle::io::one_of(&TokenDataset::FILES))?;
-        let set = merge_token_sets(&a.dumps)?;
+        let set = unshuffle::tokens::merge::merge_dirs(&a.dumps)?;
         set.write(out)?;
         eprintln!(
             "{} episodes from {} token sets; wrote {}",

@@ -12,3 +12,4 @@ pub mod openness;
 pub mod pipeline;
 pub mod quality;
 pub mod register;
+pub mod set;

@@ -93,13 +93,13 @@ pub fn read_openables(path: &Path) -> Result<Vec<Openable>> {
     })
 }
 
-/// Checks two recorded stages against each other and the intrinsics: at least one frame
-/// each, every frame of the intrinsics' size. `names` name the stages' folders in errors.
+/// Checks two recorded stages against the intrinsics: at least one frame each, every frame
+/// of the intrinsics' size. `names` name the stages' depth arrays in errors.
 pub fn check_frames(frames: [&StageFrames; 2], k: &Intrinsics, names: [&Path; 2]) -> Result<()> {
     k.validate().map_err(Error::InvalidConfig)?;
     for (f, name) in frames.iter().zip(names) {
         let bad = |msg: String| Error::Format {
-            path: name.join("depth.npy"),
+            path: name.to_path_buf(),
             msg,
         };
         if f.frames == 0 {

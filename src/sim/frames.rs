@@ -136,8 +136,35 @@ impl StageFrames {
             .then(|| npy::read::<u32>(&ids_file, 3))
             .transpose()?;
         let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
-        // The frame count and resolution most of the files agree on; the file that differs
-        // is the one named.
+        Self::from_arrays(&|name| dir.join(name), depth, rgb, ids, poses)
+    }
+
+    /// A stage from its arrays (as the files hold them), checked: ranks, the frame count and
+    /// resolution they agree on (the one that differs is named), rigid camera poses.
+    /// `name("depth.npy")` names an array in errors.
+    pub fn from_arrays(
+        name: &dyn Fn(&str) -> std::path::PathBuf,
+        depth: npy::Array<f32>,
+        rgb: npy::Array<u8>,
+        ids: Option<npy::Array<u32>>,
+        poses: npy::Array<f32>,
+    ) -> Result<Self> {
+        let ranks = [
+            ("depth.npy", &depth.shape, 3, "[F, H, W]"),
+            ("rgb.npy", &rgb.shape, 4, "[F, H, W, 3]"),
+            ("poses.npy", &poses.shape, 3, "[F, 4, 4]"),
+        ];
+        let id_rank = ids.as_ref().map(|i| ("ids.npy", &i.shape, 3, "[F, H, W]"));
+        for (file, shape, rank, want) in ranks.into_iter().chain(id_rank) {
+            if shape.len() != rank {
+                return Err(Error::Format {
+                    path: name(file),
+                    msg: format!("shape {shape:?}, expected {want}"),
+                });
+            }
+        }
+        // The frame count and resolution most of the arrays agree on; the one that differs
+        // is named.
         let mut counts = vec![depth.shape[0], rgb.shape[0], poses.shape[0]];
         let mut sizes = vec![
             [depth.shape[1], depth.shape[2]],
@@ -157,10 +184,10 @@ impl StageFrames {
         if let Some(ids) = &ids {
             checks.push(("ids.npy", &ids.shape, vec![f, h, w]));
         }
-        for (name, got, want) in checks {
+        for (file, got, want) in checks {
             if *got != want {
                 return Err(Error::Format {
-                    path: dir.join(name),
+                    path: name(file),
                     msg: format!(
                         "shape {got:?}, expected {want:?} (the frames and resolution of the \
                          stage's other files)"
@@ -171,7 +198,7 @@ impl StageFrames {
         for (i, m) in poses.data.chunks(16).enumerate() {
             if let Err(why) = rigid(m) {
                 return Err(Error::Format {
-                    path: dir.join("poses.npy"),
+                    path: name("poses.npy"),
                     msg: format!("frame {i}: {why}"),
                 });
             }
@@ -210,6 +237,9 @@ const RIGID_TOLERANCE: f32 = 1e-4;
 /// Whether a row-major 4x4 camera-to-world matrix is a rigid motion: R^T R = I within
 /// `RIGID_TOLERANCE`, det R = +1, last row (0, 0, 0, 1), finite translation.
 fn rigid(m: &[f32]) -> std::result::Result<(), String> {
+    if let Some(v) = m.iter().find(|v| !v.is_finite()) {
+        return Err(format!("element {v} is not finite"));
+    }
     let r = |i: usize, j: usize| m[i * 4 + j];
     for i in 0..3 {
         for j in 0..3 {

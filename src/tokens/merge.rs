@@ -7,6 +7,23 @@ use super::TOKEN;
 use crate::error::{Error, Result};
 use std::path::PathBuf;
 
+/// The token sets in `dirs` (shards of one `perceive`, in any order) as one, in the order of
+/// their first episodes' ids (the order of `perceive`'s episodes, listed by name).
+pub fn merge_dirs(dirs: &[PathBuf]) -> Result<TokenDataset> {
+    let mut parts = dirs
+        .iter()
+        .map(|d| Ok((d.clone(), TokenDataset::read(d)?)))
+        .collect::<Result<Vec<_>>>()?;
+    let first = |p: &TokenDataset| {
+        p.batch
+            .meta
+            .as_ref()
+            .and_then(|m| m.episodes.first().map(|e| e.id.clone()))
+    };
+    parts.sort_by_key(|(_, p)| first(p));
+    concat(&parts)
+}
+
 /// `parts` (each with the directory it was read from, for errors) as one set, in order. Their
 /// meta must agree (version, position scale, perception settings) and no episode id may
 /// appear twice.
