@@ -59,6 +59,11 @@ fn frame_files() {
     fuzz_all(&["frames poses.npy", "frames depth.npy"]);
 }
 
+#[test]
+fn recording_files() {
+    fuzz_all(&["intrinsics.json", "openables.json"]);
+}
+
 /// Every reader is fuzzed by one of the tests above.
 #[test]
 fn every_target_is_in_a_test() {

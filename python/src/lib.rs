@@ -33,8 +33,15 @@ fn err(e: impl std::fmt::Display) -> PyErr {
     UnshuffleError::new_err(e.to_string())
 }
 
-fn device(backend: &str) -> unshuffle::Result<Device> {
-    Device::open(backend.parse::<BackendKind>()?, None)
+/// The device `backend` names; `None`: `$UNSHUFFLE_BACKEND`, else `auto` (as the command line).
+fn device(backend: Option<&str>) -> unshuffle::Result<Device> {
+    let kind = match backend {
+        Some(b) => b.parse::<BackendKind>()?,
+        None => std::env::var("UNSHUFFLE_BACKEND")
+            .ok()
+            .map_or(Ok(BackendKind::Auto), |b| b.parse())?,
+    };
+    Device::open(kind, None)
 }
 
 /// A path argument (str or os.PathLike), or `None` when `obj` is neither.
@@ -130,7 +137,7 @@ fn shard_of(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<Shard>> {
 #[pyfunction]
 #[pyo3(signature = (walkthrough, unshuffle, intrinsics, weights, *, openables=None,
     register=false, sample_steps=200, chains=16, seed=0, move_threshold=None,
-    min_confidence=None, confidence="probability", backend="auto"))]
+    min_confidence=None, confidence="probability", backend=None))]
 #[allow(clippy::too_many_arguments)]
 fn plan<'py>(
     py: Python<'py>,
@@ -146,7 +153,7 @@ fn plan<'py>(
     move_threshold: Option<f64>,
     min_confidence: Option<f64>,
     confidence: &str,
-    backend: &str,
+    backend: Option<&str>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let (w, w_name) = stage(walkthrough, "walkthrough")?;
     let (u, u_name) = stage(unshuffle, "unshuffle")?;
@@ -203,7 +210,7 @@ fn plan<'py>(
 /// `limit`, then shard `shard`, "I/N" or (I, N)) with the default settings and writes the
 /// token data set to `out`, whole. Returns the perception's quality summary as a dict.
 #[pyfunction]
-#[pyo3(signature = (episodes, out, *, limit=None, shard=None, batch=64, backend="auto"))]
+#[pyo3(signature = (episodes, out, *, limit=None, shard=None, batch=64, backend=None))]
 fn perceive<'py>(
     py: Python<'py>,
     episodes: PathBuf,
@@ -211,7 +218,7 @@ fn perceive<'py>(
     limit: Option<usize>,
     shard: Option<&Bound<'py, PyAny>>,
     batch: usize,
-    backend: &str,
+    backend: Option<&str>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let shard = shard_of(shard)?;
     let text = py
@@ -248,7 +255,7 @@ fn merge(py: Python<'_>, token_sets: Vec<PathBuf>, out: PathBuf) -> PyResult<()>
 /// `x0_mean` [B,Nq,10], `spread` [B,Nq] (metres) and, with the pointer decoder, `assign`
 /// [B,Nq,Nc+1].
 #[pyfunction]
-#[pyo3(signature = (weights, batch, *, sample_steps=200, chains=16, seed=0, eta=1.0, backend="auto"))]
+#[pyo3(signature = (weights, batch, *, sample_steps=200, chains=16, seed=0, eta=1.0, backend=None))]
 fn sample<'py>(
     py: Python<'py>,
     weights: PathBuf,
@@ -257,7 +264,7 @@ fn sample<'py>(
     chains: usize,
     seed: u64,
     eta: f64,
-    backend: &str,
+    backend: Option<&str>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let config = SamplerConfig {
         sample_steps,

@@ -90,6 +90,23 @@ def test_plan_on_arrays_equals_the_cli_plan(recording, tmp_path):
     assert again == expected
 
 
+def test_the_plan_example_plans_a_recording(recording, tmp_path):
+    example = Path(__file__).resolve().parents[1] / "examples" / "plan_recording.py"
+    out = subprocess.run(
+        [sys.executable, str(example), str(recording), WEIGHTS, *FAST],
+        capture_output=True, text=True, env={**os.environ, "UNSHUFFLE_BACKEND": "cpu"},
+    )
+    assert out.returncode == 0, out.stderr
+    plan = json.loads(out.stdout)
+    expected = tmp_path / "plan.json"
+    cli(
+        "plan", "--walkthrough", recording / "walkthrough", "--unshuffle", recording / "unshuffle",
+        "--intrinsics", recording / "intrinsics.json", "--openables", recording / "openables.json",
+        "--weights", WEIGHTS, "--out", expected, *FAST,
+    )
+    assert plan == json.loads(expected.read_text())
+
+
 def test_bad_observations_raise_the_engines_errors(recording):
     w = stage_arrays(recording / "walkthrough")
     u = stage_arrays(recording / "unshuffle")

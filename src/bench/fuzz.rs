@@ -7,6 +7,7 @@
 use crate::error::{Error, Result};
 use crate::io::npy;
 use crate::model::{ModelConfig, Weights};
+use crate::plan::recorded::{read_intrinsics, read_openables};
 use crate::sim::episode::{Episode, Intrinsics, Stage};
 use crate::sim::frames::{render_stage, StageFrames};
 use crate::tokens::TokenDataset;
@@ -89,6 +90,40 @@ pub const TARGETS: &[Target] = &[
     tokens("tokens points.npy", "points.npy"),
     frames("frames poses.npy", "poses.npy"),
     frames("frames depth.npy", "depth.npy"),
+    Target {
+        name: "intrinsics.json",
+        file: "intrinsics.json",
+        setup: |dir, data| {
+            let e = Episode::read(&first_episode(data)?)?;
+            let text = serde_json::to_string(&e.intrinsics).expect("intrinsics serialise");
+            crate::io::write_atomic(&dir.join("intrinsics.json"), text.as_bytes())
+        },
+        read: |dir| read_intrinsics(&dir.join("intrinsics.json")).is_ok(),
+    },
+    Target {
+        name: "openables.json",
+        file: "openables.json",
+        setup: |dir, data| {
+            let e = Episode::read(&first_episode(data)?)?;
+            let text = serde_json::to_string(&e.room.openables).expect("openables serialise");
+            crate::io::write_atomic(&dir.join("openables.json"), text.as_bytes())
+        },
+        // What reads must be usable: recognition measures points against the parts.
+        read: |dir| match read_openables(&dir.join("openables.json")) {
+            Ok(ops) => {
+                for op in &ops {
+                    for o in [0.0, 0.5, 1.0] {
+                        let _ = op.outline_at(o);
+                        for b in op.parts_at(o) {
+                            let _ = b.distance([0.0, 1.0, 0.0]);
+                        }
+                    }
+                }
+                true
+            }
+            Err(_) => false,
+        },
+    },
 ];
 
 const fn tokens(name: &'static str, file: &'static str) -> Target {
