@@ -147,52 +147,68 @@ fn plan_on_recorded_frames_makes_the_moves_of_eval_dump() {
 const RADIUS: f64 = 0.3;
 
 /// On six shipped test episodes, at least 70% of the moved objects get a move from within
-/// 0.3 m of where they are to within 0.3 m of their goal, from the frames alone (and the
-/// openables, as RoomR's `open` action knows them), with the sampler's defaults.
+/// 0.3 m of where they are to within 0.3 m of their goal, from the frames alone, with the
+/// openables (as RoomR's `open` action knows them) and without, with the sampler's defaults.
 #[test]
 fn plans_from_recordings_take_most_moved_objects_home() {
     let dev = cpu();
     let weights = Weights::load(&data().join("pointer.safetensors")).unwrap();
     let dist =
         |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt();
-    let (mut home, mut moved) = (0, 0);
-    for d in &Episode::list(&data().join("episodes")).unwrap()[..6] {
-        let e = Episode::read(d).unwrap();
-        let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| {
-            let mut f = render_stage(&e, s, 0.0);
-            f.ids.fill(0);
-            f
-        });
-        let scene = Scene {
-            id: "recording",
-            intrinsics: &e.intrinsics,
-            openables: &e.room.openables,
-        };
-        let plan = plan_recorded(
-            &dev,
-            &weights,
-            &scene,
-            [&frames[0], &frames[1]],
-            false,
-            SamplerConfig::default(),
-            &PlanParams::default(),
-        )
-        .unwrap();
-        let file = PlanFile::of(&plan);
-        for &k in &e.moved {
-            let (now, goal) = (e.objects[k].start.center, e.objects[k].goal.center);
-            moved += 1;
-            home += file
-                .moves
-                .iter()
-                .any(|m| dist(&m.from, &now) <= RADIUS && dist(&m.to, &goal) <= RADIUS)
-                as usize;
+    let episodes: Vec<Episode> = Episode::list(&data().join("episodes")).unwrap()[..6]
+        .iter()
+        .map(|d| Episode::read(d).unwrap())
+        .collect();
+    for with_openables in [true, false] {
+        let (mut home, mut moved) = (0, 0);
+        for e in &episodes {
+            let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| {
+                let mut f = render_stage(e, s, 0.0);
+                f.ids.fill(0);
+                f
+            });
+            let scene = Scene {
+                id: "recording",
+                intrinsics: &e.intrinsics,
+                openables: if with_openables {
+                    &e.room.openables
+                } else {
+                    &[]
+                },
+            };
+            let plan = plan_recorded(
+                &dev,
+                &weights,
+                &scene,
+                [&frames[0], &frames[1]],
+                false,
+                SamplerConfig::default(),
+                &PlanParams::default(),
+            )
+            .unwrap();
+            let file = PlanFile::of(&plan);
+            assert_eq!(
+                file.openness.is_empty(),
+                !with_openables || e.opened.is_empty()
+            );
+            for &k in &e.moved {
+                let (now, goal) = (e.objects[k].start.center, e.objects[k].goal.center);
+                moved += 1;
+                home += file
+                    .moves
+                    .iter()
+                    .any(|m| dist(&m.from, &now) <= RADIUS && dist(&m.to, &goal) <= RADIUS)
+                    as usize;
+            }
         }
+        let share = home as f64 / moved as f64;
+        eprintln!(
+            "openables {with_openables}: {home} of {moved} moved objects taken home ({:.1}%)",
+            100.0 * share
+        );
+        assert!(
+            share >= 0.7,
+            "openables {with_openables}: {home} of {moved} taken home"
+        );
     }
-    let share = home as f64 / moved as f64;
-    eprintln!(
-        "{home} of {moved} moved objects taken home ({:.1}%)",
-        100.0 * share
-    );
-    assert!(share >= 0.7, "{home} of {moved} moved objects taken home");
 }
