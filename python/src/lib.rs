@@ -13,7 +13,7 @@ use unshuffle::model::{sample_batch, Transformer, Weights};
 use unshuffle::perception::pipeline::{Record, Scene, Settings};
 use unshuffle::perception::set::{perceive_set, select_episodes};
 use unshuffle::plan::recorded::{
-    check_frames, plan_recorded, read_intrinsics, read_openables, PlanFile,
+    check_frames, check_openables, plan_recorded, read_intrinsics, read_openables, PlanFile,
 };
 use unshuffle::plan::{Confidence, PlanParams};
 use unshuffle::sim::camera::{CameraPose, Intrinsics};
@@ -49,12 +49,21 @@ fn as_path(obj: &Bound<'_, PyAny>) -> Option<PathBuf> {
     obj.extract::<PathBuf>().ok()
 }
 
-/// `json.dumps(obj)` parsed into `T`; `what` names the argument in errors.
+/// `json.dumps(obj)` parsed into `T` (numpy scalars taken as numbers); `what` names the
+/// argument in errors.
 fn from_json<T: serde::de::DeserializeOwned>(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<T> {
-    let text: String = obj
-        .py()
+    let py = obj.py();
+    let kwargs = PyDict::new(py);
+    let item = py
+        .import("operator")?
+        .getattr("methodcaller")?
+        .call1(("item",))?;
+    kwargs.set_item("default", item)?;
+    let text: String = py
         .import("json")?
-        .call_method1("dumps", (obj,))?
+        .getattr("dumps")?
+        .call((obj,), Some(&kwargs))
+        .map_err(|e| err(format!("{what}: not JSON data ({e})")))?
         .extract()?;
     serde_json::from_str(&text).map_err(|e| err(format!("{what}: {e}")))
 }
@@ -63,12 +72,21 @@ fn json_to_py<'py>(py: Python<'py>, text: &str) -> PyResult<Bound<'py, PyAny>> {
     py.import("json")?.call_method1("loads", (text,))
 }
 
-/// A numeric array as contiguous f32 (float64 poses and depths are common).
+/// A float array (any float dtype: float64 poses are common) as contiguous f32; integer
+/// arrays are refused (a uint16 millimetre depth image is not metres).
 fn f32_array(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Array<f32>> {
     let np = obj.py().import("numpy")?;
     let a = np
-        .call_method1("ascontiguousarray", (obj, "float32"))
-        .map_err(|e| err(format!("{what}: not a numeric array ({e})")))?;
+        .call_method1("asarray", (obj,))
+        .map_err(|e| err(format!("{what}: not an array ({e})")))?;
+    let kind: String = a.getattr("dtype")?.getattr("kind")?.extract()?;
+    if kind != "f" {
+        let dtype: String = a.getattr("dtype")?.str()?.extract()?;
+        return Err(err(format!(
+            "{what}: dtype {dtype}, expected a float array"
+        )));
+    }
+    let a = np.call_method1("ascontiguousarray", (a, "float32"))?;
     let a: PyReadonlyArrayDyn<f32> = a.extract()?;
     Ok(Array {
         shape: a.shape().to_vec(),
@@ -98,7 +116,10 @@ fn u8_array(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Array<u8>> {
 /// array for errors.
 fn stage(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(StageFrames, PathBuf)> {
     if let Some(dir) = as_path(obj) {
-        return Ok((StageFrames::read(&dir).map_err(err)?, dir.join("depth.npy")));
+        return Ok((
+            StageFrames::read_recorded(&dir).map_err(err)?,
+            dir.join("depth.npy"),
+        ));
     }
     let d = obj.cast::<PyDict>().map_err(|_| {
         err(format!(
@@ -162,10 +183,23 @@ fn plan<'py>(
         None => from_json(intrinsics, "intrinsics")?,
     };
     let openables: Vec<Openable> = match openables {
-        None => Vec::new(),
+        None => {
+            let warning = py.get_type::<pyo3::exceptions::PyUserWarning>();
+            PyErr::warn(
+                py,
+                &warning,
+                c"unshuffle.plan: no openables, so an opened or closed drawer or door plans as a move",
+                1,
+            )?;
+            Vec::new()
+        }
         Some(o) => match as_path(o) {
             Some(p) => read_openables(&p).map_err(err)?,
-            None => from_json(o, "openables")?,
+            None => {
+                let ops: Vec<Openable> = from_json(o, "openables")?;
+                check_openables(&ops).map_err(err)?;
+                ops
+            }
         },
     };
     let defaults = PlanParams::default();

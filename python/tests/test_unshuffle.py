@@ -69,10 +69,15 @@ def test_plan_on_arrays_equals_the_cli_plan(recording, tmp_path):
     shuffled = stage_arrays(recording / "unshuffle")
     # float64 poses (numpy's default) are taken as they are.
     shuffled["poses"] = shuffled["poses"].astype(np.float64)
+    # numpy scalars in the intrinsics, as a user computing them would have.
+    k = {
+        key: (np.int64(v) if isinstance(v, int) else np.float64(v))
+        for key, v in json.loads((recording / "intrinsics.json").read_text()).items()
+    }
     plan = unshuffle.plan(
         walkthrough,
         shuffled,
-        json.loads((recording / "intrinsics.json").read_text()),
+        k,
         WEIGHTS,
         openables=json.loads((recording / "openables.json").read_text()),
         sample_steps=20,
@@ -112,10 +117,21 @@ def test_bad_observations_raise_the_engines_errors(recording):
     u = stage_arrays(recording / "unshuffle")
     k = json.loads((recording / "intrinsics.json").read_text())
 
-    def error_of(walkthrough=w, intrinsics=k):
+    def error_of(walkthrough=w, intrinsics=k, openables=[]):
         with pytest.raises(unshuffle.UnshuffleError) as e:
-            unshuffle.plan(walkthrough, u, intrinsics, WEIGHTS, backend="cpu")
+            unshuffle.plan(walkthrough, u, intrinsics, WEIGHTS, openables=openables, backend="cpu")
         return str(e.value)
+
+    with pytest.warns(UserWarning, match="no openables"):
+        with pytest.raises(unshuffle.UnshuffleError):
+            unshuffle.plan(w, u, {**k, "width": 200}, WEIGHTS, backend="cpu")
+    millimetres = (w["depth"] * 1000).astype(np.uint16)
+    assert "dtype uint16, expected a float array" in error_of({**w, "depth": millimetres})
+    assert "beyond 100 m" in error_of({**w, "depth": w["depth"] * 1000})
+    assert "fields of view" in error_of(intrinsics={**k, "fx": 1e300})
+    openables = json.loads((recording / "openables.json").read_text())
+    openables[0]["parts"] = []
+    assert "openables[0]: no parts" in error_of(openables=openables)
 
     assert "uint8" in error_of({**w, "rgb": w["rgb"].astype(np.float32)})
     msg = error_of({**w, "poses": w["poses"][:-1]})
@@ -126,7 +142,7 @@ def test_bad_observations_raise_the_engines_errors(recording):
     assert "missing field" in error_of(intrinsics={"width": 224})
     assert "rgb" in error_of({"depth": w["depth"], "poses": w["poses"]})
     with pytest.raises(unshuffle.UnshuffleError, match="nothing.safetensors"):
-        unshuffle.plan(w, u, k, "nothing.safetensors", backend="cpu")
+        unshuffle.plan(w, u, k, "nothing.safetensors", openables=[], backend="cpu")
 
 
 def test_thor_helpers_follow_ai2thor_conventions():

@@ -69,8 +69,8 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
             Vec::new()
         });
     let frames = [
-        StageFrames::read(&a.walkthrough)?,
-        StageFrames::read(&a.unshuffle)?,
+        StageFrames::read_recorded(&a.walkthrough)?,
+        StageFrames::read_recorded(&a.unshuffle)?,
     ];
     check_frames(
         [&frames[0], &frames[1]],

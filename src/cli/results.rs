@@ -305,10 +305,41 @@ pub struct MergeArgs {
 
 /// `unshuffle merge`: token sets into one set, or the table of the dumps' episodes together.
 pub fn merge(a: MergeArgs) -> CliResult {
-    if a.dumps[0].join("meta.json").is_file() {
+    // Every input of one kind: token sets (meta.json) or eval dumps (rows.json).
+    let kind = |d: &Path| {
+        if d.join("meta.json").is_file() {
+            Ok(true)
+        } else if d.join(ROWS_FILE).is_file() {
+            Ok(false)
+        } else {
+            Err(format!(
+                "{}: neither a token set (meta.json) nor an eval dump ({ROWS_FILE})",
+                d.display()
+            ))
+        }
+    };
+    let sets = kind(&a.dumps[0])?;
+    for d in &a.dumps[1..] {
+        if kind(d)? != sets {
+            return Err(format!(
+                "{} and {}: token sets and eval dumps do not merge together",
+                a.dumps[0].display(),
+                d.display()
+            )
+            .into());
+        }
+    }
+    if sets {
         let Some(out) = &a.out else {
             return Err("merging token sets needs --out DIR".into());
         };
+        let same = |d: &PathBuf| match (d.canonicalize(), out.canonicalize()) {
+            (Ok(x), Ok(y)) => x == y,
+            _ => false,
+        };
+        if let Some(d) = a.dumps.iter().find(|d| same(d)) {
+            return Err(format!("--out {} is one of the sets merged", d.display()).into());
+        }
         let _lock = unshuffle::io::OutputLock::beside(out)?;
         unshuffle::io::check_replaceable(out, unshuffle::io::one_of(&TokenDataset::FILES))?;
         let set = unshuffle::tokens::merge::merge_dirs(&a.dumps)?;

@@ -14,7 +14,9 @@ impl Shard {
     /// The episodes of this shard among `n`: `[I n / N, (I + 1) n / N)` (sizes differ by at
     /// most one).
     pub fn range(&self, n: usize) -> Range<usize> {
-        self.index * n / self.count..(self.index + 1) * n / self.count
+        // In u128: I n overflows usize for shard counts near usize::MAX.
+        let at = |i: usize| (i as u128 * n as u128 / self.count as u128) as usize;
+        at(self.index)..at(self.index + 1)
     }
 }
 
@@ -68,6 +70,11 @@ mod tests {
             "2/4".parse::<Shard>().unwrap(),
             Shard { index: 2, count: 4 }
         );
+        let huge = Shard {
+            index: usize::MAX - 1,
+            count: usize::MAX,
+        };
+        assert_eq!(huge.range(2), 1..2);
         for bad in ["4/4", "1", "a/2", "1/0", "-1/3"] {
             assert!(bad.parse::<Shard>().is_err(), "{bad}");
         }

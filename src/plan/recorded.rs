@@ -14,6 +14,10 @@ use crate::sim::room::Openable;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// The deepest a recorded depth pixel may be, metres (rooms and houses are under 50 m; 0, NaN
+/// and inf are no return).
+pub const MAX_DEPTH: f32 = 100.0;
+
 /// The version of `plan.json` this build writes.
 pub const PLAN_VERSION: u32 = 1;
 
@@ -85,12 +89,25 @@ pub fn read_intrinsics(path: &Path) -> Result<Intrinsics> {
 /// `room.openables` holds them.
 pub fn read_openables(path: &Path) -> Result<Vec<Openable>> {
     let text = std::fs::read_to_string(path).map_err(Error::io(path))?;
-    serde_json::from_str(&text).map_err(|e| Error::Format {
+    let bad = |msg: String| Error::Format {
         path: path.to_path_buf(),
-        msg: format!(
+        msg,
+    };
+    let ops: Vec<Openable> = serde_json::from_str(&text).map_err(|e| {
+        bad(format!(
             "invalid: {e} (expected a list of openables as episode.json's room.openables)"
-        ),
-    })
+        ))
+    })?;
+    check_openables(&ops).map_err(bad)?;
+    Ok(ops)
+}
+
+/// Every openable's geometry in its domain (`Openable::validate`), the first bad one named.
+pub fn check_openables(ops: &[Openable]) -> std::result::Result<(), String> {
+    for (i, op) in ops.iter().enumerate() {
+        op.validate().map_err(|e| format!("openables[{i}]: {e}"))?;
+    }
+    Ok(())
 }
 
 /// Checks two recorded stages against the intrinsics: at least one frame each, every frame
@@ -109,6 +126,17 @@ pub fn check_frames(frames: [&StageFrames; 2], k: &Intrinsics, names: [&Path; 2]
             return Err(bad(format!(
                 "frames of {} x {} pixels; the intrinsics are {} x {}",
                 f.width, f.height, k.width, k.height
+            )));
+        }
+        if let Some(i) = f.depth.iter().position(|d| d.is_finite() && *d > MAX_DEPTH) {
+            let (hw, w) = (f.height * f.width, f.width);
+            return Err(bad(format!(
+                "frame {}, pixel ({}, {}): depth {} beyond {MAX_DEPTH} m (depth is z in metres; \
+                 a millimetre image wants dividing by 1000)",
+                i / hw,
+                i % w,
+                i % hw / w,
+                f.depth[i]
             )));
         }
     }

@@ -39,6 +39,23 @@ impl Intrinsics {
                 self.fx, self.fy, self.cx, self.cy
             ));
         }
+        // Fields of view of 1 to 179 degrees, the principal point within a frame of the frame.
+        let fov = |side: u32, f: f64| 2.0 * (0.5 * side as f64 / f).atan().to_degrees();
+        let (across, down) = (fov(self.width, self.fx), fov(self.height, self.fy));
+        if !((1.0..=179.0).contains(&across) && (1.0..=179.0).contains(&down)) {
+            return Err(format!(
+                "intrinsics: fx {}, fy {} give fields of view of {across:.3} x {down:.3} degrees \
+                 (1 to 179)",
+                self.fx, self.fy
+            ));
+        }
+        let (w, h) = (self.width as f64, self.height as f64);
+        if !((-w..=2.0 * w).contains(&self.cx) && (-h..=2.0 * h).contains(&self.cy)) {
+            return Err(format!(
+                "intrinsics: principal point ({}, {}) more than a frame outside the {} x {} frame",
+                self.cx, self.cy, self.width, self.height
+            ));
+        }
         Ok(())
     }
 
@@ -139,6 +156,16 @@ mod tests {
         assert_eq!((k.cx, k.cy), (150.0, 100.0));
         let across = 2.0 * (150.0 / k.fx).atan().to_degrees();
         assert!((across - 81.787).abs() < 1e-3, "{across}");
+        assert!(k.validate().is_ok());
+        for fov in [180.0, 1e-300, 0.5, 179.5] {
+            let err = Intrinsics::from_thor(224, 224, fov).validate().unwrap_err();
+            assert!(err.contains("fields of view"), "{fov}: {err}");
+        }
+        let off = Intrinsics {
+            cx: 1e300,
+            ..Intrinsics::from_thor(224, 224, 90.0)
+        };
+        assert!(off.validate().unwrap_err().contains("principal point"));
     }
 
     /// Rotation 0, horizon 0 is the identity; rotation 90 looks along +x with its right along

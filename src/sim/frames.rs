@@ -128,11 +128,20 @@ impl StageFrames {
     /// Reads a stage folder. `ids.npy` may be absent (recorded frames know no object ids):
     /// every pixel is then id 0.
     pub fn read(dir: &Path) -> Result<Self> {
+        Self::read_stage(dir, true)
+    }
+
+    /// Reads a recorded stage folder: `depth.npy`, `rgb.npy` and `poses.npy`; an `ids.npy`
+    /// beside them is not read (every pixel is id 0).
+    pub fn read_recorded(dir: &Path) -> Result<Self> {
+        Self::read_stage(dir, false)
+    }
+
+    fn read_stage(dir: &Path, with_ids: bool) -> Result<Self> {
         let depth = npy::read::<f32>(&dir.join("depth.npy"), 3)?;
         let rgb = npy::read::<u8>(&dir.join("rgb.npy"), 4)?;
         let ids_file = dir.join("ids.npy");
-        let ids = ids_file
-            .exists()
+        let ids = (with_ids && ids_file.exists())
             .then(|| npy::read::<u32>(&ids_file, 3))
             .transpose()?;
         let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
@@ -231,6 +240,9 @@ fn majority<T: PartialEq + Copy>(values: &[T]) -> T {
     best
 }
 
+/// The farthest a camera may stand from the world origin, metres (houses are under 50 m).
+const MAX_POSITION: f32 = 1e4;
+
 /// How far R^T R of a camera pose may be from the identity.
 const RIGID_TOLERANCE: f32 = 1e-4;
 
@@ -239,6 +251,9 @@ const RIGID_TOLERANCE: f32 = 1e-4;
 fn rigid(m: &[f32]) -> std::result::Result<(), String> {
     if let Some(v) = m.iter().find(|v| !v.is_finite()) {
         return Err(format!("element {v} is not finite"));
+    }
+    if let Some(t) = [m[3], m[7], m[11]].iter().find(|t| t.abs() > MAX_POSITION) {
+        return Err(format!("translation {t} m: beyond {MAX_POSITION} m"));
     }
     let r = |i: usize, j: usize| m[i * 4 + j];
     for i in 0..3 {

@@ -147,6 +147,57 @@ impl Openable {
         }
     }
 
+    /// Checks the geometry: at least one part; every box finite, within 10 km of the origin,
+    /// with sides of more than 0 and at most 50 m; a slide along a unit direction by 0 to 50 m,
+    /// a swing of at most 180 degrees about a finite hinge.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let check = |what: &str, b: &OrientedBox| {
+            let ok = b.center.iter().all(|c| c.is_finite() && c.abs() <= 1e4)
+                && b.yaw.is_finite()
+                && b.size
+                    .iter()
+                    .all(|s| s.is_finite() && *s > 0.0 && *s <= 50.0);
+            if ok {
+                Ok(())
+            } else {
+                Err(format!(
+                    "{what} {b:?}: centre within 10 km, sides of more than 0 to 50 m"
+                ))
+            }
+        };
+        if self.parts.is_empty() {
+            return Err("no parts".into());
+        }
+        for (k, p) in self.parts.iter().enumerate() {
+            check(&format!("parts[{k}]"), p)?;
+        }
+        check("outline", &self.outline)?;
+        match self.motion {
+            Motion::Slide { direction, travel } => {
+                let norm = direction.iter().map(|d| d * d).sum::<f64>().sqrt();
+                if !((norm - 1.0).abs() < 1e-3
+                    && travel.is_finite()
+                    && (0.0..=50.0).contains(&travel))
+                {
+                    return Err(format!(
+                        "slide along {direction:?} by {travel} m: a unit direction, 0 to 50 m"
+                    ));
+                }
+            }
+            Motion::Swing { hinge, swing } => {
+                if !(hinge.iter().all(|h| h.is_finite() && h.abs() <= 1e4)
+                    && swing.is_finite()
+                    && swing.abs() <= 180.0)
+                {
+                    return Err(format!(
+                        "swing of {swing} degrees about {hinge:?}: at most 180, a finite hinge"
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The moving parts at `openness`.
     pub fn parts_at(&self, openness: f64) -> impl Iterator<Item = OrientedBox> + '_ {
         self.parts.iter().map(move |p| self.moved(p, openness))
