@@ -50,6 +50,9 @@ def recording(tmp_path_factory):
             shutil.copy(ep / stage / name, rec / stage / name)
     (rec / "intrinsics.json").write_text(json.dumps(meta["intrinsics"]))
     (rec / "openables.json").write_text(json.dumps(meta["room"]["openables"]))
+    # The episode alone, with its frames and episode.json, for `eval`.
+    (tmp / "one").mkdir()
+    (tmp / "one" / ep.name).symlink_to(ep)
     return rec
 
 
@@ -65,6 +68,21 @@ def test_plan_on_arrays_equals_the_cli_plan(recording, tmp_path):
         "--weights", WEIGHTS, "--out", out, *FAST,
     )
     expected = json.loads(out.read_text())
+    # The moves and openness actions of `eval --dump` on the same episode (frames from disk).
+    dump = tmp_path / "dump"
+    cli(
+        "eval", "--episodes", recording.parent / "one", "--weights", WEIGHTS,
+        "--method", "diffusion", "--dump", dump, *FAST,
+    )
+    (dumped,) = (dump / "diffusion_pointer").iterdir()
+    dumped = json.loads(dumped.read_text())
+    keep = lambda moves, keys: [{k: m[k] for k in keys} for m in moves]
+    assert keep(expected["moves"], ["from", "to", "confidence"]) == keep(
+        dumped["moves"], ["from", "to", "confidence"]
+    )
+    assert keep(expected["openness"], ["at", "openness"]) == keep(
+        dumped["openness"], ["at", "openness"]
+    )
     walkthrough = stage_arrays(recording / "walkthrough")
     shuffled = stage_arrays(recording / "unshuffle")
     # float64 poses (numpy's default) are taken as they are.
