@@ -4,26 +4,7 @@
 use crate::common::*;
 use crate::model::random_batch;
 use std::path::Path;
-use std::process::Command;
 use unshuffle::io::npy;
-
-fn unshuffle(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_unshuffle"))
-        .args(["--backend", "cpu"])
-        .args(args)
-        .output()
-        .expect("run unshuffle")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = unshuffle(args);
-    assert!(
-        out.status.success(),
-        "unshuffle {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
 
 #[test]
 fn init_eps_and_sample_write_their_files() {

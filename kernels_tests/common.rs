@@ -1,6 +1,7 @@
 //! Shared test plumbing: the devices under test, fresh random inputs, error measures.
 
 use rand::{rngs::StdRng, Rng, SeedableRng};
+use std::process::Command;
 use std::sync::OnceLock;
 use unshuffle::{BackendKind, Device};
 
@@ -114,4 +115,24 @@ pub fn assert_close_scaled(
         err <= tol,
         "{what} (seed {seed}): relative error {err:.3e} above {tol:.0e}"
     );
+}
+
+/// Runs the `unshuffle` binary on the native backend.
+pub fn unshuffle(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_unshuffle"))
+        .args(["--backend", "cpu"])
+        .args(args)
+        .output()
+        .expect("run unshuffle")
+}
+
+/// Runs `unshuffle`, fails the test when it fails, and returns its stdout.
+pub fn ok(args: &[&str]) -> String {
+    let out = unshuffle(args);
+    assert!(
+        out.status.success(),
+        "unshuffle {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
 }

@@ -4,7 +4,6 @@
 
 use crate::common::*;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::model::Weights;
 use unshuffle::perception::pipeline::Scene;
@@ -39,23 +38,6 @@ fn record(e: &Episode, dir: &Path) -> [StageFrames; 2] {
     )
     .unwrap();
     frames
-}
-
-fn unshuffle(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_unshuffle"))
-        .args(["--backend", "cpu"])
-        .args(args)
-        .output()
-        .expect("run unshuffle")
-}
-
-fn ok(args: &[&str]) {
-    let out = unshuffle(args);
-    assert!(
-        out.status.success(),
-        "unshuffle {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
 }
 
 /// `plan` on a shipped episode's frames, its episode.json withheld, makes the moves and

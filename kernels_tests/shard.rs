@@ -1,25 +1,8 @@
 //! Sharded runs (`--shard I/N`, `unshuffle merge`): perceive's shards merge into the whole
 //! run's token set byte for byte, and eval's shards give the whole run's episodes.
 
+use crate::common::*;
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn unshuffle(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_unshuffle"))
-        .args(["--backend", "cpu"])
-        .args(args)
-        .output()
-        .expect("run unshuffle")
-}
-
-fn ok(args: &[&str]) {
-    let out = unshuffle(args);
-    assert!(
-        out.status.success(),
-        "unshuffle {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
 
 fn episodes() -> String {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -43,30 +26,17 @@ fn s(p: &Path) -> String {
 fn sharded_perceive_merges_into_the_whole_run_byte_for_byte() {
     let dir = temp("perceive");
     let eps = episodes();
+    let perceive = |extra: &[&str], out: &Path| {
+        let (out, mut args) = (s(out), vec!["perceive", "--episodes", &eps, "--limit", "5"]);
+        args.extend(extra);
+        args.extend(["--out", &out]);
+        ok(&args);
+    };
     let whole = dir.join("whole");
-    ok(&[
-        "perceive",
-        "--episodes",
-        &eps,
-        "--limit",
-        "5",
-        "--out",
-        &s(&whole),
-    ]);
+    perceive(&[], &whole);
     let shards: Vec<PathBuf> = (0..3).map(|i| dir.join(format!("shard{i}"))).collect();
     for (i, out) in shards.iter().enumerate() {
-        let shard = format!("{i}/3");
-        ok(&[
-            "perceive",
-            "--episodes",
-            &eps,
-            "--limit",
-            "5",
-            "--shard",
-            &shard,
-            "--out",
-            &s(out),
-        ]);
+        perceive(&["--shard", &format!("{i}/3")], out);
     }
     // Given in any order.
     let merged = dir.join("merged");

@@ -64,19 +64,17 @@ impl Intrinsics {
     /// point at the frame's centre.
     pub fn from_thor(width: u32, height: u32, field_of_view: f64) -> Self {
         let f = 0.5 * height as f64 / (0.5 * field_of_view.to_radians()).tan();
-        Self {
-            width,
-            height,
-            fx: f,
-            fy: f,
-            cx: 0.5 * width as f64,
-            cy: 0.5 * height as f64,
-        }
+        Self::square_pixels(width, height, f)
     }
 
     /// A square-pixel camera with horizontal field of view `fov_deg`.
     pub fn with_fov(width: u32, height: u32, fov_deg: f64) -> Self {
         let f = 0.5 * width as f64 / (0.5 * fov_deg.to_radians()).tan();
+        Self::square_pixels(width, height, f)
+    }
+
+    /// Focal length `f` in both directions, the principal point at the frame's centre.
+    fn square_pixels(width: u32, height: u32, f: f64) -> Self {
         Self {
             width,
             height,
