@@ -290,6 +290,7 @@ fn merge(py: Python<'_>, token_sets: Vec<PathBuf>, out: PathBuf) -> PyResult<()>
 /// [B,Nq,Nc+1].
 #[pyfunction]
 #[pyo3(signature = (weights, batch, *, sample_steps=200, chains=16, seed=0, eta=1.0, backend=None))]
+#[allow(clippy::too_many_arguments)]
 fn sample<'py>(
     py: Python<'py>,
     weights: PathBuf,
