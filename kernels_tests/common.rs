@@ -7,10 +7,12 @@ use unshuffle::{BackendKind, Device};
 
 /// The software adapter with output poisoning on, or `None` (with the reason printed) where
 /// lavapipe is missing. Under `CI=true` a missing adapter fails the test instead.
+/// `UNSHUFFLE_TEST_GPU=1` puts the hardware adapter in its place (`benches/gpu.sh`): every
+/// kernel test then holds the GPU against the native backend and the references.
 pub fn fallback() -> Option<Device> {
     static DEVICE: OnceLock<Result<Device, String>> = OnceLock::new();
     let dev = DEVICE.get_or_init(|| {
-        Device::open(BackendKind::Fallback, None)
+        Device::open(wgpu_kind(), None)
             .inspect(|d| {
                 d.set_poison(true);
                 eprintln!("fallback adapter: {}", d.describe());
@@ -29,10 +31,20 @@ pub fn fallback() -> Option<Device> {
     }
 }
 
+/// The adapter the WGSL tests run on: the software one, or the hardware GPU under
+/// `UNSHUFFLE_TEST_GPU=1`.
+fn wgpu_kind() -> BackendKind {
+    if std::env::var("UNSHUFFLE_TEST_GPU").is_ok_and(|v| v == "1") {
+        BackendKind::Gpu
+    } else {
+        BackendKind::Fallback
+    }
+}
+
 /// A fresh software-adapter device of its own (for tests that change device settings).
 pub fn fresh_fallback() -> Option<Device> {
     fallback()?;
-    let d = Device::open(BackendKind::Fallback, None).expect("second fallback device");
+    let d = Device::open(wgpu_kind(), None).expect("second fallback device");
     d.set_poison(true);
     Some(d)
 }
