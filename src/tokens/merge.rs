@@ -31,11 +31,13 @@ pub fn concat(parts: &[(PathBuf, TokenDataset)]) -> Result<TokenDataset> {
     let Some((first_dir, first)) = parts.first() else {
         return Err(Error::InvalidConfig("no token sets to merge".into()));
     };
-    let meta0 = first
-        .batch
-        .meta
-        .as_ref()
-        .expect("token data sets carry meta");
+    let meta_of = |dir: &PathBuf, p: &'_ TokenDataset| -> Result<super::BatchMeta> {
+        p.batch.meta.clone().ok_or_else(|| Error::Format {
+            path: dir.join("meta.json"),
+            msg: "missing: a token data set needs its meta.json".into(),
+        })
+    };
+    let meta0 = &meta_of(first_dir, first)?;
     let nq = parts
         .iter()
         .map(|(_, p)| p.batch.query_tokens)
@@ -69,7 +71,7 @@ pub fn concat(parts: &[(PathBuf, TokenDataset)]) -> Result<TokenDataset> {
     };
     let mut ids = std::collections::BTreeMap::new();
     for (dir, p) in parts {
-        let meta = p.batch.meta.as_ref().expect("token data sets carry meta");
+        let meta = &meta_of(dir, p)?;
         let bad = |msg: String| Error::Format {
             path: dir.join("meta.json"),
             msg,
