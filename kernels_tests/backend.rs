@@ -25,7 +25,10 @@ fn fallback_reports_a_software_adapter() {
     if let Some(dev) = crate::common::fallback() {
         // Under UNSHUFFLE_TEST_GPU=1 the suite's adapter is the hardware one.
         let hardware = std::env::var("UNSHUFFLE_TEST_GPU").is_ok_and(|v| v == "1");
-        assert_eq!(dev.backend_name(), if hardware { "gpu" } else { "fallback" });
+        assert_eq!(
+            dev.backend_name(),
+            if hardware { "gpu" } else { "fallback" }
+        );
         assert_eq!(dev.gpu().unwrap().summary().is_software(), !hardware);
     }
 }
