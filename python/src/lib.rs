@@ -8,7 +8,7 @@ use pyo3::types::PyDict;
 use std::path::PathBuf;
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::io::npy::Array;
-use unshuffle::io::{check_replaceable, one_of, OutputLock, Shard};
+use unshuffle::io::Shard;
 use unshuffle::model::{sample_batch, Transformer, Weights};
 use unshuffle::perception::pipeline::{Record, Scene, Settings};
 use unshuffle::perception::set::{perceive_set, select_episodes};
@@ -257,8 +257,7 @@ fn perceive<'py>(
     let shard = shard_of(shard)?;
     let text = py
         .detach(|| -> unshuffle::Result<String> {
-            let _lock = OutputLock::beside(&out)?;
-            check_replaceable(&out, one_of(&TokenDataset::FILES))?;
+            let _lock = TokenDataset::lock_output(&out)?;
             let dirs = select_episodes(&episodes, limit, shard)?;
             let record = Record {
                 settings: Settings::default(),
@@ -278,8 +277,7 @@ fn perceive<'py>(
 #[pyfunction]
 fn merge(py: Python<'_>, token_sets: Vec<PathBuf>, out: PathBuf) -> PyResult<()> {
     py.detach(|| -> unshuffle::Result<()> {
-        let _lock = OutputLock::beside(&out)?;
-        check_replaceable(&out, one_of(&TokenDataset::FILES))?;
+        let _lock = TokenDataset::lock_output(&out)?;
         unshuffle::tokens::merge::merge_dirs(&token_sets)?.write(&out)
     })
     .map_err(err)

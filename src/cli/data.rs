@@ -77,8 +77,8 @@ pub fn gen(a: GenArgs) -> CliResult {
     let total = split.layouts() * EPISODES_PER_LAYOUT;
     let n = a.episodes.unwrap_or(total).min(total);
     let indices = a.shard.map_or(0..n, |s| s.range(n));
-    if indices.is_empty() {
-        return Err(format!("--shard {}: no episodes in this shard", a.shard.unwrap()).into());
+    if let Some(s) = a.shard.filter(|_| indices.is_empty()) {
+        return Err(format!("--shard {s}: no episodes in this shard").into());
     }
     let bar = progress(indices.len() as u64, "episodes");
     let intrinsics = Intrinsics::with_fov(224, 224, 90.0);

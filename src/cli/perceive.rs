@@ -113,8 +113,7 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
     }
     // Beside the directory, which is replaced whole at the end (refused now, not after the
     // work, when it holds other files).
-    let _lock = OutputLock::beside(&a.out)?;
-    check_replaceable(&a.out, one_of(&TokenDataset::FILES))?;
+    let _lock = TokenDataset::lock_output(&a.out)?;
     let dirs = select_episodes(&a.episodes, a.limit, a.shard)?;
     let bar = progress(dirs.len() as u64, "episodes");
     let t0 = std::time::Instant::now();

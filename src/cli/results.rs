@@ -340,8 +340,7 @@ pub fn merge(a: MergeArgs) -> CliResult {
         if let Some(d) = a.dumps.iter().find(|d| same(d)) {
             return Err(format!("--out {} is one of the sets merged", d.display()).into());
         }
-        let _lock = unshuffle::io::OutputLock::beside(out)?;
-        unshuffle::io::check_replaceable(out, unshuffle::io::one_of(&TokenDataset::FILES))?;
+        let _lock = TokenDataset::lock_output(out)?;
         let set = unshuffle::tokens::merge::merge_dirs(&a.dumps)?;
         set.write(out)?;
         eprintln!(

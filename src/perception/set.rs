@@ -1,7 +1,7 @@
 //! A directory of episodes perceived into a token data set (what `perceive` writes), the
 //! episodes chosen by `--limit` and `--shard`.
 
-use super::pipeline::{perceive, tokens, Record};
+use super::pipeline::{perceive, tokens, Perceived, Record};
 use super::quality::Quality;
 use crate::backend::Device;
 use crate::error::{Error, Result};
@@ -43,9 +43,14 @@ pub fn perceive_set(
     tick: &mut dyn FnMut(),
 ) -> Result<(TokenDataset, Quality)> {
     let p = perceive(dev, dirs, &record.settings, record.depth_noise, batch, tick)?;
-    let mut set = tokens(&p.perceived);
+    Ok((token_set(&p.perceived, record), p.quality()))
+}
+
+/// The token data set of `perceived`, its meta recording the perception settings.
+pub fn token_set(perceived: &[Perceived], record: &Record) -> TokenDataset {
+    let mut set = tokens(perceived);
     if let Some(meta) = set.batch.meta.as_mut() {
         meta.perception = Some(record.to_json());
     }
-    Ok((set, p.quality()))
+    set
 }

@@ -7,7 +7,8 @@ use crate::backend::Device;
 use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
 use crate::model::{Transformer, Weights};
-use crate::perception::pipeline::{fit_mixtures, observe, tokens, Record, Scene};
+use crate::perception::pipeline::{fit_mixtures, observe, Record, Scene};
+use crate::perception::set::token_set;
 use crate::sim::camera::Intrinsics;
 use crate::sim::frames::StageFrames;
 use crate::sim::room::Openable;
@@ -146,7 +147,8 @@ pub fn check_frames(frames: [&StageFrames; 2], k: &Intrinsics, names: [&Path; 2]
 /// Plans one recorded scene: perception with the settings `weights` were trained on (pose
 /// registration added when `register`), the bridge sampler with `sampler` (the scene is
 /// episode 0 of its set: its noise is that of the first episode of an `eval`), and the plan
-/// rule of `params`.
+/// rule of `params`. The frames are the caller's to check first ([`check_frames`], which
+/// names their files).
 pub fn plan_recorded(
     dev: &Device,
     weights: &Weights,
@@ -164,10 +166,7 @@ pub fn plan_recorded(
     sampler.validate()?;
     let observed = observe(dev, scene, frames, &record.settings)?;
     let perceived = fit_mixtures(dev, &[observed], &record.settings.em)?;
-    let mut set = tokens(&perceived);
-    if let Some(meta) = set.batch.meta.as_mut() {
-        meta.perception = Some(record.to_json());
-    }
+    let set = token_set(&perceived, &record);
     let model = Transformer::new(dev, weights)?;
     let mut plans = infer(dev, &model, &set.batch, sampler, params)?;
     Ok(plans.remove(0))

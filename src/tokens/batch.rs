@@ -390,6 +390,14 @@ impl TokenDataset {
         "pair.npy",
     ];
 
+    /// Locks `dir` for a token set about to be written there, refusing at once (before the
+    /// work) a directory that holds other files or another run's lock.
+    pub fn lock_output(dir: &Path) -> Result<crate::io::OutputLock> {
+        let lock = crate::io::OutputLock::beside(dir)?;
+        crate::io::check_replaceable(dir, crate::io::one_of(&Self::FILES))?;
+        Ok(lock)
+    }
+
     /// Writes the set as one directory, whole or not at all (`io::write_dir_atomic`).
     pub fn write(&self, dir: &Path) -> Result<()> {
         let (b, nq) = (self.batch.episodes, self.batch.query_tokens);
