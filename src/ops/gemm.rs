@@ -11,6 +11,8 @@
 
 use super::elementwise::gelu_f32;
 pub use super::isa::Isa;
+#[cfg(target_arch = "x86_64")]
+use super::vmath::{gelu16, gelu8};
 use crate::backend::CpuDevice;
 use rayon::prelude::*;
 
@@ -206,7 +208,7 @@ pub fn gemm(cpu: &CpuDevice, rows: Rows, m: usize, w: &PackedWeight, epi: Epilog
                             Isa::Avx512 => kernel_avx512(a, panel, kc, &tile),
                             #[cfg(target_arch = "x86_64")]
                             Isa::Avx2 => kernel_avx2(a, panel, kc, &tile),
-                            _ => kernel_body::<6, 16, false>(a, panel, kc, &tile),
+                            _ => kernel_body::<6, 16>(a, panel, kc, &tile),
                         }
                     }
                 }
@@ -344,10 +346,10 @@ fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     acc[0]
 }
 
-/// The microkernel for any block shape, written once: the portable build and the AVX2 one
-/// compile it. The accumulators are a local array so they stay in registers.
+/// The portable microkernel (CPUs without FMA: a multiply, then an add). The accumulators are
+/// a local array so they stay in registers.
 #[inline(always)]
-unsafe fn kernel_body<const MR: usize, const NR: usize, const FMA: bool>(
+unsafe fn kernel_body<const MR: usize, const NR: usize>(
     a: &[f32],
     panel: &[f32],
     k: usize,
@@ -365,11 +367,7 @@ unsafe fn kernel_body<const MR: usize, const NR: usize, const FMA: bool>(
     for (av, wv) in a.chunks_exact(MR).zip(panel.chunks_exact(NR)) {
         for (i, &av) in av.iter().enumerate() {
             for j in 0..NR {
-                acc[i][j] = if FMA {
-                    av.mul_add(wv[j], acc[i][j])
-                } else {
-                    acc[i][j] + av * wv[j]
-                };
+                acc[i][j] += av * wv[j];
             }
         }
     }
@@ -398,11 +396,91 @@ unsafe fn kernel_body<const MR: usize, const NR: usize, const FMA: bool>(
     }
 }
 
+/// The AVX2 build with intrinsics: 6 rows x 2 ymm accumulators, each k one broadcast per row
+/// and two fused multiply-adds, the operations of the generic body per element; full blocks
+/// load and store whole vectors, the edge blocks through lane masks. The epilogue runs GELU
+/// on two rows (4 registers) at a time, so its polynomial chains overlap.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel_avx2(a: &[f32], panel: &[f32], k: usize, t: &Tile) {
-    // SAFETY: forwarded from the caller.
-    unsafe { kernel_body::<6, 16, true>(a, panel, k, t) }
+    use std::arch::x86_64::*;
+    const MR: usize = 6;
+    let (a, panel) = (&a[..k * MR], &panel[..k * 16]);
+    let full = t.cols == 16;
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let masks = [0, 8].map(|from| {
+        let n = t.cols.saturating_sub(from).min(8) as i32;
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(n), lane)
+    });
+    // SAFETY (every load and store below): a full block's rows hold 16 elements from the
+    // block's first column in y, the residual and the bias; an edge block's masks keep only
+    // the lanes inside them, and masked-off lanes are never accessed (their addresses are
+    // formed with wrapping arithmetic).
+    let load = |p: *const f32, h: usize| unsafe {
+        if full {
+            _mm256_loadu_ps(p)
+        } else {
+            _mm256_maskload_ps(p, masks[h])
+        }
+    };
+    let store = |p: *mut f32, h: usize, v: __m256| unsafe {
+        if full {
+            _mm256_storeu_ps(p, v)
+        } else {
+            _mm256_maskstore_ps(p, masks[h], v)
+        }
+    };
+    let at = |i: usize, h: usize| i * t.ld + 8 * h;
+    let mut c = [[_mm256_setzero_ps(); 2]; MR];
+    if !t.first {
+        for (i, ci) in c.iter_mut().enumerate().take(t.rows) {
+            for (h, v) in ci.iter_mut().enumerate() {
+                *v = load(t.out.wrapping_add(at(i, h)), h);
+            }
+        }
+    }
+    for (av, wv) in a.chunks_exact(MR).zip(panel.chunks_exact(16)) {
+        // SAFETY: `wv` holds 16 f32, read as two unaligned 8-lane vectors.
+        let (w0, w1) = unsafe {
+            (
+                _mm256_loadu_ps(wv.as_ptr()),
+                _mm256_loadu_ps(wv.as_ptr().add(8)),
+            )
+        };
+        for i in 0..MR {
+            let x = _mm256_set1_ps(av[i]);
+            c[i][0] = _mm256_fmadd_ps(x, w0, c[i][0]);
+            c[i][1] = _mm256_fmadd_ps(x, w1, c[i][1]);
+        }
+    }
+    if t.last {
+        if let Some(b) = t.bias {
+            let b = [load(b, 0), load(b.wrapping_add(8), 1)];
+            for ci in &mut c {
+                ci[0] = _mm256_add_ps(ci[0], b[0]);
+                ci[1] = _mm256_add_ps(ci[1], b[1]);
+            }
+        }
+        if t.gelu {
+            for pair in c.chunks_exact_mut(2) {
+                let g = gelu8([pair[0][0], pair[0][1], pair[1][0], pair[1][1]]);
+                pair[0] = [g[0], g[1]];
+                pair[1] = [g[2], g[3]];
+            }
+        }
+        if let Some(r) = t.residual {
+            for (i, ci) in c.iter_mut().enumerate().take(t.rows) {
+                for (h, v) in ci.iter_mut().enumerate() {
+                    *v = _mm256_add_ps(*v, load(r.wrapping_add(at(i, h)), h));
+                }
+            }
+        }
+    }
+    for (i, ci) in c.iter().enumerate().take(t.rows) {
+        for (h, &v) in ci.iter().enumerate() {
+            store(t.out.wrapping_add(at(i, h)), h, v);
+        }
+    }
 }
 
 /// The AVX-512 build with intrinsics: LLVM prefers 256-bit vectors on these CPUs and would not
@@ -477,67 +555,6 @@ unsafe fn kernel_avx512(a: &[f32], panel: &[f32], k: usize, t: &Tile) {
     }
 }
 
-/// [`gelu_f32`] on 16 lanes, operation for operation (so bit for bit).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
-    use std::arch::x86_64::*;
-    let s = _mm512_set1_ps;
-    // erfc(z) of z = -x/sqrt 2 (see `erfc_f32`).
-    let z = _mm512_mul_ps(s(-std::f32::consts::FRAC_1_SQRT_2), x);
-    let za = _mm512_abs_ps(z);
-    let t = _mm512_div_ps(s(1.0), _mm512_add_ps(s(1.0), _mm512_mul_ps(s(0.5), za)));
-    let mut poly = s(0.170_872_77);
-    for c in [
-        -0.822_152_23,
-        1.488_515_9,
-        -1.135_204,
-        0.278_868_07,
-        -0.186_288_06,
-        0.096_784_18,
-        0.374_091_96,
-        1.000_023_7,
-        -1.265_512_2,
-    ] {
-        poly = _mm512_add_ps(s(c), _mm512_mul_ps(t, poly));
-    }
-    let arg = _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(s(0.0), za), za), poly);
-    let r = _mm512_mul_ps(t, exp16(arg));
-    let negative = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(z, s(0.0));
-    let erfc = _mm512_mask_blend_ps(negative, r, _mm512_sub_ps(s(2.0), r));
-    _mm512_mul_ps(_mm512_mul_ps(s(0.5), x), erfc)
-}
-
-/// `exp_f32` on 16 lanes, operation for operation.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
-    use std::arch::x86_64::*;
-    let s = _mm512_set1_ps;
-    const ROUND: f32 = 12_582_912.0;
-    let xc = _mm512_min_ps(_mm512_max_ps(x, s(-87.0)), s(88.0));
-    let shifted = _mm512_add_ps(_mm512_mul_ps(xc, s(std::f32::consts::LOG2_E)), s(ROUND));
-    let n = _mm512_sub_ps(shifted, s(ROUND));
-    let n_int = _mm512_sub_epi32(
-        _mm512_castps_si512(shifted),
-        _mm512_set1_epi32(ROUND.to_bits() as i32),
-    );
-    let r = _mm512_sub_ps(
-        _mm512_sub_ps(xc, _mm512_mul_ps(n, s(0.693_359_4))),
-        _mm512_mul_ps(n, s(-2.121_944_4e-4)),
-    );
-    let mut p = s(1.0 / 720.0);
-    for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-        p = _mm512_add_ps(s(c), _mm512_mul_ps(r, p));
-    }
-    let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(
-        n_int,
-        _mm512_set1_epi32(127),
-    )));
-    let below = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, s(-87.0));
-    _mm512_mask_blend_ps(below, _mm512_mul_ps(p, scale), s(0.0))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -565,14 +582,58 @@ mod tests {
         y
     }
 
-    /// Every instruction set with FMA gives the same bits, for every epilogue and operand form
-    /// (the portable build has no FMA and is checked against the f64 reference instead).
-    #[test]
-    fn avx512_and_avx2_agree_bit_for_bit() {
-        if !(Isa::Avx512.runs_here() && Isa::Avx2.runs_here()) {
-            return;
+    /// What every FMA kernel must give, element by element: one fused multiply-add per k in
+    /// ascending order from zero, then `+ bias`, GELU, `+ residual` (normed rows as the
+    /// packing computes them).
+    fn scalar_chain(rows: Rows, [m, n, k]: [usize; 3], epi: Epilogue, w: &[f32]) -> Vec<f32> {
+        let a = |i: usize, kk: usize| match rows {
+            Rows::Plain(x) => x[i * k + kk],
+            Rows::Columns(xt) => xt[kk * m + i],
+            Rows::Normed {
+                x,
+                gamma,
+                beta,
+                eps,
+            } => {
+                let (mean, inv) = norm_stats(&x[i * k..][..k], eps);
+                (x[i * k + kk] - mean) * inv * gamma[kk] + beta[kk]
+            }
+        };
+        let mut y = vec![0.0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut v = (0..k).fold(0.0f32, |acc, kk| a(i, kk).mul_add(w[j * k + kk], acc));
+                if let Some(b) = epi.bias {
+                    v += b[j];
+                }
+                if epi.gelu {
+                    v = gelu_f32(v);
+                }
+                if let Some(r) = epi.residual {
+                    v += r[i * n + j];
+                }
+                y[i * n + j] = v;
+            }
         }
-        for [m, n, k] in [[1, 1, 1], [13, 33, 7], [25, 70, 300], [40, 16, 600]] {
+        y
+    }
+
+    /// Every instruction set with FMA gives the scalar chain's bits, for every epilogue and
+    /// operand form, on shapes that leave edge blocks in both directions and chunk k (the
+    /// portable build has no FMA and is checked against the f64 reference instead).
+    #[test]
+    fn every_fma_kernel_gives_the_scalar_chain_bit_for_bit() {
+        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .filter(|isa| isa.runs_here())
+            .collect();
+        for [m, n, k] in [
+            [1, 1, 1],
+            [13, 33, 7],
+            [25, 70, 300],
+            [40, 16, 600],
+            [7, 9, 0],
+        ] {
             let (x, w) = (values(m * k, 1), values(n * k, 2));
             let (bias, res) = (values(n, 3), values(m * n, 4));
             let (gamma, beta) = (values(k, 5), values(k, 6));
@@ -587,44 +648,26 @@ mod tests {
                     eps: 1e-5,
                 },
             ];
-            for rows in forms {
-                let epi = Epilogue {
+            let epilogues = [
+                Epilogue::default(),
+                Epilogue {
                     bias: Some(&bias),
                     gelu: true,
                     residual: Some(&res),
-                };
-                let a = run(Isa::Avx512, rows, [m, n, k], epi, &w);
-                let b = run(Isa::Avx2, rows, [m, n, k], epi, &w);
-                assert!(
-                    a.iter().all(|v| v.is_finite()),
-                    "{m}x{n}x{k}: unwritten elements"
-                );
-                let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
-                assert!(same, "{m}x{n}x{k}: AVX-512 and AVX2 differ");
-            }
-        }
-    }
-
-    #[test]
-    fn the_vector_gelu_is_the_scalar_one_bit_for_bit() {
-        #[cfg(target_arch = "x86_64")]
-        if Isa::detect() == Isa::Avx512 {
-            use std::arch::x86_64::*;
-            let mut xs = values(1 << 16, 9);
-            xs.extend([
-                0.0, -0.0, 1e-30, -1e-30, 8.0, -8.0, 12.0, -12.0, 90.0, -90.0, 1e30,
-            ]);
-            for chunk in xs.chunks(16) {
-                let mut lanes = [0.0f32; 16];
-                lanes[..chunk.len()].copy_from_slice(chunk);
-                let mut out = [0.0f32; 16];
-                // SAFETY: AVX-512F was detected; both arrays hold 16 f32.
-                unsafe {
-                    let v = gelu16(_mm512_loadu_ps(lanes.as_ptr()));
-                    _mm512_storeu_ps(out.as_mut_ptr(), v);
-                }
-                for (&x, &g) in lanes.iter().zip(&out) {
-                    assert_eq!(g.to_bits(), gelu_f32(x).to_bits(), "gelu({x:e})");
+                },
+            ];
+            for (rows, epi) in forms
+                .iter()
+                .flat_map(|r| epilogues.iter().map(move |e| (*r, *e)))
+            {
+                let want = scalar_chain(rows, [m, n, k], epi, &w);
+                for &isa in &isas {
+                    let got = run(isa, rows, [m, n, k], epi, &w);
+                    let same = got
+                        .iter()
+                        .zip(&want)
+                        .all(|(p, q)| p.to_bits() == q.to_bits());
+                    assert!(same, "{isa:?} {m}x{n}x{k}: not the scalar chain's bits");
                 }
             }
         }

@@ -13,6 +13,7 @@ pub mod isa;
 pub mod linear;
 pub mod norm;
 pub mod rows;
+mod vmath;
 
 use crate::backend::tensor::{Element, Storage, Tensor};
 use crate::backend::Device;
