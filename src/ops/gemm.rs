@@ -619,8 +619,8 @@ mod tests {
     }
 
     /// Every instruction set with FMA gives the scalar chain's bits, for every epilogue and
-    /// operand form, on shapes that leave edge blocks in both directions and chunk k (the
-    /// portable build has no FMA and is checked against the f64 reference instead).
+    /// operand form, on shapes that leave edge blocks in both directions and chunk k; the
+    /// portable build (no FMA) comes within rounding of it.
     #[test]
     fn every_fma_kernel_gives_the_scalar_chain_bit_for_bit() {
         let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
@@ -668,6 +668,16 @@ mod tests {
                         .zip(&want)
                         .all(|(p, q)| p.to_bits() == q.to_bits());
                     assert!(same, "{isa:?} {m}x{n}x{k}: not the scalar chain's bits");
+                }
+                // Multiply-then-add rounds once more per k: within 1e-4 of the sum's scale
+                // (|values| <= 4.5 and k <= 600, so 600 extra roundings of ~6e-8 relative
+                // stay below it).
+                let got = run(Isa::Portable, rows, [m, n, k], epi, &w);
+                for (p, q) in got.iter().zip(&want) {
+                    assert!(
+                        (p - q).abs() <= 1e-4 * (1.0 + q.abs()),
+                        "portable {m}x{n}x{k}: {p} against {q}"
+                    );
                 }
             }
         }
