@@ -11,8 +11,8 @@ use crate::backend::{device_rows, host};
 use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
-use crate::ops::elementwise::exp_f32;
 use crate::ops::isa::Isa;
+use crate::ops::math::exp_f32;
 use crate::shaders;
 use rayon::prelude::*;
 

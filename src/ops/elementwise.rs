@@ -9,6 +9,8 @@ use crate::gpu::{Access, Kernel};
 use crate::shaders;
 use rayon::prelude::*;
 
+pub use super::math::{gelu_f32, gelu_grad_f32};
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Op {
     Gelu,
@@ -131,84 +133,6 @@ pub(crate) fn run(dev: &Device, op: Op, a: &Tensor, b: Option<&Tensor>) -> Resul
     }
 }
 
-/// The Cody-Waite split of ln 2 used by [`exp_f32`] (the high part has few bits, so n * LN2_HI
-/// is exact), and its rounding constant.
-pub(crate) const LN2_HI: f32 = 0.693_359_4;
-pub(crate) const LN2_LO: f32 = -2.121_944_4e-4;
-pub(crate) const ROUND: f32 = 12_582_912.0;
-/// 1/sqrt(2 pi), the normal density's factor.
-pub(crate) const INV_SQRT_2PI: f32 = 0.398_942_3;
-/// e^r's Taylor coefficients after the leading 1/720, innermost first (Horner's scheme).
-pub(crate) const EXP_POLY: [f32; 6] = [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
-/// Numerical Recipes' erfc fit after its leading 0.170_872_77, innermost first.
-pub(crate) const ERFC_POLY: [f32; 9] = [
-    -0.822_152_23,
-    1.488_515_9,
-    -1.135_204,
-    0.278_868_07,
-    -0.186_288_06,
-    0.096_784_18,
-    0.374_091_96,
-    1.000_023_7,
-    -1.265_512_2,
-];
-
-/// e^x in f32 without libm, so loops over it vectorise. Cody-Waite reduction x = n ln2 + r with
-/// |r| <= ln2/2, e^r by its degree-6 Taylor polynomial (truncation r^7/7! < 5e-8 relative) in
-/// fused multiply-adds, and 2^n from exponent bits. Results below e^-87 flush to zero.
-///
-/// The polynomials here and in [`erfc_f32`] step by fused multiply-adds: a vector unit then
-/// needs one instruction of 4 cycles' latency a step instead of two of 3 each, which made
-/// GELU in the GEMM epilogue twice as fast (`ops::vmath` has the vector forms, bit for bit).
-#[inline(always)]
-pub(crate) fn exp_f32(x: f32) -> f32 {
-    // Adding 1.5 * 2^23 rounds to the nearest integer n and leaves n in the low mantissa bits:
-    // no float-to-int conversion, so the loop vectorises on every x86 level.
-    let xc = x.clamp(-87.0, 88.0);
-    let shifted = xc * std::f32::consts::LOG2_E + ROUND;
-    let n = shifted - ROUND;
-    let n_int = shifted.to_bits().wrapping_sub(ROUND.to_bits());
-    let r = (xc - n * LN2_HI) - n * LN2_LO;
-    let p = EXP_POLY
-        .iter()
-        .fold(1.0 / 720.0, |p: f32, &c| r.mul_add(p, c));
-    let scale = f32::from_bits(n_int.wrapping_add(127) << 23);
-    if x < -87.0 {
-        0.0
-    } else {
-        p * scale
-    }
-}
-
-/// erfc(x) in f32 by Numerical Recipes' Chebyshev fit (fractional error < 1.2e-7), the same
-/// formula as `shaders/gelu.wgsl`. Branch-free, so loops over it vectorise.
-#[inline(always)]
-fn erfc_f32(x: f32) -> f32 {
-    let z = x.abs();
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let poly = ERFC_POLY
-        .iter()
-        .fold(0.170_872_77, |p: f32, &c| t.mul_add(p, c));
-    let r = t * exp_f32(-z * z + poly);
-    if x < 0.0 {
-        2.0 - r
-    } else {
-        r
-    }
-}
-
-/// Exact-erf GELU in f32 (the native backend's): x/2 erfc(-x/sqrt 2).
-#[inline(always)]
-pub fn gelu_f32(x: f32) -> f32 {
-    0.5 * x * erfc_f32(-std::f32::consts::FRAC_1_SQRT_2 * x)
-}
-
-/// d gelu / dx = Phi(x) + x phi(x), with Phi(x) = erfc(-x/sqrt 2)/2.
-#[inline(always)]
-pub fn gelu_grad_f32(x: f32) -> f32 {
-    0.5 * erfc_f32(-std::f32::consts::FRAC_1_SQRT_2 * x) + x * INV_SQRT_2PI * exp_f32(-0.5 * x * x)
-}
-
 /// GELU over a slice in place, compiled for the widest vector unit the CPU has.
 pub(crate) fn gelu_in_place(v: &mut [f32]) {
     #[inline(always)]
@@ -223,7 +147,7 @@ pub(crate) fn gelu_in_place(v: &mut [f32]) {
         }
         #[target_feature(enable = "avx2,fma")]
         fn avx2(v: &mut [f32]) {
-            crate::ops::vmath::map8_in_place(v, |x| crate::ops::vmath::gelu8(x))
+            crate::ops::math::map8_in_place(v, |x| crate::ops::math::gelu8(x))
         }
         // SAFETY: each variant runs only where its features were detected.
         match crate::ops::isa::Isa::detect() {
@@ -265,7 +189,7 @@ pub fn gelu_backward(dy: &[f32], z: &[f32]) -> Vec<f32> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn avx2(o: &mut [f32], z: &[f32]) {
-        crate::ops::vmath::gelu_backward8(o, z)
+        crate::ops::math::gelu_backward8(o, z)
     }
     let mut out = dy.to_vec();
     out.par_chunks_mut(CHUNK)

@@ -9,10 +9,10 @@
 //! and whatever the block shape (AVX2 and AVX-512 machines agree bit for bit); only CPUs without
 //! FMA differ.
 
-use super::elementwise::gelu_f32;
+use super::math::gelu_f32;
 pub use super::isa::Isa;
 #[cfg(target_arch = "x86_64")]
-use super::vmath::{gelu16, gelu8};
+use super::math::{gelu16, gelu8};
 use crate::backend::CpuDevice;
 use rayon::prelude::*;
 

@@ -11,9 +11,9 @@ mod fill;
 pub mod gemm;
 pub mod isa;
 pub mod linear;
+mod math;
 pub mod norm;
 pub mod rows;
-mod vmath;
 
 use crate::backend::tensor::{Element, Storage, Tensor};
 use crate::backend::Device;

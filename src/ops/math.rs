@@ -1,7 +1,8 @@
-//! The scalar maths of [`super::elementwise`] (`exp_f32`, `gelu_f32`, `gelu_grad_f32`) on
-//! vector registers, operation for operation, so every lane gives the scalar function's bits
-//! (the only exception: a NaN input, which the vector min/max clamp to a number before `exp`;
-//! GELU still returns NaN for it, through its factor x).
+//! The f32 maths of the native kernels: e^x, erfc and exact-erf GELU with its derivative,
+//! without libm, as scalar functions and on vector registers. The vector forms repeat the
+//! scalar ones operation for operation, so every lane gives the scalar function's bits (the
+//! only exception: a NaN input, which the vector min/max clamp to a number before `exp`; GELU
+//! still returns NaN for it, through its factor x).
 //!
 //! The AVX2 forms take N registers at once: the polynomials are long dependency chains, and
 //! independent ones side by side give the out-of-order core work while each waits.
@@ -9,7 +10,83 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use super::elementwise::{ERFC_POLY, EXP_POLY, INV_SQRT_2PI, LN2_HI, LN2_LO, ROUND};
+/// The Cody-Waite split of ln 2 used by [`exp_f32`] (the high part has few bits, so n * LN2_HI
+/// is exact), and its rounding constant.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+const ROUND: f32 = 12_582_912.0;
+/// 1/sqrt(2 pi), the normal density's factor.
+const INV_SQRT_2PI: f32 = 0.398_942_3;
+/// e^r's Taylor coefficients after the leading 1/720, innermost first (Horner's scheme).
+const EXP_POLY: [f32; 6] = [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+/// Numerical Recipes' erfc fit after its leading 0.170_872_77, innermost first.
+const ERFC_POLY: [f32; 9] = [
+    -0.822_152_23,
+    1.488_515_9,
+    -1.135_204,
+    0.278_868_07,
+    -0.186_288_06,
+    0.096_784_18,
+    0.374_091_96,
+    1.000_023_7,
+    -1.265_512_2,
+];
+
+/// e^x in f32 without libm, so loops over it vectorise. Cody-Waite reduction x = n ln2 + r with
+/// |r| <= ln2/2, e^r by its degree-6 Taylor polynomial (truncation r^7/7! < 5e-8 relative) in
+/// fused multiply-adds, and 2^n from exponent bits. Results below e^-87 flush to zero.
+///
+/// The polynomials here and in [`erfc_f32`] step by fused multiply-adds: a vector unit then
+/// needs one instruction of 4 cycles' latency a step instead of two of 3 each, which made
+/// GELU in the GEMM epilogue twice as fast (the vector forms below, bit for bit).
+#[inline(always)]
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    // Adding 1.5 * 2^23 rounds to the nearest integer n and leaves n in the low mantissa bits:
+    // no float-to-int conversion, so the loop vectorises on every x86 level.
+    let xc = x.clamp(-87.0, 88.0);
+    let shifted = xc * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let n_int = shifted.to_bits().wrapping_sub(ROUND.to_bits());
+    let r = (xc - n * LN2_HI) - n * LN2_LO;
+    let p = EXP_POLY
+        .iter()
+        .fold(1.0 / 720.0, |p: f32, &c| r.mul_add(p, c));
+    let scale = f32::from_bits(n_int.wrapping_add(127) << 23);
+    if x < -87.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// erfc(x) in f32 by Numerical Recipes' Chebyshev fit (fractional error < 1.2e-7), the same
+/// formula as `shaders/gelu.wgsl`. Branch-free, so loops over it vectorise.
+#[inline(always)]
+fn erfc_f32(x: f32) -> f32 {
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = ERFC_POLY
+        .iter()
+        .fold(0.170_872_77, |p: f32, &c| t.mul_add(p, c));
+    let r = t * exp_f32(-z * z + poly);
+    if x < 0.0 {
+        2.0 - r
+    } else {
+        r
+    }
+}
+
+/// Exact-erf GELU in f32 (the native backend's): x/2 erfc(-x/sqrt 2).
+#[inline(always)]
+pub fn gelu_f32(x: f32) -> f32 {
+    0.5 * x * erfc_f32(-std::f32::consts::FRAC_1_SQRT_2 * x)
+}
+
+/// d gelu / dx = Phi(x) + x phi(x), with Phi(x) = erfc(-x/sqrt 2)/2.
+#[inline(always)]
+pub fn gelu_grad_f32(x: f32) -> f32 {
+    0.5 * erfc_f32(-std::f32::consts::FRAC_1_SQRT_2 * x) + x * INV_SQRT_2PI * exp_f32(-0.5 * x * x)
+}
 
 /// `exp_f32` on N registers of 8 lanes.
 #[cfg(target_arch = "x86_64")]
@@ -173,7 +250,7 @@ fn blocks8(v: &mut [f32], w: Option<&[f32]>, f: impl Fn([__m256; 4], [__m256; 4]
     }
 }
 
-/// [`super::elementwise::gelu_f32`] on 16 lanes, operation for operation.
+/// [`gelu_f32`] on 16 lanes, operation for operation.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 pub(crate) fn gelu16(x: __m512) -> __m512 {
@@ -224,7 +301,6 @@ fn exp16(x: __m512) -> __m512 {
 #[cfg(all(test, target_arch = "x86_64"))]
 mod tests {
     use super::*;
-    use crate::ops::elementwise::{exp_f32, gelu_f32, gelu_grad_f32};
     use crate::ops::isa::Isa;
 
     /// Values of every magnitude the maps meet, both signs, zeros and the clamp's edges.
