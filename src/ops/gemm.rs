@@ -397,7 +397,7 @@ unsafe fn kernel_body<const MR: usize, const NR: usize>(
 }
 
 /// The AVX2 build with intrinsics: 6 rows x 2 ymm accumulators, each k one broadcast per row
-/// and two fused multiply-adds, the operations of the generic body per element; full blocks
+/// and two fused multiply-adds, per element the operations of the AVX-512 kernel; full blocks
 /// load and store whole vectors, the edge blocks through lane masks. The epilogue runs GELU
 /// on two rows (4 registers) at a time, so its polynomial chains overlap.
 #[cfg(target_arch = "x86_64")]
