@@ -9,8 +9,8 @@
 //! and whatever the block shape (AVX2 and AVX-512 machines agree bit for bit); only CPUs without
 //! FMA differ.
 
-use super::math::gelu_f32;
 pub use super::isa::Isa;
+use super::math::gelu_f32;
 #[cfg(target_arch = "x86_64")]
 use super::math::{gelu16, gelu8};
 use crate::backend::CpuDevice;
