@@ -8,6 +8,7 @@
 //! is added to their diagonals. A component whose responsibility mass falls under
 //! [`EMPTY_MASS`] keeps weight 0 and covariance reg_covar I and is flagged; it stays empty.
 
+pub use super::real::Real;
 use crate::backend::Device;
 use crate::error::{shape_err, Error, Result};
 use crate::gpu::{Access, BufferRange, GpuContext, Kernel};
@@ -204,49 +205,6 @@ pub fn fit(dev: &Device, batch: &EmBatch, p: &EmParams) -> Result<Mixtures> {
     }
 }
 
-/// The arithmetic the native fit runs in.
-pub trait Real:
-    Copy
-    + Send
-    + Sync
-    + PartialOrd
-    + std::ops::Add<Output = Self>
-    + std::ops::Sub<Output = Self>
-    + std::ops::Mul<Output = Self>
-    + std::ops::Div<Output = Self>
-    + std::ops::AddAssign
-{
-    fn of(v: f64) -> Self;
-    fn f64(self) -> f64;
-    fn sqrt(self) -> Self;
-    fn ln(self) -> Self;
-    fn exp(self) -> Self;
-}
-
-macro_rules! real {
-    ($t:ty) => {
-        impl Real for $t {
-            fn of(v: f64) -> Self {
-                v as $t
-            }
-            fn f64(self) -> f64 {
-                self as f64
-            }
-            fn sqrt(self) -> Self {
-                <$t>::sqrt(self)
-            }
-            fn ln(self) -> Self {
-                <$t>::ln(self)
-            }
-            fn exp(self) -> Self {
-                <$t>::exp(self)
-            }
-        }
-    };
-}
-real!(f32);
-real!(f64);
-
 /// One component's parameters, as the kernel stores them.
 #[derive(Clone, Copy, Debug)]
 struct Component<R> {
@@ -328,24 +286,24 @@ struct SceneFit<R> {
 
 fn e_step<R: Real>(x: &[[R; 3]], comps: &[Component<R>], resp: &mut [R]) -> R {
     let k = comps.len();
-    let mut total = R::of(0.0);
-    for (i, xi) in x.iter().enumerate() {
-        let live = |c: &Component<R>| c.weight > R::of(0.0);
+    let zero = R::of(0.0);
+    let live: Vec<usize> = (0..k).filter(|&j| comps[j].weight > zero).collect();
+    let mut total = zero;
+    for (xi, row) in x.iter().zip(resp.chunks_exact_mut(k)) {
+        // Each log-density once, kept in the row until it becomes a responsibility.
+        row.fill(zero);
         let mut best = R::of(-3.0e38);
-        for c in comps.iter().filter(|c| live(c)) {
-            best = max(best, c.log_density(xi));
+        for &j in &live {
+            row[j] = comps[j].log_density(xi);
+            best = max(best, row[j]);
         }
-        let mut sum = R::of(0.0);
-        for c in comps.iter().filter(|c| live(c)) {
-            sum += (c.log_density(xi) - best).exp();
+        let mut sum = zero;
+        for &j in &live {
+            sum += (row[j] - best).exp_or_zero();
         }
         let lse = best + sum.ln();
-        for (j, c) in comps.iter().enumerate() {
-            resp[i * k + j] = if live(c) {
-                (c.log_density(xi) - lse).exp()
-            } else {
-                R::of(0.0)
-            };
+        for &j in &live {
+            row[j] = (row[j] - lse).exp_or_zero();
         }
         total += lse;
     }

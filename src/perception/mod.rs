@@ -11,5 +11,6 @@ pub mod gmm;
 pub mod openness;
 pub mod pipeline;
 pub mod quality;
+pub mod real;
 pub mod register;
 pub mod set;
