@@ -227,6 +227,7 @@ fn max<R: Real>(a: R, b: R) -> R {
 }
 
 impl<R: Real> Component<R> {
+    #[inline(always)]
     fn log_density(&self, x: &[R; 3]) -> R {
         let d = [
             x[0] - self.mean[0],
@@ -284,28 +285,41 @@ struct SceneFit<R> {
     trace: Vec<f64>,
 }
 
+/// Points whose log-densities are computed together (one vectorisable loop per component).
+const BLOCK: usize = 8;
+
 fn e_step<R: Real>(x: &[[R; 3]], comps: &[Component<R>], resp: &mut [R]) -> R {
     let k = comps.len();
     let zero = R::of(0.0);
     let live: Vec<usize> = (0..k).filter(|&j| comps[j].weight > zero).collect();
+    let mut ld = vec![[zero; BLOCK]; live.len()];
     let mut total = zero;
-    for (xi, row) in x.iter().zip(resp.chunks_exact_mut(k)) {
-        // Each log-density once, kept in the row until it becomes a responsibility.
-        row.fill(zero);
-        let mut best = R::of(-3.0e38);
-        for &j in &live {
-            row[j] = comps[j].log_density(xi);
-            best = max(best, row[j]);
+    for (xb, rb) in x.chunks(BLOCK).zip(resp.chunks_mut(BLOCK * k)) {
+        // The block's coordinates by axis (the last point repeats past the end), then each
+        // live component's log-densities of all of them, in one loop LLVM vectorises.
+        let xs: [[R; BLOCK]; 3] =
+            std::array::from_fn(|a| std::array::from_fn(|p| xb[p.min(xb.len() - 1)][a]));
+        for (l, &j) in ld.iter_mut().zip(&live) {
+            for (p, v) in l.iter_mut().enumerate() {
+                *v = comps[j].log_density(&[xs[0][p], xs[1][p], xs[2][p]]);
+            }
         }
-        let mut sum = zero;
-        for &j in &live {
-            sum += (row[j] - best).exp_or_zero();
+        for (p, row) in rb.chunks_exact_mut(k).enumerate() {
+            row.fill(zero);
+            let mut best = R::of(-3.0e38);
+            for l in &ld {
+                best = max(best, l[p]);
+            }
+            let mut sum = zero;
+            for l in &ld {
+                sum += (l[p] - best).exp_or_zero();
+            }
+            let lse = best + sum.ln();
+            for (l, &j) in ld.iter().zip(&live) {
+                row[j] = (l[p] - lse).exp_or_zero();
+            }
+            total += lse;
         }
-        let lse = best + sum.ln();
-        for &j in &live {
-            row[j] = (row[j] - lse).exp_or_zero();
-        }
-        total += lse;
     }
     total / R::of(x.len().max(1) as f64)
 }
