@@ -8,7 +8,8 @@ pub enum Isa {
     Avx512,
     /// AVX2 with FMA (6 x 16 blocks, 12 ymm accumulators).
     Avx2,
-    /// Whatever the target compiles for: plain multiply and add.
+    /// Whatever the target compiles for: the GEMM multiplies then adds (the maths of
+    /// `ops::math` still uses fused multiply-adds, in software where the CPU has none).
     Portable,
 }
 

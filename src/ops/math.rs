@@ -1,8 +1,7 @@
 //! The f32 maths of the native kernels: e^x, erfc and exact-erf GELU with its derivative,
 //! without libm, as scalar functions and on vector registers. The vector forms repeat the
-//! scalar ones operation for operation, so every lane gives the scalar function's bits (the
-//! only exception: a NaN input, which the vector min/max clamp to a number before `exp`; GELU
-//! still returns NaN for it, through its factor x).
+//! scalar ones operation for operation, so every lane gives the scalar function's bits (a NaN
+//! input gives NaN in both, its payload aside).
 //!
 //! The AVX2 forms take N registers at once: the polynomials are long dependency chains, and
 //! independent ones side by side give the out-of-order core work while each waits.
@@ -32,7 +31,8 @@ const ERFC_POLY: [f32; 9] = [
     -1.265_512_2,
 ];
 
-/// e^x in f32 without libm, so loops over it vectorise. Cody-Waite reduction x = n ln2 + r with
+/// e^x in f32 without libm's expf, so loops over it vectorise where the CPU has FMA (without
+/// it, `mul_add` is a software fmaf: exact and deterministic, slow). Cody-Waite reduction x = n ln2 + r with
 /// |r| <= ln2/2, e^r by its degree-6 Taylor polynomial (truncation r^7/7! < 5e-8 relative) in
 /// fused multiply-adds, and 2^n from exponent bits. Results below e^-87 flush to zero.
 ///
@@ -97,7 +97,8 @@ pub(crate) fn exp8<const N: usize>(x: [__m256; N]) -> [__m256; N] {
     let (mut xc, mut n, mut r, mut p) = ([s(0.0); N], [s(0.0); N], [s(0.0); N], [s(0.0); N]);
     let mut n_int = [_mm256_setzero_si256(); N];
     for i in 0..N {
-        xc[i] = _mm256_min_ps(_mm256_max_ps(x[i], s(-87.0)), s(88.0));
+        // NaN is the second operand, so min/max pass it on as the scalar clamp does.
+        xc[i] = _mm256_min_ps(s(88.0), _mm256_max_ps(s(-87.0), x[i]));
         let shifted = _mm256_add_ps(_mm256_mul_ps(xc[i], s(std::f32::consts::LOG2_E)), s(ROUND));
         n[i] = _mm256_sub_ps(shifted, s(ROUND));
         n_int[i] = _mm256_sub_epi32(
@@ -275,7 +276,7 @@ pub(crate) fn gelu16(x: __m512) -> __m512 {
 #[target_feature(enable = "avx512f")]
 fn exp16(x: __m512) -> __m512 {
     let s = _mm512_set1_ps;
-    let xc = _mm512_min_ps(_mm512_max_ps(x, s(-87.0)), s(88.0));
+    let xc = _mm512_min_ps(s(88.0), _mm512_max_ps(s(-87.0), x));
     let shifted = _mm512_add_ps(_mm512_mul_ps(xc, s(std::f32::consts::LOG2_E)), s(ROUND));
     let n = _mm512_sub_ps(shifted, s(ROUND));
     let n_int = _mm512_sub_epi32(
@@ -312,10 +313,34 @@ mod tests {
             })
             .collect();
         xs.extend([
-            0.0, -0.0, 1e-30, -1e-30, 8.0, -8.0, 12.0, -12.0, 87.0, -87.0, 88.5, -87.5, 90.0,
-            -90.0, 1e30, -1e30,
+            0.0,
+            -0.0,
+            1e-30,
+            -1e-30,
+            8.0,
+            -8.0,
+            12.0,
+            -12.0,
+            87.0,
+            -87.0,
+            88.5,
+            -87.5,
+            90.0,
+            -90.0,
+            1e30,
+            -1e30,
+            1e-40,
+            -1e-40,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
         ]);
         xs
+    }
+
+    /// The same bits, or both NaN (payloads may differ).
+    fn same(got: f32, want: f32) -> bool {
+        got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan())
     }
 
     fn check8(name: &str, f: fn([__m256; 4]) -> [__m256; 4], scalar: fn(f32) -> f32) {
@@ -324,7 +349,11 @@ mod tests {
         // SAFETY: AVX2 and FMA were detected by the caller.
         unsafe { map8_in_place(&mut ys, f) };
         for (&x, &y) in xs.iter().zip(&ys) {
-            assert_eq!(y.to_bits(), scalar(x).to_bits(), "{name}({x:e})");
+            assert!(
+                same(y, scalar(x)),
+                "{name}({x:e}): {y:e} against {:e}",
+                scalar(x)
+            );
         }
     }
 
@@ -342,11 +371,7 @@ mod tests {
         // SAFETY: AVX2 and FMA were detected.
         unsafe { gelu_backward8(&mut got, &z) };
         for ((&g, &d), &x) in got.iter().zip(&dy).zip(&z) {
-            assert_eq!(
-                g.to_bits(),
-                (d * gelu_grad_f32(x)).to_bits(),
-                "backward at {x:e}"
-            );
+            assert!(same(g, d * gelu_grad_f32(x)), "backward at {x:e}");
         }
     }
 
@@ -362,7 +387,7 @@ mod tests {
             // SAFETY: AVX-512F was detected; both arrays hold 16 f32.
             unsafe { _mm512_storeu_ps(out.as_mut_ptr(), gelu16(_mm512_loadu_ps(lanes.as_ptr()))) };
             for (&x, &g) in lanes.iter().zip(&out) {
-                assert_eq!(g.to_bits(), gelu_f32(x).to_bits(), "gelu({x:e})");
+                assert!(same(g, gelu_f32(x)), "gelu({x:e})");
             }
         }
     }

@@ -291,6 +291,10 @@ const BLOCK: usize = 8;
 fn e_step<R: Real>(x: &[[R; 3]], comps: &[Component<R>], resp: &mut [R]) -> R {
     let k = comps.len();
     let zero = R::of(0.0);
+    if k == 0 {
+        // No components: `check` then admits no points either.
+        return zero;
+    }
     let live: Vec<usize> = (0..k).filter(|&j| comps[j].weight > zero).collect();
     let mut ld = vec![[zero; BLOCK]; live.len()];
     let mut total = zero;
