@@ -278,3 +278,36 @@ fn scene_offsets_fold_sorted_ids_and_name_the_first_out_of_order() {
         .unwrap_err()
         .contains("at most"));
 }
+
+/// A scene of several chunks (2048 points each) runs them side by side; its sums split at the
+/// same points on one thread as on several, so the fit is the same to the bit.
+#[test]
+fn a_large_scene_fits_to_the_same_bits_on_any_thread_count() {
+    let (mut rng, seed) = rng("em threads");
+    // Three overlapping clusters 10 cm apart, 5 cm wide, around (1, 2, 0.5).
+    let n = 7000;
+    let points: Vec<[f32; 3]> = (0..n)
+        .map(|i| {
+            let z = normal(&mut rng, 3, 0.05);
+            let centre = [1.0, 2.0, 0.5];
+            std::array::from_fn(|a| centre[a] + z[a] + if i % 3 == a { 0.1 } else { 0.0 })
+        })
+        .collect();
+    let labels: Vec<u32> = (0..n as u32).map(|i| i % 3).collect();
+    let batch = EmBatch {
+        points: &points,
+        offsets: &[0, n],
+        labels: &labels,
+        k: 3,
+    };
+    let fit_on = |threads| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| fit(&cpu(), &batch, &EmParams::default()).unwrap())
+    };
+    let (one, two) = (fit_on(1), fit_on(2));
+    assert!(one.iterations[0] > 1, "seed {seed}: EM had nothing to do");
+    assert_eq!(one, two, "seed {seed}: one thread against two");
+}

@@ -11,7 +11,7 @@ mod fill;
 pub mod gemm;
 pub mod isa;
 pub mod linear;
-mod math;
+pub(crate) mod math;
 pub mod norm;
 pub mod rows;
 
