@@ -279,13 +279,15 @@ fn scene_offsets_fold_sorted_ids_and_name_the_first_out_of_order() {
         .contains("at most"));
 }
 
-/// A scene of several chunks (2048 points each) runs them side by side; its sums split at the
-/// same points on one thread as on several, so the fit is the same to the bit.
+/// A scene of many chunks (2048 points each) runs them side by side; its sums split at the
+/// same points on one thread as on several, so the fit is the same to the bit. Its
+/// responsibilities, written chunk by chunk, are the f64 reference's point by point.
 #[test]
 fn a_large_scene_fits_to_the_same_bits_on_any_thread_count() {
     let (mut rng, seed) = rng("em threads");
-    // Three overlapping clusters 10 cm apart, 5 cm wide, around (1, 2, 0.5).
-    let n = 7000;
+    // Three overlapping clusters 10 cm apart, 5 cm wide, around (1, 2, 0.5); 15 chunks, the
+    // last one short; a fourth component that no point is labelled with (it empties).
+    let n = 30_001;
     let points: Vec<[f32; 3]> = (0..n)
         .map(|i| {
             let z = normal(&mut rng, 3, 0.05);
@@ -293,21 +295,51 @@ fn a_large_scene_fits_to_the_same_bits_on_any_thread_count() {
             std::array::from_fn(|a| centre[a] + z[a] + if i % 3 == a { 0.1 } else { 0.0 })
         })
         .collect();
-    let labels: Vec<u32> = (0..n as u32).map(|i| i % 3).collect();
+    let labels: Vec<u32> = (0..n as u32).map(|i| [0, 1, 3][i as usize % 3]).collect();
     let batch = EmBatch {
         points: &points,
         offsets: &[0, n],
         labels: &labels,
-        k: 3,
+        k: 5,
     };
+    let p = EmParams::default();
     let fit_on = |threads| {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
             .unwrap();
-        pool.install(|| fit(&cpu(), &batch, &EmParams::default()).unwrap())
+        pool.install(|| fit(&cpu(), &batch, &p).unwrap())
     };
-    let (one, two) = (fit_on(1), fit_on(2));
+    let one = fit_on(1);
     assert!(one.iterations[0] > 1, "seed {seed}: EM had nothing to do");
-    assert_eq!(one, two, "seed {seed}: one thread against two");
+    assert_eq!(one.empty, [false, false, true, false, true], "seed {seed}");
+    for threads in [2, 3] {
+        assert_eq!(
+            one,
+            fit_on(threads),
+            "seed {seed}: 1 thread against {threads}"
+        );
+    }
+    let want = fit_native::<f64>(&batch, &p);
+    assert_eq!(one.resp.len(), n * 5);
+    for (i, (g, w)) in one.resp.chunks(5).zip(want.resp.chunks(5)).enumerate() {
+        let sum: f32 = g.iter().sum();
+        assert!(
+            (sum - 1.0).abs() < 1e-5,
+            "seed {seed}: point {i} sums to {sum}"
+        );
+        assert!(
+            g[2] == 0.0 && g[4] == 0.0,
+            "seed {seed}: point {i} {g:?} in an empty component"
+        );
+        // Responsibilities in [0, 1] from f32 log-densities of a few nats (relative rounding
+        // ~1e-7 each) after the same iterations: 7e-7 apart at most when measured; 1e-5
+        // leaves margin and still catches any point or component out of place.
+        for (a, b) in g.iter().zip(w) {
+            assert!(
+                (a - b).abs() < 1e-5,
+                "seed {seed}: point {i} {g:?} against {w:?}"
+            );
+        }
+    }
 }

@@ -23,7 +23,7 @@ fn format(path: &Path, msg: impl Into<String>) -> Error {
 /// Reads an array of element type `T` (`f32`, `u32`, `i32`, `u8`) and rank `rank`.
 pub fn read<T>(path: &Path, rank: usize) -> Result<Array<T>>
 where
-    T: npyz::Deserialize + npyz::AutoSerialize,
+    T: npyz::Deserialize + npyz::AutoSerialize + bytemuck::Pod,
 {
     let bytes = std::fs::read(path).map_err(Error::io(path))?;
     // npyz multiplies the header's shape out without a check: refuse a shape the bytes
@@ -94,9 +94,25 @@ where
             ),
         ));
     }
-    let data = file
-        .into_vec::<T>()
-        .map_err(|e| format(path, format!("cannot read the elements: {e}")))?;
+    let data = if cfg!(target_endian = "little") {
+        // The dtype is T's own little-endian one (checked above): the elements are the bytes
+        // after the header as they lie, copied at once (npyz decodes them one by one).
+        drop(file);
+        let mut rest = &bytes[..];
+        npyz::NpyHeader::from_reader(&mut rest)
+            .map_err(|e| format(path, format!("not a valid .npy file: {e}")))?;
+        let need = elements.unwrap_or(0) * size;
+        if rest.len() < need {
+            return Err(format(
+                path,
+                format!("cannot read the elements: {} bytes for {need}", rest.len()),
+            ));
+        }
+        bytemuck::pod_collect_to_vec(&rest[..need])
+    } else {
+        file.into_vec::<T>()
+            .map_err(|e| format(path, format!("cannot read the elements: {e}")))?
+    };
     if Some(data.len()) != elements {
         return Err(format(
             path,
@@ -185,6 +201,22 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("not finite"));
+        // The elements as they lie, every type the pipeline reads, odd lengths included.
+        let ints: Vec<i32> = (0..1001).map(|i| i * 7919 - 3_000_000).collect();
+        write(&p, &[7, 143], &ints).unwrap();
+        assert_eq!(read::<i32>(&p, 2).unwrap().data, ints);
+        let bytes: Vec<u8> = (0..=255).collect();
+        write(&p, &[256], &bytes).unwrap();
+        assert_eq!(read::<u8>(&p, 1).unwrap().data, bytes);
+        // A file cut short by one element.
+        let mut cut = std::fs::read(&p).unwrap();
+        cut.pop();
+        std::fs::write(&p, &cut).unwrap();
+        let err = read::<u8>(&p, 1).unwrap_err().to_string();
+        assert!(
+            err.contains("a.npy") && err.contains("cannot read the elements"),
+            "{err}"
+        );
         std::fs::write(&p, b"garbage").unwrap();
         assert!(read_f32(&p, 1)
             .unwrap_err()

@@ -335,6 +335,8 @@ mod tests {
             f32::NEG_INFINITY,
             f32::NAN,
         ]);
+        // The E-step's range of e^x, (-87, 0]: a component far from a point.
+        xs.extend((0..4096).map(|i| -87.0 * i as f32 / 4096.0));
         xs
     }
 

@@ -4,7 +4,8 @@
 //! The loops are written once, generically, over blocks of [`BLOCK`] points with one
 //! accumulator per lane; f32 runs them on AVX2 registers where the CPU has AVX2 and FMA
 //! (`real/avx2.rs`), operation for operation the generic ones, so a fit's bits do not depend on
-//! the CPU (a test holds the two to the bit). Lanes are summed in a fixed tree.
+//! the x86 CPU (a test holds the two to the bit; logarithms and square roots are libm's and
+//! IEEE's, so the same C library is assumed). Lanes are summed in a fixed tree.
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -86,6 +87,16 @@ pub trait Real:
     }
 }
 
+/// Every loop takes whole blocks, `r` as long as the axes (the AVX2 forms rely on it).
+fn check_blocks<R>(x: &Points<R>, r: usize) {
+    let len = x.axes[0].len();
+    assert!(
+        len.is_multiple_of(BLOCK) && r == len && x.axes.iter().all(|a| a.len() == len),
+        "EM loops take whole blocks of {BLOCK}: axes {:?}, rows {r}",
+        x.axes.map(|a| a.len())
+    );
+}
+
 impl Real for f32 {
     fn of(v: f64) -> Self {
         v as f32
@@ -105,6 +116,7 @@ impl Real for f32 {
     }
 
     fn e_chunk(x: Points<Self>, live: &[(usize, Density<Self>)], rows: &mut [Self]) -> Self {
+        check_blocks(&x, x.axes[0].len());
         #[cfg(target_arch = "x86_64")]
         if avx2::runs_here() {
             // SAFETY: the CPU has the features the function is compiled for.
@@ -114,6 +126,7 @@ impl Real for f32 {
     }
 
     fn mass_sums(x: Points<Self>, r: &[Self]) -> [Self; 4] {
+        check_blocks(&x, r.len());
         #[cfg(target_arch = "x86_64")]
         if avx2::runs_here() {
             // SAFETY: as in `e_chunk`.
@@ -123,6 +136,7 @@ impl Real for f32 {
     }
 
     fn scatter_sums(x: Points<Self>, r: &[Self], mean: [Self; 3]) -> [Self; 6] {
+        check_blocks(&x, r.len());
         #[cfg(target_arch = "x86_64")]
         if avx2::runs_here() {
             // SAFETY: as in `e_chunk`.
@@ -166,14 +180,15 @@ pub fn lane_sum<R: Real>(l: [R; BLOCK]) -> R {
     ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]))
 }
 
-/// Below every log-density: the running maximum's start.
-const LOWEST: f64 = -3.0e38;
+/// Below every log-density: the running maximum's start (and a dead component's log_norm).
+pub const LOWEST: f64 = -3.0e38;
 
 /// The loops in any arithmetic, lane by lane.
 pub mod generic {
-    use super::{lane_sum, max, Density, Points, Real, BLOCK, LOWEST};
+    use super::{check_blocks, lane_sum, max, Density, Points, Real, BLOCK, LOWEST};
 
     pub fn e_chunk<R: Real>(x: Points<R>, live: &[(usize, Density<R>)], rows: &mut [R]) -> R {
+        check_blocks(&x, x.axes[0].len());
         let (zero, one) = (R::of(0.0), R::of(1.0));
         let len = x.axes[0].len();
         let mut e = vec![[zero; BLOCK]; live.len()];
@@ -209,6 +224,7 @@ pub mod generic {
     }
 
     pub fn mass_sums<R: Real>(x: Points<R>, r: &[R]) -> [R; 4] {
+        check_blocks(&x, r.len());
         let mut acc = [[R::of(0.0); BLOCK]; 4];
         for (i, &ri) in r.iter().enumerate() {
             let p = i % BLOCK;
@@ -221,6 +237,7 @@ pub mod generic {
     }
 
     pub fn scatter_sums<R: Real>(x: Points<R>, r: &[R], m: [R; 3]) -> [R; 6] {
+        check_blocks(&x, r.len());
         let mut acc = [[R::of(0.0); BLOCK]; 6];
         for (i, &ri) in r.iter().enumerate() {
             let p = i % BLOCK;
@@ -286,6 +303,16 @@ mod tests {
     /// lengths, a far point (its densities underflow), and the padding's zeros.
     #[test]
     fn the_em_loops_give_the_generic_bits() {
+        #[cfg(target_arch = "x86_64")]
+        let vector = avx2::runs_here();
+        #[cfg(not(target_arch = "x86_64"))]
+        let vector = false;
+        if !vector {
+            eprintln!(
+                "no AVX2 with FMA here: the f32 loops are the generic ones, nothing to compare"
+            );
+            return;
+        }
         for (n, seed) in [(1, 1), (7, 2), (8, 3), (61, 4), (2048, 5)] {
             let (mut axes, live, r) = chunk(n, seed);
             axes[0][0] = 40.0;

@@ -4,7 +4,7 @@
 //! split at the same points whatever the thread count.
 
 use super::{EmBatch, EmParams, Mixtures, Real, EMPTY_MASS};
-use crate::perception::real::{max, Density, Points, BLOCK};
+use crate::perception::real::{max, Density, Points, BLOCK, LOWEST};
 use rayon::prelude::*;
 
 /// One component's parameters, as the kernel stores them.
@@ -40,7 +40,7 @@ impl<R: Real> Component<R> {
                 - l22.ln()
                 - R::of(1.5 * (2.0 * std::f64::consts::PI).ln())
         } else {
-            R::of(-3.0e38)
+            R::of(LOWEST)
         };
         Self {
             weight,
