@@ -368,3 +368,70 @@ fn sharded_runs_merge_into_the_whole_runs_table() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("shards must not overlap"));
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// `bench chains --against-pytorch` with a stand-in for the PyTorch script (a shell script that
+/// prints a JSON line, as `pytorch_chains.py --json` does): every round runs it, the ratio is
+/// the median of the rounds' with their range, and a script that fails is named.
+#[test]
+fn bench_chains_compares_in_rounds_against_the_pytorch_script() {
+    let dir = std::env::temp_dir().join(format!("unshuffle-against-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("calls");
+    let script = dir.join("fake.sh");
+    std::fs::write(
+        &script,
+        format!(
+            "echo \"$@\" >> {}\necho '{{\"chain_steps_per_s\": 1e9, \"threads\": 2, \"torch\": \"fake\", \"device\": \"cpu\"}}'\n",
+            log.display()
+        ),
+    )
+    .unwrap();
+    let run = |script: &Path| {
+        let script = script.to_string_lossy().to_string();
+        unshuffle(&[
+            "bench",
+            "chains",
+            "--backend",
+            "cpu",
+            "--config",
+            "small",
+            "--chains",
+            "64",
+            "--min-seconds",
+            "0.05",
+            "--rounds",
+            "3",
+            "--against-pytorch",
+            "/bin/sh",
+            "--pytorch-script",
+            &script,
+        ])
+    };
+    let out = run(&script);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let table = String::from_utf8(out.stdout).unwrap();
+    let calls = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(calls.lines().count(), 3, "one script run a round: {calls}");
+    assert!(
+        calls
+            .lines()
+            .all(|l| l.contains("--config small --chains 64 --device cpu")),
+        "{calls}"
+    );
+    // Against 1e9 chain-steps/s every ratio rounds to 0.00.
+    assert!(table.contains("0.00x (0.00-0.00x, 3 rounds)"), "{table}");
+    assert!(table.contains("PyTorch fake on cpu, 2 threads"), "{table}");
+    let broken = dir.join("broken.sh");
+    std::fs::write(&broken, "echo 'no torch here' >&2\nexit 3\n").unwrap();
+    let out = run(&broken);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("broken.sh") && err.contains("no torch here"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -31,6 +31,9 @@ pub struct Options {
     /// Runs `../shared/bench/pytorch_chains.py` (or another path) with this Python for every
     /// case, in the same run.
     pub pytorch: Option<PyTorch>,
+    /// Times the transformer and PyTorch this many times in turn and reports the medians: on
+    /// a shared machine one pair of runs can land in a slow minute for one side only.
+    pub rounds: usize,
 }
 
 /// The PyTorch side of the comparison.
@@ -94,6 +97,7 @@ impl Default for Options {
             max_seconds_per_step: 5.0,
             unpadded: false,
             pytorch: None,
+            rounds: 1,
         }
     }
 }
@@ -116,8 +120,18 @@ pub struct Row {
     pub other_share: f64,
     /// `gpu-timestamps` for the two parts (the whole step is always wall-clock) or `wall`.
     pub timing: &'static str,
-    /// The same case in PyTorch, run just after.
+    /// The same case in PyTorch, run just after (its median rate over the rounds).
     pub pytorch: Option<PyTorchRow>,
+    /// Each round's transformer rate over PyTorch's (empty without PyTorch).
+    pub ratios: Vec<f64>,
+}
+
+/// The middle value (the mean of the two middle ones for an even count).
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    (v[(n - 1) / 2] + v[n / 2]) / 2.0
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -238,19 +252,40 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
             }
             dev.to_vec(&x)?;
             let step = t.elapsed().as_secs_f64() / k as f64;
-            let (transformer, gpu_timed) =
-                time_per_call(dev, k, &mut || denoiser.predict(dev, &x0, 500).map(drop))?;
             let out = denoiser.predict(dev, &x0, 500)?;
             let (kernel, _) = time_per_call(dev, k, &mut || {
                 reverse_step(dev, coef, noise, &x0, &out, &x_big_t, &mask).map(drop)
             })?;
-            let pytorch = match &opts.pytorch {
-                Some(py) => {
-                    eprintln!("  ... the same in PyTorch on {}", py.device);
-                    Some(py.run(name, episodes * chains, opts.min_seconds)?)
+            // The transformer, then PyTorch, in turn.
+            let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+            let mut gpu_timed = false;
+            for round in 1..=opts.rounds.max(1) {
+                let (t, timed) =
+                    time_per_call(dev, k, &mut || denoiser.predict(dev, &x0, 500).map(drop))?;
+                ours.push(t);
+                gpu_timed = timed;
+                if let Some(py) = &opts.pytorch {
+                    eprintln!(
+                        "  ... the same in PyTorch on {} (round {round} of {})",
+                        py.device, opts.rounds
+                    );
+                    theirs.push(py.run(name, episodes * chains, opts.min_seconds)?);
                 }
-                None => None,
-            };
+            }
+            let transformer = median(&ours);
+            let rate = |t: f64| (episodes * chains) as f64 / t;
+            let ratios: Vec<f64> = (ours.iter().zip(&theirs))
+                .map(|(&t, py)| rate(t) / py.chain_steps_per_s)
+                .collect();
+            let pytorch = theirs.first().cloned().map(|first| PyTorchRow {
+                chain_steps_per_s: median(
+                    &theirs
+                        .iter()
+                        .map(|p| p.chain_steps_per_s)
+                        .collect::<Vec<_>>(),
+                ),
+                ..first
+            });
             rows.push(Row {
                 config: name.to_string(),
                 chains: episodes * chains,
@@ -265,6 +300,7 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
                 other_share: (1.0 - (transformer + kernel) / step).max(0.0),
                 timing: if gpu_timed { "gpu-timestamps" } else { "wall" },
                 pytorch,
+                ratios,
             });
         }
     }
@@ -338,10 +374,16 @@ host: {}
                     r.chains.to_string(),
                     format!("{:.0}", r.transformer_chain_steps_per_s),
                     format!("{:.0}", py.chain_steps_per_s),
-                    format!(
-                        "{:.2}x",
-                        r.transformer_chain_steps_per_s / py.chain_steps_per_s
-                    ),
+                    match r.ratios.len() {
+                        0 | 1 => format!("{:.2}x", r.ratios.first().copied().unwrap_or(f64::NAN)),
+                        n => {
+                            let (lo, hi) = r
+                                .ratios
+                                .iter()
+                                .fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+                            format!("{:.2}x ({lo:.2}-{hi:.2}x, {n} rounds)", median(&r.ratios))
+                        }
+                    },
                     format!(
                         "PyTorch {} on {}, {} threads",
                         py.torch, py.device, py.threads
@@ -350,7 +392,10 @@ host: {}
             })
             .collect();
         if !against.is_empty() {
-            out.push_str("\n\nthe forward pass against PyTorch eager, same shapes, same run:\n");
+            out.push_str(
+                "\n\nthe forward pass against PyTorch eager, same shapes, same run (rates: \
+                 medians over the rounds; ratio: the median of each round's, and their range):\n",
+            );
             let header = [
                 "config",
                 "chains",

@@ -46,6 +46,10 @@ pub enum Bench {
         /// PyTorch's device: cpu or cuda.
         #[arg(long, default_value = "cpu")]
         pytorch_device: String,
+        /// Times each case's transformer and PyTorch this many times in turn; medians, and the
+        /// range of the ratio.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=20))]
+        rounds: u64,
         #[arg(long)]
         json: bool,
     },
@@ -192,6 +196,7 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
             against_pytorch,
             pytorch_script,
             pytorch_device,
+            rounds,
             json,
         } => {
             let opts = chains::Options {
@@ -211,6 +216,7 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
                     script: pytorch_script,
                     device: pytorch_device,
                 }),
+                rounds: rounds as usize,
                 ..chains::Options::default()
             };
             let report = chains::run(&open()?, &opts)?;
