@@ -42,8 +42,11 @@ where
             ));
         }
     }
-    let file = npyz::NpyFile::new(&bytes[..])
+    // The header, parsed once; `rest` is what follows it (the elements).
+    let mut rest = &bytes[..];
+    let header = npyz::NpyHeader::from_reader(&mut rest)
         .map_err(|e| format(path, format!("not a valid .npy file: {e}")))?;
+    let file = npyz::NpyFile::with_header(header, rest);
     let shape: Vec<usize> = file
         .shape()
         .iter()
@@ -97,10 +100,6 @@ where
     let data = if cfg!(target_endian = "little") {
         // The dtype is T's own little-endian one (checked above): the elements are the bytes
         // after the header as they lie, copied at once (npyz decodes them one by one).
-        drop(file);
-        let mut rest = &bytes[..];
-        npyz::NpyHeader::from_reader(&mut rest)
-            .map_err(|e| format(path, format!("not a valid .npy file: {e}")))?;
         let need = elements.unwrap_or(0) * size;
         if rest.len() < need {
             return Err(format(

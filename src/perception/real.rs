@@ -87,7 +87,7 @@ pub trait Real:
     }
 }
 
-/// Every loop takes whole blocks, `r` as long as the axes (the AVX2 forms rely on it).
+/// Every loop, generic or AVX2, takes whole blocks and `r` as long as the axes.
 fn check_blocks<R>(x: &Points<R>, r: usize) {
     let len = x.axes[0].len();
     assert!(
@@ -116,7 +116,6 @@ impl Real for f32 {
     }
 
     fn e_chunk(x: Points<Self>, live: &[(usize, Density<Self>)], rows: &mut [Self]) -> Self {
-        check_blocks(&x, x.axes[0].len());
         #[cfg(target_arch = "x86_64")]
         if avx2::runs_here() {
             // SAFETY: the CPU has the features the function is compiled for.
@@ -126,7 +125,6 @@ impl Real for f32 {
     }
 
     fn mass_sums(x: Points<Self>, r: &[Self]) -> [Self; 4] {
-        check_blocks(&x, r.len());
         #[cfg(target_arch = "x86_64")]
         if avx2::runs_here() {
             // SAFETY: as in `e_chunk`.
@@ -136,7 +134,6 @@ impl Real for f32 {
     }
 
     fn scatter_sums(x: Points<Self>, r: &[Self], mean: [Self; 3]) -> [Self; 6] {
-        check_blocks(&x, r.len());
         #[cfg(target_arch = "x86_64")]
         if avx2::runs_here() {
             // SAFETY: as in `e_chunk`.

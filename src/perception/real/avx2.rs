@@ -2,7 +2,7 @@
 //! operations in the same order as `generic`'s (multiplies and adds apart, e^x by
 //! `ops::math::exp8`, the scalar exp's twin), so the bits are the generic loops'.
 
-use super::{lane_sum, Density, Points, BLOCK, LOWEST};
+use super::{check_blocks, lane_sum, Density, Points, BLOCK, LOWEST};
 use crate::ops::isa::Isa;
 use crate::ops::math::exp8;
 use std::arch::x86_64::*;
@@ -42,6 +42,7 @@ struct Wide {
 
 #[target_feature(enable = "avx2,fma")]
 pub fn e_chunk(x: Points<f32>, live: &[(usize, Density<f32>)], rows: &mut [f32]) -> f32 {
+    check_blocks(&x, x.axes[0].len());
     let s = _mm256_set1_ps;
     let len = x.axes[0].len();
     let wide: Vec<Wide> = live
@@ -97,6 +98,7 @@ pub fn e_chunk(x: Points<f32>, live: &[(usize, Density<f32>)], rows: &mut [f32])
 
 #[target_feature(enable = "avx2,fma")]
 pub fn mass_sums(x: Points<f32>, r: &[f32]) -> [f32; 4] {
+    check_blocks(&x, r.len());
     let mut acc = [_mm256_setzero_ps(); 4];
     for b in (0..r.len()).step_by(BLOCK) {
         let rb = load(r, b);
@@ -110,6 +112,7 @@ pub fn mass_sums(x: Points<f32>, r: &[f32]) -> [f32; 4] {
 
 #[target_feature(enable = "avx2,fma")]
 pub fn scatter_sums(x: Points<f32>, r: &[f32], m: [f32; 3]) -> [f32; 6] {
+    check_blocks(&x, r.len());
     let m = m.map(|v| _mm256_set1_ps(v));
     let mut acc = [_mm256_setzero_ps(); 6];
     for b in (0..r.len()).step_by(BLOCK) {
