@@ -331,6 +331,29 @@ fn padded_tokens_never_change_real_outputs_and_give_zeros() {
     }
 }
 
+/// The regression decoder runs the last layer past attention on the real queries alone; with
+/// none (a scene where nothing was seen to move), every output is still a written zero.
+#[test]
+fn scenes_without_real_queries_give_zeros() {
+    let (mut rng, seed) = rng("model no queries");
+    let mut b = random_batch(&mut rng, 2, 3, 4);
+    b.query_mask.fill(0);
+    let mut devices = vec![cpu()];
+    devices.extend(fallback());
+    for decoder in [Decoder::Regress, Decoder::Pointer] {
+        let w = Weights::init(ModelConfig { decoder, ..tiny() }, 6).unwrap();
+        for dev in &devices {
+            let out = forward(dev, &w, &b, 17);
+            assert_eq!(out.len(), 2 * 3 * 10);
+            assert!(
+                out.iter().all(|&v| v == 0.0),
+                "{decoder:?} on {}: {out:?} (seed {seed})",
+                dev.backend_name()
+            );
+        }
+    }
+}
+
 #[test]
 fn token_assembly_is_identical_on_cpu_and_fallback() {
     let Some(gpu) = fallback() else { return };

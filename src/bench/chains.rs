@@ -8,7 +8,7 @@ use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::bridge::{reverse_step, Denoiser, NoiseSource, Schedule, StepCoefficients, STATE};
 use crate::error::Result;
-use crate::model::{BatchDenoiser, ModelConfig, Transformer, Weights};
+use crate::model::{BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use crate::tokens::{TokenBatch, TOKEN};
 use std::time::Instant;
 
@@ -145,12 +145,25 @@ pub struct Report {
     pub host: String,
 }
 
-/// FLOPs of one forward pass: per token and layer 24 d^2 (qkv, out, two feed-forward) plus
-/// attention 4 N d; the encoder MLP 2 (24 d + d^2) per token; the decoder 2 (d^2 + 10 d) per query.
+/// FLOPs of one dense forward pass (every token through every layer): per token and layer
+/// 24 d^2 (qkv, out, two feed-forward) plus attention 4 N d; the encoder MLP 2 (24 d + d^2) per
+/// token; the decoder 2 (d^2 + 10 d) per query.
 pub fn forward_flops(c: &ModelConfig, scenes: usize, nq: usize, nc: usize) -> f64 {
     let (d, n) = (c.d as f64, (nq + nc) as f64);
     let per_token = c.layers as f64 * (24.0 * d * d + 4.0 * n * d) + 2.0 * (24.0 * d + d * d);
     scenes as f64 * (n * per_token + nq as f64 * 2.0 * (d * d + 10.0 * d))
+}
+
+/// The FLOPs [`forward_flops`] counts that the transformer skips: the regression decoder reads
+/// only the real query tokens, so the last layer's out projection and feed-forward (18 d^2 a
+/// token) run on those alone.
+pub fn skipped_flops(c: &ModelConfig, tokens: usize, real_queries: usize) -> f64 {
+    match c.decoder {
+        Decoder::Regress if c.layers > 0 => {
+            18.0 * (c.d * c.d) as f64 * tokens.saturating_sub(real_queries) as f64
+        }
+        _ => 0.0,
+    }
 }
 
 /// A deterministic synthetic batch: benchmark inputs only need plausible magnitudes. Padded:
@@ -220,6 +233,8 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
             let weights = Weights::init(config.clone(), 1)?;
             let model = Transformer::new(dev, &weights)?;
             let batch = synthetic_batch(episodes, nq, nc, opts.unpadded);
+            let real_queries = batch.query_mask.iter().filter(|&&m| m != 0).count() * chains;
+            let flops = flops - skipped_flops(config, episodes * chains * (nq + nc), real_queries);
             let denoiser = BatchDenoiser::new(dev, &model, &batch, chains)?;
             let schedule = Schedule::new(config.schedule)?;
             let x_big_t = dev.upload(&batch.x_big_t(), &[episodes, nq, STATE])?;

@@ -292,15 +292,20 @@ impl Mlp<Tensor> {
 }
 
 impl EncoderLayer<Tensor> {
-    /// x + attention(norm1(x)), then + feed-forward(norm2(.)): x `[B, N, d]`, mask `[B, N]`.
-    /// Each LayerNorm is fused into the linear layer that reads it and each residual add into
-    /// the one that produces it.
+    /// x + attention(norm1(x)), then + feed-forward(norm2(.)): x `[B, N, d]`, mask `[B, N]`
+    /// -> `[B, N, d]`. Each LayerNorm is fused into the linear layer that reads it and each
+    /// residual add into the one that produces it.
+    ///
+    /// With `keep`, indices into the `B*N` token rows, only those rows go on past attention
+    /// (every token still serves as a key and value): `[keep.len(), d]`, each row the same as
+    /// the whole layer's. The last layer needs nothing more when only some tokens are read.
     pub fn forward(
         &self,
         dev: &Device,
         x: &Tensor,
         mask: &Tensor<u32>,
         heads: usize,
+        keep: Option<&Tensor<u32>>,
     ) -> Result<Tensor> {
         fn normed(n: &Norm<Tensor>) -> Fused<'_> {
             Fused {
@@ -320,9 +325,15 @@ impl EncoderLayer<Tensor> {
             Activation::None,
             normed(&self.norm1),
         )?;
-        let att = dev.attention(&qkv, mask, heads)?;
+        let mut att = dev.attention(&qkv, mask, heads)?;
+        let mut x = x.clone();
+        if let Some(rows) = keep {
+            let flat = |t: &Tensor| t.reshape(&[t.rows(), t.last_dim()]).expect("len");
+            att = dev.gather_rows(&flat(&att), rows)?;
+            x = dev.gather_rows(&flat(&x), rows)?;
+        }
         let o = &self.out_proj;
-        let x = dev.linear_fused(&att, &o.weight, Some(&o.bias), Activation::None, plus(x))?;
+        let x = dev.linear_fused(&att, &o.weight, Some(&o.bias), Activation::None, plus(&x))?;
         let f = dev.linear_fused(
             &x,
             &ffn_in.weight,

@@ -65,8 +65,11 @@ pub struct Scenes {
     query_rows: Tensor<u32>,
     /// `[E*C*Nc]`: the row of each context token in `[E*C*N]`, u32::MAX if padded.
     context_rows: Tensor<u32>,
-    /// `[E*C*Nq]`: r, or u32::MAX for padded queries (zeroes their outputs).
-    real_rows: Tensor<u32>,
+    /// `[R]`: the rows in `[E*C*N]` of the R real query tokens, in order, and `[R]` their
+    /// places in `[E*C*Nq]`. The regression decoder reads nothing else, so the last layer
+    /// goes on past attention with these rows alone.
+    real_queries: Tensor<u32>,
+    real_query_slots: Tensor<u32>,
 }
 
 impl Scenes {
@@ -139,8 +142,8 @@ impl Transformer {
         }
         let (n, d, scenes) = (nq + nc, self.config.d, episodes * chains);
         let mut mask = Vec::with_capacity(scenes * n);
-        let (mut query_rows, mut context_rows, mut real_rows) =
-            (Vec::new(), Vec::new(), Vec::new());
+        let (mut query_rows, mut context_rows) = (Vec::new(), Vec::new());
+        let (mut real_queries, mut real_query_slots) = (Vec::new(), Vec::new());
         let row = |real: u8, r: usize| if real != 0 { r as u32 } else { u32::MAX };
         for s in 0..scenes {
             let e = s / chains;
@@ -151,7 +154,10 @@ impl Transformer {
             mask.extend(q.iter().chain(c).map(|&m| m as u32));
             for (k, &real) in q.iter().enumerate() {
                 query_rows.push(row(real, s * n + k));
-                real_rows.push(row(real, s * nq + k));
+                if real != 0 {
+                    real_queries.push((s * n + k) as u32);
+                    real_query_slots.push((s * nq + k) as u32);
+                }
             }
             for (j, &real) in c.iter().enumerate() {
                 context_rows.push(row(real, s * n + nq + j));
@@ -178,7 +184,8 @@ impl Transformer {
             types: dev.upload(&types, &[1, n * d])?,
             query_rows: dev.upload(&query_rows, &[scenes * nq])?,
             context_rows: dev.upload(&context_rows, &[scenes * nc])?,
-            real_rows: dev.upload(&real_rows, &[scenes * nq])?,
+            real_queries: dev.upload(&real_queries, &[real_queries.len()])?,
+            real_query_slots: dev.upload(&real_query_slots, &[real_query_slots.len()])?,
         })
     }
 
@@ -222,21 +229,39 @@ impl Transformer {
         let h = net.encoder.forward(dev, &tokens)?;
         let h = dev.add_row(&h.reshape(&[s_n, n * d]).expect("len"), &scenes.types, 0)?;
         let mut x = dev.add_row(&h.reshape(&[s_n, n, d]).expect("len"), &self.steps, t)?;
-        for layer in &net.layers {
-            x = layer.forward(dev, &x, &scenes.mask, self.config.heads)?;
-        }
-        let x = net.final_norm.forward(dev, &x)?;
-        // Decoder on the query tokens only.
-        let flat = x.reshape(&[s_n * n, d]).expect("len");
-        let hq = dev.gather_rows(&flat, &scenes.query_rows)?;
-        let y = net.decoder.forward(dev, &hq)?;
         let shape = [scenes.episodes, scenes.chains, nq, STATE];
+        let (layers, heads) = (net.layers.len(), self.config.heads);
         match self.config.decoder {
             Decoder::Regress => {
-                let y = dev.gather_rows(&y, &scenes.real_rows)?;
+                if scenes.real_queries.is_empty() {
+                    return Ok((
+                        dev.upload(&vec![0.0; shape.iter().product()], &shape)?,
+                        None,
+                    ));
+                }
+                // The decoder reads the real query tokens alone, so past the last attention
+                // only their rows are computed.
+                for (i, layer) in net.layers.iter().enumerate() {
+                    let keep = (i + 1 == layers).then_some(&scenes.real_queries);
+                    x = layer.forward(dev, &x, &scenes.mask, heads, keep)?;
+                }
+                if layers == 0 {
+                    let flat = x.reshape(&[s_n * n, d]).expect("len");
+                    x = dev.gather_rows(&flat, &scenes.real_queries)?;
+                }
+                let hq = net.final_norm.forward(dev, &x)?;
+                let y = net.decoder.forward(dev, &hq)?;
+                let y = dev.scatter_rows(&y, &scenes.real_query_slots, s_n * nq)?;
                 Ok((y.reshape(&shape).expect("len"), None))
             }
             Decoder::Pointer => {
+                for layer in &net.layers {
+                    x = layer.forward(dev, &x, &scenes.mask, heads, None)?;
+                }
+                let x = net.final_norm.forward(dev, &x)?;
+                let flat = x.reshape(&[s_n * n, d]).expect("len");
+                let hq = dev.gather_rows(&flat, &scenes.query_rows)?;
+                let y = net.decoder.forward(dev, &hq)?;
                 let (Some(query_stay), Some(head)) = (&self.query_stay, &net.pointer) else {
                     unreachable!("a pointer config has its head (checked at load)");
                 };
