@@ -5,6 +5,7 @@
 
 use crate::common::*;
 use rand::Rng;
+use unshuffle::ops::gemm::{self, Isa, PackedWeight};
 use unshuffle::ops::linear::{reference, Fused};
 use unshuffle::ops::norm;
 use unshuffle::{Activation, Device};
@@ -272,4 +273,162 @@ fn linear_rejects_mismatched_shapes() {
     let w = dev.upload(&[0.0; 8], &[2, 4]).unwrap();
     let err = dev.linear(&x, &w, None, Activation::None).unwrap_err();
     assert!(err.to_string().contains("expected [n, 3]"), "{err}");
+}
+
+/// A random pre-norm feed-forward block: x `[m, d]`, norm, W1 `[h, d]`, b1, W2 `[d, h]`, b2.
+struct Block {
+    x: Vec<f32>,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    w1: Vec<f32>,
+    b1: Vec<f32>,
+    w2: Vec<f32>,
+    b2: Vec<f32>,
+}
+
+fn random_block(rng: &mut rand::rngs::StdRng, [m, d, h]: [usize; 3]) -> Block {
+    Block {
+        x: normal(rng, m * d, 1.5).iter().map(|v| v + 1.0).collect(),
+        gamma: normal(rng, d, 1.0),
+        beta: normal(rng, d, 0.5),
+        w1: normal(rng, h * d, 1.0 / (d as f32).sqrt()),
+        b1: normal(rng, h, 0.5),
+        w2: normal(rng, d * h, 1.0 / (h as f32).sqrt()),
+        b2: normal(rng, d, 0.5),
+    }
+}
+
+/// `Device::feed_forward` on `dev`, or as two fused linear layers.
+fn run_block(dev: &Device, b: &Block, [m, d, h]: [usize; 3], two_layers: bool) -> Vec<f32> {
+    let up = |v: &[f32], shape: &[usize]| dev.upload(v, shape).unwrap();
+    let x = up(&b.x, &[m, d]);
+    let (gamma, beta) = (up(&b.gamma, &[d]), up(&b.beta, &[d]));
+    let (w1, b1, w2, b2) = (
+        up(&b.w1, &[h, d]),
+        up(&b.b1, &[h]),
+        up(&b.w2, &[d, h]),
+        up(&b.b2, &[d]),
+    );
+    let y = if two_layers {
+        let normed = Fused {
+            norm: Some((&gamma, &beta, 1e-5)),
+            residual: None,
+        };
+        let f = dev
+            .linear_fused(&x, &w1, Some(&b1), Activation::Gelu, normed)
+            .unwrap();
+        let plus = Fused {
+            norm: None,
+            residual: Some(&x),
+        };
+        dev.linear_fused(&f, &w2, Some(&b2), Activation::None, plus)
+            .unwrap()
+    } else {
+        dev.feed_forward(&x, (&gamma, &beta, 1e-5), (&w1, &b1), (&w2, &b2))
+            .unwrap()
+    };
+    dev.to_vec(&y).unwrap()
+}
+
+/// The native backend's row tasks give the bits of the two layers run one after the other:
+/// rows that end inside a task and inside a microkernel block, hidden widths that are not
+/// whole panels, a second product past the 256-wide k chunks, on 1 to 3 threads. The output
+/// is poisoned (NaN) before each run.
+#[test]
+fn feed_forward_row_tasks_give_the_two_layers_bits() {
+    let isa = Isa::detect();
+    for (shape @ [m, d, h], threads) in [([1, 8, 32], 1), ([97, 33, 50], 2), ([250, 16, 300], 3)] {
+        let (mut rng, seed) = rng(&format!("feed forward {shape:?}"));
+        let b = random_block(&mut rng, shape);
+        let two = run_block(&cpu(), &b, shape, true);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let mut y = vec![f32::NAN; m * d];
+        pool.install(|| {
+            gemm::feed_forward(
+                &b.x,
+                m,
+                (&b.gamma, &b.beta, 1e-5),
+                (&PackedWeight::new(&b.w1, h, d, isa), &b.b1),
+                (&PackedWeight::new(&b.w2, d, h, isa), &b.b2),
+                &mut y,
+            )
+        });
+        let same = y.iter().zip(&two).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(
+            same,
+            "feed forward {shape:?} differs from the two layers (seed {seed})"
+        );
+    }
+}
+
+/// Against the f64 composition (tolerance as the fused linear's, over both products): on the
+/// fallback adapter (two linear layers) and on the native backend with rows enough for its
+/// row tasks on two threads (17 tasks).
+#[test]
+fn feed_forward_matches_reference() {
+    let mut devices = vec![("cpu", cpu(), [1600, 24, 96])];
+    devices.extend(fallback().map(|d| ("fallback", d, [37, 24, 96])));
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    for (name, dev, shape @ [m, d, h]) in devices {
+        let (mut rng, seed) = rng(&format!("feed forward reference {name}"));
+        let b = random_block(&mut rng, shape);
+        let got = pool.install(|| run_block(&dev, &b, shape, false));
+        let f32s = |v: Vec<f64>| v.iter().map(|&v| v as f32).collect::<Vec<f32>>();
+        let normed = f32s(norm::reference(&b.x, &b.gamma, &b.beta, d, 1e-5));
+        let hidden = f32s(reference(
+            &normed,
+            &b.w1,
+            Some(&b.b1),
+            [m, h, d],
+            Activation::Gelu,
+        ));
+        let out = reference(&hidden, &b.w2, Some(&b.b2), [m, d, h], Activation::None);
+        let want: Vec<f64> = out.iter().zip(&b.x).map(|(&o, &x)| o + x as f64).collect();
+        let abs = |v: &[f32]| v.iter().map(|a| a.abs()).collect::<Vec<f32>>();
+        let scale: Vec<f64> = reference(
+            &abs(&hidden),
+            &abs(&b.w2),
+            Some(&abs(&b.b2)),
+            [m, d, h],
+            Activation::None,
+        )
+        .iter()
+        .zip(&b.x)
+        .map(|(&s, &x)| s + x.abs() as f64)
+        .collect();
+        assert_close_scaled(
+            &format!("feed forward {name}"),
+            seed,
+            &got,
+            &want,
+            &scale,
+            TOL,
+        );
+    }
+}
+
+#[test]
+fn feed_forward_rejects_mismatched_weights() {
+    let dev = cpu();
+    let up = |shape: &[usize]| {
+        dev.upload(&vec![0.5; shape.iter().product()], shape)
+            .unwrap()
+    };
+    let (x, g, w1, b1, b2) = (up(&[5, 8]), up(&[8]), up(&[32, 8]), up(&[32]), up(&[8]));
+    for w2 in [up(&[8, 31]), up(&[32, 8])] {
+        let err = dev
+            .feed_forward(&x, (&g, &g, 1e-5), (&w1, &b1), (&w2, &b2))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("feed_forward") && err.contains("second weight"),
+            "{err}"
+        );
+    }
 }

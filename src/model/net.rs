@@ -334,14 +334,12 @@ impl EncoderLayer<Tensor> {
         }
         let o = &self.out_proj;
         let x = dev.linear_fused(&att, &o.weight, Some(&o.bias), Activation::None, plus(&x))?;
-        let f = dev.linear_fused(
+        let (n2, out) = (&self.norm2, &self.linear2);
+        dev.feed_forward(
             &x,
-            &ffn_in.weight,
-            Some(&ffn_in.bias),
-            Activation::Gelu,
-            normed(&self.norm2),
-        )?;
-        let out = &self.linear2;
-        dev.linear_fused(&f, &out.weight, Some(&out.bias), Activation::None, plus(&x))
+            (&n2.weight, &n2.bias, LN_EPS),
+            (&ffn_in.weight, &ffn_in.bias),
+            (&out.weight, &out.bias),
+        )
     }
 }

@@ -158,18 +158,11 @@ const KC: usize = 256;
 
 /// `y [m, n] = epilogue(rows W^T)`; every element of y is written.
 pub fn gemm(cpu: &CpuDevice, rows: Rows, m: usize, w: &PackedWeight, epi: Epilogue, y: &mut [f32]) {
-    let (n, k, isa) = (w.n, w.k, w.isa);
-    assert_eq!(y.len(), m * n, "output length");
-    if let Some(b) = epi.bias {
-        assert_eq!(b.len(), n, "bias length");
-    }
-    if let Some(r) = epi.residual {
-        assert_eq!(r.len(), m * n, "residual length");
-    }
+    let (n, k, mr) = (w.n, w.k, w.isa.mr());
+    check_operands(m, w, epi, y);
     if m == 0 || n == 0 {
         return;
     }
-    let (mr, nr) = (isa.mr(), isa.nr());
     let mut packed_a = cpu.alloc::<f32>(m.div_ceil(mr) * mr * k);
     pack_rows(rows, m, k, mr, &mut packed_a);
     let tasks_n = n.div_ceil(TASK_COLS);
@@ -179,43 +172,186 @@ pub fn gemm(cpu: &CpuDevice, rows: Rows, m: usize, w: &PackedWeight, epi: Epilog
     (0..tasks).into_par_iter().for_each(|task| {
         let r0 = (task / tasks_n) * TASK_ROWS;
         let c0 = (task % tasks_n) * TASK_COLS;
-        let chunks = k.div_ceil(KC).max(1);
-        for chunk in 0..chunks {
-            let (k0, kc) = (chunk * KC, KC.min(k - chunk * KC));
-            for p in (c0 / nr)..(c0 + TASK_COLS).min(n).div_ceil(nr) {
-                let panel = &w.panel(p)[k0 * nr..][..kc * nr];
-                for i0 in (r0..(r0 + TASK_ROWS).min(m)).step_by(mr) {
-                    let tile = Tile {
-                        rows: mr.min(m - i0),
-                        cols: nr.min(n - p * nr),
-                        ld: n,
-                        // SAFETY: task (r0, c0) is the only writer of rows r0.. and columns
-                        // c0.. of its tile, and the block at (i0, p*NR) lies inside it and y.
-                        out: unsafe { out.at(i0 * n + p * nr) },
-                        bias: epi.bias.map(|b| b[p * nr..].as_ptr()),
-                        residual: epi.residual.map(|r| r[i0 * n + p * nr..].as_ptr()),
-                        gelu: epi.gelu,
-                        first: chunk == 0,
-                        last: chunk + 1 == chunks,
-                    };
-                    let a = &a_blocks[(i0 / mr) * mr * k + k0 * mr..][..kc * mr];
-                    // SAFETY: `a` holds kc values of MR rows and `panel` kc rows of NR, the
-                    // tile addresses `rows` x `cols` elements with stride ld inside y (and the
-                    // residual), and each kernel runs only where its features were detected.
-                    unsafe {
-                        match isa {
-                            #[cfg(target_arch = "x86_64")]
-                            Isa::Avx512 => kernel_avx512(a, panel, kc, &tile),
-                            #[cfg(target_arch = "x86_64")]
-                            Isa::Avx2 => kernel_avx2(a, panel, kc, &tile),
-                            _ => kernel_body::<6, 16>(a, panel, kc, &tile),
-                        }
+        let block = Block {
+            rows: TASK_ROWS.min(m - r0),
+            cols: c0..(c0 + TASK_COLS).min(n),
+            a: &a_blocks[r0 / mr * mr * k..],
+            // SAFETY: task (r0, c0) is the only writer of rows r0.. and columns c0.. of its
+            // block, which lies inside y.
+            out: unsafe { out.at(r0 * n) },
+            residual: epi.residual.map(|r| &r[r0 * n..]),
+        };
+        // SAFETY: as above; `block.a` holds the packed rows from r0 on.
+        unsafe { run_block(w, epi, &block) };
+    });
+    cpu.recycle(packed_a);
+}
+
+fn check_operands(m: usize, w: &PackedWeight, epi: Epilogue, y: &[f32]) {
+    assert_eq!(y.len(), m * w.n, "output length");
+    if let Some(b) = epi.bias {
+        assert_eq!(b.len(), w.n, "bias length");
+    }
+    if let Some(r) = epi.residual {
+        assert_eq!(r.len(), m * w.n, "residual length");
+    }
+}
+
+/// Rows of one task of [`feed_forward`]: 16 blocks of the AVX2 kernel's 6 rows, 8 of the
+/// AVX-512 kernel's 12. The task's hidden rows (96 x 4d) stay in the core's L2 cache between
+/// the two GEMMs, instead of a whole `[m, 4d]` activation going out to memory, back in to be
+/// packed, out and in again.
+pub const FF_ROWS: usize = 96;
+
+/// The pre-norm feed-forward block `y = x + (GELU(LN(x) W1^T + b1) W2^T + b2)` in tasks of
+/// [`FF_ROWS`] rows, each running both GEMMs for its rows: x and y `[m, d]`, W1 `[h, d]`, W2
+/// `[d, h]`. Each element is the same sequence of operations as [`gemm`] for the first
+/// product (LayerNorm in the packing, bias and GELU in the epilogue) and then for the second
+/// (bias, residual x), so the result is the two calls' bit for bit.
+#[allow(clippy::too_many_arguments)]
+pub fn feed_forward(
+    x: &[f32],
+    m: usize,
+    (gamma, beta, eps): (&[f32], &[f32], f32),
+    (w1, b1): (&PackedWeight, &[f32]),
+    (w2, b2): (&PackedWeight, &[f32]),
+    y: &mut [f32],
+) {
+    let (d, h, mr) = (w1.k, w1.n, w1.isa.mr());
+    assert!(
+        w2.k == h && w2.n == d && w2.isa == w1.isa,
+        "W2 must be [d, h] for W1 [h, d]"
+    );
+    assert_eq!(x.len(), m * d, "input length");
+    assert_eq!((gamma.len(), beta.len()), (d, d), "norm length");
+    let first = Epilogue {
+        bias: Some(b1),
+        gelu: true,
+        residual: None,
+    };
+    let second = Epilogue {
+        bias: Some(b2),
+        gelu: false,
+        residual: Some(x),
+    };
+    check_operands(m, w2, second, y);
+    assert_eq!(b1.len(), h, "bias length");
+    if m == 0 || d == 0 {
+        return;
+    }
+    let out = SharedOut(y.as_mut_ptr());
+    let blocks = FF_ROWS.div_ceil(mr) * mr;
+    (0..m.div_ceil(FF_ROWS)).into_par_iter().for_each_init(
+        || {
+            (
+                vec![0.0f32; blocks * d],
+                vec![0.0f32; FF_ROWS * h],
+                vec![0.0f32; blocks * h],
+            )
+        },
+        |(a, hidden, packed), task| {
+            let (r0, rows) = (task * FF_ROWS, FF_ROWS.min(m - task * FF_ROWS));
+            let x_rows = &x[r0 * d..][..rows * d];
+            let normed = Rows::Normed {
+                x: x_rows,
+                gamma,
+                beta,
+                eps,
+            };
+            let a = &mut a[..rows.div_ceil(mr) * mr * d];
+            let (hidden, packed) = (
+                &mut hidden[..rows * h],
+                &mut packed[..rows.div_ceil(mr) * mr * h],
+            );
+            (0..a.len() / (mr * d))
+                .for_each(|b| pack_block(normed, rows, d, mr, b, &mut a[b * mr * d..][..mr * d]));
+            let block = Block {
+                rows,
+                cols: 0..h,
+                a,
+                out: hidden.as_mut_ptr(),
+                residual: None,
+            };
+            // SAFETY: the task's own hidden rows, `rows` x h.
+            unsafe { run_block(w1, first, &block) };
+            if h > 0 {
+                (0..packed.len() / (mr * h)).for_each(|b| {
+                    pack_block(
+                        Rows::Plain(hidden),
+                        rows,
+                        h,
+                        mr,
+                        b,
+                        &mut packed[b * mr * h..][..mr * h],
+                    )
+                });
+            }
+            let block = Block {
+                rows,
+                cols: 0..d,
+                a: packed,
+                // SAFETY: task r0 is the only writer of y's rows r0..r0 + rows.
+                out: unsafe { out.at(r0 * d) },
+                residual: second.residual.map(|r| &r[r0 * d..]),
+            };
+            // SAFETY: as above.
+            unsafe { run_block(w2, second, &block) };
+        },
+    );
+}
+
+/// One task's part of y: `rows` rows from its first, columns `cols` (from a panel boundary),
+/// with `a` the rows' packed blocks and `out` and `residual` at the first row (stride n).
+struct Block<'a> {
+    rows: usize,
+    cols: std::ops::Range<usize>,
+    a: &'a [f32],
+    out: *mut f32,
+    residual: Option<&'a [f32]>,
+}
+
+/// Each k chunk, each panel of the block's columns, each MR-row block of its rows through the
+/// microkernel: the panel chunk stays in L1 while the row blocks stream past it.
+///
+/// # Safety
+/// `b.out` addresses `b.rows` rows of stride `w.n` that only this call writes in `b.cols`.
+unsafe fn run_block(w: &PackedWeight, epi: Epilogue, b: &Block) {
+    let (n, k, isa) = (w.n, w.k, w.isa);
+    let (mr, nr) = (isa.mr(), isa.nr());
+    let chunks = k.div_ceil(KC).max(1);
+    for chunk in 0..chunks {
+        let (k0, kc) = (chunk * KC, KC.min(k - chunk * KC));
+        for p in (b.cols.start / nr)..b.cols.end.div_ceil(nr) {
+            let panel = &w.panel(p)[k0 * nr..][..kc * nr];
+            for i0 in (0..b.rows).step_by(mr) {
+                let tile = Tile {
+                    rows: mr.min(b.rows - i0),
+                    cols: nr.min(n - p * nr),
+                    ld: n,
+                    // SAFETY: the tile at (i0, p*NR) lies inside the block (see above).
+                    out: unsafe { b.out.add(i0 * n + p * nr) },
+                    bias: epi.bias.map(|v| v[p * nr..].as_ptr()),
+                    residual: b.residual.map(|r| r[i0 * n + p * nr..].as_ptr()),
+                    gelu: epi.gelu,
+                    first: chunk == 0,
+                    last: chunk + 1 == chunks,
+                };
+                let a = &b.a[(i0 / mr) * mr * k + k0 * mr..][..kc * mr];
+                // SAFETY: `a` holds kc values of MR rows and `panel` kc rows of NR, the
+                // tile addresses `rows` x `cols` elements with stride ld inside y (and the
+                // residual), and each kernel runs only where its features were detected.
+                unsafe {
+                    match isa {
+                        #[cfg(target_arch = "x86_64")]
+                        Isa::Avx512 => kernel_avx512(a, panel, kc, &tile),
+                        #[cfg(target_arch = "x86_64")]
+                        Isa::Avx2 => kernel_avx2(a, panel, kc, &tile),
+                        _ => kernel_body::<6, 16>(a, panel, kc, &tile),
                     }
                 }
             }
         }
-    });
-    cpu.recycle(packed_a);
+    }
 }
 
 /// y's base pointer, shared by tasks that write disjoint tiles.
@@ -251,58 +387,60 @@ struct Tile {
 
 /// Packs rows (through LayerNorm if asked) as blocks of MR interleaved rows:
 /// `packed[b][kk][i] = A[b*MR + i][kk]`; past m the last row repeats (its products are
-/// computed and dropped).
+/// computed and dropped). Blocks in parallel.
 fn pack_rows(rows: Rows, m: usize, k: usize, mr: usize, packed: &mut [f32]) {
+    if k > 0 {
+        packed
+            .par_chunks_mut(mr * k)
+            .enumerate()
+            .for_each(|(blk, dst)| pack_block(rows, m, k, mr, blk, dst));
+    }
+}
+
+/// Block `blk` of [`pack_rows`] into `dst` (MR * k values).
+fn pack_block(rows: Rows, m: usize, k: usize, mr: usize, blk: usize, dst: &mut [f32]) {
     match mr {
-        12 => pack_blocks::<12>(rows, m, k, packed),
-        6 => pack_blocks::<6>(rows, m, k, packed),
+        12 => pack_block_of::<12>(rows, m, k, blk, dst),
+        6 => pack_block_of::<6>(rows, m, k, blk, dst),
         _ => unreachable!("every instruction set's MR is listed"),
     }
 }
 
-fn pack_blocks<const MR: usize>(rows: Rows, m: usize, k: usize, packed: &mut [f32]) {
-    if k == 0 {
-        return;
-    }
-    packed
-        .par_chunks_mut(MR * k)
-        .enumerate()
-        .for_each(|(blk, dst)| {
-            let row = |i: usize| (blk * MR + i).min(m - 1);
-            match rows {
-                Rows::Plain(x) => {
-                    let src: [&[f32]; MR] = std::array::from_fn(|i| &x[row(i) * k..][..k]);
-                    for (kk, o) in dst.chunks_exact_mut(MR).enumerate() {
-                        for i in 0..MR {
-                            o[i] = src[i][kk];
-                        }
-                    }
-                }
-                Rows::Columns(at) => {
-                    let r: [usize; MR] = std::array::from_fn(row);
-                    for (kk, o) in dst.chunks_exact_mut(MR).enumerate() {
-                        for i in 0..MR {
-                            o[i] = at[kk * m + r[i]];
-                        }
-                    }
-                }
-                Rows::Normed {
-                    x,
-                    gamma,
-                    beta,
-                    eps,
-                } => {
-                    let src: [&[f32]; MR] = std::array::from_fn(|i| &x[row(i) * k..][..k]);
-                    let stats: [(f32, f32); MR] = std::array::from_fn(|i| norm_stats(src[i], eps));
-                    for (kk, o) in dst.chunks_exact_mut(MR).enumerate() {
-                        for i in 0..MR {
-                            let (mean, inv) = stats[i];
-                            o[i] = (src[i][kk] - mean) * inv * gamma[kk] + beta[kk];
-                        }
-                    }
+fn pack_block_of<const MR: usize>(rows: Rows, m: usize, k: usize, blk: usize, dst: &mut [f32]) {
+    let row = |i: usize| (blk * MR + i).min(m - 1);
+    match rows {
+        Rows::Plain(x) => {
+            let src: [&[f32]; MR] = std::array::from_fn(|i| &x[row(i) * k..][..k]);
+            for (kk, o) in dst.chunks_exact_mut(MR).enumerate() {
+                for i in 0..MR {
+                    o[i] = src[i][kk];
                 }
             }
-        });
+        }
+        Rows::Columns(at) => {
+            let r: [usize; MR] = std::array::from_fn(row);
+            for (kk, o) in dst.chunks_exact_mut(MR).enumerate() {
+                for i in 0..MR {
+                    o[i] = at[kk * m + r[i]];
+                }
+            }
+        }
+        Rows::Normed {
+            x,
+            gamma,
+            beta,
+            eps,
+        } => {
+            let src: [&[f32]; MR] = std::array::from_fn(|i| &x[row(i) * k..][..k]);
+            let stats: [(f32, f32); MR] = std::array::from_fn(|i| norm_stats(src[i], eps));
+            for (kk, o) in dst.chunks_exact_mut(MR).enumerate() {
+                for i in 0..MR {
+                    let (mean, inv) = stats[i];
+                    o[i] = (src[i][kk] - mean) * inv * gamma[kk] + beta[kk];
+                }
+            }
+        }
+    }
 }
 
 /// Lanes of the partial sums in [`norm_stats`]: fixed, so every instruction set sums in the same
@@ -439,7 +577,8 @@ unsafe fn kernel_avx2(a: &[f32], panel: &[f32], k: usize, t: &Tile) {
             }
         }
     }
-    for (av, wv) in a.chunks_exact(MR).zip(panel.chunks_exact(16)) {
+    // One k of the block: two panel vectors, a broadcast and two FMAs per row.
+    let step = |c: &mut [[__m256; 2]; MR], av: &[f32], wv: &[f32]| {
         // SAFETY: `wv` holds 16 f32, read as two unaligned 8-lane vectors.
         let (w0, w1) = unsafe {
             (
@@ -452,6 +591,16 @@ unsafe fn kernel_avx2(a: &[f32], panel: &[f32], k: usize, t: &Tile) {
             c[i][0] = _mm256_fmadd_ps(x, w0, c[i][0]);
             c[i][1] = _mm256_fmadd_ps(x, w1, c[i][1]);
         }
+    };
+    // Two k a turn, so the loop's bookkeeping and register moves are paid half as often.
+    let (a2, p2) = (a.chunks_exact(2 * MR), panel.chunks_exact(2 * 16));
+    let (a_tail, p_tail) = (a2.remainder(), p2.remainder());
+    for (av, wv) in a2.zip(p2) {
+        step(&mut c, &av[..MR], &wv[..16]);
+        step(&mut c, &av[MR..], &wv[16..]);
+    }
+    if !a_tail.is_empty() {
+        step(&mut c, a_tail, p_tail);
     }
     if t.last {
         if let Some(b) = t.bias {

@@ -8,7 +8,7 @@ use crate::backend::{CpuDevice, Device};
 use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, GpuContext, Kernel};
-use crate::ops::gemm::{gemm, Epilogue, Isa, PackedWeight, Rows};
+use crate::ops::gemm::{self, gemm, Epilogue, Isa, PackedWeight, Rows};
 use crate::shaders;
 use rayon::prelude::*;
 
@@ -178,13 +178,34 @@ fn native(
         gelu: act == Activation::Gelu,
         residual: fused.residual.map(|r| host("linear", r)).transpose()?,
     };
+    let mut y = cpu.alloc::<f32>(m * n);
+    gemm(cpu, rows, m, &*packed(w, n, k)?, epi, &mut y);
+    Ok(y)
+}
+
+/// A weight's packing: kept on the tensor, or made for this call.
+enum Packing<'a> {
+    Kept(&'a PackedWeight),
+    Fresh(PackedWeight),
+}
+
+impl std::ops::Deref for Packing<'_> {
+    type Target = PackedWeight;
+    fn deref(&self) -> &PackedWeight {
+        match self {
+            Packing::Kept(p) => p,
+            Packing::Fresh(p) => p,
+        }
+    }
+}
+
+/// W `[n, k]` packed for the GEMM. A tensor that owns its storage (a weight) keeps its packing
+/// for every later call. The packing runs outside the cell (it is parallel, and a thread
+/// waiting inside an initialiser could pick up another call's wait on the same cell); a
+/// reshaped view of the same storage packs afresh.
+fn packed(w: &Tensor, n: usize, k: usize) -> Result<Packing<'_>> {
     let ws = host("linear", w)?;
     let pack = || PackedWeight::new(ws, n, k, Isa::detect());
-    let mut y = cpu.alloc::<f32>(m * n);
-    // A tensor that owns its storage (a weight) keeps its packing for every later call. The
-    // packing runs outside the cell (it is parallel, and a thread waiting inside an
-    // initialiser could pick up another call's wait on the same cell); a reshaped view of the
-    // same storage packs afresh.
     let fits = |p: &&PackedWeight| p.n() == n && p.k() == k;
     let kept = w.owned_host().and_then(|v| {
         if v.derived.get().is_none() {
@@ -192,11 +213,77 @@ fn native(
         }
         v.derived.get()?.downcast_ref::<PackedWeight>().filter(fits)
     });
-    match kept {
-        Some(packed) => gemm(cpu, rows, m, packed, epi, &mut y),
-        None => gemm(cpu, rows, m, &pack(), epi, &mut y),
+    Ok(match kept {
+        Some(p) => Packing::Kept(p),
+        None => Packing::Fresh(pack()),
+    })
+}
+
+/// [`Device::feed_forward`]: two fused linear layers, or on the native backend with rows
+/// enough for every thread to take at least 8 tasks, [`gemm::feed_forward`]'s row tasks (the
+/// same bits).
+pub(crate) fn feed_forward(
+    dev: &Device,
+    x: &Tensor,
+    (gamma, beta, eps): (&Tensor, &Tensor, f32),
+    (w1, b1): (&Tensor, &Tensor),
+    (w2, b2): (&Tensor, &Tensor),
+) -> Result<Tensor> {
+    let (m, d) = (x.rows(), x.last_dim());
+    let h = w1.shape().first().copied().unwrap_or(0);
+    let expected = [
+        ("first weight", w1, vec![h, d]),
+        ("first bias", b1, vec![h]),
+        ("second weight", w2, vec![d, h]),
+        ("second bias", b2, vec![d]),
+        ("norm gamma", gamma, vec![d]),
+        ("norm beta", beta, vec![d]),
+    ];
+    for (what, t, shape) in expected {
+        if t.shape() != shape {
+            return Err(shape_err!(
+                "feed_forward",
+                "{what} {:?} should be {shape:?} for input {:?}",
+                t.shape(),
+                x.shape()
+            ));
+        }
     }
-    Ok(y)
+    let tasks = m.div_ceil(gemm::FF_ROWS);
+    match dev {
+        Device::Cpu(cpu) if tasks >= 8 * rayon::current_num_threads() => {
+            let (xs, norm) = (
+                host("feed_forward", x)?,
+                (
+                    host("feed_forward", gamma)?,
+                    host("feed_forward", beta)?,
+                    eps,
+                ),
+            );
+            let mut y = cpu.alloc::<f32>(m * d);
+            gemm::feed_forward(
+                xs,
+                m,
+                norm,
+                (&*packed(w1, h, d)?, host("feed_forward", b1)?),
+                (&*packed(w2, d, h)?, host("feed_forward", b2)?),
+                &mut y,
+            );
+            Ok(cpu.tensor(x.shape().to_vec(), y))
+        }
+        _ => {
+            let norm = Fused {
+                norm: Some((gamma, beta, eps)),
+                residual: None,
+            };
+            let f = run(dev, x, w1, Some(b1), Activation::Gelu, norm)?;
+            let plus = Fused {
+                norm: None,
+                residual: Some(x),
+            };
+            run(dev, &f, w2, Some(b2), Activation::None, plus)
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -69,6 +69,20 @@ impl Device {
         linear::run(self, x, w, b, act, fused)
     }
 
+    /// The pre-norm feed-forward block `x + linear2(GELU(linear1(norm(x))))`: x `[.., d]`,
+    /// norm gamma and beta `[d]`, linear1 weight `[h, d]` and bias `[h]`, linear2 `[d, h]` and
+    /// `[d]`. The native backend runs large batches in row blocks whose hidden activations
+    /// stay in cache, with the bits of the two layers run one after the other.
+    pub fn feed_forward(
+        &self,
+        x: &Tensor,
+        norm: (&Tensor, &Tensor, f32),
+        linear1: (&Tensor, &Tensor),
+        linear2: (&Tensor, &Tensor),
+    ) -> Result<Tensor> {
+        linear::feed_forward(self, x, norm, linear1, linear2)
+    }
+
     /// LayerNorm over the last axis. x `[.., d]`, gamma and beta `[d]`.
     pub fn layer_norm(
         &self,
