@@ -645,17 +645,18 @@ unsafe fn kernel_avx512(a: &[f32], panel: &[f32], k: usize, t: &Tile) {
         ((1u32 << n) - 1) as __mmask16
     };
     let masks = [lanes(0), lanes(16)];
-    let mut c = [[_mm512_setzero_ps(); 2]; MR];
-    if !t.first {
-        for (i, ci) in c.iter_mut().enumerate().take(t.rows) {
-            for (h, v) in ci.iter_mut().enumerate() {
+    // Row by row over all MR (a loop bounded by `t.rows` would keep the accumulators in a
+    // stack array that is zeroed with memset on every call).
+    let mut c: [[__m512; 2]; MR] = std::array::from_fn(|i| {
+        std::array::from_fn(|h| {
+            if t.first || i >= t.rows {
+                _mm512_setzero_ps()
+            } else {
                 // SAFETY: the kept lanes lie inside y (see below).
-                *v = unsafe {
-                    _mm512_maskz_loadu_ps(masks[h], t.out.wrapping_add(i * t.ld + 16 * h))
-                };
+                unsafe { _mm512_maskz_loadu_ps(masks[h], t.out.wrapping_add(i * t.ld + 16 * h)) }
             }
-        }
-    }
+        })
+    });
     for (av, wv) in a.chunks_exact(MR).zip(panel.chunks_exact(32)) {
         // SAFETY: `wv` holds 32 f32, read as two unaligned 16-lane vectors.
         let (w0, w1) = unsafe {
