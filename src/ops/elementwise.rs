@@ -141,19 +141,15 @@ pub(crate) fn gelu_in_place(v: &mut [f32]) {
     }
     #[cfg(target_arch = "x86_64")]
     {
-        #[target_feature(enable = "avx512f")]
-        fn avx512(v: &mut [f32]) {
-            body(v)
-        }
         #[target_feature(enable = "avx2,fma")]
         fn avx2(v: &mut [f32]) {
             crate::ops::math::map8_in_place(v, |x| crate::ops::math::gelu8(x))
         }
-        // SAFETY: each variant runs only where its features were detected.
-        match crate::ops::isa::Isa::detect() {
-            crate::ops::isa::Isa::Avx512 => return unsafe { avx512(v) },
-            crate::ops::isa::Isa::Avx2 => return unsafe { avx2(v) },
-            crate::ops::isa::Isa::Portable => {}
+        // SAFETY: the 8-lane maps run where AVX2 and FMA were detected (every CPU of the
+        // AVX-512 kernels has them too). The generic body under an AVX-512 target feature had
+        // its iterator loop compiled out of line, without FMA: a libm `fmaf` call per step.
+        if crate::ops::isa::Isa::detect() != crate::ops::isa::Isa::Portable {
+            return unsafe { avx2(v) };
         }
     }
     body(v)
@@ -182,11 +178,6 @@ pub fn gelu_backward(dy: &[f32], z: &[f32]) -> Vec<f32> {
             .for_each(|(g, &v)| *g *= gelu_grad_f32(v));
     }
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    fn avx512(o: &mut [f32], z: &[f32]) {
-        body(o, z)
-    }
-    #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn avx2(o: &mut [f32], z: &[f32]) {
         crate::ops::math::gelu_backward8(o, z)
@@ -195,14 +186,10 @@ pub fn gelu_backward(dy: &[f32], z: &[f32]) -> Vec<f32> {
     out.par_chunks_mut(CHUNK)
         .zip(z.par_chunks(CHUNK))
         .for_each(|(o, z)| {
+            // SAFETY: as in `gelu_in_place`.
             #[cfg(target_arch = "x86_64")]
-            {
-                // SAFETY: each variant runs only where its features were detected.
-                match crate::ops::isa::Isa::detect() {
-                    crate::ops::isa::Isa::Avx512 => return unsafe { avx512(o, z) },
-                    crate::ops::isa::Isa::Avx2 => return unsafe { avx2(o, z) },
-                    crate::ops::isa::Isa::Portable => {}
-                }
+            if crate::ops::isa::Isa::detect() != crate::ops::isa::Isa::Portable {
+                return unsafe { avx2(o, z) };
             }
             body(o, z)
         });

@@ -4,7 +4,8 @@ use std::sync::OnceLock;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {
-    /// AVX-512F (the GEMM's 12 x 32 blocks, 24 zmm accumulators).
+    /// AVX-512F, with the AVX2 and FMA every such CPU has (the GEMM's 12 x 32 blocks, 24 zmm
+    /// accumulators).
     Avx512,
     /// AVX2 with FMA (6 x 16 blocks, 12 ymm accumulators).
     Avx2,
@@ -30,7 +31,7 @@ impl Isa {
         #[cfg(target_arch = "x86_64")]
         {
             match self {
-                Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+                Isa::Avx512 => is_x86_feature_detected!("avx512f") && Isa::Avx2.runs_here(),
                 Isa::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
                 Isa::Portable => true,
             }
