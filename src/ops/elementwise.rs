@@ -145,11 +145,13 @@ pub(crate) fn gelu_in_place(v: &mut [f32]) {
         fn avx2(v: &mut [f32]) {
             crate::ops::math::map8_in_place(v, |x| crate::ops::math::gelu8(x))
         }
-        // SAFETY: the 8-lane maps run where AVX2 and FMA were detected (every CPU of the
-        // AVX-512 kernels has them too). The generic body under an AVX-512 target feature had
-        // its iterator loop compiled out of line, without FMA: a libm `fmaf` call per step.
-        if crate::ops::isa::Isa::detect() != crate::ops::isa::Isa::Portable {
-            return unsafe { avx2(v) };
+        // SAFETY: each variant runs only where its features were detected. (Intrinsics on
+        // both: the generic body under an AVX-512 target feature once had its loop compiled
+        // out of line without FMA, a libm `fmaf` call per step.)
+        match crate::ops::isa::Isa::detect() {
+            crate::ops::isa::Isa::Avx512 => return unsafe { crate::ops::math::gelu_in_place16(v) },
+            crate::ops::isa::Isa::Avx2 => return unsafe { avx2(v) },
+            crate::ops::isa::Isa::Portable => {}
         }
     }
     body(v)
@@ -177,19 +179,19 @@ pub fn gelu_backward(dy: &[f32], z: &[f32]) -> Vec<f32> {
             .zip(z)
             .for_each(|(g, &v)| *g *= gelu_grad_f32(v));
     }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn avx2(o: &mut [f32], z: &[f32]) {
-        crate::ops::math::gelu_backward8(o, z)
-    }
     let mut out = dy.to_vec();
     out.par_chunks_mut(CHUNK)
         .zip(z.par_chunks(CHUNK))
         .for_each(|(o, z)| {
-            // SAFETY: as in `gelu_in_place`.
             #[cfg(target_arch = "x86_64")]
-            if crate::ops::isa::Isa::detect() != crate::ops::isa::Isa::Portable {
-                return unsafe { avx2(o, z) };
+            {
+                use crate::ops::{isa::Isa, math};
+                // SAFETY: as in `gelu_in_place`.
+                match Isa::detect() {
+                    Isa::Avx512 => return unsafe { math::gelu_backward16(o, z) },
+                    Isa::Avx2 => return unsafe { math::gelu_backward8(o, z) },
+                    Isa::Portable => {}
+                }
             }
             body(o, z)
         });

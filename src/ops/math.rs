@@ -256,8 +256,26 @@ fn blocks8(v: &mut [f32], w: Option<&[f32]>, f: impl Fn([__m256; 4], [__m256; 4]
 #[target_feature(enable = "avx512f")]
 pub(crate) fn gelu16(x: __m512) -> __m512 {
     let s = _mm512_set1_ps;
-    // erfc(z) of z = -x/sqrt 2 (see `erfc_f32`).
-    let z = _mm512_mul_ps(s(-std::f32::consts::FRAC_1_SQRT_2), x);
+    let erfc = erfc16(_mm512_mul_ps(s(-std::f32::consts::FRAC_1_SQRT_2), x));
+    _mm512_mul_ps(_mm512_mul_ps(s(0.5), x), erfc)
+}
+
+/// [`gelu_grad_f32`] on 16 lanes: Phi(x) + x phi(x).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn gelu_grad16(x: __m512) -> __m512 {
+    let s = _mm512_set1_ps;
+    let e = erfc16(_mm512_mul_ps(s(-std::f32::consts::FRAC_1_SQRT_2), x));
+    let g = exp16(_mm512_mul_ps(_mm512_mul_ps(s(-0.5), x), x));
+    let density = _mm512_mul_ps(_mm512_mul_ps(x, s(INV_SQRT_2PI)), g);
+    _mm512_add_ps(_mm512_mul_ps(s(0.5), e), density)
+}
+
+/// `erfc_f32` on 16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn erfc16(z: __m512) -> __m512 {
+    let s = _mm512_set1_ps;
     let za = _mm512_abs_ps(z);
     let t = _mm512_div_ps(s(1.0), _mm512_add_ps(s(1.0), _mm512_mul_ps(s(0.5), za)));
     let mut poly = s(0.170_872_77);
@@ -267,8 +285,40 @@ pub(crate) fn gelu16(x: __m512) -> __m512 {
     let arg = _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(s(0.0), za), za), poly);
     let r = _mm512_mul_ps(t, exp16(arg));
     let negative = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(z, s(0.0));
-    let erfc = _mm512_mask_blend_ps(negative, r, _mm512_sub_ps(s(2.0), r));
-    _mm512_mul_ps(_mm512_mul_ps(s(0.5), x), erfc)
+    _mm512_mask_blend_ps(negative, r, _mm512_sub_ps(s(2.0), r))
+}
+
+/// GELU over a slice in place, 16 lanes at a time (the tail under a mask).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(crate) fn gelu_in_place16(v: &mut [f32]) {
+    blocks16(v, None, |x, _| gelu16(x));
+}
+
+/// `dy *= gelu'(z)` over two slices of one length, 16 lanes at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(crate) fn gelu_backward16(dy: &mut [f32], z: &[f32]) {
+    blocks16(dy, Some(z), |g, z| _mm512_mul_ps(g, gelu_grad16(z)));
+}
+
+/// `v = f(v, w)` 16 lanes at a time (w = v where there is no second operand).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn blocks16(v: &mut [f32], w: Option<&[f32]>, f: impl Fn(__m512, __m512) -> __m512) {
+    if let Some(w) = w {
+        assert_eq!(v.len(), w.len(), "operand lengths");
+    }
+    for start in (0..v.len()).step_by(16) {
+        let mask = ((1u32 << (v.len() - start).min(16)) - 1) as __mmask16;
+        // SAFETY: the mask keeps the lanes from `start` to the end of both slices (at most
+        // 16); masked-off lanes are neither read nor written.
+        unsafe {
+            let x = _mm512_maskz_loadu_ps(mask, v.as_ptr().add(start));
+            let y = w.map_or(x, |w| _mm512_maskz_loadu_ps(mask, w.as_ptr().add(start)));
+            _mm512_mask_storeu_ps(v.as_mut_ptr().add(start), mask, f(x, y));
+        }
+    }
 }
 
 /// `exp_f32` on 16 lanes, operation for operation.
@@ -378,18 +428,23 @@ mod tests {
     }
 
     #[test]
-    fn the_avx512_gelu_is_the_scalar_one_bit_for_bit() {
+    fn the_avx512_maps_are_the_scalar_ones_bit_for_bit() {
         if !Isa::Avx512.runs_here() {
             return;
         }
-        for chunk in inputs().chunks(16) {
-            let mut lanes = [0.0f32; 16];
-            lanes[..chunk.len()].copy_from_slice(chunk);
-            let mut out = [0.0f32; 16];
-            // SAFETY: AVX-512F was detected; both arrays hold 16 f32.
-            unsafe { _mm512_storeu_ps(out.as_mut_ptr(), gelu16(_mm512_loadu_ps(lanes.as_ptr()))) };
-            for (&x, &g) in lanes.iter().zip(&out) {
-                assert!(same(g, gelu_f32(x)), "gelu({x:e})");
+        // Lengths past and inside one register, so the masked tail runs too.
+        for len in [inputs().len(), 37, 5] {
+            let z = &inputs()[..len];
+            let dy: Vec<f32> = z.iter().rev().copied().collect();
+            let (mut gelu, mut backward) = (z.to_vec(), dy.clone());
+            // SAFETY: AVX-512F was detected.
+            unsafe {
+                gelu_in_place16(&mut gelu);
+                gelu_backward16(&mut backward, z);
+            }
+            for ((&x, &d), (&g, &b)) in z.iter().zip(&dy).zip(gelu.iter().zip(&backward)) {
+                assert!(same(g, gelu_f32(x)), "gelu({x:e}): {g:e}");
+                assert!(same(b, d * gelu_grad_f32(x)), "backward at {x:e}: {b:e}");
             }
         }
     }
