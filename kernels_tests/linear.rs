@@ -330,14 +330,24 @@ fn run_block(dev: &Device, b: &Block, [m, d, h]: [usize; 3], two_layers: bool) -
     dev.to_vec(&y).unwrap()
 }
 
-/// The native backend's row tasks give the bits of the two layers run one after the other:
-/// rows that end inside a task and inside a microkernel block, hidden widths that are not
-/// whole panels, a second product past the 256-wide k chunks, on 1 to 3 threads. The output
-/// is poisoned (NaN) before each run.
+/// The native backend's row tasks give the bits of the two layers run one after the other,
+/// with every vector instruction set this CPU runs (they give the bits of one chain): rows
+/// that end inside a task and inside a microkernel block, hidden widths that are not whole
+/// panels, either product past the 256-wide k chunks, on 1 to 3 threads. The output is
+/// poisoned (NaN) before each run.
 #[test]
 fn feed_forward_row_tasks_give_the_two_layers_bits() {
-    let isa = Isa::detect();
-    for (shape @ [m, d, h], threads) in [([1, 8, 32], 1), ([97, 33, 50], 2), ([250, 16, 300], 3)] {
+    let cases = [
+        ([1, 8, 32], 1),
+        ([97, 33, 50], 2),
+        ([250, 16, 300], 3),
+        ([100, 300, 40], 2),
+    ];
+    let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
+        .into_iter()
+        .filter(|isa| isa.runs_here())
+        .collect();
+    for (shape @ [m, d, h], threads) in cases {
         let (mut rng, seed) = rng(&format!("feed forward {shape:?}"));
         let b = random_block(&mut rng, shape);
         let two = run_block(&cpu(), &b, shape, true);
@@ -345,30 +355,36 @@ fn feed_forward_row_tasks_give_the_two_layers_bits() {
             .num_threads(threads)
             .build()
             .unwrap();
-        let mut y = vec![f32::NAN; m * d];
-        pool.install(|| {
-            gemm::feed_forward(
-                &b.x,
-                m,
-                (&b.gamma, &b.beta, 1e-5),
-                (&PackedWeight::new(&b.w1, h, d, isa), &b.b1),
-                (&PackedWeight::new(&b.w2, d, h, isa), &b.b2),
-                &mut y,
-            )
-        });
-        let same = y.iter().zip(&two).all(|(a, b)| a.to_bits() == b.to_bits());
-        assert!(
-            same,
-            "feed forward {shape:?} differs from the two layers (seed {seed})"
-        );
+        for &isa in &isas {
+            let mut y = vec![f32::NAN; m * d];
+            pool.install(|| {
+                gemm::feed_forward(
+                    &b.x,
+                    m,
+                    (&b.gamma, &b.beta, 1e-5),
+                    (&PackedWeight::new(&b.w1, h, d, isa), &b.b1),
+                    (&PackedWeight::new(&b.w2, d, h, isa), &b.b2),
+                    &mut y,
+                )
+            });
+            let same = y.iter().zip(&two).all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(
+                same,
+                "feed forward {shape:?} {isa:?} differs from the two layers (seed {seed})"
+            );
+        }
     }
 }
 
 /// Against the f64 composition (tolerance as the fused linear's, over both products): on the
 /// fallback adapter (two linear layers) and on the native backend with rows enough for its
-/// row tasks on two threads (17 tasks).
+/// row tasks on two threads (17 tasks, past the 8 a thread it asks for).
 #[test]
 fn feed_forward_matches_reference() {
+    assert!(
+        1600usize.div_ceil(gemm::FF_ROWS) >= 8 * 2,
+        "the cpu case reaches the row tasks"
+    );
     let mut devices = vec![("cpu", cpu(), [1600, 24, 96])];
     devices.extend(fallback().map(|d| ("fallback", d, [37, 24, 96])));
     let pool = rayon::ThreadPoolBuilder::new()

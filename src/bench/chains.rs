@@ -156,14 +156,20 @@ pub fn forward_flops(c: &ModelConfig, scenes: usize, nq: usize, nc: usize) -> f6
 
 /// The FLOPs [`forward_flops`] counts that the transformer skips: the regression decoder reads
 /// only the real query tokens, so the last layer's out projection and feed-forward (18 d^2 a
-/// token) run on those alone.
-pub fn skipped_flops(c: &ModelConfig, tokens: usize, real_queries: usize) -> f64 {
-    match c.decoder {
-        Decoder::Regress if c.layers > 0 => {
-            18.0 * (c.d * c.d) as f64 * tokens.saturating_sub(real_queries) as f64
-        }
-        _ => 0.0,
+/// token) and the decoder (2 (d^2 + 10 d) a query) run on those alone. `scenes` of `nq` query
+/// and `nc` context slots, `real_queries` in all.
+pub fn skipped_flops(c: &ModelConfig, scenes: usize, [nq, nc]: [usize; 2], real: usize) -> f64 {
+    if c.decoder != Decoder::Regress {
+        return 0.0;
     }
+    let d = c.d as f64;
+    let idle = |slots: usize| slots.saturating_sub(real) as f64;
+    let layer = if c.layers > 0 {
+        18.0 * d * d * idle(scenes * (nq + nc))
+    } else {
+        0.0
+    };
+    layer + 2.0 * (d * d + 10.0 * d) * idle(scenes * nq)
 }
 
 /// A deterministic synthetic batch: benchmark inputs only need plausible magnitudes. Padded:
@@ -234,7 +240,7 @@ pub fn run(dev: &Device, opts: &Options) -> Result<Report> {
             let model = Transformer::new(dev, &weights)?;
             let batch = synthetic_batch(episodes, nq, nc, opts.unpadded);
             let real_queries = batch.query_mask.iter().filter(|&&m| m != 0).count() * chains;
-            let flops = flops - skipped_flops(config, episodes * chains * (nq + nc), real_queries);
+            let flops = flops - skipped_flops(config, episodes * chains, [nq, nc], real_queries);
             let denoiser = BatchDenoiser::new(dev, &model, &batch, chains)?;
             let schedule = Schedule::new(config.schedule)?;
             let x_big_t = dev.upload(&batch.x_big_t(), &[episodes, nq, STATE])?;

@@ -65,11 +65,14 @@ pub struct Scenes {
     query_rows: Tensor<u32>,
     /// `[E*C*Nc]`: the row of each context token in `[E*C*N]`, u32::MAX if padded.
     context_rows: Tensor<u32>,
-    /// `[R]`: the rows in `[E*C*N]` of the R real query tokens, in order, and `[R]` their
-    /// places in `[E*C*Nq]`. The regression decoder reads nothing else, so the last layer
-    /// goes on past attention with these rows alone.
+    /// `[R]`: the rows in `[E*C*N]` of the R real query tokens, in order. The regression
+    /// decoder reads nothing else, so the last layer goes on past attention with these rows
+    /// alone.
     real_queries: Tensor<u32>,
-    real_query_slots: Tensor<u32>,
+    /// `[E*C*Nq]`: each query slot's place among the R real queries, u32::MAX if padded (a
+    /// gather puts the R outputs back with zeros in the padding, and no read-back on a GPU,
+    /// which a scatter's index check needs).
+    real_query_of_slot: Tensor<u32>,
 }
 
 impl Scenes {
@@ -143,7 +146,7 @@ impl Transformer {
         let (n, d, scenes) = (nq + nc, self.config.d, episodes * chains);
         let mut mask = Vec::with_capacity(scenes * n);
         let (mut query_rows, mut context_rows) = (Vec::new(), Vec::new());
-        let (mut real_queries, mut real_query_slots) = (Vec::new(), Vec::new());
+        let (mut real_queries, mut real_query_of_slot) = (Vec::new(), Vec::new());
         let row = |real: u8, r: usize| if real != 0 { r as u32 } else { u32::MAX };
         for s in 0..scenes {
             let e = s / chains;
@@ -154,9 +157,9 @@ impl Transformer {
             mask.extend(q.iter().chain(c).map(|&m| m as u32));
             for (k, &real) in q.iter().enumerate() {
                 query_rows.push(row(real, s * n + k));
+                real_query_of_slot.push(row(real, real_queries.len()));
                 if real != 0 {
                     real_queries.push((s * n + k) as u32);
-                    real_query_slots.push((s * nq + k) as u32);
                 }
             }
             for (j, &real) in c.iter().enumerate() {
@@ -185,7 +188,7 @@ impl Transformer {
             query_rows: dev.upload(&query_rows, &[scenes * nq])?,
             context_rows: dev.upload(&context_rows, &[scenes * nc])?,
             real_queries: dev.upload(&real_queries, &[real_queries.len()])?,
-            real_query_slots: dev.upload(&real_query_slots, &[real_query_slots.len()])?,
+            real_query_of_slot: dev.upload(&real_query_of_slot, &[scenes * nq])?,
         })
     }
 
@@ -251,7 +254,7 @@ impl Transformer {
                 }
                 let hq = net.final_norm.forward(dev, &x)?;
                 let y = net.decoder.forward(dev, &hq)?;
-                let y = dev.scatter_rows(&y, &scenes.real_query_slots, s_n * nq)?;
+                let y = dev.gather_rows(&y, &scenes.real_query_of_slot)?;
                 Ok((y.reshape(&shape).expect("len"), None))
             }
             Decoder::Pointer => {

@@ -432,20 +432,27 @@ mod tests {
         if !Isa::Avx512.runs_here() {
             return;
         }
-        // Lengths past and inside one register, so the masked tail runs too.
-        for len in [inputs().len(), 37, 5] {
-            let z = &inputs()[..len];
+        // Lengths of whole registers, with a masked tail, and inside one register; the
+        // buffers go on past the slice with sentinels the masked stores must leave alone.
+        let all = inputs();
+        for len in [all.len(), 37, 32, 17, 16, 5, 1, 0] {
+            let z = &all[..len];
             let dy: Vec<f32> = z.iter().rev().copied().collect();
-            let (mut gelu, mut backward) = (z.to_vec(), dy.clone());
+            let sentinel = |v: &[f32]| [v, &[7.0; 16]].concat();
+            let (mut gelu, mut backward) = (sentinel(z), sentinel(&dy));
             // SAFETY: AVX-512F was detected.
             unsafe {
-                gelu_in_place16(&mut gelu);
-                gelu_backward16(&mut backward, z);
+                gelu_in_place16(&mut gelu[..len]);
+                gelu_backward16(&mut backward[..len], z);
             }
             for ((&x, &d), (&g, &b)) in z.iter().zip(&dy).zip(gelu.iter().zip(&backward)) {
                 assert!(same(g, gelu_f32(x)), "gelu({x:e}): {g:e}");
                 assert!(same(b, d * gelu_grad_f32(x)), "backward at {x:e}: {b:e}");
             }
+            assert!(gelu[len..]
+                .iter()
+                .chain(&backward[len..])
+                .all(|&v| v == 7.0));
         }
     }
 }
