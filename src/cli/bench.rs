@@ -200,7 +200,13 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
             json,
         } => {
             let opts = chains::Options {
-                chains: or_default(counts, vec![64, 1024, 8192]),
+                chains: {
+                    // Each count once, in the order given.
+                    let mut counts = or_default(counts, vec![64, 1024, 8192]);
+                    let mut seen = std::collections::HashSet::new();
+                    counts.retain(|&c| seen.insert(c));
+                    counts
+                },
                 min_seconds,
                 configs: if configs.is_empty() {
                     chains::Options::default().configs
