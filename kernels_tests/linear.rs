@@ -378,11 +378,11 @@ fn feed_forward_row_tasks_give_the_two_layers_bits() {
 
 /// Against the f64 composition (tolerance as the fused linear's, over both products): on the
 /// fallback adapter (two linear layers) and on the native backend with rows enough for its
-/// row tasks on two threads (17 tasks, past the 8 a thread it asks for).
+/// row tasks on two threads (17 tasks).
 #[test]
 fn feed_forward_matches_reference() {
     assert!(
-        1600usize.div_ceil(gemm::FF_ROWS) >= 8 * 2,
+        1600usize.div_ceil(gemm::FF_ROWS) >= gemm::FF_TASKS_PER_THREAD * 2,
         "the cpu case reaches the row tasks"
     );
     let mut devices = vec![("cpu", cpu(), [1600, 24, 96])];

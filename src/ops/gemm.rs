@@ -204,13 +204,15 @@ fn check_operands(m: usize, w: &PackedWeight, epi: Epilogue, y: &[f32]) {
 /// the two GEMMs, instead of a whole `[m, 4d]` activation going out to memory, back in to be
 /// packed, out and in again.
 pub const FF_ROWS: usize = 96;
+/// Tasks a thread takes at least before the row tasks pay (fewer leave a core idle at the end
+/// and the two-layer path wins).
+pub const FF_TASKS_PER_THREAD: usize = 8;
 
 /// The pre-norm feed-forward block `y = x + (GELU(LN(x) W1^T + b1) W2^T + b2)` in tasks of
 /// [`FF_ROWS`] rows, each running both GEMMs for its rows: x and y `[m, d]`, W1 `[h, d]`, W2
 /// `[d, h]`. Each element is the same sequence of operations as [`gemm`] for the first
 /// product (LayerNorm in the packing, bias and GELU in the epilogue) and then for the second
 /// (bias, residual x), so the result is the two calls' bit for bit.
-#[allow(clippy::too_many_arguments)]
 pub fn feed_forward(
     x: &[f32],
     m: usize,
@@ -265,8 +267,7 @@ pub fn feed_forward(
                 &mut hidden[..rows * h],
                 &mut packed[..rows.div_ceil(mr) * mr * h],
             );
-            (0..a.len() / (mr * d))
-                .for_each(|b| pack_block(normed, rows, d, mr, b, &mut a[b * mr * d..][..mr * d]));
+            pack_blocks(normed, rows, d, mr, a);
             let block = Block {
                 rows,
                 cols: 0..h,
@@ -276,18 +277,7 @@ pub fn feed_forward(
             };
             // SAFETY: the task's own hidden rows, `rows` x h.
             unsafe { run_block(w1, first, &block) };
-            if h > 0 {
-                (0..packed.len() / (mr * h)).for_each(|b| {
-                    pack_block(
-                        Rows::Plain(hidden),
-                        rows,
-                        h,
-                        mr,
-                        b,
-                        &mut packed[b * mr * h..][..mr * h],
-                    )
-                });
-            }
+            pack_blocks(Rows::Plain(hidden), rows, h, mr, packed);
             let block = Block {
                 rows,
                 cols: 0..d,
@@ -391,6 +381,15 @@ fn pack_rows(rows: Rows, m: usize, k: usize, mr: usize, packed: &mut [f32]) {
             .par_chunks_mut(mr * k)
             .enumerate()
             .for_each(|(blk, dst)| pack_block(rows, m, k, mr, blk, dst));
+    }
+}
+
+/// [`pack_rows`] on the calling thread (one task's rows).
+fn pack_blocks(rows: Rows, m: usize, k: usize, mr: usize, packed: &mut [f32]) {
+    if k > 0 {
+        for (blk, dst) in packed.chunks_exact_mut(mr * k).enumerate() {
+            pack_block(rows, m, k, mr, blk, dst);
+        }
     }
 }
 

@@ -220,8 +220,8 @@ fn packed(w: &Tensor, n: usize, k: usize) -> Result<Packing<'_>> {
 }
 
 /// [`Device::feed_forward`]: two fused linear layers, or on the native backend with rows
-/// enough for every thread to take at least 8 tasks, [`gemm::feed_forward`]'s row tasks (the
-/// same bits).
+/// enough for every thread to take [`gemm::FF_TASKS_PER_THREAD`] tasks,
+/// [`gemm::feed_forward`]'s row tasks (the same bits).
 pub(crate) fn feed_forward(
     dev: &Device,
     x: &Tensor,
@@ -251,7 +251,7 @@ pub(crate) fn feed_forward(
     }
     let tasks = m.div_ceil(gemm::FF_ROWS);
     match dev {
-        Device::Cpu(cpu) if tasks >= 8 * rayon::current_num_threads() => {
+        Device::Cpu(cpu) if tasks >= gemm::FF_TASKS_PER_THREAD * rayon::current_num_threads() => {
             let (xs, norm) = (
                 host("feed_forward", x)?,
                 (
