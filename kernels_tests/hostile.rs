@@ -8,18 +8,18 @@ use unshuffle::io::npy;
 use unshuffle::sim::episode::{Episode, Intrinsics, Stage};
 use unshuffle::sim::frames::render_stage;
 
-fn shipped() -> PathBuf {
+pub(crate) fn shipped() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data")
 }
 
-fn first_episode() -> PathBuf {
+pub(crate) fn first_episode() -> PathBuf {
     Episode::list(&shipped().join("episodes"))
         .unwrap()
         .remove(0)
 }
 
 /// Runs the CLI on the native backend; (exit code, stdout, stderr).
-fn unshuffle(args: &[String]) -> (Option<i32>, String, String) {
+pub(crate) fn unshuffle(args: &[String]) -> (Option<i32>, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_unshuffle"))
         .args(["--backend", "cpu"])
         .args(args)
@@ -30,7 +30,7 @@ fn unshuffle(args: &[String]) -> (Option<i32>, String, String) {
 }
 
 /// The command fails cleanly (exit 1) and its message holds every one of `expect`.
-fn refused(name: &str, args: &[String], expect: &[&str]) {
+pub(crate) fn refused(name: &str, args: &[String], expect: &[&str]) {
     let (code, _, err) = unshuffle(args);
     assert_eq!(code, Some(1), "{name}: exit {code:?} for {args:?}: {err}");
     assert!(!err.contains("panicked"), "{name}: {err}");
@@ -39,10 +39,10 @@ fn refused(name: &str, args: &[String], expect: &[&str]) {
     }
 }
 
-struct Scratch(PathBuf);
+pub(crate) struct Scratch(pub(crate) PathBuf);
 
 impl Scratch {
-    fn new(test: &str) -> Self {
+    pub(crate) fn new(test: &str) -> Self {
         let dir =
             std::env::temp_dir().join(format!("unshuffle-hostile-{test}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -50,12 +50,12 @@ impl Scratch {
         Self(dir)
     }
 
-    fn path(&self, name: &str) -> String {
+    pub(crate) fn path(&self, name: &str) -> String {
         self.0.join(name).to_string_lossy().to_string()
     }
 
     /// A copy of the first shipped episode (in `name/e`), its JSON edited by `edit`.
-    fn episode(&self, name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> String {
+    pub(crate) fn episode(&self, name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> String {
         let dir = self.0.join(name).join("e");
         std::fs::create_dir_all(&dir).unwrap();
         let text = std::fs::read_to_string(first_episode().join("episode.json")).unwrap();
@@ -66,7 +66,7 @@ impl Scratch {
     }
 
     /// A copy of the shipped token set in `name`, then `edit`ed.
-    fn tokens(&self, name: &str, edit: impl FnOnce(&Path)) -> String {
+    pub(crate) fn tokens(&self, name: &str, edit: impl FnOnce(&Path)) -> String {
         let dir = self.0.join(name);
         std::fs::create_dir_all(&dir).unwrap();
         for entry in std::fs::read_dir(shipped().join("tokens")).unwrap() {
@@ -78,7 +78,7 @@ impl Scratch {
     }
 
     /// An episode directory with small rendered walkthrough frames (3 of 16 x 12), `edit`ed.
-    fn frames(&self, name: &str, edit: impl FnOnce(&Path)) -> String {
+    pub(crate) fn frames(&self, name: &str, edit: impl FnOnce(&Path)) -> String {
         let dir = self.0.join(name);
         let mut e = Episode::read(&first_episode()).unwrap();
         e.intrinsics = Intrinsics::with_fov(16, 12, 90.0);
@@ -117,7 +117,7 @@ impl Drop for Scratch {
     }
 }
 
-fn args(a: &[&str]) -> Vec<String> {
+pub(crate) fn args(a: &[&str]) -> Vec<String> {
     a.iter().map(|s| s.to_string()).collect()
 }
 

@@ -19,6 +19,7 @@ mod kill;
 mod linear;
 mod model;
 mod norm;
+mod outputs;
 mod perception;
 mod pipeline;
 mod random;

@@ -46,6 +46,13 @@ pub enum Error {
         msg: String,
     },
 
+    /// An output path this command will not write over (README, "What a writer may replace").
+    #[error("{path}: {msg}")]
+    Refused {
+        path: std::path::PathBuf,
+        msg: String,
+    },
+
     /// A tensor of one device handed to an op of another.
     #[error("{op}: tensor lives on `{found}` but the op runs on `{expected}`")]
     WrongDevice {

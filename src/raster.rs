@@ -110,6 +110,11 @@ impl Canvas {
     }
 
     pub fn save_png(&self, path: &Path) -> Result<()> {
+        crate::io::write_atomic(path, &self.encode_png(path)?)
+    }
+
+    /// The PNG file's bytes (`path` names it in an error).
+    pub fn encode_png(&self, path: &Path) -> Result<Vec<u8>> {
         let mut bytes = Vec::new();
         {
             let mut enc = png::Encoder::new(&mut bytes, self.width as u32, self.height as u32);
@@ -122,6 +127,6 @@ impl Canvas {
             let mut writer = enc.write_header().map_err(encode)?;
             writer.write_image_data(&self.px).map_err(encode)?;
         }
-        crate::io::write_atomic(path, &bytes)
+        Ok(bytes)
     }
 }

@@ -5,10 +5,10 @@
 use numpy::{IntoPyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::io::npy::Array;
-use unshuffle::io::Shard;
+use unshuffle::io::{DirKind, Output, Shard};
 use unshuffle::model::{sample_batch, Transformer, Weights};
 use unshuffle::perception::pipeline::{Record, Scene, Settings};
 use unshuffle::perception::set::{perceive_set, select_episodes};
@@ -19,7 +19,7 @@ use unshuffle::plan::{Confidence, PlanParams};
 use unshuffle::sim::camera::{CameraPose, Intrinsics};
 use unshuffle::sim::frames::StageFrames;
 use unshuffle::sim::room::Openable;
-use unshuffle::tokens::{TokenBatch, TokenDataset};
+use unshuffle::tokens::TokenBatch;
 use unshuffle::{BackendKind, Device};
 
 pyo3::create_exception!(
@@ -257,7 +257,7 @@ fn perceive<'py>(
     let shard = shard_of(shard)?;
     let text = py
         .detach(|| -> unshuffle::Result<String> {
-            let _lock = TokenDataset::lock_output(&out)?;
+            let out = Output::dir(&out, DirKind::Tokens, &[episodes.as_path()], false)?;
             let dirs = select_episodes(&episodes, limit, shard)?;
             let record = Record {
                 settings: Settings::default(),
@@ -265,7 +265,7 @@ fn perceive<'py>(
             };
             let dev = device(backend)?;
             let (set, quality) = perceive_set(&dev, &dirs, &record, batch, &mut || {})?;
-            set.write(&out)?;
+            set.write_to(&out)?;
             Ok(serde_json::to_string(&quality).expect("quality serialises"))
         })
         .map_err(err)?;
@@ -277,8 +277,9 @@ fn perceive<'py>(
 #[pyfunction]
 fn merge(py: Python<'_>, token_sets: Vec<PathBuf>, out: PathBuf) -> PyResult<()> {
     py.detach(|| -> unshuffle::Result<()> {
-        let _lock = TokenDataset::lock_output(&out)?;
-        unshuffle::tokens::merge::merge_dirs(&token_sets)?.write(&out)
+        let inputs: Vec<&Path> = token_sets.iter().map(PathBuf::as_path).collect();
+        let out = Output::dir(&out, DirKind::Tokens, &inputs, false)?;
+        unshuffle::tokens::merge::merge_dirs(&token_sets)?.write_to(&out)
     })
     .map_err(err)
 }

@@ -3,6 +3,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterChoice, GpuContext};
 pub mod access;
+pub mod memory;
 pub mod tensor;
 
 pub use access::{check_binding, device_range, device_rows, host};

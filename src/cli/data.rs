@@ -3,7 +3,7 @@
 
 use super::{progress, CliResult};
 use std::path::{Path, PathBuf};
-use unshuffle::io::{write_dir_atomic, OutputLock, Shard};
+use unshuffle::io::{DirKind, Output, Shard};
 use unshuffle::sim::episode::{
     Episode, Intrinsics, Observation, PoseNoise, Split, Stage, EPISODES_PER_LAYOUT,
 };
@@ -53,6 +53,10 @@ pub struct GenArgs {
     json: bool,
     #[arg(long)]
     out: PathBuf,
+    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
+    /// write).
+    #[arg(long)]
+    force: bool,
 }
 
 pub fn gen(a: GenArgs) -> CliResult {
@@ -68,7 +72,7 @@ pub fn gen(a: GenArgs) -> CliResult {
     }
     // The set is written whole or not at all: into a sibling temporary directory that takes
     // the place of --out at the end (an earlier set there is replaced; other files refuse).
-    let _lock = OutputLock::beside(&a.out)?;
+    let out = Output::dir(&a.out, DirKind::Episodes, &[], a.force)?;
     let observation = Observation {
         frames_per_stage: a.frames_per_stage,
         pose_noise: a.pose_noise.unwrap_or_default(),
@@ -85,8 +89,7 @@ pub fn gen(a: GenArgs) -> CliResult {
     let t0 = std::time::Instant::now();
     let mut visible = Vec::new();
     let mut made = Vec::with_capacity(indices.len());
-    let an_episode = |p: &Path| p.join("episode.json").is_file();
-    write_dir_atomic(&a.out, an_episode, |out| {
+    out.write_dir(|out| {
         // Layouts in turn first, so a small --episodes still covers many rooms.
         for i in indices.clone() {
             let (layout, index) = (i % split.layouts(), i / split.layouts());
@@ -173,10 +176,20 @@ pub struct ShowArgs {
     out: PathBuf,
 }
 
+/// The episode.json that `show` and `export-ply` read, given its directory or itself.
+fn episode_file(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join("episode.json")
+    } else {
+        path.to_path_buf()
+    }
+}
+
 pub fn show(a: ShowArgs) -> CliResult {
+    let out = Output::file(&a.out, &[&episode_file(&a.episode)])?;
     let e = Episode::read(&a.episode)?;
     match a.frame {
-        None => unshuffle::sim::topdown::draw(&e, &a.out)?,
+        None => out.write_with(|p| unshuffle::sim::topdown::draw(&e, p))?,
         Some(i) => {
             let cams = unshuffle::sim::explore::trajectory(&e.goal_room(), MAX_FRAMES);
             let cam = cams.get(i).ok_or_else(|| {
@@ -186,7 +199,7 @@ pub fn show(a: ShowArgs) -> CliResult {
                 ))
             })?;
             let f = render(&stage_scene(&e, a.stage), &e.intrinsics, cam);
-            f.save_rgb_png(e.intrinsics.width as usize, &a.out)?;
+            out.write_with(|p| f.save_rgb_png(e.intrinsics.width as usize, p))?;
         }
     }
     eprintln!("wrote {}", a.out.display());
@@ -203,15 +216,14 @@ pub struct ExportPlyArgs {
 }
 
 pub fn export_ply(a: ExportPlyArgs) -> CliResult {
+    let json = episode_file(&a.episode);
+    let dir = json.parent().map(PathBuf::from).unwrap_or_default();
+    let stage_dir = dir.join(a.stage.dir_name());
+    let out = Output::file(&a.out, &[&json, &stage_dir])?;
     let e = Episode::read(&a.episode)?;
-    let dir = if a.episode.is_dir() {
-        a.episode.clone()
-    } else {
-        a.episode.parent().map(PathBuf::from).unwrap_or_default()
-    };
     let frames = stage_frames(&dir, &e, a.stage, 0.0)?;
     let cloud = unshuffle::perception::fuse::fuse(&frames, &e.intrinsics);
-    cloud.write_ply(&a.out)?;
+    out.write_with(|p| cloud.write_ply(p))?;
     eprintln!(
         "{} points from {} frames ({} pixels without depth); wrote {}",
         cloud.xyz.len(),

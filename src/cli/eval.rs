@@ -4,12 +4,13 @@
 use super::perceive::PerceptionArgs;
 use super::results::{condition_table, metrics_table, paired_table, write_dump, Row};
 use super::{progress, CliResult};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::baselines::GeometryCost;
 use unshuffle::eval::condition::Condition;
 use unshuffle::eval::run::{evaluate, EvalConfig, Method};
-use unshuffle::io::Shard;
+use unshuffle::io::fingerprint::Fingerprint;
+use unshuffle::io::{DirKind, Output, Shard};
 use unshuffle::model::Weights;
 use unshuffle::plan::{Confidence, Placement, PlanParams};
 use unshuffle::sim::episode::Episode;
@@ -85,6 +86,10 @@ pub struct EvalArgs {
     /// Write one JSON per episode and method here (METHOD/ID.json, with rows.json), whole.
     #[arg(long)]
     dump: Option<PathBuf>,
+    /// Replace an unshuffle output of another kind at --dump (never files unshuffle did not
+    /// write).
+    #[arg(long)]
+    force: bool,
     /// Conditions of the observations (repeatable: each a pass over the same episodes, every
     /// row prefixed with its name): `clean`, or `+`-joined `frames=N` (the exploration
     /// budget), `depth=METRES` (depth noise), `pose=POSITION_M,YAW_DEG,HORIZON_DEG` (camera
@@ -138,6 +143,7 @@ pub fn run(dev: &Device, a: RunArgs) -> CliResult {
         tokens: None,
         allow_settings_mismatch: false,
         dump: None,
+        force: false,
         conditions: Vec::new(),
         json: a.json,
     };
@@ -188,12 +194,78 @@ impl EvalArgs {
     }
 }
 
+/// What a dump records of its run, which `merge` holds equal between shards: every setting
+/// that changes a row, the models' and token set's fingerprints, and the whole episode set's
+/// (the shards of one run differ only in their episode range).
+fn run_record(
+    a: &EvalArgs,
+    all: &[PathBuf],
+) -> unshuffle::Result<serde_json::Map<String, serde_json::Value>> {
+    use serde_json::json;
+    let mut set = Fingerprint::default();
+    for dir in all {
+        let name = dir.file_name().unwrap_or_default().to_string_lossy();
+        set = set.bytes(name.as_bytes()).file(&dir.join("episode.json"))?;
+    }
+    let file = |p: &Path| Ok::<_, unshuffle::Error>(Fingerprint::default().file(p)?.hex());
+    let weights = a
+        .weights
+        .iter()
+        .map(|w| file(w))
+        .collect::<Result<Vec<_>, _>>()?;
+    let tokens = a
+        .tokens
+        .as_ref()
+        .map(|t| file(&t.join("meta.json")))
+        .transpose()?;
+    let strings = |v: &mut dyn Iterator<Item = String>| v.collect::<Vec<String>>();
+    let record = json!({
+        "episode_set": set.hex(),
+        "episodes_in_set": all.len(),
+        "weights": weights,
+        "tokens": tokens,
+        "methods": strings(&mut a.methods.iter().map(|m| format!("{m:?}"))),
+        "sample_steps": a.sample_steps,
+        "chains": a.chains,
+        "seed": a.seed,
+        "move_threshold": a.move_threshold,
+        "min_confidence": a.min_confidence,
+        "placement": a.placement,
+        "confidence": a.confidence,
+        "pick_radius": a.pick_radius,
+        "geometry_cost": a.geometry_cost,
+        "perception": a.perception.settings(),
+        "depth_noise": a.perception.depth_noise,
+        "conditions": strings(&mut a.conditions.iter().map(|c| c.to_string())),
+        "allow_settings_mismatch": a.allow_settings_mismatch,
+    });
+    Ok(match record {
+        serde_json::Value::Object(m) => m,
+        _ => unreachable!("a JSON object"),
+    })
+}
+
 /// `unshuffle eval`: the comparison table of SPEC section 8.
 pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
     if a.limit == Some(0) {
         return Err("--limit 0: nothing to evaluate".into());
     }
+    // The dump is claimed before any work: refused at once where it would replace what
+    // unshuffle did not write or one of the inputs.
+    let dump = match &a.dump {
+        Some(d) => {
+            let mut inputs = vec![a.episodes.as_path()];
+            inputs.extend(a.weights.iter().map(PathBuf::as_path));
+            inputs.extend(a.tokens.as_deref());
+            Some(Output::dir(d, DirKind::EvalDump, &inputs, a.force)?)
+        }
+        None => None,
+    };
     let all = Episode::list(&a.episodes)?;
+    let record = match dump {
+        Some(_) => run_record(a, &all)?,
+        None => serde_json::Map::new(),
+    };
     let (skip, limit) = match a.shard {
         Some(s) => {
             let r = s.range(all.len());
@@ -270,8 +342,8 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
         rows.push(these);
     }
     let all: Vec<_> = rows.iter().flatten().cloned().collect();
-    if let Some(dump) = &a.dump {
-        write_dump(dump, &all)?;
+    if let Some(dump) = &dump {
+        write_dump(dump, record, &all)?;
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&all)?);

@@ -5,7 +5,7 @@ use super::{progress, CliResult};
 use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
-use unshuffle::io::{check_replaceable, npy, one_of, write_dir_atomic, OutputLock};
+use unshuffle::io::{npy, DirKind, Output};
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::tokens::{TokenBatch, TokenDataset, TOKEN};
 use unshuffle::train::{train, RunFiles, Start, TrainConfig};
@@ -32,7 +32,9 @@ pub fn init(a: InitArgs) -> CliResult {
         objective: a.objective,
         ..ModelConfig::preset(&a.config)?
     };
-    Weights::init(config, a.seed)?.save(&a.out)?;
+    let out = Output::file(&a.out, &[])?;
+    let weights = Weights::init(config, a.seed)?;
+    out.write_with(|p| weights.save(p))?;
     eprintln!("wrote {}", a.out.display());
     Ok(())
 }
@@ -50,6 +52,7 @@ pub struct EpsArgs {
 }
 
 pub fn eps(dev: &Device, a: EpsArgs) -> CliResult {
+    let out = Output::file(&a.out, &[&a.weights, &a.batch])?;
     let weights = Weights::load(&a.weights)?;
     let batch = TokenBatch::read(&a.batch)?;
     let model = Transformer::new(dev, &weights)?;
@@ -57,7 +60,8 @@ pub fn eps(dev: &Device, a: EpsArgs) -> CliResult {
     let (b, nq) = (batch.episodes, batch.query_tokens);
     let x_t = dev.upload(&batch.x_big_t(), &[b, 1, nq, STATE])?;
     let eps = denoiser.predict(dev, &x_t, a.t)?;
-    npy::write(&a.out, &[b, nq, STATE], &dev.to_vec(&eps)?)?;
+    let eps = dev.to_vec(&eps)?;
+    out.write_with(|p| npy::write(p, &[b, nq, STATE], &eps))?;
     eprintln!("wrote {} on {}", a.out.display(), dev.describe());
     Ok(())
 }
@@ -79,9 +83,14 @@ pub struct SampleArgs {
     /// Directory for x0.npy, x0_mean.npy, spread.npy (and assign.npy for the pointer decoder).
     #[arg(long)]
     out: PathBuf,
+    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
+    /// write).
+    #[arg(long)]
+    force: bool,
 }
 
 pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
+    let out = Output::dir(&a.out, DirKind::Samples, &[&a.weights, &a.batch], a.force)?;
     let weights = Weights::load(&a.weights)?;
     let batch = TokenBatch::read(&a.batch)?;
     let model = Transformer::new(dev, &weights)?;
@@ -91,10 +100,16 @@ pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
         chains: a.chains,
         seed: a.seed,
     };
-    // Written whole: a previous run's assign.npy (another decoder) never stays beside these.
-    const FILES: [&str; 4] = ["x0.npy", "x0_mean.npy", "spread.npy", "assign.npy"];
-    let _lock = OutputLock::beside(&a.out)?;
-    check_replaceable(&a.out, one_of(&FILES))?;
+    config.validate()?;
+    // The arrays are encoded once more when written: x0 is the largest.
+    let x0_bytes = (batch.episodes * a.chains * batch.query_tokens * STATE * 4) as u64;
+    unshuffle::backend::memory::check(
+        model::sample_memory(dev, &model, &batch, a.chains) + x0_bytes,
+        &format!(
+            "sample of {} episodes x {} chains",
+            batch.episodes, a.chains
+        ),
+    )?;
     let bar = progress(batch.episodes as u64, "episodes");
     let t0 = std::time::Instant::now();
     let result = model::sample_batch(dev, &model, &batch, config, 0, &mut |done| {
@@ -102,7 +117,8 @@ pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
     })?;
     bar.finish_and_clear();
     let (b, c, nq) = (batch.episodes, a.chains, batch.query_tokens);
-    write_dir_atomic(&a.out, one_of(&FILES), |out| {
+    // Written whole: a previous run's assign.npy (another decoder) never stays beside these.
+    out.write_dir(|out| {
         npy::write(&out.join("x0.npy"), &[b, c, nq, STATE], &result.x0)?;
         npy::write(&out.join("x0_mean.npy"), &[b, nq, STATE], &result.mean)?;
         npy::write(&out.join("spread.npy"), &[b, nq], &result.spread)?;
@@ -201,7 +217,10 @@ pub fn train_model(a: TrainArgs) -> CliResult {
         ProgressStyle::with_template("{bar:40} {pos}/{len} steps {per_sec} eta {eta} {msg}")
             .expect("progress template"),
     );
-    let files = RunFiles::beside(&a.out);
+    let files = RunFiles {
+        inputs: vec![a.data.clone(), a.val.clone()],
+        ..RunFiles::beside(&a.out)
+    };
     let report = train(
         Weights::init(model, a.seed)?,
         &data,

@@ -3,13 +3,12 @@
 
 use super::{progress, CliResult};
 use std::path::{Path, PathBuf};
-use unshuffle::io::{check_replaceable, npy, one_of, write_dir_atomic, OutputLock, Shard};
+use unshuffle::io::{npy, DirKind, Output, Shard};
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
 use unshuffle::perception::pipeline::{Record, Settings};
 use unshuffle::perception::quality::Quality;
 use unshuffle::perception::set::{perceive_set, select_episodes};
-use unshuffle::tokens::TokenDataset;
 use unshuffle::{Device, Error};
 
 /// Perception settings (SPEC section 4 defaults).
@@ -98,6 +97,10 @@ pub struct PerceiveArgs {
     shard: Option<Shard>,
     #[arg(long)]
     out: PathBuf,
+    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
+    /// write).
+    #[arg(long)]
+    force: bool,
     #[command(flatten)]
     perception: PerceptionArgs,
     /// Episodes per EM batch.
@@ -113,7 +116,7 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
     }
     // Beside the directory, which is replaced whole at the end (refused now, not after the
     // work, when it holds other files).
-    let _lock = TokenDataset::lock_output(&a.out)?;
+    let out = Output::dir(&a.out, DirKind::Tokens, &[&a.episodes], a.force)?;
     let dirs = select_episodes(&a.episodes, a.limit, a.shard)?;
     let bar = progress(dirs.len() as u64, "episodes");
     let t0 = std::time::Instant::now();
@@ -124,7 +127,7 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
     let (set, q) = perceive_set(dev, &dirs, &record, a.batch, &mut || bar.inc(1))?;
     bar.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
-    set.write(&a.out)?;
+    set.write_to(&out)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&q)?);
     } else {
@@ -167,6 +170,10 @@ pub struct FitGmmArgs {
     input: PathBuf,
     #[arg(long)]
     out: PathBuf,
+    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
+    /// write).
+    #[arg(long)]
+    force: bool,
     #[arg(long, default_value_t = EmParams::default().reg_covar)]
     reg_covar: f64,
     #[arg(long, default_value_t = EmParams::default().tol)]
@@ -184,6 +191,7 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
         max_iter: a.max_iter,
     };
     p.validate()?;
+    let output = Output::dir(out, DirKind::Mixtures, &[input], a.force)?;
     let points = npy::read_f32(&input.join("points.npy"), 2)?;
     let scene = npy::read::<u32>(&input.join("scene.npy"), 1)?;
     let labels = npy::read::<u32>(&input.join("labels.npy"), 1)?;
@@ -234,12 +242,10 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
         Error::Shape { msg, .. } => bad("points.npy", msg),
         e => e,
     })?;
-    let _lock = OutputLock::beside(out)?;
-    check_replaceable(out, one_of(&MIXTURE_FILES))?;
     let t0 = std::time::Instant::now();
     let m = gmm::fit(dev, &batch, &p)?;
     let secs = t0.elapsed().as_secs_f64();
-    write_mixtures(out, &m)?;
+    output.write_dir(|tmp| write_mixture_files(tmp, &m))?;
     let its: u64 = m.iterations.iter().map(|&i| i as u64).sum();
     eprintln!(
         "{b} scenes, {n} points, K = {k} on {}: {:.1} iterations per scene ({} converged) in {secs:.3} s; wrote {}",
@@ -251,23 +257,7 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
     Ok(())
 }
 
-/// The files of fit-gmm's output directory.
-const MIXTURE_FILES: [&str; 6] = [
-    "weights.npy",
-    "means.npy",
-    "covariances.npy",
-    "loglik.npy",
-    "iterations.npy",
-    "empty.npy",
-];
-
-/// The mixtures' files, written as one directory (an earlier fit's are replaced whole).
-fn write_mixtures(dir: &Path, m: &gmm::Mixtures) -> CliResult {
-    Ok(write_dir_atomic(dir, one_of(&MIXTURE_FILES), |out| {
-        write_mixture_files(out, m)
-    })?)
-}
-
+/// The mixtures' files, into fit-gmm's output directory (written whole).
 fn write_mixture_files(out: &Path, m: &gmm::Mixtures) -> unshuffle::Result<()> {
     let (b, k) = (m.scenes, m.k);
     let f32s = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x as f32).collect::<Vec<f32>>();

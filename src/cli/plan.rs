@@ -3,7 +3,7 @@
 use super::CliResult;
 use std::path::PathBuf;
 use unshuffle::bridge::SamplerConfig;
-use unshuffle::io::{write_atomic, OutputLock};
+use unshuffle::io::Output;
 use unshuffle::model::Weights;
 use unshuffle::perception::pipeline::Scene;
 use unshuffle::plan::recorded::{
@@ -55,7 +55,10 @@ pub struct PlanArgs {
 }
 
 pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
-    let _lock = OutputLock::beside(&a.out)?;
+    let mut inputs = vec![&a.walkthrough, &a.unshuffle, &a.intrinsics, &a.weights];
+    inputs.extend(&a.openables);
+    let inputs: Vec<&std::path::Path> = inputs.into_iter().map(PathBuf::as_path).collect();
+    let out = Output::file(&a.out, &inputs)?;
     let intrinsics = read_intrinsics(&a.intrinsics)?;
     let openables = a
         .openables
@@ -115,7 +118,7 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
     )?;
     let file = PlanFile::of(&p);
     let text = file.to_json();
-    write_atomic(&a.out, text.as_bytes())?;
+    out.write(text.as_bytes())?;
     if a.json {
         println!("{text}");
     }

@@ -9,7 +9,7 @@ use unshuffle::bench::table;
 use unshuffle::eval::condition::Condition;
 use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, Summary};
 use unshuffle::eval::run::MethodResult;
-use unshuffle::tokens::TokenDataset;
+use unshuffle::io::{DirKind, Output};
 use unshuffle::Error;
 
 /// One row of a table: a method's metrics per episode (in episode order) and its speed.
@@ -151,7 +151,14 @@ pub fn condition_table(conditions: &[Condition], rows: &[Vec<MethodResult>]) -> 
     )
 }
 
-/// `rows.json` of a dump: the rows in table order, where their episodes are, their speed.
+/// `rows.json` of a dump: the run's settings (`eval`'s record: what must agree between shards of
+/// one run), then the rows in table order, where their episodes are, their speed.
+#[derive(Serialize, Deserialize)]
+struct DumpRecord {
+    run: serde_json::Map<String, serde_json::Value>,
+    rows: Vec<RowRecord>,
+}
+
 #[derive(Serialize, Deserialize)]
 struct RowRecord {
     method: String,
@@ -162,8 +169,13 @@ struct RowRecord {
 
 const ROWS_FILE: &str = "rows.json";
 
-/// Writes `dir` whole: `rows.json` and one JSON per episode and method (`METHOD/ID.json`).
-pub fn write_dump(dir: &Path, rows: &[MethodResult]) -> CliResult {
+/// Writes the dump `out` whole: `rows.json` (with `run`, the run's settings) and one JSON per
+/// episode and method (`METHOD/ID.json`).
+pub fn write_dump(
+    out: &Output,
+    run: serde_json::Map<String, serde_json::Value>,
+    rows: &[MethodResult],
+) -> CliResult {
     let slug = |m: &str| m.replace([' ', '(', ')', '+', ',', '>', '=', '/', ':'], "_");
     let records: Vec<RowRecord> = rows
         .iter()
@@ -174,8 +186,7 @@ pub fn write_dump(dir: &Path, rows: &[MethodResult]) -> CliResult {
             latency_ms: r.latency_ms,
         })
         .collect();
-    let known = |p: &Path| p.is_dir() || p.file_name().is_some_and(|n| n == ROWS_FILE);
-    unshuffle::io::write_dir_atomic(dir, known, |tmp| {
+    out.write_dir(|tmp| {
         for (r, rec) in rows.iter().zip(&records) {
             for e in &r.episodes {
                 let text = serde_json::to_string_pretty(e).expect("episode results serialise");
@@ -183,7 +194,8 @@ pub fn write_dump(dir: &Path, rows: &[MethodResult]) -> CliResult {
                 unshuffle::io::write_atomic(&file, text.as_bytes())?;
             }
         }
-        let text = serde_json::to_string_pretty(&records).expect("rows serialise");
+        let dump = DumpRecord { run, rows: records };
+        let text = serde_json::to_string_pretty(&dump).expect("rows serialise");
         unshuffle::io::write_atomic(&tmp.join(ROWS_FILE), text.as_bytes())
     })?;
     Ok(())
@@ -210,10 +222,47 @@ pub fn merge_dumps(dumps: &[PathBuf]) -> unshuffle::Result<Vec<Row>> {
         msg,
     };
     let mut order: Option<Vec<String>> = None;
+    let mut first_run: Option<(PathBuf, serde_json::Map<String, serde_json::Value>)> = None;
     let mut rows: BTreeMap<String, (Vec<(String, EpisodeMetrics)>, f64)> = BTreeMap::new();
     let mut seen: BTreeMap<(String, String), PathBuf> = BTreeMap::new();
     for dump in dumps {
-        let records: Vec<RowRecord> = read_json(&dump.join(ROWS_FILE))?;
+        let rows_file = dump.join(ROWS_FILE);
+        let text = std::fs::read_to_string(&rows_file).map_err(Error::io(&rows_file))?;
+        if text.trim_start().starts_with('[') {
+            return Err(bad(
+                &rows_file,
+                "a dump made before dumps recorded their run's settings, which merge compares; \
+                 evaluate that shard again"
+                    .into(),
+            ));
+        }
+        let DumpRecord { run, rows: records } =
+            serde_json::from_str(&text).map_err(|e| bad(&rows_file, format!("invalid: {e}")))?;
+        match &first_run {
+            None => first_run = Some((rows_file.clone(), run)),
+            Some((first_file, first)) => {
+                let keys: std::collections::BTreeSet<&String> =
+                    first.keys().chain(run.keys()).collect();
+                let null = serde_json::Value::Null;
+                if let Some(k) = keys
+                    .into_iter()
+                    .find(|k| first.get(*k).unwrap_or(&null) != run.get(*k).unwrap_or(&null))
+                {
+                    let show = |m: &serde_json::Map<String, serde_json::Value>| {
+                        m.get(k).map_or("absent".into(), |v| v.to_string())
+                    };
+                    return Err(bad(
+                        &rows_file,
+                        format!(
+                            "`{k}` is {} here but {} in {}: shards of different runs do not merge",
+                            show(&run),
+                            show(first),
+                            first_file.display()
+                        ),
+                    ));
+                }
+            }
+        }
         let methods: Vec<String> = records.iter().map(|r| r.method.clone()).collect();
         match &order {
             None => order = Some(methods),
@@ -299,6 +348,10 @@ pub struct MergeArgs {
     /// Token sets: the merged set's directory.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
+    /// write).
+    #[arg(long)]
+    force: bool,
     #[arg(long)]
     json: bool,
 }
@@ -333,16 +386,10 @@ pub fn merge(a: MergeArgs) -> CliResult {
         let Some(out) = &a.out else {
             return Err("merging token sets needs --out DIR".into());
         };
-        let same = |d: &PathBuf| match (d.canonicalize(), out.canonicalize()) {
-            (Ok(x), Ok(y)) => x == y,
-            _ => false,
-        };
-        if let Some(d) = a.dumps.iter().find(|d| same(d)) {
-            return Err(format!("--out {} is one of the sets merged", d.display()).into());
-        }
-        let _lock = TokenDataset::lock_output(out)?;
+        let inputs: Vec<&Path> = a.dumps.iter().map(PathBuf::as_path).collect();
+        let out_dir = Output::dir(out, DirKind::Tokens, &inputs, a.force)?;
         let set = unshuffle::tokens::merge::merge_dirs(&a.dumps)?;
-        set.write(out)?;
+        set.write_to(&out_dir)?;
         eprintln!(
             "{} episodes from {} token sets; wrote {}",
             set.batch.episodes,

@@ -242,6 +242,30 @@ fn perceive_all(
                     path: path.join("meta.json"),
                     msg: format!("has no episode {} (from {})", e.id, dir.display()),
                 })?;
+                let here = crate::sim::frames::episode_fingerprint(dir)?;
+                match &meta.episodes[i].fingerprint {
+                    Some(f) if *f == here => {}
+                    recorded => {
+                        return Err(Error::Format {
+                            path: path.join("meta.json"),
+                            msg: match recorded {
+                                Some(f) => format!(
+                                    "episode {} was perceived from another episode of that id \
+                                     (fingerprint {f}; {} has {here}): perceive these episodes",
+                                    e.id,
+                                    dir.display()
+                                ),
+                                None => format!(
+                                    "episode {} has no fingerprint (a token set made before \
+                                     version 3), so nothing shows it was perceived from {}: \
+                                     perceive it again",
+                                    e.id,
+                                    dir.display()
+                                ),
+                            },
+                        })
+                    }
+                }
                 if with_oracle {
                     let counts = pixels(dir, &e)?;
                     oracles.push(oracle(&e, &counts, meta.episodes[i].centre));

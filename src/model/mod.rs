@@ -15,7 +15,7 @@ use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::bridge::{Denoiser, Objective, SampleOutput, Sampler, SamplerConfig, Schedule, STATE};
 use crate::error::{shape_err, Result};
-use crate::tokens::TokenBatch;
+use crate::tokens::{TokenBatch, TOKEN};
 use rayon::prelude::*;
 use std::cell::RefCell;
 
@@ -153,8 +153,41 @@ pub fn episodes_per_chunk(
     ((budget / per_episode.max(1)) as usize).max(1)
 }
 
+/// About the most host memory [`sample_batch`] takes for `batch` at `chains` chains, bytes: its
+/// outputs (every chain's x0; with the pointer decoder each chain's choices and the averaged
+/// assignment), one chunk's sampler states and token rows, and on the native backend the
+/// activations of the parts that run at once (every activation of a layer: the residual
+/// stream, q/k/v, attention's output and scores, the feed-forward hidden layer and packed
+/// copies). Measured on the small pointer model and the 20 shipped episodes, maximum RSS
+/// against this: 1024 chains 0.20 against 0.28 GB, 8192 chains 1.41 against 1.43 GB.
+pub fn sample_memory(dev: &Device, model: &Transformer, batch: &TokenBatch, chains: usize) -> u64 {
+    let (b, c) = (batch.episodes as u64, chains as u64);
+    let (nq, nc) = (batch.query_tokens as u64, batch.context_tokens as u64);
+    let (t, width, f) = ((nq + nc).max(1), nc + 1, 4u64);
+    let (d, h) = (model.config.d as u64, model.config.heads as u64);
+    let pointer = model.config.decoder == Decoder::Pointer;
+    let outputs = b * c * nq * STATE as u64 * f
+        + if pointer {
+            b * c * nq * f + b * nq * width * f
+        } else {
+            0
+        };
+    let e = (episodes_per_chunk(dev, model, batch, chains) as u64).min(b.max(1));
+    let states = e * c * nq * (STATE as u64 + if pointer { width } else { 0 }) * f;
+    let chunk = if dev.gpu().is_some() {
+        2 * states
+    } else {
+        let part = (episodes_per_part(dev, batch, chains) as u64).min(e);
+        let at_once = (rayon::current_num_threads() as u64).min(e.div_ceil(part));
+        let per_row = f * (TOKEN as u64 + 12 * d + h * t);
+        at_once * part * c * t * per_row + e * c * t * f * (TOKEN as u64 + d) + 4 * states
+    };
+    outputs + chunk
+}
+
 /// Samples every episode of `batch` with `config.chains` chains, in chunks of episodes that fit
-/// the device; `on_chunk(done)` reports progress. The noise of episode e depends on
+/// the device; `on_chunk(done)` reports progress. Refused before any work when the machine has
+/// less memory left than [`sample_memory`]. The noise of episode e depends on
 /// `first_episode + e`, never on the chunking.
 pub fn sample_batch(
     dev: &Device,
@@ -165,6 +198,13 @@ pub fn sample_batch(
     on_chunk: &mut dyn FnMut(usize),
 ) -> Result<SampleOutput> {
     config.validate()?;
+    crate::backend::memory::check(
+        sample_memory(dev, model, batch, config.chains),
+        &format!(
+            "sampling {} episodes x {} chains",
+            batch.episodes, config.chains
+        ),
+    )?;
     let schedule = Schedule::new(model.config.schedule)?;
     let sampler = Sampler {
         schedule: &schedule,

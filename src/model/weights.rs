@@ -152,10 +152,14 @@ impl Weights {
 
     /// Writes the weights atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<()> {
+        crate::io::write_atomic(path, &self.encode(path)?)
+    }
+
+    /// The safetensors file's bytes (`path` names it in an error).
+    pub fn encode(&self, path: &Path) -> Result<Vec<u8>> {
         let meta = HashMap::from([("config".to_string(), self.config_json())]);
-        let bytes = safetensors::serialize(self.views(""), Some(meta))
-            .map_err(|e| format(path, format!("cannot encode: {e}")))?;
-        crate::io::write_atomic(path, &bytes)
+        safetensors::serialize(self.views(""), Some(meta))
+            .map_err(|e| format(path, format!("cannot encode: {e}")))
     }
 
     /// The config as `__metadata__["config"]` holds it.

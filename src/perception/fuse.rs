@@ -88,6 +88,34 @@ pub fn valid_depth(d: f32) -> bool {
     d.is_finite() && d > 0.0
 }
 
+/// The share of a stage's pixels that must hold a valid depth for it to be fused: below it
+/// (a depth image all zero, negative or NaN, a unit or sign error) the stage would fuse to
+/// almost nothing and differencing would find no change, an empty plan with no error.
+pub const MIN_VALID_DEPTH_SHARE: f64 = 0.01;
+
+/// Checks that `depth` (a stage's frames) has enough valid samples to fuse: the message says
+/// how many it has and what counts as valid.
+pub fn check_depth(depth: &[f32]) -> std::result::Result<(), String> {
+    let valid = depth.iter().filter(|&&d| valid_depth(d)).count();
+    let need = ((depth.len() as f64 * MIN_VALID_DEPTH_SHARE).ceil() as usize).max(1);
+    if valid >= need {
+        return Ok(());
+    }
+    let (zero, negative, not_finite) = depth.iter().fold((0, 0, 0), |(z, n, f), &d| {
+        (
+            z + (d == 0.0) as usize,
+            n + (d < 0.0) as usize,
+            f + (!d.is_finite()) as usize,
+        )
+    });
+    Err(format!(
+        "depth valid (finite, above 0) in {valid} of {} samples; at least {need} ({}%) are needed \
+         to fuse a stage ({zero} zero, {negative} negative, {not_finite} NaN or infinite)",
+        depth.len(),
+        100.0 * MIN_VALID_DEPTH_SHARE
+    ))
+}
+
 /// The camera point of pixel (u, v) at z-depth d, in f32 as the kernel computes it.
 fn camera_point(u: usize, v: usize, d: f32, k: &[f32; 4]) -> [f32; 4] {
     let x = (u as f32 + 0.5 - k[2]) / k[0] * d;

@@ -229,6 +229,11 @@ pub fn observe(
     frames: [&StageFrames; 2],
     s: &Settings,
 ) -> Result<Observed> {
+    for (f, stage) in frames.iter().zip(["walkthrough", "unshuffle"]) {
+        crate::perception::fuse::check_depth(&f.depth).map_err(|msg| {
+            Error::InvalidConfig(format!("episode {}, {stage} stage: {msg}", scene.id))
+        })?;
+    }
     let poses = if s.register {
         register(frames, scene.intrinsics)
     } else {
@@ -559,6 +564,7 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
                     id: e.id.clone(),
                     centre: e.centre,
                     openness: e.openness.clone(),
+                    fingerprint: None,
                 })
                 .collect(),
             perception: None,

@@ -43,7 +43,13 @@ pub fn perceive_set(
     tick: &mut dyn FnMut(),
 ) -> Result<(TokenDataset, Quality)> {
     let p = perceive(dev, dirs, &record.settings, record.depth_noise, batch, tick)?;
-    Ok((token_set(&p.perceived, record), p.quality()))
+    let mut set = token_set(&p.perceived, record);
+    if let Some(meta) = set.batch.meta.as_mut() {
+        for (m, dir) in meta.episodes.iter_mut().zip(dirs) {
+            m.fingerprint = Some(crate::sim::frames::episode_fingerprint(dir)?);
+        }
+    }
+    Ok((set, p.quality()))
 }
 
 /// The token data set of `perceived`, its meta recording the perception settings.

@@ -129,6 +129,7 @@ pub fn check_frames(frames: [&StageFrames; 2], k: &Intrinsics, names: [&Path; 2]
                 f.width, f.height, k.width, k.height
             )));
         }
+        crate::perception::fuse::check_depth(&f.depth).map_err(bad)?;
         if let Some(i) = f.depth.iter().position(|d| d.is_finite() && *d > MAX_DEPTH) {
             let (hw, w) = (f.height * f.width, f.width);
             return Err(bad(format!(

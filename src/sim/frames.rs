@@ -6,6 +6,7 @@ use super::episode::{Episode, Stage};
 use super::explore::trajectory;
 use super::render::{render, stage_scene, CameraPose};
 use crate::error::{Error, Result};
+use crate::io::fingerprint::Fingerprint;
 use crate::io::npy;
 use crate::rng::{key_of, normal, normal_f64};
 use rayon::prelude::*;
@@ -275,6 +276,29 @@ fn rigid(m: &[f32]) -> std::result::Result<(), String> {
         return Err(format!("last row {:?}, expected [0, 0, 0, 1]", &m[12..16]));
     }
     Ok(())
+}
+
+/// The fingerprint of the episode directory `dir` (16 hex digits): its episode.json's
+/// bytes, then the files of the stage folders beside it in name order (frames `gen
+/// --frames` stored), so that a token set knows the episodes it was perceived from.
+pub fn episode_fingerprint(dir: &Path) -> Result<String> {
+    let mut h = Fingerprint::default().file(&dir.join("episode.json"))?;
+    for stage in [Stage::Walkthrough, Stage::Unshuffle] {
+        let sub = dir.join(stage.dir_name());
+        let Ok(entries) = std::fs::read_dir(&sub) else {
+            continue;
+        };
+        let mut files: Vec<std::path::PathBuf> = entries
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.is_file())
+            .collect();
+        files.sort();
+        for f in files {
+            h = h.file(&f)?;
+        }
+    }
+    Ok(h.hex())
 }
 
 /// The stage's frames of the episode in `dir`: read from `dir/<stage>/` when present, else

@@ -4,7 +4,7 @@
 
 use super::TOKEN;
 use crate::error::{Error, Result};
-use crate::io::npy;
+use crate::io::{npy, DirKind, Output};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -77,6 +77,10 @@ pub struct EpisodeMeta {
     /// The openness changes perception recognised (plan actions, no tokens).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub openness: Vec<OpennessAction>,
+    /// The episode's fingerprint (``sim::frames::episode_fingerprint`: its episode.json and stored frames),
+    /// which `eval --tokens` holds against the episode it evaluates (version 3 on).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fingerprint: Option<String>,
 }
 
 /// A batch of B episodes' tokens, padded to Nq query and Nc context tokens.
@@ -296,11 +300,13 @@ mod tests {
                         id: "a".into(),
                         centre: [0.0, 1.0, 2.0],
                         openness: vec![],
+                        fingerprint: None,
                     },
                     EpisodeMeta {
                         id: "b".into(),
                         centre: [1.0, 1.0, 1.0],
                         openness: vec![],
+                        fingerprint: Some("0123456789abcdef".into()),
                     },
                 ],
                 perception: None,
@@ -378,30 +384,15 @@ impl TokenDataset {
         })
     }
 
-    /// The files of a token data set's directory.
-    pub const FILES: [&str; 8] = [
-        "query.npy",
-        "context.npy",
-        "query_mask.npy",
-        "context_mask.npy",
-        "points.npy",
-        "meta.json",
-        "target.npy",
-        "pair.npy",
-    ];
-
-    /// Locks `dir` for a token set about to be written there, refusing at once (before the
-    /// work) a directory that holds other files or another run's lock.
-    pub fn lock_output(dir: &Path) -> Result<crate::io::OutputLock> {
-        let lock = crate::io::OutputLock::beside(dir)?;
-        crate::io::check_replaceable(dir, crate::io::one_of(&Self::FILES))?;
-        Ok(lock)
+    /// Writes the set as the directory `dir`, claimed now ([`Output::dir`], no inputs).
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        self.write_to(&Output::dir(dir, DirKind::Tokens, &[], false)?)
     }
 
-    /// Writes the set as one directory, whole or not at all (`io::write_dir_atomic`).
-    pub fn write(&self, dir: &Path) -> Result<()> {
+    /// Writes the set as the directory output `out`, whole or not at all.
+    pub fn write_to(&self, out: &Output) -> Result<()> {
         let (b, nq) = (self.batch.episodes, self.batch.query_tokens);
-        crate::io::write_dir_atomic(dir, crate::io::one_of(&Self::FILES), |tmp| {
+        out.write_dir(|tmp| {
             self.batch.write(tmp)?;
             npy::write(&tmp.join("target.npy"), &[b, nq, 10], &self.target)?;
             npy::write(&tmp.join("pair.npy"), &[b, nq], &self.pair)

@@ -30,5 +30,6 @@ pub const FEATURES: usize = 2 * STATE;
 pub const POSITION_SCALE: f64 = 2.0;
 
 /// Token format version written to `meta.json`: 2 since openables' components became
-/// openness actions (`meta.json`'s per-episode `openness`) and `points.npy` was added.
-pub const TOKENS_VERSION: u32 = 2;
+/// openness actions (`meta.json`'s per-episode `openness`) and `points.npy` was added; 3 since
+/// each episode's fingerprint is recorded (`eval --tokens` refuses a set without them).
+pub const TOKENS_VERSION: u32 = 3;

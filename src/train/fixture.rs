@@ -31,6 +31,7 @@ pub fn synthetic_dataset(seed: u64, episodes: usize, max_objects: usize) -> Toke
                     id: format!("synthetic-{e}"),
                     centre: [0.0; 3],
                     openness: vec![],
+                    fingerprint: None,
                 })
                 .collect(),
             perception: None,

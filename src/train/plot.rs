@@ -2,16 +2,14 @@
 //! log10 axis, with grid lines at every power of ten. No text: the JSONL beside it has the
 //! numbers.
 
-use crate::error::Result;
 use crate::raster::Canvas;
-use std::path::Path;
 
 const W: usize = 800;
 const H: usize = 400;
 const MARGIN: usize = 30;
 
 /// Draws `(step, loss)` series; non-positive losses are skipped.
-pub fn loss_png(path: &Path, train: &[(u64, f64)], val: &[(u64, f64)]) -> Result<()> {
+pub fn loss_plot(train: &[(u64, f64)], val: &[(u64, f64)]) -> Canvas {
     let mut c = Canvas::new(W, H, [255, 255, 255]);
     let all = train.iter().chain(val).filter(|p| p.1 > 0.0);
     let (mut lo, mut hi, mut last) = (f64::INFINITY, f64::NEG_INFINITY, 1u64);
@@ -60,5 +58,5 @@ pub fn loss_png(path: &Path, train: &[(u64, f64)], val: &[(u64, f64)]) -> Result
             c.set(p.0, p.1, rgb);
         }
     }
-    c.save_png(path)
+    c
 }

@@ -4,11 +4,13 @@
 
 use super::adam::Adam;
 use super::backprop::{loss_and_grads, TrainBatch};
-use super::plot::loss_png;
+use super::plot::loss_plot;
 use crate::backend::Device;
 use crate::bridge::objective::q_sample;
 use crate::bridge::{Schedule, STATE};
 use crate::error::{Error, Result};
+use crate::io::fingerprint::Fingerprint;
+use crate::io::Output;
 use crate::model::{ModelConfig, Weights};
 use crate::rng::{key_of, normal, philox4x32_10};
 use crate::tokens::{anchors, assemble, TokenDataset, ANCHOR, TOKEN};
@@ -56,6 +58,8 @@ pub struct RunFiles {
     pub optimizer: PathBuf,
     pub log: PathBuf,
     pub plot: PathBuf,
+    /// What the run reads (the data sets' directories), which it must not write over.
+    pub inputs: Vec<PathBuf>,
 }
 
 impl RunFiles {
@@ -66,7 +70,15 @@ impl RunFiles {
             optimizer: weights.with_extension("opt.safetensors"),
             log: weights.with_extension("loss.jsonl"),
             plot: weights.with_extension("loss.png"),
+            inputs: Vec::new(),
         }
+    }
+
+    /// The run's files, claimed for writing ([`Output::files`]).
+    pub fn claim(&self) -> Result<Output> {
+        let siblings = [&self.best, &self.optimizer, &self.log, &self.plot].map(PathBuf::as_path);
+        let inputs: Vec<&Path> = self.inputs.iter().map(PathBuf::as_path).collect();
+        Output::files(&self.weights, &siblings, &inputs)
     }
 }
 
@@ -278,7 +290,6 @@ struct Checkpoint {
 /// FNV-1a over a token set's tokens and masks: tells a resume that its data changed.
 fn fingerprint(data: &TokenDataset) -> u64 {
     let b = &data.batch;
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     let bytes = [
         bytemuck::cast_slice::<f32, u8>(&b.query),
         bytemuck::cast_slice(&b.context),
@@ -286,15 +297,13 @@ fn fingerprint(data: &TokenDataset) -> u64 {
         &b.context_mask,
         bytemuck::cast_slice(&data.target),
     ];
-    for chunk in bytes {
-        for &x in chunk {
-            h = (h ^ x as u64).wrapping_mul(0x0000_0100_0000_01b3);
-        }
-    }
-    h
+    bytes
+        .iter()
+        .fold(Fingerprint::default(), |h, chunk| h.bytes(chunk))
+        .value()
 }
 
-fn save_checkpoint(path: &Path, c: &Checkpoint) -> Result<()> {
+fn save_checkpoint(out: &Output, path: &Path, c: &Checkpoint) -> Result<()> {
     let mut views = c.weights.views("w.");
     for (prefix, map) in [("m", &c.adam.m), ("v", &c.adam.v)] {
         for (name, data) in map {
@@ -321,7 +330,7 @@ fn save_checkpoint(path: &Path, c: &Checkpoint) -> Result<()> {
         path: path.into(),
         msg: e.to_string(),
     })?;
-    crate::io::write_atomic(path, &bytes)
+    out.write_beside(path, &bytes)
 }
 
 fn load_checkpoint(path: &Path, lr: f64) -> Result<Checkpoint> {
@@ -418,18 +427,19 @@ fn read_log(path: &Path, done: u64) -> Vec<LogLine> {
         .collect()
 }
 
-fn write_log(files: &RunFiles, log: &[LogLine]) -> Result<()> {
+fn write_log(out: &Output, files: &RunFiles, log: &[LogLine]) -> Result<()> {
     let mut text = Vec::new();
     for l in log {
         writeln!(text, "{}", serde_json::to_string(l).expect("log line")).expect("in memory");
     }
-    crate::io::write_atomic(&files.log, &text)?;
+    out.write_beside(&files.log, &text)?;
     let train: Vec<(u64, f64)> = log.iter().map(|l| (l.step, l.loss)).collect();
     let val: Vec<(u64, f64)> = log
         .iter()
         .filter_map(|l| l.val_loss.map(|v| (l.step, v)))
         .collect();
-    loss_png(&files.plot, &train, &val)
+    let png = loss_plot(&train, &val).encode_png(&files.plot)?;
+    out.write_beside(&files.plot, &png)
 }
 
 /// How a run starts.
@@ -472,7 +482,8 @@ impl TrainConfig {
 
 /// Trains `weights` (fresh; with [`Start::Resume`] the checkpoint's are taken, after checking
 /// that they are of the same model) for `cfg.steps` steps in all. `on_step(step, loss)`
-/// reports progress. The run holds a lock beside its weights file while it writes.
+/// reports progress. The run claims its files ([`RunFiles::claim`]) before anything else: their
+/// lock is held while it writes.
 pub fn train(
     mut weights: Weights,
     data: &TokenDataset,
@@ -489,7 +500,7 @@ pub fn train(
             data.batch.episodes, val.batch.episodes
         )));
     }
-    let _lock = crate::io::OutputLock::beside(&files.weights)?;
+    let out = &files.claim()?;
     let data_print = fingerprint(data);
     let (mut adam, start) = match begin {
         Start::Resume => {
@@ -584,15 +595,15 @@ pub fn train(
             line.val_zero_loss = Some(z);
             if best.is_none_or(|(_, b)| v < b) {
                 best = Some((done, v));
-                weights.save(&files.best)?;
+                out.write_beside(&files.best, &weights.encode(&files.best)?)?;
             }
         }
         log.push(line);
         if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
             // The log and the weights first, the checkpoint last: a kill in between leaves the
             // previous checkpoint whole, and a resume from it rewrites the others.
-            write_log(files, &log)?;
-            weights.save(&files.weights)?;
+            write_log(out, files, &log)?;
+            out.write_beside(&files.weights, &weights.encode(&files.weights)?)?;
             let checkpoint = Checkpoint {
                 step: done,
                 adam,
@@ -600,7 +611,7 @@ pub fn train(
                 train: cfg.clone(),
                 data: data_print,
             };
-            save_checkpoint(&files.optimizer, &checkpoint)?;
+            save_checkpoint(out, &files.optimizer, &checkpoint)?;
             (adam, weights) = (checkpoint.adam, checkpoint.weights);
         }
         on_step(done, loss);
