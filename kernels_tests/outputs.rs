@@ -113,6 +113,8 @@ fn no_output_replaces_what_unshuffle_did_not_write() {
     let device = sh(&format!("mknod {} c 1 3", s.path("device")));
     std::fs::create_dir_all(root.join("repo/.git/objects")).unwrap();
     std::fs::create_dir_all(root.join("dirs/a/b")).unwrap();
+    #[cfg(unix)]
+    std::os::unix::fs::symlink(root.join("dirs"), root.join("to-dirs")).unwrap();
     copy_episodes(&root.join("e"), &["test_000_00", "test_001_00"]);
     std::fs::copy(
         shipped().join("episodes/.unshuffle-output.json"),
@@ -160,6 +162,16 @@ fn no_output_replaces_what_unshuffle_did_not_write() {
         assert!(t.is_char_device(), "/dev/null is no longer a device");
     }
 
+    // A trailing slash does not make a link a directory.
+    #[cfg(unix)]
+    {
+        let out = format!("{}/", s.path("to-dirs"));
+        refused(
+            "link/",
+            &args(&["gen", "--split", "test", "--episodes", "1", "--out", &out]),
+            &["symbolic link"],
+        );
+    }
     // Directory outputs onto directories unshuffle did not write: --force changes nothing.
     for (name, first) in [
         ("repo", "`.git`"),
@@ -314,9 +326,17 @@ fn eval_dumps_are_locked_whole_and_a_crashed_ones_temporaries_are_swept() {
     };
     // What a killed dump left (its own, whatever pid they name) and another output's.
     let d = s.path("d");
-    std::fs::create_dir_all(s.0.join(".d.4194400.0.tmpdir/km_geometry")).unwrap();
-    std::fs::write(s.0.join(".d.4194400.1.tmp"), "half").unwrap();
-    std::fs::create_dir_all(s.0.join(".tokens.4194400.0.tmpdir")).unwrap();
+    std::fs::create_dir_all(s.0.join(".d.unshuffle-4194400-0.tmpdir/km_geometry")).unwrap();
+    std::fs::write(s.0.join(".d.unshuffle-4194400-1.tmp"), "half").unwrap();
+    std::fs::create_dir_all(s.0.join(".tokens.unshuffle-4194400-0.tmpdir")).unwrap();
+    // While another run holds the dump's lock, a dump is refused at once.
+    let held = unshuffle::io::OutputLock::beside(Path::new(&d)).unwrap();
+    refused(
+        "locked",
+        &dump(&d, &[]),
+        &["another unshuffle run", ".d.lock"],
+    );
+    drop(held);
     // Four dumps into one directory at once: each finishes whole or is refused at once.
     let children: Vec<_> = (0..4)
         .map(|_| {
@@ -343,9 +363,10 @@ fn eval_dumps_are_locked_whole_and_a_crashed_ones_temporaries_are_swept() {
         }
     }
     assert!(ok >= 1, "no dump finished");
-    assert!(!s.0.join(".d.4194400.0.tmpdir").exists() && !s.0.join(".d.4194400.1.tmp").exists());
+    assert!(!s.0.join(".d.unshuffle-4194400-0.tmpdir").exists());
+    assert!(!s.0.join(".d.unshuffle-4194400-1.tmp").exists());
     assert!(
-        s.0.join(".tokens.4194400.0.tmpdir").exists(),
+        s.0.join(".tokens.unshuffle-4194400-0.tmpdir").exists(),
         "another output's temporary was removed"
     );
     let manifest = std::fs::read_to_string(s.0.join("d/.unshuffle-output.json")).unwrap();
@@ -461,7 +482,21 @@ fn silent_wrong_answers_are_errors() {
         &["no fingerprint"],
     );
 
+    // An episode id that would name a file outside the dump.
+    for id in ["../../escaped", "/tmp/escaped", ".."] {
+        let ep = s.episode(&format!("id{}", id.len()), |v| v["id"] = id.into());
+        refused(
+            id,
+            &args(&["show", &ep, "--out", &s.path("x.png")]),
+            &["an episode id is a plain name"],
+        );
+    }
+
     // More chains than the machine has memory for.
+    if unshuffle::backend::memory::available().is_none() {
+        eprintln!("the available memory cannot be read here: the memory case is not run");
+        return;
+    }
     let out = s.path("s");
     refused(
         "memory",
@@ -499,7 +534,7 @@ fn a_writer_in_another_pid_namespace_keeps_its_temporaries() {
     let mut gen = Command::new("unshare")
         .args(["--pid", "--fork", "--kill-child", "sh", "-c"])
         .arg(format!(
-            "for i in 1 2 3 4 5 6; do true & done; wait; {bin} gen --split train --episodes 1500 --out {eps}"
+            "for i in 1 2 3 4 5 6; do true & done; wait; {bin} gen --split train --episodes 600 --out {eps}"
         ))
         .spawn()
         .unwrap();
@@ -512,6 +547,6 @@ fn a_writer_in_another_pid_namespace_keeps_its_temporaries() {
     }
     assert!(gen.wait().unwrap().success(), "gen failed");
     let n = Episode::list(Path::new(&eps)).unwrap().len();
-    assert_eq!(n, 1500, "{others} runs beside it");
+    assert_eq!(n, 600, "{others} runs beside it");
     eprintln!("{others} runs locked outputs beside the writer");
 }

@@ -40,7 +40,7 @@ def recording(tmp_path_factory):
     into what a recording holds: two stage folders without ids, intrinsics, openables."""
     tmp = tmp_path_factory.mktemp("recording")
     cli("gen", "--split", "test", "--episodes", "4", "--frames", "--out", tmp / "gen")
-    episodes = sorted((tmp / "gen").iterdir())
+    episodes = sorted(p for p in (tmp / "gen").iterdir() if p.is_dir())
     ep = next(e for e in episodes if json.loads((e / "episode.json").read_text())["opened"])
     meta = json.loads((ep / "episode.json").read_text())
     rec = tmp / "rec"

@@ -13,18 +13,62 @@ pub fn available() -> Option<u64> {
             .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
             .map(|kb| kb * 1024)
     });
-    let read = |name: &str| {
-        std::fs::read_to_string(format!("/sys/fs/cgroup/{name}"))
-            .ok()
-            .and_then(|t| t.trim().parse::<u64>().ok())
-    };
-    // "max" (no limit) does not parse and leaves MemAvailable alone.
-    let cgroup =
-        read("memory.max").map(|max| max.saturating_sub(read("memory.current").unwrap_or(0)));
-    match (meminfo, cgroup) {
+    match (meminfo, cgroup_left()) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     }
+}
+
+/// What is left under this process's own cgroup limit: the limit less what the group uses,
+/// its reclaimable page cache (inactive files) not counted; `None` without a limit. Version 2
+/// (`0::PATH`: memory.max) or version 1 (`N:memory:PATH`: memory.limit_in_bytes), the group's
+/// own directory or, in a container that mounts its group as the root, the root's.
+fn cgroup_left() -> Option<u64> {
+    let own = std::fs::read_to_string("/proc/self/cgroup").ok()?;
+    let read = |path: String| std::fs::read_to_string(path).ok();
+    let number = |text: Option<String>| text?.trim().parse::<u64>().ok();
+    let stat = |text: Option<String>, key: &str| {
+        text?.lines().find_map(|l| {
+            l.strip_prefix(key)
+                .and_then(|v| v.strip_prefix(' '))
+                .and_then(|v| v.trim().parse::<u64>().ok())
+        })
+    };
+    for line in own.lines() {
+        let mut parts = line.splitn(3, ':');
+        let (_, controllers, rel) = (parts.next()?, parts.next()?, parts.next()?);
+        let rel = rel.trim().trim_end_matches('/');
+        let (root, max, used, inactive) = match controllers {
+            "" => (
+                "/sys/fs/cgroup",
+                "memory.max",
+                "memory.current",
+                "inactive_file",
+            ),
+            c if c.split(',').any(|c| c == "memory") => (
+                "/sys/fs/cgroup/memory",
+                "memory.limit_in_bytes",
+                "memory.usage_in_bytes",
+                "total_inactive_file",
+            ),
+            _ => continue,
+        };
+        for dir in [format!("{root}{rel}"), root.to_string()] {
+            // "max" (v2's no limit) does not parse; v1 says no limit with a huge number.
+            let Some(limit) = number(read(format!("{dir}/{max}"))) else {
+                continue;
+            };
+            let Some(current) = number(read(format!("{dir}/{used}"))) else {
+                continue;
+            };
+            if limit >= 1 << 60 {
+                return None;
+            }
+            let cache = stat(read(format!("{dir}/memory.stat")), inactive).unwrap_or(0);
+            return Some(limit.saturating_sub(current.saturating_sub(cache)));
+        }
+    }
+    None
 }
 
 /// Refuses `need` bytes for `what` when more than the machine has left (`available`).

@@ -224,7 +224,7 @@ fn run_record(
         "episodes_in_set": all.len(),
         "weights": weights,
         "tokens": tokens,
-        "methods": strings(&mut a.methods.iter().map(|m| format!("{m:?}"))),
+        "methods": a.methods,
         "sample_steps": a.sample_steps,
         "chains": a.chains,
         "seed": a.seed,
@@ -239,10 +239,7 @@ fn run_record(
         "conditions": strings(&mut a.conditions.iter().map(|c| c.to_string())),
         "allow_settings_mismatch": a.allow_settings_mismatch,
     });
-    Ok(match record {
-        serde_json::Value::Object(m) => m,
-        _ => unreachable!("a JSON object"),
-    })
+    Ok(record.as_object().cloned().expect("json! of an object"))
 }
 
 /// `unshuffle eval`: the comparison table of SPEC section 8.

@@ -188,7 +188,15 @@ pub fn write_dump(
         .collect();
     out.write_dir(|tmp| {
         for (r, rec) in rows.iter().zip(&records) {
+            let mut ids = std::collections::BTreeSet::new();
             for e in &r.episodes {
+                // Two episodes of one id would share a file; shards are told apart by ids.
+                if !ids.insert(e.id.as_str()) {
+                    return Err(Error::InvalidConfig(format!(
+                        "two episodes have the id {}: a dump keeps one file per id",
+                        e.id
+                    )));
+                }
                 let text = serde_json::to_string_pretty(e).expect("episode results serialise");
                 let file = tmp.join(&rec.dir).join(format!("{}.json", e.id));
                 unshuffle::io::write_atomic(&file, text.as_bytes())?;

@@ -7,10 +7,10 @@
 //! runs lock two different files of one name).
 //!
 //! Every temporary of an output is made while its lock is held and is named after it
-//! (`.NAME.PID.N.tmp`, `.tmpdir`, `.old`), so whoever holds the lock next knows that no live run
-//! is writing them and removes them: no process id decides it (a pid means nothing in another
-//! PID namespace or on another host sharing the file system). A temporary of another output
-//! is never touched.
+//! (`.NAME.unshuffle-PID-N.tmp`, `.tmpdir`, `.old`: [`temporary_name`]), so whoever holds the
+//! lock next knows that no live run is writing them and removes them: no process id decides it
+//! (a pid means nothing in another PID namespace or on another host sharing the file system).
+//! A temporary of another output is never touched, nor a file that merely looks like one.
 
 use crate::error::{Error, Result};
 use std::io::{Read, Seek, Write};
@@ -38,6 +38,25 @@ impl OutputLock {
             path: path.clone(),
             source,
         };
+        // The file is truncated to hold a pid: never through a link, never someone's file.
+        if let Ok(m) = std::fs::symlink_metadata(&path) {
+            if !m.is_file() || m.len() > 64 {
+                return Err(Error::Refused {
+                    path: path.clone(),
+                    msg: format!(
+                        "is not an unshuffle lock ({}); move it away to write {}",
+                        if m.is_symlink() {
+                            "a symbolic link"
+                        } else if m.is_file() {
+                            "a file of more than a pid"
+                        } else {
+                            "not a regular file"
+                        },
+                        out.display()
+                    ),
+                });
+            }
+        }
         let mut file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -80,12 +99,9 @@ impl OutputLock {
         &self.name
     }
 
-    /// A fresh path for a temporary of the output, `.NAME.PID.N.KIND` beside it.
-    pub fn temporary(&self, kind: &str) -> PathBuf {
-        static COUNTER: AtomicU64 = AtomicU64::new(0);
-        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        self.parent
-            .join(format!(".{}.{}.{n}.{kind}", self.name, std::process::id()))
+    /// A fresh path for a temporary of the output beside it ([`temporary_name`]).
+    pub fn temporary(&self, kind: Kind) -> PathBuf {
+        self.parent.join(temporary_name(&self.name, kind))
     }
 }
 
@@ -103,45 +119,106 @@ fn split(out: &Path) -> Result<(PathBuf, String)> {
     Ok((parent.to_path_buf(), name.to_string_lossy().to_string()))
 }
 
-/// A writer's temporary, by its name: `.NAME.PID.N.tmp` (a file of `io::write_atomic`),
-/// `.NAME.PID.N.tmpdir` or `.NAME.PID.N.old` (directories of `Output::write_dir`). Returns
-/// NAME, the output it was made for, and the kind.
-pub(crate) fn temporary(name: &str) -> Option<(&str, &'static str)> {
+/// What a temporary is: a file being written, a directory being filled, or an old directory
+/// set aside while a new one takes its name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    File,
+    Dir,
+    Old,
+}
+
+impl Kind {
+    const ALL: [Kind; 3] = [Kind::File, Kind::Dir, Kind::Old];
+
+    fn suffix(self) -> &'static str {
+        match self {
+            Kind::File => ".tmp",
+            Kind::Dir => ".tmpdir",
+            Kind::Old => ".old",
+        }
+    }
+}
+
+const TAG: &str = ".unshuffle-";
+
+/// A fresh name for a temporary of output `out`: `.OUT.unshuffle-PID-N.tmp` (`.tmpdir`,
+/// `.old`), unique within this process by N and told apart from anyone's own files by the tag.
+pub(crate) fn temporary_name(out: &str, kind: Kind) -> String {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    format!(".{out}{TAG}{}-{n}{}", std::process::id(), kind.suffix())
+}
+
+/// A temporary's output and kind, by its name ([`temporary_name`]'s form, nothing else).
+pub(crate) fn temporary(name: &str) -> Option<(&str, Kind)> {
     let rest = name.strip_prefix('.')?;
-    let (stem, kind) = [".tmp", ".tmpdir", ".old"]
+    let (stem, kind) = Kind::ALL
         .iter()
-        .find_map(|end| rest.strip_suffix(end).map(|s| (s, *end)))?;
-    let mut parts = stem.rsplitn(3, '.');
-    let (n, pid, target) = (parts.next()?, parts.next()?, parts.next()?);
-    n.parse::<u64>().ok()?;
-    pid.parse::<u32>().ok()?;
-    Some((target, kind))
+        .find_map(|k| rest.strip_suffix(k.suffix()).map(|s| (s, *k)))?;
+    let (target, id) = stem.rsplit_once(TAG)?;
+    let (pid, n) = id.split_once('-')?;
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    (digits(pid) && digits(n) && !target.is_empty()).then_some((target, kind))
 }
 
 /// Removes the temporaries of output `out` in `dir`: the caller holds `out`'s lock, so the run
-/// that made them has ended. An old directory set aside (`.OUT.PID.N.old`) while `out` is
-/// missing is put back instead: its writer died between its two renames, and that is the last
-/// whole copy. Best effort.
+/// that made them has ended. An old directory set aside while `out` is missing is put back
+/// instead: its writer died between its two renames, and that is the last whole copy. Best
+/// effort.
 fn sweep(dir: &Path, out: &str) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().to_string();
-        match temporary(&name) {
-            Some((target, kind)) if target == out => {
-                let path = entry.path();
-                if kind == ".old" && !dir.join(target).exists() {
-                    let _ = std::fs::rename(&path, dir.join(target));
-                } else if path.is_dir() {
-                    let _ = std::fs::remove_dir_all(&path);
-                } else {
-                    let _ = std::fs::remove_file(&path);
-                }
+        let Some((target, kind)) = temporary(&name).filter(|(t, _)| *t == out) else {
+            continue;
+        };
+        let path = entry.path();
+        let missing = std::fs::symlink_metadata(dir.join(target)).is_err();
+        match kind {
+            Kind::Old if missing => {
+                let _ = std::fs::rename(&path, dir.join(target));
             }
-            _ => {}
+            Kind::Old => {
+                remove_listed(&path);
+            }
+            Kind::Dir => {
+                let _ = std::fs::remove_dir_all(&path);
+            }
+            Kind::File => {
+                let _ = std::fs::remove_file(&path);
+            }
         }
     }
+}
+
+/// Removes a directory output set aside (`.old`): the files its manifest lists, then the
+/// directories they leave empty. Whatever else is in it (put there after it was checked)
+/// stays, and so does the directory then. Returns whether it is gone.
+pub(crate) fn remove_listed(dir: &Path) -> bool {
+    let manifest = dir.join(super::output::MANIFEST);
+    let files = super::output::listed_files(&manifest).unwrap_or_default();
+    let mut dirs = std::collections::BTreeSet::new();
+    for f in &files {
+        let p = dir.join(f);
+        let _ = std::fs::remove_file(&p);
+        dirs.extend(
+            p.ancestors()
+                .skip(1)
+                .take_while(|a| *a != dir)
+                .map(PathBuf::from),
+        );
+    }
+    let _ = std::fs::remove_file(&manifest);
+    // Deepest first: a parent is never shorter than its child.
+    let mut dirs: Vec<PathBuf> = dirs.into_iter().collect();
+    dirs.sort_by_key(|d| std::cmp::Reverse(d.as_os_str().len()));
+    for d in dirs {
+        let _ = std::fs::remove_dir(&d);
+    }
+    std::fs::remove_dir(dir).is_ok()
 }
 
 #[cfg(test)]
@@ -164,30 +241,59 @@ mod tests {
         // holder of the lock knows their writer has ended); an old set left aside between two
         // renames is put back; another output's temporaries stay, even of a pid that exists
         // nowhere (it may exist in another PID namespace).
-        let own = root.join(format!(".set.{}.3.tmp", std::process::id()));
-        let own_dir = root.join(".set.1.0.tmpdir");
-        let other = root.join(".w.safetensors.4194400.3.tmp");
-        let other_dir = root.join(".episodes.4194400.0.tmpdir");
+        let own = root.join(format!(".set.unshuffle-{}-3.tmp", std::process::id()));
+        let own_dir = root.join(".set.unshuffle-1-0.tmpdir");
+        let other = root.join(".w.safetensors.unshuffle-4194400-3.tmp");
+        let other_dir = root.join(".episodes.unshuffle-4194400-0.tmpdir");
+        // Someone's own backup that looks like a temporary of the old naming.
+        let backup = root.join(".set.2024.12.old");
         std::fs::write(&own, "half").unwrap();
         std::fs::create_dir_all(&own_dir).unwrap();
         std::fs::write(&other, "half").unwrap();
         std::fs::create_dir_all(&other_dir).unwrap();
-        std::fs::create_dir_all(root.join(".set.4194400.1.old")).unwrap();
-        std::fs::write(root.join(".set.4194400.1.old/a"), "whole").unwrap();
+        std::fs::create_dir_all(&backup).unwrap();
+        std::fs::create_dir_all(root.join(".set.unshuffle-4194400-1.old")).unwrap();
+        std::fs::write(root.join(".set.unshuffle-4194400-1.old/a"), "whole").unwrap();
         let again = OutputLock::beside(&out).unwrap();
         assert!(!own.exists() && !own_dir.exists());
-        assert!(other.exists() && other_dir.exists());
+        assert!(other.exists() && other_dir.exists() && backup.exists());
         assert_eq!(std::fs::read(root.join("set/a")).unwrap(), b"whole");
         drop(again);
+        // A lock file that is a link, or someone's file, is refused, not truncated.
+        #[cfg(unix)]
+        {
+            let mine = root.join("mine.txt");
+            std::fs::write(&mine, "keep").unwrap();
+            std::os::unix::fs::symlink(&mine, root.join(".linked.lock")).unwrap();
+            let err = OutputLock::beside(&root.join("linked"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("symbolic link"), "{err}");
+            assert_eq!(std::fs::read(&mine).unwrap(), b"keep");
+        }
         std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]
     fn temporaries_are_told_by_name() {
-        assert_eq!(temporary(".a.npy.12.3.tmp"), Some(("a.npy", ".tmp")));
-        assert_eq!(temporary(".set.7.0.old"), Some(("set", ".old")));
-        assert_eq!(temporary(".set.12.7.0.tmpdir"), Some(("set.12", ".tmpdir")));
-        assert_eq!(temporary(".git"), None);
-        assert_eq!(temporary(".notes.tmp"), None);
+        let made = temporary_name("a.npy", Kind::File);
+        assert_eq!(temporary(&made), Some(("a.npy", Kind::File)));
+        assert_eq!(
+            temporary(".set.unshuffle-7-0.old"),
+            Some(("set", Kind::Old))
+        );
+        assert_eq!(
+            temporary(".set.12.unshuffle-7-0.tmpdir"),
+            Some(("set.12", Kind::Dir))
+        );
+        for not in [
+            ".git",
+            ".notes.tmp",
+            ".set.2024.12.old",
+            ".set.unshuffle-x-0.tmp",
+            ".unshuffle-1-2.tmp",
+        ] {
+            assert_eq!(temporary(not), None, "{not}");
+        }
     }
 }

@@ -15,10 +15,9 @@ pub use shard::Shard;
 use crate::error::{Error, Result};
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Writes `bytes` to `path` through a temporary file of its own in the same directory
-/// (`.NAME.PID.N.tmp`), flushed to disk and renamed into place, so a crash never leaves a
+/// (`.NAME.unshuffle-PID-N.tmp`), flushed to disk and renamed into place, so a crash never leaves a
 /// half-written file under the real name. The temporary is removed when the write fails.
 ///
 /// The caller holds `path`'s output lock ([`Output`]), or writes inside the temporary
@@ -29,10 +28,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic_as(path, name.as_deref().unwrap_or(""), bytes)
 }
 
-/// [`write_atomic`] through a temporary named after the output `lock_name` (`.LOCK.PID.N.tmp`),
-/// for files written beside an output under its lock.
+/// [`write_atomic`] through a temporary named after the output `lock_name`, for files written
+/// beside an output under its lock.
 pub(crate) fn write_atomic_as(path: &Path, lock_name: &str, bytes: &[u8]) -> Result<()> {
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
     let io = |source| Error::Io {
         path: path.to_path_buf(),
         source,
@@ -47,8 +45,7 @@ pub(crate) fn write_atomic_as(path: &Path, lock_name: &str, bytes: &[u8]) -> Res
             "not a file name",
         )));
     }
-    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    let tmp_name = format!(".{lock_name}.{}.{n}.tmp", std::process::id());
+    let tmp_name = lock::temporary_name(lock_name, lock::Kind::File);
     let tmp = dir.map_or_else(|| PathBuf::from(&tmp_name), |d| d.join(&tmp_name));
     let written = (|| {
         let mut f = std::fs::File::create_new(&tmp)?;
@@ -60,10 +57,14 @@ pub(crate) fn write_atomic_as(path: &Path, lock_name: &str, bytes: &[u8]) -> Res
         let _ = std::fs::remove_file(&tmp);
         return Err(io(e));
     }
-    // The rename itself is durable once the directory is flushed (best effort: not every
-    // file system lets a directory be opened for that).
-    if let Some(d) = dir.and_then(|d| std::fs::File::open(d).ok()) {
+    sync_dir(dir.unwrap_or(Path::new(".")));
+    Ok(())
+}
+
+/// Flushes a directory, so that a rename in it is durable (best effort: not every file system
+/// lets a directory be opened for that).
+pub(crate) fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }
-    Ok(())
 }

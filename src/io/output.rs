@@ -18,7 +18,7 @@
 //! what lets the next holder remove a crashed writer's temporaries without asking whose they
 //! were (no process ids: safe across PID namespaces and hosts sharing a file system).
 
-use super::lock::OutputLock;
+use super::lock::{remove_listed, Kind, OutputLock};
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
@@ -100,12 +100,20 @@ impl Output {
         inputs: &[&Path],
         force: bool,
     ) -> Result<Self> {
+        // `set/` and `set/.` are `set`: a trailing slash would make the checks follow a link.
+        let path: &Path = &path.components().collect::<PathBuf>();
         // Inputs that do not exist fail when read; they cannot be written over either.
         let inputs: Vec<PathBuf> = inputs
             .iter()
             .filter_map(|p| p.canonicalize().ok())
             .collect();
         let siblings: Vec<PathBuf> = siblings.iter().map(|p| p.to_path_buf()).collect();
+        // Their temporaries are named after the output and swept beside it.
+        assert!(
+            siblings.iter().all(|s| s.parent() == path.parent()),
+            "siblings of {} in another directory",
+            path.display()
+        );
         let check = |path: &Path, target| check(path, target, &inputs, force);
         check(path, target)?;
         for s in &siblings {
@@ -179,8 +187,11 @@ impl Output {
             move |source| Error::Io { path, source }
         };
         let dir = &self.path;
-        let (tmp, old) = (self.lock.temporary("tmpdir"), self.lock.temporary("old"));
-        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+        let (tmp, old) = (
+            self.lock.temporary(Kind::Dir),
+            self.lock.temporary(Kind::Old),
+        );
+        std::fs::create_dir(&tmp).map_err(io(&tmp))?;
         let give_up = |e: Error| {
             let _ = std::fs::remove_dir_all(&tmp);
             Err(e)
@@ -208,14 +219,34 @@ impl Output {
             }
             return give_up(io(dir)(e));
         }
-        if had_old {
-            let _ = std::fs::remove_dir_all(&old);
+        if had_old && !remove_listed(&old) {
+            eprintln!(
+                "warning: {} held files unshuffle did not write when it was replaced; they \
+                 are kept in {}",
+                dir.display(),
+                old.display()
+            );
         }
-        if let Some(d) = dir.parent().and_then(|d| std::fs::File::open(d).ok()) {
-            let _ = d.sync_all();
-        }
+        super::sync_dir(
+            dir.parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .unwrap_or(Path::new(".")),
+        );
         Ok(())
     }
+}
+
+/// The files a manifest lists (relative paths), or `None` when it cannot be read.
+pub(crate) fn listed_files(manifest: &Path) -> Option<Vec<String>> {
+    let text = std::fs::read_to_string(manifest).ok()?;
+    let m: Manifest = serde_json::from_str(&text).ok()?;
+    // Only plain relative paths: a manifest is a file anyone can edit.
+    let plain = |f: &String| {
+        Path::new(f)
+            .components()
+            .all(|c| matches!(c, Component::Normal(_)))
+    };
+    Some(m.files.into_iter().filter(plain).collect())
 }
 
 /// The files under `dir` (regular files only; written by a fill, so nothing else is there),
@@ -260,37 +291,29 @@ fn special(meta: &std::fs::Metadata) -> Option<&'static str> {
     (!t.is_file() && !t.is_dir()).then_some("not a regular file or directory")
 }
 
-/// `path` with its existing part resolved (symbolic links, `..`) and the rest appended
-/// lexically.
+/// `path` made absolute, component by component: each one that exists resolved (symbolic
+/// links, so a `..` after it goes to the real parent), the others taken lexically (`..` drops
+/// one that does not exist yet, as the OS will once it is made).
 fn resolve(path: &Path) -> Result<PathBuf> {
     let abs = if path.is_absolute() {
         path.to_path_buf()
     } else {
         std::env::current_dir().map_err(Error::io(path))?.join(path)
     };
-    let mut base = abs.clone();
-    let mut rest = Vec::new();
-    let resolved = loop {
-        if let Ok(r) = base.canonicalize() {
-            break r;
-        }
-        match (base.file_name(), base.parent()) {
-            (Some(name), Some(parent)) => {
-                rest.push(name.to_os_string());
-                base = parent.to_path_buf();
-            }
-            // `..` or the root that cannot be resolved: compare as given.
-            _ => return Ok(abs),
-        }
-    };
-    let mut out = resolved;
-    for part in rest.into_iter().rev() {
-        match Path::new(&part).components().next() {
-            Some(Component::ParentDir) => {
+    let mut out = PathBuf::new();
+    for c in abs.components() {
+        match c {
+            Component::Prefix(_) | Component::RootDir => out.push(c),
+            Component::CurDir => {}
+            Component::ParentDir => {
                 out.pop();
             }
-            Some(Component::CurDir) | None => {}
-            _ => out.push(part),
+            Component::Normal(name) => {
+                out.push(name);
+                if let Ok(real) = out.canonicalize() {
+                    out = real;
+                }
+            }
         }
     }
     Ok(out)
@@ -576,6 +599,15 @@ mod tests {
         assert!(err.contains("holds"), "{err}");
         let err = message(Output::file(&input.join("e/new.png"), &[&input]));
         assert!(err.contains("lies inside"), "{err}");
+        // Through a directory that does not exist yet, and `..` after a link.
+        let fresh = s.0.join("fresh/../in/e/episode.json");
+        assert!(message(Output::file(&fresh, &[&json])).contains("inputs"));
+        #[cfg(unix)]
+        {
+            std::os::unix::fs::symlink(input.join("e"), s.0.join("to-e")).unwrap();
+            let via = s.0.join("to-e/../e/episode.json");
+            assert!(message(Output::file(&via, &[&json])).contains("inputs"));
+        }
         // Beside an input is fine.
         assert!(Output::file(&s.0.join("room.png"), &[&input]).is_ok());
         #[cfg(unix)]

@@ -307,6 +307,15 @@ impl Episode {
     /// room's openables in order (ids and scoring rely on it); every index in range; the
     /// observation knobs in their domains.
     fn validate(&self) -> std::result::Result<(), String> {
+        // Ids name files (`eval --dump`'s METHOD/ID.json) and directories.
+        let id = Path::new(&self.id);
+        if self.id.contains(['/', '\\']) || id.components().count() != 1 || id.file_name().is_none()
+        {
+            return Err(format!(
+                "id {:?}: an episode id is a plain name (no `/` or `\\`, not `.` or `..`)",
+                self.id
+            ));
+        }
         let room = &self.room;
         self.intrinsics.validate()?;
         if !room
