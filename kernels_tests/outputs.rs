@@ -432,6 +432,19 @@ fn silent_wrong_answers_are_errors() {
         );
     }
 
+    // export-ply of a stored stage without valid depth (it wrote a PLY of 0 points).
+    let ep = s.frames("nodepth", |stage| {
+        let depth = stage.join("depth.npy");
+        let a = npy::read_f32(&depth, 3).unwrap();
+        npy::write(&depth, &a.shape, &vec![f32::NAN; a.data.len()]).unwrap();
+    });
+    refused(
+        "export-ply",
+        &args(&["export-ply", &ep, "--out", &s.path("x.ply")]),
+        &["walkthrough stage", "valid (finite, above 0) in 0 of 576"],
+    );
+    assert!(!s.0.join("x.ply").exists());
+
     // A token set perceived from other episodes that share the ids (twins).
     let a = s.0.join("a");
     copy_episodes(&a, &["test_000_00"]);

@@ -253,9 +253,17 @@ pub fn run(
     tick: &mut dyn FnMut(),
 ) -> Result<Outcome> {
     let slug = target.name.replace([' ', '.'], "-");
-    let dir = std::env::temp_dir().join(format!("unshuffle-fuzz-{slug}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).map_err(Error::io(&dir))?;
+    // A directory of its own, made afresh (never one that exists: a run in another PID
+    // namespace sharing /tmp may have the same pid).
+    let base = std::env::temp_dir();
+    let dir = (0..)
+        .map(|n| base.join(format!("unshuffle-fuzz-{slug}-{}-{n}", std::process::id())))
+        .find_map(|d| match std::fs::create_dir(&d) {
+            Ok(()) => Some(Ok(d)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => None,
+            Err(e) => Some(Err(Error::io(&d)(e))),
+        })
+        .expect("an unused name")?;
     let result = run_in(target, &dir, data, cases, seed, tick);
     let _ = std::fs::remove_dir_all(&dir);
     result
@@ -303,7 +311,10 @@ fn run_in(
                     let slug = target.name.replace([' ', '.'], "-");
                     let keep = std::env::temp_dir()
                         .join(format!("unshuffle-fuzz-kept-{slug}-{seed}-{case}"));
-                    std::fs::write(&keep, &bytes).map_err(Error::io(&keep))?;
+                    // Never through a link or over a file that is there.
+                    std::fs::File::create_new(&keep)
+                        .and_then(|mut f| std::io::Write::write_all(&mut f, &bytes))
+                        .map_err(Error::io(&keep))?;
                     outcome.first_panic = Some((case, keep));
                 }
             }

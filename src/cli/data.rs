@@ -1,7 +1,7 @@
 //! The benchmark's data: `gen` (episodes of a split), `show` (a room from above, or one of its
 //! frames) and `export-ply` (a stage's fused point cloud).
 
-use super::{progress, CliResult};
+use super::{progress, CliResult, Replace};
 use std::path::{Path, PathBuf};
 use unshuffle::io::{DirKind, Output, Shard};
 use unshuffle::sim::episode::{
@@ -53,10 +53,8 @@ pub struct GenArgs {
     json: bool,
     #[arg(long)]
     out: PathBuf,
-    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
-    /// write).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    replace: Replace,
 }
 
 pub fn gen(a: GenArgs) -> CliResult {
@@ -72,7 +70,7 @@ pub fn gen(a: GenArgs) -> CliResult {
     }
     // The set is written whole or not at all: into a sibling temporary directory that takes
     // the place of --out at the end (an earlier set there is replaced; other files refuse).
-    let out = Output::dir(&a.out, DirKind::Episodes, &[], a.force)?;
+    let out = Output::dir(&a.out, DirKind::Episodes, &[], a.replace.force)?;
     let observation = Observation {
         frames_per_stage: a.frames_per_stage,
         pose_noise: a.pose_noise.unwrap_or_default(),
@@ -222,6 +220,8 @@ pub fn export_ply(a: ExportPlyArgs) -> CliResult {
     let out = Output::file(&a.out, &[&json, &stage_dir])?;
     let e = Episode::read(&a.episode)?;
     let frames = stage_frames(&dir, &e, a.stage, 0.0)?;
+    unshuffle::perception::fuse::check_depth(&frames.depth)
+        .map_err(|msg| format!("{}, {} stage: {msg}", json.display(), a.stage.dir_name()))?;
     let cloud = unshuffle::perception::fuse::fuse(&frames, &e.intrinsics);
     out.write_with(|p| cloud.write_ply(p))?;
     eprintln!(

@@ -3,7 +3,7 @@
 
 use super::perceive::PerceptionArgs;
 use super::results::{condition_table, metrics_table, paired_table, write_dump, Row};
-use super::{progress, CliResult};
+use super::{progress, CliResult, Replace};
 use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::baselines::GeometryCost;
@@ -86,10 +86,8 @@ pub struct EvalArgs {
     /// Write one JSON per episode and method here (METHOD/ID.json, with rows.json), whole.
     #[arg(long)]
     dump: Option<PathBuf>,
-    /// Replace an unshuffle output of another kind at --dump (never files unshuffle did not
-    /// write).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    replace: Replace,
     /// Conditions of the observations (repeatable: each a pass over the same episodes, every
     /// row prefixed with its name): `clean`, or `+`-joined `frames=N` (the exploration
     /// budget), `depth=METRES` (depth noise), `pose=POSITION_M,YAW_DEG,HORIZON_DEG` (camera
@@ -143,7 +141,7 @@ pub fn run(dev: &Device, a: RunArgs) -> CliResult {
         tokens: None,
         allow_settings_mismatch: false,
         dump: None,
-        force: false,
+        replace: Replace { force: false },
         conditions: Vec::new(),
         json: a.json,
     };
@@ -254,7 +252,7 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
             let mut inputs = vec![a.episodes.as_path()];
             inputs.extend(a.weights.iter().map(PathBuf::as_path));
             inputs.extend(a.tokens.as_deref());
-            Some(Output::dir(d, DirKind::EvalDump, &inputs, a.force)?)
+            Some(Output::dir(d, DirKind::EvalDump, &inputs, a.replace.force)?)
         }
         None => None,
     };

@@ -14,6 +14,16 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 pub type CliResult = Result<(), Box<dyn std::error::Error>>;
 
+/// `--force` of the commands that write a directory output (README, "What a writer may
+/// replace").
+#[derive(clap::Args, Clone, Copy, Debug)]
+pub struct Replace {
+    /// Let the output replace an unshuffle output of another kind (never files or directories
+    /// unshuffle did not write).
+    #[arg(long)]
+    pub force: bool,
+}
+
 /// A progress bar on stderr with rate and ETA.
 pub fn progress(len: u64, unit: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);

@@ -1,7 +1,7 @@
 //! The denoiser's commands: `init` (weights), `eps` (one forward pass), `sample` (the bridge
 //! sampler on a token batch) and `train` (Algorithm 1).
 
-use super::{progress, CliResult};
+use super::{progress, CliResult, Replace};
 use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
@@ -83,14 +83,17 @@ pub struct SampleArgs {
     /// Directory for x0.npy, x0_mean.npy, spread.npy (and assign.npy for the pointer decoder).
     #[arg(long)]
     out: PathBuf,
-    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
-    /// write).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    replace: Replace,
 }
 
 pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
-    let out = Output::dir(&a.out, DirKind::Samples, &[&a.weights, &a.batch], a.force)?;
+    let out = Output::dir(
+        &a.out,
+        DirKind::Samples,
+        &[&a.weights, &a.batch],
+        a.replace.force,
+    )?;
     let weights = Weights::load(&a.weights)?;
     let batch = TokenBatch::read(&a.batch)?;
     let model = Transformer::new(dev, &weights)?;

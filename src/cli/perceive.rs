@@ -1,7 +1,7 @@
 //! Perception's commands: `perceive` (episodes to a token set, with its quality) and `fit-gmm`
 //! (batched EM on arrays).
 
-use super::{progress, CliResult};
+use super::{progress, CliResult, Replace};
 use std::path::{Path, PathBuf};
 use unshuffle::io::{npy, DirKind, Output, Shard};
 use unshuffle::perception::difference::{DiffParams, Rule};
@@ -97,10 +97,8 @@ pub struct PerceiveArgs {
     shard: Option<Shard>,
     #[arg(long)]
     out: PathBuf,
-    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
-    /// write).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    replace: Replace,
     #[command(flatten)]
     perception: PerceptionArgs,
     /// Episodes per EM batch.
@@ -116,7 +114,7 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
     }
     // Beside the directory, which is replaced whole at the end (refused now, not after the
     // work, when it holds other files).
-    let out = Output::dir(&a.out, DirKind::Tokens, &[&a.episodes], a.force)?;
+    let out = Output::dir(&a.out, DirKind::Tokens, &[&a.episodes], a.replace.force)?;
     let dirs = select_episodes(&a.episodes, a.limit, a.shard)?;
     let bar = progress(dirs.len() as u64, "episodes");
     let t0 = std::time::Instant::now();
@@ -170,10 +168,8 @@ pub struct FitGmmArgs {
     input: PathBuf,
     #[arg(long)]
     out: PathBuf,
-    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
-    /// write).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    replace: Replace,
     #[arg(long, default_value_t = EmParams::default().reg_covar)]
     reg_covar: f64,
     #[arg(long, default_value_t = EmParams::default().tol)]
@@ -191,7 +187,7 @@ pub fn fit_gmm(dev: &Device, a: FitGmmArgs) -> CliResult {
         max_iter: a.max_iter,
     };
     p.validate()?;
-    let output = Output::dir(out, DirKind::Mixtures, &[input], a.force)?;
+    let output = Output::dir(out, DirKind::Mixtures, &[input], a.replace.force)?;
     let points = npy::read_f32(&input.join("points.npy"), 2)?;
     let scene = npy::read::<u32>(&input.join("scene.npy"), 1)?;
     let labels = npy::read::<u32>(&input.join("labels.npy"), 1)?;

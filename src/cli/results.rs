@@ -1,7 +1,7 @@
 //! What `eval` prints and dumps, and `unshuffle merge`: the tables of a run split over
 //! episode ranges (`eval --skip/--limit --dump`, one dump a shard) made from the dumps.
 
-use super::CliResult;
+use super::{CliResult, Replace};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -356,10 +356,8 @@ pub struct MergeArgs {
     /// Token sets: the merged set's directory.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Replace an unshuffle output of another kind at --out (never files unshuffle did not
-    /// write).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    replace: Replace,
     #[arg(long)]
     json: bool,
 }
@@ -395,7 +393,7 @@ pub fn merge(a: MergeArgs) -> CliResult {
             return Err("merging token sets needs --out DIR".into());
         };
         let inputs: Vec<&Path> = a.dumps.iter().map(PathBuf::as_path).collect();
-        let out_dir = Output::dir(out, DirKind::Tokens, &inputs, a.force)?;
+        let out_dir = Output::dir(out, DirKind::Tokens, &inputs, a.replace.force)?;
         let set = unshuffle::tokens::merge::merge_dirs(&a.dumps)?;
         set.write_to(&out_dir)?;
         eprintln!(
@@ -419,6 +417,13 @@ pub fn merge(a: MergeArgs) -> CliResult {
         return Ok(());
     }
     let n = rows.first().map_or(0, |r| r.episodes.len());
+    // Shards left out are no error (a partial table can be wanted), but are said.
+    let in_set = read_json::<serde_json::Value>(&a.dumps[0].join(ROWS_FILE))
+        .ok()
+        .and_then(|v| v["run"]["episodes_in_set"].as_u64());
+    if let Some(m) = in_set.filter(|&m| m != n as u64) {
+        eprintln!("note: these dumps hold {n} of the {m} episodes of their run's set; the table is of those alone");
+    }
     println!("{n} episodes from {} dumps", a.dumps.len());
     println!("{}", metrics_table(&rows));
     if let Some(diffs) = paired_table(&rows) {

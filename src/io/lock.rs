@@ -12,6 +12,7 @@
 //! (a pid means nothing in another PID namespace or on another host sharing the file system).
 //! A temporary of another output is never touched, nor a file that merely looks like one.
 
+use super::manifest::{listed_files, remove_listed, MANIFEST};
 use crate::error::{Error, Result};
 use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
@@ -38,20 +39,30 @@ impl OutputLock {
             path: path.clone(),
             source,
         };
-        // The file is truncated to hold a pid: never through a link, never someone's file.
+        // The file is truncated to hold a pid: never through a link or a hard link, never
+        // someone's file (a lock holds a pid or nothing).
         if let Ok(m) = std::fs::symlink_metadata(&path) {
-            if !m.is_file() || m.len() > 64 {
+            let text = std::fs::read(&path).unwrap_or_default();
+            let pid_or_nothing = text.len() <= 24
+                && text
+                    .iter()
+                    .all(|b| b.is_ascii_digit() || b.is_ascii_whitespace());
+            let why = if m.is_symlink() {
+                Some("a symbolic link")
+            } else if !m.is_file() {
+                Some("not a regular file")
+            } else if links(&m) > 1 {
+                Some("a hard link to another file")
+            } else if !pid_or_nothing {
+                Some("a file that holds more than a pid")
+            } else {
+                None
+            };
+            if let Some(why) = why {
                 return Err(Error::Refused {
                     path: path.clone(),
                     msg: format!(
-                        "is not an unshuffle lock ({}); move it away to write {}",
-                        if m.is_symlink() {
-                            "a symbolic link"
-                        } else if m.is_file() {
-                            "a file of more than a pid"
-                        } else {
-                            "not a regular file"
-                        },
+                        "is not an unshuffle lock ({why}); move it away to write {}",
                         out.display()
                     ),
                 });
@@ -119,6 +130,19 @@ fn split(out: &Path) -> Result<(PathBuf, String)> {
     Ok((parent.to_path_buf(), name.to_string_lossy().to_string()))
 }
 
+/// How many names a file has (1 where the platform does not say).
+fn links(m: &std::fs::Metadata) -> u64 {
+    #[cfg(unix)]
+    {
+        std::os::unix::fs::MetadataExt::nlink(m)
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = m;
+        1
+    }
+}
+
 /// What a temporary is: a file being written, a directory being filled, or an old directory
 /// set aside while a new one takes its name.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -176,49 +200,29 @@ fn sweep(dir: &Path, out: &str) {
             continue;
         };
         let path = entry.path();
+        // Only what a writer makes: a plain file, or a plain directory (never a link, which
+        // would lead the removal elsewhere); an old directory only with its manifest.
+        let Ok(meta) = std::fs::symlink_metadata(&path) else {
+            continue;
+        };
         let missing = std::fs::symlink_metadata(dir.join(target)).is_err();
+        let output = meta.is_dir() && listed_files(&path.join(MANIFEST)).is_some();
         match kind {
-            Kind::Old if missing => {
+            Kind::Old if output && missing => {
                 let _ = std::fs::rename(&path, dir.join(target));
             }
-            Kind::Old => {
+            Kind::Old if output => {
                 remove_listed(&path);
             }
-            Kind::Dir => {
+            Kind::Dir if meta.is_dir() => {
                 let _ = std::fs::remove_dir_all(&path);
             }
-            Kind::File => {
+            Kind::File if meta.is_file() => {
                 let _ = std::fs::remove_file(&path);
             }
+            _ => {}
         }
     }
-}
-
-/// Removes a directory output set aside (`.old`): the files its manifest lists, then the
-/// directories they leave empty. Whatever else is in it (put there after it was checked)
-/// stays, and so does the directory then. Returns whether it is gone.
-pub(crate) fn remove_listed(dir: &Path) -> bool {
-    let manifest = dir.join(super::output::MANIFEST);
-    let files = super::output::listed_files(&manifest).unwrap_or_default();
-    let mut dirs = std::collections::BTreeSet::new();
-    for f in &files {
-        let p = dir.join(f);
-        let _ = std::fs::remove_file(&p);
-        dirs.extend(
-            p.ancestors()
-                .skip(1)
-                .take_while(|a| *a != dir)
-                .map(PathBuf::from),
-        );
-    }
-    let _ = std::fs::remove_file(&manifest);
-    // Deepest first: a parent is never shorter than its child.
-    let mut dirs: Vec<PathBuf> = dirs.into_iter().collect();
-    dirs.sort_by_key(|d| std::cmp::Reverse(d.as_os_str().len()));
-    for d in dirs {
-        let _ = std::fs::remove_dir(&d);
-    }
-    std::fs::remove_dir(dir).is_ok()
 }
 
 #[cfg(test)]
@@ -271,6 +275,53 @@ mod tests {
             assert!(err.contains("symbolic link"), "{err}");
             assert_eq!(std::fs::read(&mine).unwrap(), b"keep");
         }
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// Planted lookalikes (found by a hostile probe): a `.old` that is a link to someone's
+    /// output, a `.old` whose manifest lists a file through a linked directory, a lock that is a
+    /// hard link. Nothing outside the output's own temporaries is removed or rewritten.
+    #[cfg(unix)]
+    #[test]
+    fn planted_links_lead_no_sweep_and_no_lock_elsewhere() {
+        use std::os::unix::fs::symlink;
+        let root = std::env::temp_dir().join(format!("unshuffle-planted-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let victim = root.join("victim");
+        std::fs::create_dir_all(&victim).unwrap();
+        std::fs::write(victim.join("secret.txt"), "precious").unwrap();
+        let manifest = r#"{"kind":"episodes","files":["secret.txt","sub/secret.txt"]}"#;
+        std::fs::write(victim.join(MANIFEST), manifest).unwrap();
+        // The output exists (so a .old would be removed) and is missing (so one would be put
+        // back): neither happens through a link.
+        for present in [true, false] {
+            let out = root.join(format!("set{present}"));
+            if present {
+                std::fs::create_dir_all(&out).unwrap();
+            }
+            symlink(&victim, root.join(format!(".set{present}.unshuffle-7-0.old"))).unwrap();
+            drop(OutputLock::beside(&out).unwrap());
+            assert_eq!(std::fs::read(victim.join("secret.txt")).unwrap(), b"precious");
+            assert_eq!(out.exists(), present);
+        }
+        // A real .old whose listed file lies behind a linked directory.
+        let old = root.join(".g.unshuffle-3-1.old");
+        std::fs::create_dir_all(&old).unwrap();
+        symlink(&victim, old.join("sub")).unwrap();
+        std::fs::write(old.join(MANIFEST), manifest).unwrap();
+        std::fs::create_dir_all(root.join("g")).unwrap();
+        drop(OutputLock::beside(&root.join("g")).unwrap());
+        assert_eq!(std::fs::read(victim.join("secret.txt")).unwrap(), b"precious");
+        // A lock file that is a hard link to someone's file, or holds more than a pid.
+        let mine = root.join("mine.txt");
+        std::fs::write(&mine, "my api key 1234").unwrap();
+        std::fs::hard_link(&mine, root.join(".h.lock")).unwrap();
+        let err = OutputLock::beside(&root.join("h")).unwrap_err().to_string();
+        assert!(err.contains("hard link"), "{err}");
+        std::fs::write(root.join(".k.lock"), "notes").unwrap();
+        let err = OutputLock::beside(&root.join("k")).unwrap_err().to_string();
+        assert!(err.contains("more than a pid"), "{err}");
+        assert_eq!(std::fs::read(&mine).unwrap(), b"my api key 1234");
         std::fs::remove_dir_all(&root).unwrap();
     }
 

@@ -4,6 +4,7 @@
 
 pub mod fingerprint;
 pub mod lock;
+pub mod manifest;
 pub mod npy;
 pub mod output;
 pub mod shard;

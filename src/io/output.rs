@@ -18,44 +18,12 @@
 //! what lets the next holder remove a crashed writer's temporaries without asking whose they
 //! were (no process ids: safe across PID namespaces and hosts sharing a file system).
 
-use super::lock::{remove_listed, Kind, OutputLock};
+use super::lock::{Kind, OutputLock};
+use super::manifest::{remove_listed, Manifest};
+pub use super::manifest::{DirKind, MANIFEST};
 use crate::error::{Error, Result};
-use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 use std::path::{Component, Path, PathBuf};
-
-/// The manifest of a directory output: its kind and its files.
-pub const MANIFEST: &str = ".unshuffle-output.json";
-
-/// The kinds of directory output, as their manifests name them.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum DirKind {
-    /// `gen`: episode directories.
-    Episodes,
-    /// `perceive`, `merge --out`: a token data set.
-    Tokens,
-    /// `sample`: the sampler's arrays.
-    Samples,
-    /// `fit-gmm`: the mixtures' arrays.
-    Mixtures,
-    /// `eval --dump`: per-episode results and rows.json.
-    EvalDump,
-}
-
-impl std::fmt::Display for DirKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let text = serde_json::to_value(self).expect("a kind serialises");
-        f.write_str(text.as_str().unwrap_or("?"))
-    }
-}
-
-#[derive(Serialize, Deserialize)]
-struct Manifest {
-    kind: DirKind,
-    /// Every file of the directory but the manifest, relative, `/`-separated, sorted.
-    files: Vec<String>,
-}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Target {
@@ -176,7 +144,7 @@ impl Output {
     /// it, the manifest is added, and the directory takes the output's place (an old one is
     /// renamed aside first, then removed). A kill leaves the old directory or the new one
     /// under the name, never a mix; between the two renames the old one lies aside as
-    /// `.NAME.PID.N.old`, which the next lock of the output puts back. A failure at any step
+    /// `.NAME.unshuffle-PID-N.old`, which the next lock of the output puts back. A failure at any step
     /// leaves the old directory in place and no temporary.
     pub fn write_dir(&self, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
         let Target::Dir(kind) = self.target else {
@@ -234,19 +202,6 @@ impl Output {
         );
         Ok(())
     }
-}
-
-/// The files a manifest lists (relative paths), or `None` when it cannot be read.
-pub(crate) fn listed_files(manifest: &Path) -> Option<Vec<String>> {
-    let text = std::fs::read_to_string(manifest).ok()?;
-    let m: Manifest = serde_json::from_str(&text).ok()?;
-    // Only plain relative paths: a manifest is a file anyone can edit.
-    let plain = |f: &String| {
-        Path::new(f)
-            .components()
-            .all(|c| matches!(c, Component::Normal(_)))
-    };
-    Some(m.files.into_iter().filter(plain).collect())
 }
 
 /// The files under `dir` (regular files only; written by a fill, so nothing else is there),

@@ -295,7 +295,8 @@ pub fn episode_fingerprint(dir: &Path) -> Result<String> {
             .collect();
         files.sort();
         for f in files {
-            h = h.file(&f)?;
+            // The stage's name too: frames moved to the other stage are another episode.
+            h = h.bytes(stage.dir_name().as_bytes()).file(&f)?;
         }
     }
     Ok(h.hex())
