@@ -258,6 +258,11 @@ mod tests {
         std::fs::create_dir_all(&backup).unwrap();
         std::fs::create_dir_all(root.join(".set.unshuffle-4194400-1.old")).unwrap();
         std::fs::write(root.join(".set.unshuffle-4194400-1.old/a"), "whole").unwrap();
+        std::fs::write(
+            root.join(".set.unshuffle-4194400-1.old").join(MANIFEST),
+            r#"{"kind":"tokens","files":["a"]}"#,
+        )
+        .unwrap();
         let again = OutputLock::beside(&out).unwrap();
         assert!(!own.exists() && !own_dir.exists());
         assert!(other.exists() && other_dir.exists() && backup.exists());
