@@ -304,9 +304,16 @@ mod tests {
             if present {
                 std::fs::create_dir_all(&out).unwrap();
             }
-            symlink(&victim, root.join(format!(".set{present}.unshuffle-7-0.old"))).unwrap();
+            symlink(
+                &victim,
+                root.join(format!(".set{present}.unshuffle-7-0.old")),
+            )
+            .unwrap();
             drop(OutputLock::beside(&out).unwrap());
-            assert_eq!(std::fs::read(victim.join("secret.txt")).unwrap(), b"precious");
+            assert_eq!(
+                std::fs::read(victim.join("secret.txt")).unwrap(),
+                b"precious"
+            );
             assert_eq!(out.exists(), present);
         }
         // A real .old whose listed file lies behind a linked directory.
@@ -316,7 +323,10 @@ mod tests {
         std::fs::write(old.join(MANIFEST), manifest).unwrap();
         std::fs::create_dir_all(root.join("g")).unwrap();
         drop(OutputLock::beside(&root.join("g")).unwrap());
-        assert_eq!(std::fs::read(victim.join("secret.txt")).unwrap(), b"precious");
+        assert_eq!(
+            std::fs::read(victim.join("secret.txt")).unwrap(),
+            b"precious"
+        );
         // A lock file that is a hard link to someone's file, or holds more than a pid.
         let mine = root.join("mine.txt");
         std::fs::write(&mine, "my api key 1234").unwrap();
