@@ -38,6 +38,41 @@ pub fn key_of(seed: u64) -> [u32; 2] {
     [seed as u32, (seed >> 32) as u32]
 }
 
+/// A seeded stream of uniform draws on the host (Philox: the same seed gives the same draws
+/// everywhere): the simulator's rooms and shuffles, and tests.
+pub struct Draw {
+    key: [u32; 2],
+    stream: u32,
+    counter: u32,
+}
+
+impl Draw {
+    /// Streams of one seed are independent (rooms use 1, shuffles 2).
+    pub fn new(seed: u64, stream: u32) -> Self {
+        Self {
+            key: key_of(seed),
+            stream,
+            counter: 0,
+        }
+    }
+
+    /// Uniform in [0, 1) with 53 random bits.
+    pub fn unit(&mut self) -> f64 {
+        let r = philox4x32_10([self.counter, self.stream, 0, 0], self.key);
+        self.counter += 1;
+        ((r[0] as u64) << 21 ^ (r[1] as u64 >> 11)) as f64 / (1u64 << 53) as f64
+    }
+
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.unit()
+    }
+
+    /// Uniform in 0..n (n > 0).
+    pub fn index(&mut self, n: usize) -> usize {
+        ((self.unit() * n as f64) as usize).min(n.saturating_sub(1))
+    }
+}
+
 /// Uniform in (0, 1) from the top 24 bits: (x >> 8) 2^-24 + 2^-25 (x near 2^32 rounds to 1.0,
 /// where ln gives 0 and the normal 0: finite either way).
 pub fn uniform01(x: u32) -> f32 {

@@ -42,7 +42,7 @@ pub struct EmRow {
 /// labels wrong, so EM iterates.
 fn em_scenes(scenes: usize) -> (Vec<[f32; 3]>, Vec<usize>, Vec<u32>) {
     let (mut points, mut offsets, mut labels) = (Vec::new(), vec![0], Vec::new());
-    let mut draw = crate::sim::Draw::new(7, 9);
+    let mut draw = crate::rng::Draw::new(7, 9);
     for _ in 0..scenes {
         for c in 0..3u32 {
             let centre = [

@@ -125,7 +125,7 @@ pub fn bootstrap(values: &[f64], seed: u64) -> Estimate {
         };
     }
     let mean = values.iter().sum::<f64>() / n as f64;
-    let mut draw = crate::sim::Draw::new(seed, 5);
+    let mut draw = crate::rng::Draw::new(seed, 5);
     let mut means: Vec<f64> = (0..2000)
         .map(|_| (0..n).map(|_| values[draw.index(n)]).sum::<f64>() / n as f64)
         .collect();

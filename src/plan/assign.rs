@@ -106,7 +106,7 @@ mod tests {
 
     #[test]
     fn hungarian_finds_the_minimum_of_brute_force() {
-        let mut draw = crate::sim::Draw::new(3, 3);
+        let mut draw = crate::rng::Draw::new(3, 3);
         for _ in 0..200 {
             let n = 1 + draw.index(5);
             let m = n + draw.index(3);

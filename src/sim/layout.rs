@@ -9,7 +9,7 @@ use super::room::{
     is_flat, place_among, Receptacle, Region, Room, RoomObject, Surface, OPEN_ENOUGH,
     RECEPTACLE_GAP, WALL_HEIGHT,
 };
-use super::Draw;
+use crate::rng::Draw;
 
 fn within(b: &OrientedBox, region: &Region) -> bool {
     b.footprint().iter().all(|&p| region.contains(p, 0.0))

@@ -16,42 +16,6 @@ pub mod shuffle;
 pub mod stats;
 pub mod topdown;
 
-use crate::rng::{key_of, philox4x32_10};
-
-/// A seeded stream of uniform draws (Philox: the same seed gives the same room everywhere).
-pub struct Draw {
-    key: [u32; 2],
-    stream: u32,
-    counter: u32,
-}
-
-impl Draw {
-    /// Streams of one seed are independent (rooms use 1, shuffles 2).
-    pub fn new(seed: u64, stream: u32) -> Self {
-        Self {
-            key: key_of(seed),
-            stream,
-            counter: 0,
-        }
-    }
-
-    /// Uniform in [0, 1) with 53 random bits.
-    pub fn unit(&mut self) -> f64 {
-        let r = philox4x32_10([self.counter, self.stream, 0, 0], self.key);
-        self.counter += 1;
-        ((r[0] as u64) << 21 ^ (r[1] as u64 >> 11)) as f64 / (1u64 << 53) as f64
-    }
-
-    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.unit()
-    }
-
-    /// Uniform in 0..n (n > 0).
-    pub fn index(&mut self, n: usize) -> usize {
-        ((self.unit() * n as f64) as usize).min(n.saturating_sub(1))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::catalog::RoomType;

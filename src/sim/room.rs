@@ -5,7 +5,7 @@
 
 use super::catalog::{ReceptacleKind, RoomType, Shape, FLAT};
 use super::geometry::OrientedBox;
-use super::Draw;
+use crate::rng::Draw;
 use serde::{Deserialize, Serialize};
 
 /// Wall height, metres.

@@ -6,7 +6,7 @@
 
 use super::geometry::{iou_box_3d, OrientedBox};
 use super::room::{place_among, Room, Surface, OPEN_ENOUGH};
-use super::Draw;
+use crate::rng::Draw;
 
 /// Probability of an openness change in an episode (RoomR: 0.475 per episode).
 const OPENNESS_CHANGE: f64 = 0.475;
