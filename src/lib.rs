@@ -17,6 +17,7 @@ pub mod perception;
 pub mod plan;
 pub mod raster;
 pub mod rng;
+pub mod scene;
 pub mod shaders;
 pub mod sim;
 pub mod tokens;

@@ -16,7 +16,7 @@ use unshuffle::plan::recorded::{
     check_frames, check_openables, plan_recorded, read_intrinsics, read_openables, PlanFile,
 };
 use unshuffle::plan::{Confidence, PlanParams};
-use unshuffle::sim::camera::{CameraPose, Intrinsics};
+use unshuffle::scene::camera::{CameraPose, Intrinsics};
 use unshuffle::sim::frames::StageFrames;
 use unshuffle::sim::room::Openable;
 use unshuffle::tokens::TokenBatch;

@@ -9,7 +9,7 @@ use super::openness::{recognise, SidePoints};
 use super::register::register;
 use crate::backend::Device;
 use crate::error::{Error, Result};
-use crate::sim::camera::Intrinsics;
+use crate::scene::camera::Intrinsics;
 use crate::sim::episode::{Episode, Stage};
 use crate::sim::frames::{stage_frames, StageFrames};
 use crate::sim::room::Openable;

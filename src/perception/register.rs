@@ -22,7 +22,7 @@
 //! on average) is brought to 0.07-0.13 degrees and 5-6 mm; clean poses move by 0.02 degrees
 //! and 1 mm.
 
-use crate::sim::episode::Intrinsics;
+use crate::scene::camera::Intrinsics;
 use crate::sim::frames::StageFrames;
 use rayon::prelude::*;
 

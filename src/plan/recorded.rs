@@ -9,7 +9,7 @@ use crate::error::{Error, Result};
 use crate::model::{Transformer, Weights};
 use crate::perception::pipeline::{fit_mixtures, observe, Record, Scene};
 use crate::perception::set::token_set;
-use crate::sim::camera::Intrinsics;
+use crate::scene::camera::Intrinsics;
 use crate::sim::frames::StageFrames;
 use crate::sim::room::Openable;
 use serde::{Deserialize, Serialize};

@@ -6,13 +6,13 @@
 //! their poses), openness changes, and the observation knobs; version 1 files are still read
 //! (they have none of these).
 
-pub use super::camera::Intrinsics;
 use super::catalog::{RoomType, Shape};
 use super::geometry::OrientedBox;
 use super::layout::{generate, generate_house};
 use super::room::{Room, RoomObject};
 use super::shuffle::shuffle;
 use crate::error::{Error, Result};
+pub use crate::scene::camera::Intrinsics;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -25,7 +25,7 @@ pub const EPISODES_PER_LAYOUT: usize = 50;
 pub const MAX_FRAMES: usize = 64;
 /// Pixels an object needs in a stage's frames to count as seen there (`gen --stats`).
 pub const VISIBLE_PIXELS: usize = 20;
-pub use super::camera::MAX_RESOLUTION;
+pub use crate::scene::camera::MAX_RESOLUTION;
 /// The largest room side (and object size), metres: RoomR's houses are under 20 m.
 pub const MAX_ROOM_SIZE: f64 = 50.0;
 

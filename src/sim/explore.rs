@@ -2,10 +2,10 @@
 //! floor, identical in both stages (it depends only on the room's layout, which shuffles never
 //! change). Positions on a 0.25 m grid, camera height 1.576 m, 90 degree turns.
 
-use super::camera::CameraPose;
 use super::navigation::free_cells;
 pub use super::navigation::CAMERA_HEIGHT;
 use super::room::Room;
+use crate::scene::camera::CameraPose;
 
 /// Up to `max_frames` camera poses: positions chosen by farthest-point sampling over the free
 /// cells (starting from the one nearest the room's centre), at each the four 90 degree turns,

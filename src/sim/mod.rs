@@ -1,7 +1,6 @@
 //! The synthetic RoomR-style rearrangement benchmark (SPEC section 3): rooms, shuffles and,
 //! later, exploration and rendering.
 
-pub mod camera;
 pub mod catalog;
 pub mod episode;
 pub mod explore;

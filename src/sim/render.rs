@@ -8,12 +8,12 @@
 //! clockwise from above, as objects) and a horizon (degrees, positive looks down, as
 //! AI2-THOR's); camera-to-world is R = yaw_rotation * pitch_rotation.
 
-pub use super::camera::CameraPose;
-use super::camera::Intrinsics;
 use super::catalog::Shape;
 use super::episode::{Episode, Stage};
 use super::geometry::OrientedBox;
 use super::room::{Room, WALL_HEIGHT};
+pub use crate::scene::camera::CameraPose;
+use crate::scene::camera::Intrinsics;
 use rayon::prelude::*;
 
 /// The scene of an episode's `stage`: its pickupables' poses and openables' openness.
