@@ -142,10 +142,10 @@ impl Output {
 
     /// Writes a directory output whole: `fill` writes into a fresh temporary directory beside
     /// it, the manifest is added, and the directory takes the output's place (an old one is
-    /// renamed aside first, then removed). A kill leaves the old directory or the new one
-    /// under the name, never a mix; between the two renames the old one lies aside as
-    /// `.NAME.unshuffle-PID-N.old`, which the next lock of the output puts back. A failure at any step
-    /// leaves the old directory in place and no temporary.
+    /// renamed aside first, then removed by its manifest's files). A kill leaves the old
+    /// directory or the new one under the name, never a mix; between the two renames the old
+    /// one lies aside as `.NAME.unshuffle-PID-N.old`, which the next lock of the output puts
+    /// back. A failure at any step leaves the old directory in place and no temporary.
     pub fn write_dir(&self, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
         let Target::Dir(kind) = self.target else {
             panic!("write_dir of a file output");
