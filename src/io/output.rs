@@ -101,10 +101,6 @@ impl Output {
         Ok(out)
     }
 
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
     fn recheck(&self, path: &Path) -> Result<()> {
         let target = if path == self.path {
             self.target
