@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use unshuffle::io::fingerprint::Fingerprint;
 use unshuffle::io::npy;
-use unshuffle::sim::episode::{Episode, Intrinsics, Stage};
+use unshuffle::scene::camera::Intrinsics;
+use unshuffle::scene::frames::Stage;
+use unshuffle::sim::episode::Episode;
 use unshuffle::sim::frames::render_stage;
 
 /// Every entry under `root`: a file's fingerprint, or what the entry is.

@@ -3,14 +3,18 @@
 
 use crate::common::*;
 use rand::Rng;
+use unshuffle::episodes::scene;
 use unshuffle::perception::difference::{
     difference, near_occupied, occupancy, DiffParams, Grid, Rule, SEEN_THROUGH,
 };
 use unshuffle::perception::fuse::{fuse_dense, Fused};
-use unshuffle::perception::pipeline::{observe, Scene, Settings};
-use unshuffle::sim::episode::{Episode, Intrinsics, Split, Stage};
-use unshuffle::sim::frames::{render_stage, StageFrames};
-use unshuffle::sim::render::CameraPose;
+use unshuffle::perception::pipeline::{observe, Settings};
+use unshuffle::perception::register::register;
+use unshuffle::scene::camera::{CameraPose, Intrinsics};
+use unshuffle::scene::frames::{Stage, StageFrames};
+use unshuffle::sim::episode::{Episode, Split, MAX_FRAMES};
+use unshuffle::sim::explore::trajectory;
+use unshuffle::sim::frames::render_stage;
 use unshuffle::Device;
 
 /// Random frames of odd sizes: depths in 0.3..6 m with some 0, NaN and inf, random poses.
@@ -295,7 +299,7 @@ fn a_moved_flat_object_is_found_by_colour_and_the_revealed_surface_dropped() {
         diff: v2(),
         ..Settings::default()
     };
-    let o = observe(&dev, &Scene::of(&e), [&frames[0], &frames[1]], &s).unwrap();
+    let o = observe(&dev, &scene(&e), [&frames[0], &frames[1]], &s).unwrap();
     for side in &o.sides {
         assert_eq!(side.components, 1, "{} components", side.components);
         let of_id = side.ids.iter().filter(|&&i| i == id).count();
@@ -325,8 +329,8 @@ fn openness_changes(w: u32, h: u32) -> Vec<(Episode, usize)> {
             let slides = |e: &Episode, k: usize| {
                 let j = e.objects[k].openable.expect("an openable");
                 matches!(
-                    e.room.openables[j].motion,
-                    unshuffle::sim::room::Motion::Slide { .. }
+                    e.room.openables[j].part.motion,
+                    unshuffle::scene::openable::Motion::Slide { .. }
                 )
             };
             if found.iter().any(|(f, fk)| slides(f, *fk) == slides(&e, k)) {
@@ -361,7 +365,7 @@ fn openness_changes_become_actions_and_leave_no_components() {
         let frames = stages(&e);
         let o = observe(
             &dev,
-            &Scene::of(&e),
+            &scene(&e),
             [&frames[0], &frames[1]],
             &Settings::default(),
         )
@@ -516,7 +520,7 @@ fn moving_one_object_changes_exactly_its_two_footprints() {
         split_chroma: 0.0,
         ..Settings::default()
     };
-    let o = observe(&dev, &Scene::of(&e), [&frames[0], &frames[1]], &v1).unwrap();
+    let o = observe(&dev, &scene(&e), [&frames[0], &frames[1]], &v1).unwrap();
     assert_eq!([o.sides[0].components, o.sides[1].components], [1, 1]);
 }
 
@@ -561,4 +565,70 @@ fn differencing_on_the_fallback_adapter_matches_native() {
             x.len()
         );
     }
+}
+
+/// Rotation angle (degrees) and centre distance (metres) between two camera-to-world poses:
+/// the angle of A B^T from its trace and skew part (atan2, exact near zero).
+fn pose_error(a: &[[f32; 4]; 4], b: &[[f32; 4]; 4]) -> (f64, f64) {
+    let r = |m: &[[f32; 4]; 4], i: usize, j: usize| m[i][j] as f64;
+    let ab = |i: usize, j: usize| (0..3).map(|k| r(a, i, k) * r(b, j, k)).sum::<f64>();
+    let skew = [
+        ab(2, 1) - ab(1, 2),
+        ab(0, 2) - ab(2, 0),
+        ab(1, 0) - ab(0, 1),
+    ];
+    let s = 0.5 * skew.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let c = 0.5 * (ab(0, 0) + ab(1, 1) + ab(2, 2) - 1.0);
+    let d = (0..3)
+        .map(|i| (r(a, i, 3) - r(b, i, 3)).powi(2))
+        .sum::<f64>();
+    (s.atan2(c).to_degrees(), d.sqrt())
+}
+
+/// The episode's frames rendered with 2 cm / 2 degree pose noise: registered poses are
+/// much nearer the true ones than the recorded ones are (measured: 2.5 deg and 3.1 cm off
+/// on average before, 0.14 deg and 7.7 mm after), and on clean poses registration moves
+/// nothing by more than a few millimetres or a tenth of a degree.
+#[test]
+fn registration_removes_most_of_the_pose_noise() {
+    let intr = Intrinsics::with_fov(112, 112, 90.0);
+    let mut e = Episode::generate(Split::Val, 3, 0, false, intr);
+    let truth: Vec<[[f32; 4]; 4]> = trajectory(&e.goal_room(), MAX_FRAMES)
+        .iter()
+        .map(|c| c.matrix())
+        .collect();
+    let mean = |errs: &[(f64, f64)]| {
+        let n = errs.len() as f64;
+        (
+            errs.iter().map(|e| e.0).sum::<f64>() / n,
+            errs.iter().map(|e| e.1).sum::<f64>() / n,
+        )
+    };
+    let errors = |poses: &[[[f32; 4]; 4]]| -> Vec<(f64, f64)> {
+        poses
+            .iter()
+            .zip(&truth)
+            .map(|(p, t)| pose_error(p, t))
+            .collect()
+    };
+    // Clean: nothing to correct.
+    let clean = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
+    let [w, u] = register([&clean[0], &clean[1]], &e.intrinsics);
+    let (deg, m) = mean(&[errors(&w), errors(&u)].concat());
+    // What moved between the stages and the frames that see one wall leave a little:
+    // measured 0.06 degrees and 1.4 mm on average at 112 x 112 pixels.
+    assert!(
+        deg < 0.1 && m < 0.003,
+        "clean poses moved by {deg} deg, {m} m"
+    );
+    // Noisy.
+    e.observation.pose_noise = "0.02,2,2".parse().unwrap();
+    let noisy = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
+    let before = mean(&[errors(&noisy[0].poses), errors(&noisy[1].poses)].concat());
+    let [w, u] = register([&noisy[0], &noisy[1]], &e.intrinsics);
+    let after = mean(&[errors(&w), errors(&u)].concat());
+    assert!(
+        after.0 < 0.1 * before.0 && after.1 < 0.4 * before.1,
+        "recorded {before:?} (deg, m) from the truth, registered {after:?}"
+    );
 }

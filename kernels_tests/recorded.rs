@@ -9,8 +9,10 @@ use unshuffle::model::Weights;
 use unshuffle::perception::pipeline::Scene;
 use unshuffle::plan::recorded::{plan_recorded, PlanFile};
 use unshuffle::plan::PlanParams;
-use unshuffle::sim::episode::{Episode, Stage};
-use unshuffle::sim::frames::{render_stage, StageFrames};
+use unshuffle::scene::frames::Stage;
+use unshuffle::scene::frames::StageFrames;
+use unshuffle::sim::episode::Episode;
+use unshuffle::sim::frames::render_stage;
 
 fn data() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data")
@@ -153,9 +155,9 @@ fn plans_from_recordings_take_most_moved_objects_home() {
                 id: "recording",
                 intrinsics: &e.intrinsics,
                 openables: if with_openables {
-                    &e.room.openables
+                    unshuffle::episodes::scene(&e).openables
                 } else {
-                    &[]
+                    Vec::new().into()
                 },
             };
             let plan = plan_recorded(

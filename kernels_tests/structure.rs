@@ -1,9 +1,38 @@
-//! The shape of the tree: no source file over 700 lines (main.rs at most 300), no import
-//! cycle between the library's stages (its top-level modules) or between the files of one
-//! directory, and PyTorch's parameter names spelled in model/net.rs alone.
+//! The shape of the tree: no source file over 700 lines (main.rs at most 300); the library's
+//! stages (its top-level modules) in `STAGES`' order, each importing only stages before it;
+//! no import cycle between the files of one directory; no path of imports from the
+//! real-observation path (`SIMULATOR_FREE`) to the simulator, tests included; and PyTorch's
+//! parameter names spelled in model/net.rs alone.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
+
+/// The library's stages in order: each imports only stages before it (README, "Layout").
+const STAGES: [&str; 19] = [
+    "error",
+    "gpu",
+    "shaders",
+    "backend",
+    "io",
+    "raster",
+    "ops",
+    "rng",
+    "scene",
+    "bridge",
+    "tokens",
+    "model",
+    "train",
+    "sim",
+    "perception",
+    "episodes",
+    "plan",
+    "eval",
+    "bench",
+];
+
+/// The stages a user's recordings go through: none of them reaches `sim` by any path of
+/// imports, tests included.
+const SIMULATOR_FREE: [&str; 6] = ["scene", "bridge", "tokens", "model", "perception", "plan"];
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -104,8 +133,8 @@ fn use_tree(s: &str, base: &[String], out: &mut Vec<Vec<String>>) -> usize {
 }
 
 /// Each library module's dependencies on other modules (by `crate::` and `super::` paths,
-/// comments and `#[cfg(test)]` tails left out).
-fn module_graph() -> BTreeMap<Vec<String>, BTreeSet<Vec<String>>> {
+/// comments left out; `#[cfg(test)]` tails too unless `with_tests`).
+fn module_graph(with_tests: bool) -> BTreeMap<Vec<String>, BTreeSet<Vec<String>>> {
     let src = root().join("src");
     let mut files = Vec::new();
     rust_files(&src, &mut files);
@@ -128,10 +157,12 @@ fn module_graph() -> BTreeMap<Vec<String>, BTreeSet<Vec<String>>> {
         .collect();
     let mut graph = BTreeMap::new();
     for (module, text) in &texts {
-        let code: String = text
-            .split("#[cfg(test)]\nmod tests")
-            .next()
-            .unwrap()
+        let code = if with_tests {
+            text.as_str()
+        } else {
+            text.split("#[cfg(test)]\nmod tests").next().unwrap()
+        };
+        let code: String = code
             .lines()
             .map(|l| l.split("//").next().unwrap())
             .collect::<Vec<_>>()
@@ -190,24 +221,34 @@ fn cycles(graph: &BTreeMap<Vec<String>, BTreeSet<Vec<String>>>) -> Vec<Vec<Vec<S
 }
 
 #[test]
-fn no_import_cycle_between_stages_or_files_of_a_directory() {
-    let graph = module_graph();
+fn stages_import_only_earlier_stages_and_files_of_a_directory_form_no_cycle() {
+    let graph = module_graph(false);
     assert!(graph.contains_key(&vec!["sim".to_string(), "room".to_string()]));
     // Stages: the top-level modules.
-    let mut stages: BTreeMap<Vec<String>, BTreeSet<Vec<String>>> = BTreeMap::new();
+    let mut stages: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
     for (m, deps) in &graph {
-        let entry = stages.entry(m[..1].to_vec()).or_default();
-        entry.extend(
-            deps.iter()
-                .map(|d| d[..1].to_vec())
-                .filter(|d| d[..] != m[..1]),
-        );
+        let entry = stages.entry(m[0].clone()).or_default();
+        entry.extend(deps.iter().map(|d| d[0].clone()).filter(|d| *d != m[0]));
     }
-    assert!(stages[&vec!["sim".to_string()]].contains(&vec!["rng".to_string()]));
-    assert_eq!(
-        cycles(&stages),
-        Vec::<Vec<Vec<String>>>::new(),
-        "between stages"
+    assert!(stages["sim"].contains("rng"));
+    let listed: BTreeSet<String> = STAGES.iter().map(|s| s.to_string()).collect();
+    let found: BTreeSet<String> = stages.keys().cloned().collect();
+    assert_eq!(found, listed, "the stages in src/ and those STAGES lists");
+    let rank = |s: &str| STAGES.iter().position(|t| *t == s).unwrap();
+    for (stage, deps) in &stages {
+        for d in deps {
+            assert!(
+                rank(d) < rank(stage),
+                "{stage} imports {d}, which comes after it in the stage order"
+            );
+        }
+    }
+    // The README writes the same order.
+    let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
+    let flat: String = readme.split_whitespace().collect::<Vec<_>>().join(" ");
+    assert!(
+        flat.contains(&STAGES.join(", ")),
+        "README's layout section writes another stage order than {STAGES:?}"
     );
     // Files of one directory.
     let dirs: BTreeSet<Vec<String>> = graph.keys().map(|m| m[..m.len() - 1].to_vec()).collect();
@@ -225,6 +266,55 @@ fn no_import_cycle_between_stages_or_files_of_a_directory() {
             .collect();
         assert_eq!(cycles(&local), Vec::<Vec<Vec<String>>>::new(), "in {dir:?}");
     }
+}
+
+/// The path of imports from `from` to the first module `to` accepts, if any (breadth first).
+fn path_to(
+    graph: &BTreeMap<Vec<String>, BTreeSet<Vec<String>>>,
+    from: &[String],
+    to: impl Fn(&[String]) -> bool,
+) -> Option<Vec<String>> {
+    let mut came_from: BTreeMap<Vec<String>, Vec<String>> = BTreeMap::new();
+    let mut queue = std::collections::VecDeque::from([from.to_vec()]);
+    while let Some(n) = queue.pop_front() {
+        if to(&n) {
+            let mut path = vec![n.join("::")];
+            let mut at = n;
+            while let Some(prev) = came_from.get(&at) {
+                path.push(prev.join("::"));
+                at = prev.clone();
+            }
+            path.reverse();
+            return Some(path);
+        }
+        for m in graph.get(&n).into_iter().flatten() {
+            if m[..] != *from && !came_from.contains_key(m) {
+                came_from.insert(m.clone(), n.clone());
+                queue.push_back(m.clone());
+            }
+        }
+    }
+    None
+}
+
+/// A user's recordings go through `SIMULATOR_FREE` alone: no module there, its tests
+/// included, imports `sim` directly, through a re-export or through another module.
+#[test]
+fn the_real_observation_path_imports_nothing_of_the_simulator() {
+    let graph = module_graph(true);
+    let mut checked = 0;
+    for m in graph
+        .keys()
+        .filter(|m| SIMULATOR_FREE.contains(&m[0].as_str()))
+    {
+        checked += 1;
+        let path = path_to(&graph, m, |n| n[0] == "sim");
+        assert_eq!(path, None, "a path of imports to the simulator");
+    }
+    assert!(checked > 20, "{checked} modules checked");
+    // The rule bites: eval reaches the simulator.
+    let eval = vec!["eval".to_string(), "run".to_string()];
+    assert!(path_to(&graph, &eval, |n| n[0] == "sim").is_some());
 }
 
 #[test]

@@ -7,6 +7,7 @@
 pub mod backend;
 pub mod bench;
 pub mod bridge;
+pub mod episodes;
 pub mod error;
 pub mod eval;
 pub mod gpu;

@@ -7,18 +7,18 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
+use unshuffle::episodes::perceive::{perceive_set, select_episodes};
 use unshuffle::io::npy::Array;
 use unshuffle::io::{DirKind, Output, Shard};
 use unshuffle::model::{sample_batch, Transformer, Weights};
 use unshuffle::perception::pipeline::{Record, Scene, Settings};
-use unshuffle::perception::set::{perceive_set, select_episodes};
 use unshuffle::plan::recorded::{
     check_frames, check_openables, plan_recorded, read_intrinsics, read_openables, PlanFile,
 };
 use unshuffle::plan::{Confidence, PlanParams};
 use unshuffle::scene::camera::{CameraPose, Intrinsics};
-use unshuffle::sim::frames::StageFrames;
-use unshuffle::sim::room::Openable;
+use unshuffle::scene::frames::StageFrames;
+use unshuffle::scene::openable::Openable;
 use unshuffle::tokens::TokenBatch;
 use unshuffle::{BackendKind, Device};
 
@@ -231,7 +231,7 @@ fn plan<'py>(
             let scene = Scene {
                 id: "recording",
                 intrinsics: &k,
-                openables: &openables,
+                openables: openables.into(),
             };
             let p = plan_recorded(&dev, &weights, &scene, [&w, &u], register, sampler, &params)?;
             Ok(PlanFile::of(&p).to_json())

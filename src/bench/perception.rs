@@ -4,12 +4,15 @@
 
 use super::{median, table};
 use crate::backend::Device;
+use crate::episodes::scene;
 use crate::error::Result;
 use crate::perception::difference::{difference, DiffParams};
 use crate::perception::fuse::fuse_dense;
 use crate::perception::gmm::{fit, EmBatch, EmParams};
-use crate::perception::pipeline::{fit_mixtures, observe, Scene, Settings};
-use crate::sim::episode::{Episode, Intrinsics, Split, Stage};
+use crate::perception::pipeline::{fit_mixtures, observe, Settings};
+use crate::scene::camera::Intrinsics;
+use crate::scene::frames::Stage;
+use crate::sim::episode::{Episode, Split};
 use crate::sim::frames::render_stage;
 use std::time::Instant;
 
@@ -85,7 +88,7 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         points = a.points.rows() + b.points.rows();
         let s = Settings::default();
         let t = Instant::now();
-        let o = observe(dev, &Scene::of(&e), [&frames[0], &frames[1]], &s)?;
+        let o = observe(dev, &scene(&e), [&frames[0], &frames[1]], &s)?;
         fit_mixtures(dev, &[o], &s.em)?;
         episode_s.push(t.elapsed().as_secs_f64());
     }

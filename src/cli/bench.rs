@@ -144,7 +144,7 @@ fn check(what: &Bench) -> CliResult {
             resolution,
             ..
         } => {
-            let max = unshuffle::sim::episode::MAX_RESOLUTION;
+            let max = unshuffle::scene::camera::MAX_RESOLUTION;
             if !(1..=max).contains(resolution) {
                 return Err(format!("--resolution {resolution}: 1 to {max}").into());
             }

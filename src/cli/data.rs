@@ -4,9 +4,9 @@
 use super::{progress, CliResult, Replace};
 use std::path::{Path, PathBuf};
 use unshuffle::io::{DirKind, Output, Shard};
-use unshuffle::sim::episode::{
-    Episode, Intrinsics, Observation, PoseNoise, Split, Stage, EPISODES_PER_LAYOUT,
-};
+use unshuffle::scene::camera::Intrinsics;
+use unshuffle::scene::frames::Stage;
+use unshuffle::sim::episode::{Episode, Observation, PoseNoise, Split, EPISODES_PER_LAYOUT};
 use unshuffle::sim::frames::{render_stage, stage_frames, MAX_FRAMES, VISIBLE_PIXELS};
 use unshuffle::sim::render::{render, stage_scene};
 use unshuffle::sim::stats::Stats;

@@ -3,12 +3,12 @@
 
 use super::{progress, CliResult, Replace};
 use std::path::{Path, PathBuf};
+use unshuffle::episodes::perceive::{perceive_set, select_episodes};
+use unshuffle::episodes::quality::Quality;
 use unshuffle::io::{npy, DirKind, Output, Shard};
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
 use unshuffle::perception::pipeline::{Record, Settings};
-use unshuffle::perception::quality::Quality;
-use unshuffle::perception::set::{perceive_set, select_episodes};
 use unshuffle::{Device, Error};
 
 /// Perception settings (SPEC section 4 defaults).

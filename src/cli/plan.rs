@@ -10,7 +10,7 @@ use unshuffle::plan::recorded::{
     check_frames, plan_recorded, read_intrinsics, read_openables, PlanFile,
 };
 use unshuffle::plan::{Confidence, PlanParams};
-use unshuffle::sim::frames::StageFrames;
+use unshuffle::scene::frames::StageFrames;
 use unshuffle::Device;
 
 #[derive(clap::Args)]
@@ -92,7 +92,7 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
     let scene = Scene {
         id: &id,
         intrinsics: &intrinsics,
-        openables: &openables,
+        openables: openables.into(),
     };
     let sampler = SamplerConfig {
         sample_steps: a.sample_steps,

@@ -4,7 +4,8 @@
 //! are paired with every other condition's.
 
 use crate::error::{Error, Result};
-use crate::sim::episode::{Episode, PoseNoise, Stage, MAX_FRAMES};
+use crate::scene::frames::Stage;
+use crate::sim::episode::{Episode, PoseNoise, MAX_FRAMES};
 use std::path::Path;
 
 /// What a condition changes; `None` keeps the episode's (or the command line's) own.

@@ -2,8 +2,8 @@
 //! `rearrange/utils.py` and `tasks.py`): per-object pose-difference energy, and per episode
 //! Success, Fixed Strict, Misplaced and Energy Remaining; means with 95% bootstrap intervals.
 
+use crate::scene::geometry::{iou_box_3d, OrientedBox};
 use crate::sim::episode::Pose;
-use crate::sim::geometry::{iou_box_3d, OrientedBox};
 use serde::{Deserialize, Serialize};
 
 /// IoU below which a pose counts as fully wrong, and the corner distance at which the position

@@ -3,5 +3,6 @@
 
 pub mod baselines;
 pub mod condition;
+pub mod execute;
 pub mod metrics;
 pub mod run;

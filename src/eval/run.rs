@@ -3,19 +3,21 @@
 
 use super::baselines::{direct, km_embedding, km_geometry, Embeddings, GeometryCost};
 use super::condition::Condition;
+use super::execute::{execute, Execution, Move, Opened};
 use super::metrics::{score, EpisodeMetrics, Summary};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
+use crate::episodes::scene;
 use crate::error::{Error, Result};
 use crate::model::{sample_batch, Decoder, Transformer, Weights};
 use crate::perception::pipeline::{
-    fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Scene, Settings,
+    fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
 };
 use crate::plan::{
-    execute, nearest_partners, paired, plan, predictions, Execution, Move, Opened, OpennessAction,
-    PlanParams, Prediction,
+    nearest_partners, paired, plan, predictions, OpennessAction, PlanParams, Prediction,
 };
-use crate::sim::episode::{Episode, Pose, Stage};
+use crate::scene::frames::Stage;
+use crate::sim::episode::{Episode, Pose};
 use crate::sim::frames::{stage_frames, VISIBLE_PIXELS};
 use crate::tokens::TokenBatch;
 use serde::Serialize;
@@ -287,7 +289,7 @@ fn perceive_all(
                     let [w, u] = [Stage::Walkthrough, Stage::Unshuffle]
                         .map(|s| stage_frames(dir, &e, s, cfg.depth_noise));
                     let (w, u) = (w?, u?);
-                    let o = observe(dev, &Scene::of(&e), [&w, &u], &cfg.perception)?;
+                    let o = observe(dev, &scene(&e), [&w, &u], &cfg.perception)?;
                     if with_oracle {
                         let counts = [w, u].map(|f| f.pixel_counts(e.objects.len()));
                         oracles.push(oracle(&e, &counts, o.centre));
@@ -299,13 +301,13 @@ fn perceive_all(
                 }
                 perceived.extend(fit_mixtures(dev, &observed, &cfg.perception.em)?);
             }
-            tokens(&perceived).batch
+            tokens(&perceived)
         }
     };
     Ok(Perceptions {
         episodes,
         tokens: batch,
-        oracle: with_oracle.then(|| tokens(&oracles).batch),
+        oracle: with_oracle.then(|| tokens(&oracles)),
         oracle_openness: oracle_actions,
         seconds: t0.elapsed().as_secs_f64(),
     })

@@ -10,7 +10,5 @@ pub mod fuse;
 pub mod gmm;
 pub mod openness;
 pub mod pipeline;
-pub mod quality;
 pub mod real;
 pub mod register;
-pub mod set;

@@ -12,7 +12,7 @@
 //! openable is the one whose parts hold the most of that stage's points; the action sets the
 //! goal side's, or closes a part seen only open on the shuffled side.
 
-use crate::sim::room::{Openable, OPENABLE_RADIUS};
+use crate::scene::openable::{Openable, OPENABLE_RADIUS};
 pub use crate::tokens::OpennessAction;
 
 /// One side's changed points in components, as recognition needs them.
@@ -164,7 +164,8 @@ pub fn recognise(openables: &[Openable], sides: [&SidePoints; 2], tolerance: f64
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::episode::{Episode, Intrinsics, Split};
+    use crate::scene::geometry::OrientedBox;
+    use crate::scene::openable::Motion;
 
     /// Points on the surfaces of `op`'s parts at openness `o`: a grid over each part's faces.
     fn part_points(op: &Openable, o: f64) -> Vec<[f32; 3]> {
@@ -193,23 +194,39 @@ mod tests {
         out
     }
 
-    fn room_with_openables() -> crate::sim::room::Room {
-        (0..40)
-            .map(|i| {
-                Episode::generate(
-                    Split::Val,
-                    i % 20,
-                    i / 20,
-                    false,
-                    Intrinsics::with_fov(32, 32, 90.0),
-                )
-                .room
-            })
-            .find(|r| {
-                r.openables.iter().any(|o| o.category == "drawer")
-                    && r.openables.iter().any(|o| o.category != "drawer")
-            })
-            .expect("some room has drawers and doors")
+    /// A drawer (a tray with its front, sliding out 40 cm along +z) and a cabinet door
+    /// (hinged on its left edge, swinging 90 degrees), a metre apart, as a room's are built.
+    fn openables() -> Vec<Openable> {
+        let at = |center: [f64; 3], size: [f64; 3]| OrientedBox {
+            center,
+            yaw: 0.0,
+            size,
+        };
+        let drawer = Openable {
+            category: "drawer".into(),
+            motion: Motion::Slide {
+                direction: [0.0, 0.0, 1.0],
+                travel: 0.4,
+            },
+            parts: vec![
+                at([1.0, 0.7, 1.24], [0.5, 0.16, 0.02]),
+                at([1.0, 0.63, 1.0], [0.46, 0.01, 0.46]),
+                at([0.78, 0.67, 1.0], [0.01, 0.08, 0.46]),
+                at([1.22, 0.67, 1.0], [0.01, 0.08, 0.46]),
+            ],
+            outline: at([1.0, 0.7, 1.01], [0.5, 0.16, 0.48]),
+        };
+        let panel = at([2.5, 0.45, 1.24], [0.5, 0.7, 0.02]);
+        let door = Openable {
+            category: "cabinet".into(),
+            motion: Motion::Swing {
+                hinge: [2.25, 0.0, 1.25],
+                swing: -90.0,
+            },
+            parts: vec![panel],
+            outline: panel,
+        };
+        vec![drawer, door]
     }
 
     fn side<'a>(
@@ -227,14 +244,14 @@ mod tests {
 
     #[test]
     fn opened_parts_become_actions_to_their_goal_openness() {
-        let room = room_with_openables();
-        for (j, op) in room.openables.iter().enumerate() {
+        let ops = openables();
+        for (j, op) in ops.iter().enumerate() {
             for (goal, now) in [(0.0, 0.8), (0.6, 0.0), (1.0, 0.0)] {
                 let pts = [part_points(op, goal), part_points(op, now)];
                 let through = pts.each_ref().map(|p| vec![true; p.len()]);
                 let label = pts.each_ref().map(|p| vec![Some(0); p.len()]);
                 let sides = [0, 1].map(|s| side(&pts[s], &through[s], &label[s]));
-                let r = recognise(&room.openables, [&sides[0], &sides[1]], 0.01);
+                let r = recognise(&ops, [&sides[0], &sides[1]], 0.01);
                 assert_eq!(
                     r.openable,
                     [vec![Some(j)], vec![Some(j)]],
@@ -246,7 +263,7 @@ mod tests {
                 // Seen on the shuffled side alone (the goal's closed part was hidden).
                 if goal == 0.0 {
                     let none = side(&[], &[], &[]);
-                    let r = recognise(&room.openables, [&none, &sides[1]], 0.01);
+                    let r = recognise(&ops, [&none, &sides[1]], 0.01);
                     assert_eq!(r.actions.len(), 1);
                     assert_eq!(r.actions[0].openness, 0.0);
                 }
@@ -256,14 +273,14 @@ mod tests {
 
     #[test]
     fn colour_changes_on_a_part_and_unchanged_parts_are_not_openness_changes() {
-        let room = room_with_openables();
-        let op = &room.openables[0];
+        let ops = openables();
+        let op = &ops[0];
         let pts = part_points(op, 0.5);
         let label = vec![Some(0); pts.len()];
         // An object lying on a part: the other stage saw the part at the same depth.
         let colour_only = vec![false; pts.len()];
         let s = side(&pts, &colour_only, &label);
-        let r = recognise(&room.openables, [&s, &s], 0.01);
+        let r = recognise(&ops, [&s, &s], 0.01);
         assert_eq!(
             r,
             Recognised {
@@ -274,12 +291,12 @@ mod tests {
         // The same openness on both sides: recognised as the part, but no action.
         let through = vec![true; pts.len()];
         let s = side(&pts, &through, &label);
-        let r = recognise(&room.openables, [&s, &s], 0.01);
+        let r = recognise(&ops, [&s, &s], 0.01);
         assert!(r.actions.is_empty());
         // Points away from every part.
         let far: Vec<[f32; 3]> = pts.iter().map(|p| [p[0], p[1] + 5.0, p[2]]).collect();
         let s = side(&far, &through, &label);
-        let r = recognise(&room.openables, [&s, &s], 0.01);
+        let r = recognise(&ops, [&s, &s], 0.01);
         assert_eq!(r.openable, [vec![None], vec![None]]);
     }
 }

@@ -10,15 +10,14 @@ use super::register::register;
 use crate::backend::Device;
 use crate::error::{Error, Result};
 use crate::scene::camera::Intrinsics;
-use crate::sim::episode::{Episode, Stage};
-use crate::sim::frames::{stage_frames, StageFrames};
-use crate::sim::room::Openable;
+use crate::scene::frames::StageFrames;
+use crate::scene::openable::Openable;
 use crate::tokens::OpennessAction;
 use crate::tokens::{
-    features, state, BatchMeta, EpisodeMeta, TokenBatch, TokenDataset, ANCHOR, FEATURES,
-    PLACEMENT_POINTS, POSITION_SCALE, TOKEN, TOKENS_VERSION,
+    features, state, BatchMeta, EpisodeMeta, TokenBatch, ANCHOR, FEATURES, PLACEMENT_POINTS,
+    POSITION_SCALE, TOKEN, TOKENS_VERSION,
 };
-use std::path::PathBuf;
+use std::borrow::Cow;
 
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Settings {
@@ -202,23 +201,12 @@ pub const OPENABLE_TOLERANCE: f64 = 0.01;
 /// What perception knows of a scene besides its frames: a name, the camera, and the openable
 /// parts near which an openness change may be recognised (what RoomR's `open` action asks of
 /// AI2-THOR; none for recordings that come without them, whose openness changes are then
-/// components like any other).
-#[derive(Clone, Copy, Debug)]
+/// components like any other). A simulator episode's is `episodes::scene`.
+#[derive(Clone, Debug)]
 pub struct Scene<'a> {
     pub id: &'a str,
     pub intrinsics: &'a Intrinsics,
-    pub openables: &'a [Openable],
-}
-
-impl<'a> Scene<'a> {
-    /// A simulator episode's scene.
-    pub fn of(e: &'a Episode) -> Self {
-        Self {
-            id: &e.id,
-            intrinsics: &e.intrinsics,
-            openables: &e.room.openables,
-        }
-    }
+    pub openables: Cow<'a, [Openable]>,
 }
 
 /// Fuses, differences and clusters one scene's two stages on `dev`, and recognises which
@@ -292,7 +280,7 @@ pub fn observe(
         components: components[side].count(),
     });
     let tolerance = OPENABLE_TOLERANCE + 3.0 * s.diff.depth_noise as f64;
-    let recognised = recognise(scene.openables, [&points[0], &points[1]], tolerance);
+    let recognised = recognise(&scene.openables, [&points[0], &points[1]], tolerance);
     let sides = [0, 1].map(|side| {
         let (f, c) = (frames[side], &components[side]);
         // The components left once the openables' are removed, numbered anew.
@@ -510,29 +498,9 @@ fn gaussians(m: &Mixtures, hard: &[u32], scene: usize, first: usize, side: &Side
         .collect()
 }
 
-/// The training partner of query (shuffled-side) component `u`: the goal-side component
-/// holding the most points of u's majority object id (the lower index on ties), or `None`
-/// (u pairs with itself) for background or an object the goal side does not hold.
-pub fn partner(u: &Gaussian, goal: &[Gaussian]) -> Option<usize> {
-    let id = u.majority_id();
-    if id == 0 {
-        return None;
-    }
-    goal.iter()
-        .enumerate()
-        .fold(None, |best: Option<(usize, usize)>, (j, w)| {
-            let n = w.count_of(id);
-            match best {
-                Some((_, b)) if b >= n => best,
-                _ if n > 0 => Some((j, n)),
-                _ => best,
-            }
-        })
-        .map(|(j, _)| j)
-}
-
-/// The token data set of SPEC sections 5 and 9 for `episodes`.
-pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
+/// The tokens of SPEC sections 5 and 9 for `episodes` (a data set's labels, which need the
+/// simulator's object ids, are `episodes::labels`'s).
+pub fn tokens(episodes: &[Perceived]) -> TokenBatch {
     let s_p = POSITION_SCALE;
     let b = episodes.len();
     let nq = episodes
@@ -585,8 +553,6 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
             }
         }
     };
-    let mut target = vec![0.0; b * nq * 10];
-    let mut pair = vec![-1; b * nq];
     for (e, ep) in episodes.iter().enumerate() {
         let goal: Vec<[f32; 10]> = ep.sides[0]
             .iter()
@@ -608,74 +574,17 @@ pub fn tokens(episodes: &[Perceived]) -> TokenDataset {
             t[FEATURES..].copy_from_slice(&features(g.rgb, g.hard_count));
             batch.query_mask[e * nq + i] = 1;
             put(e, i, g);
-            let p = partner(g, &ep.sides[0]);
-            pair[e * nq + i] = p.map_or(-1, |j| j as i32);
-            target[(e * nq + i) * 10..][..10].copy_from_slice(&p.map_or(u, |j| goal[j]));
         }
     }
     batch.points = with_points.then_some(points);
-    TokenDataset {
-        batch,
-        target,
-        pair,
-    }
+    batch
 }
 
-/// Everything `perceive` produces for a set of episodes.
-pub struct Perception {
-    pub episodes: Vec<Episode>,
-    pub perceived: Vec<Perceived>,
-    /// Per episode and changed object (`Episode::changed`): seen in both stages.
-    pub seen: Vec<Vec<bool>>,
-    /// Noise components (under the minimum size), both sides, all episodes.
-    pub noise_components: usize,
-    /// Components recognised as openables' parts, both sides, all episodes.
-    pub openable_components: usize,
-}
-
-/// Perceives the episodes in `dirs` (frames from disk or rendered with `depth_noise`), fitting
-/// the mixtures of `batch` episodes at a time; `tick` is called after each episode.
-pub fn perceive(
-    dev: &Device,
-    dirs: &[PathBuf],
-    s: &Settings,
-    depth_noise: f64,
-    batch: usize,
-    tick: &mut dyn FnMut(),
-) -> Result<Perception> {
-    s.validate()?;
-    if !(depth_noise.is_finite() && (0.0..=1.0).contains(&depth_noise)) || batch == 0 {
-        return Err(Error::InvalidConfig(format!(
-            "depth noise {depth_noise} (0 to 1 m) and batch {batch} (at least 1)"
-        )));
+/// The tokens of `perceived`, their meta recording the perception settings.
+pub fn token_set(perceived: &[Perceived], record: &Record) -> TokenBatch {
+    let mut batch = tokens(perceived);
+    if let Some(meta) = batch.meta.as_mut() {
+        meta.perception = Some(record.to_json());
     }
-    let mut out = Perception {
-        episodes: Vec::with_capacity(dirs.len()),
-        perceived: Vec::with_capacity(dirs.len()),
-        seen: Vec::with_capacity(dirs.len()),
-        noise_components: 0,
-        openable_components: 0,
-    };
-    for chunk in dirs.chunks(batch.max(1)) {
-        let mut observed = Vec::with_capacity(chunk.len());
-        for dir in chunk {
-            let e = Episode::read(dir)?;
-            let frames = [Stage::Walkthrough, Stage::Unshuffle]
-                .map(|stage| stage_frames(dir, &e, stage, depth_noise));
-            let [w, u] = frames;
-            let (w, u) = (w?, u?);
-            let counts = [&w, &u].map(|f| f.pixel_counts(e.objects.len()));
-            let changed: Vec<usize> = e.changed().collect();
-            out.seen
-                .push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
-            let o = observe(dev, &Scene::of(&e), [&w, &u], s)?;
-            out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
-            out.openable_components += o.sides.iter().map(|s| s.openable_components).sum::<usize>();
-            observed.push(o);
-            out.episodes.push(e);
-            tick();
-        }
-        out.perceived.extend(fit_mixtures(dev, &observed, &s.em)?);
-    }
-    Ok(out)
+    batch
 }

@@ -23,7 +23,7 @@
 //! and 1 mm.
 
 use crate::scene::camera::Intrinsics;
-use crate::sim::frames::StageFrames;
+use crate::scene::frames::StageFrames;
 use rayon::prelude::*;
 
 type V3 = [f64; 3];
@@ -549,16 +549,6 @@ pub fn register(stages: [&StageFrames; 2], intr: &Intrinsics) -> [Vec<[[f32; 4];
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::episode::{Episode, Split, Stage, MAX_FRAMES};
-    use crate::sim::explore::trajectory;
-    use crate::sim::frames::render_stage;
-
-    /// Rotation angle (degrees) and centre distance (metres) between two poses.
-    fn error(a: &[[f32; 4]; 4], b: &[[f32; 4]; 4]) -> (f64, f64) {
-        let (a, b) = (Pose::from_matrix(a), Pose::from_matrix(b));
-        let w = log_rotation(&matmul(&a.r, &transpose(&b.r)));
-        (norm(w).to_degrees(), norm(sub(a.t, b.t)))
-    }
 
     #[test]
     fn eigen_decomposition_reconstructs_the_matrix() {
@@ -595,49 +585,5 @@ mod tests {
                 "{w:?} -> {back:?}"
             );
         }
-    }
-
-    /// The episode's frames rendered with 2 cm / 2 degree pose noise: registered poses are
-    /// much nearer the true ones than the recorded ones are (measured: 2.5 deg and 3.1 cm off
-    /// on average before, 0.14 deg and 7.7 mm after), and on clean poses registration moves
-    /// nothing by more than a few millimetres or a tenth of a degree.
-    #[test]
-    fn registration_removes_most_of_the_pose_noise() {
-        let intr = Intrinsics::with_fov(112, 112, 90.0);
-        let mut e = Episode::generate(Split::Val, 3, 0, false, intr);
-        let truth: Vec<[[f32; 4]; 4]> = trajectory(&e.goal_room(), MAX_FRAMES)
-            .iter()
-            .map(|c| c.matrix())
-            .collect();
-        let mean = |errs: &[(f64, f64)]| {
-            let n = errs.len() as f64;
-            (
-                errs.iter().map(|e| e.0).sum::<f64>() / n,
-                errs.iter().map(|e| e.1).sum::<f64>() / n,
-            )
-        };
-        let errors = |poses: &[[[f32; 4]; 4]]| -> Vec<(f64, f64)> {
-            poses.iter().zip(&truth).map(|(p, t)| error(p, t)).collect()
-        };
-        // Clean: nothing to correct.
-        let clean = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
-        let [w, u] = register([&clean[0], &clean[1]], &e.intrinsics);
-        let (deg, m) = mean(&[errors(&w), errors(&u)].concat());
-        // What moved between the stages and the frames that see one wall leave a little:
-        // measured 0.06 degrees and 1.4 mm on average at 112 x 112 pixels.
-        assert!(
-            deg < 0.1 && m < 0.003,
-            "clean poses moved by {deg} deg, {m} m"
-        );
-        // Noisy.
-        e.observation.pose_noise = "0.02,2,2".parse().unwrap();
-        let noisy = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
-        let before = mean(&[errors(&noisy[0].poses), errors(&noisy[1].poses)].concat());
-        let [w, u] = register([&noisy[0], &noisy[1]], &e.intrinsics);
-        let after = mean(&[errors(&w), errors(&u)].concat());
-        assert!(
-            after.0 < 0.1 * before.0 && after.1 < 0.4 * before.1,
-            "recorded {before:?} (deg, m) from the truth, registered {after:?}"
-        );
     }
 }

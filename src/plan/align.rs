@@ -5,7 +5,7 @@
 //! a component mean (the centre of what the cameras saw, a few centimetres off the box centre)
 //! cancels where both stages saw the object alike.
 
-use crate::sim::geometry::OrientedBox;
+use crate::scene::geometry::OrientedBox;
 use crate::tokens::{TokenBatch, PLACEMENT_POINTS};
 use serde::{Deserialize, Serialize};
 

@@ -7,11 +7,11 @@ use crate::backend::Device;
 use crate::bridge::SamplerConfig;
 use crate::error::{Error, Result};
 use crate::model::{Transformer, Weights};
+use crate::perception::pipeline::token_set;
 use crate::perception::pipeline::{fit_mixtures, observe, Record, Scene};
-use crate::perception::set::token_set;
 use crate::scene::camera::Intrinsics;
-use crate::sim::frames::StageFrames;
-use crate::sim::room::Openable;
+use crate::scene::frames::StageFrames;
+use crate::scene::openable::Openable;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -167,8 +167,8 @@ pub fn plan_recorded(
     sampler.validate()?;
     let observed = observe(dev, scene, frames, &record.settings)?;
     let perceived = fit_mixtures(dev, &[observed], &record.settings.em)?;
-    let set = token_set(&perceived, &record);
+    let tokens = token_set(&perceived, &record);
     let model = Transformer::new(dev, weights)?;
-    let mut plans = infer(dev, &model, &set.batch, sampler, params)?;
+    let mut plans = infer(dev, &model, &tokens, sampler, params)?;
     Ok(plans.remove(0))
 }

@@ -4,3 +4,6 @@
 //! openables and oriented boxes here too.)
 
 pub mod camera;
+pub mod frames;
+pub mod geometry;
+pub mod openable;

@@ -7,12 +7,13 @@
 //! (they have none of these).
 
 use super::catalog::{RoomType, Shape};
-use super::geometry::OrientedBox;
 use super::layout::{generate, generate_house};
 use super::room::{Room, RoomObject};
 use super::shuffle::shuffle;
 use crate::error::{Error, Result};
-pub use crate::scene::camera::Intrinsics;
+use crate::scene::camera::Intrinsics;
+use crate::scene::frames::Stage;
+use crate::scene::geometry::OrientedBox;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -60,14 +61,6 @@ impl Split {
             Split::Test => "test",
         }
     }
-}
-
-/// The two stages of an episode: the goal state (walkthrough) and the shuffled one.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Stage {
-    Walkthrough,
-    Unshuffle,
 }
 
 /// A pose as `episode.json` writes it: the box and its 8 corners (corner i has local signs bit
@@ -259,17 +252,19 @@ impl Episode {
         let first_openable = objects.len();
         let mut per_category = std::collections::HashMap::new();
         for (j, (op, &start)) in room.openables.iter().zip(&s.openness).enumerate() {
-            let n = per_category.entry(op.category.as_str()).or_insert(0usize);
+            let n = per_category
+                .entry(op.part.category.as_str())
+                .or_insert(0usize);
             objects.push(EpisodeObject {
-                name: format!("{}_{n}", op.category),
-                category: op.category.clone(),
+                name: format!("{}_{n}", op.part.category),
+                category: op.part.category.clone(),
                 pickupable: false,
                 shape: Shape::Box,
                 colour: op.colour,
                 surface: None,
                 openable: Some(j),
-                goal: Pose::openable(&op.outline_at(op.openness), op.openness),
-                start: Pose::openable(&op.outline_at(start), start),
+                goal: Pose::openable(&op.part.outline_at(op.openness), op.openness),
+                start: Pose::openable(&op.part.outline_at(start), start),
             });
             *n += 1;
         }

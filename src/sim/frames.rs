@@ -1,40 +1,20 @@
 //! An episode's frames (SPEC sections 3 and 9): rendered on demand from `episode.json` (the
 //! simulator is deterministic, so frames are a cache), or read from `walkthrough/` and
-//! `unshuffle/` when present (`gen --frames`, imported recordings).
+//! `unshuffle/` when present (`gen --frames`, imported recordings). The frames themselves are
+//! `scene::frames::StageFrames`, the type recorded frames use too.
 
-use super::episode::{Episode, Stage};
+use super::episode::Episode;
 use super::explore::trajectory;
-use super::render::{render, stage_scene, CameraPose};
+use super::render::{render, stage_scene};
 use crate::error::{Error, Result};
 use crate::io::fingerprint::Fingerprint;
-use crate::io::npy;
 use crate::rng::{key_of, normal, normal_f64};
+use crate::scene::camera::CameraPose;
+use crate::scene::frames::{Stage, StageFrames};
 use rayon::prelude::*;
 use std::path::Path;
 
 pub use super::episode::{MAX_FRAMES, VISIBLE_PIXELS};
-
-/// One stage's frames: `depth [F,H,W]` z-depth in metres (0 = no return), `rgb [F,H,W,3]`,
-/// `ids [F,H,W]` (0 = background, k = objects[k-1]), `poses [F,4,4]` camera to world.
-#[derive(Clone, Debug, PartialEq)]
-pub struct StageFrames {
-    pub frames: usize,
-    pub height: usize,
-    pub width: usize,
-    pub depth: Vec<f32>,
-    pub rgb: Vec<u8>,
-    pub ids: Vec<u32>,
-    pub poses: Vec<[[f32; 4]; 4]>,
-}
-
-impl Stage {
-    pub fn dir_name(self) -> &'static str {
-        match self {
-            Stage::Walkthrough => "walkthrough",
-            Stage::Unshuffle => "unshuffle",
-        }
-    }
-}
 
 /// Renders a stage: the first `observation.frames_per_stage` frames of the trajectory, with
 /// the observation's pose noise on the poses given out (not on the rendering); `depth_noise`
@@ -101,183 +81,6 @@ pub fn add_depth_noise(frames: &mut StageFrames, e: &Episode, stage: Stage, sigm
     });
 }
 
-impl StageFrames {
-    /// Pixels of each of `objects` objects over all frames (index k for id k + 1).
-    pub fn pixel_counts(&self, objects: usize) -> Vec<usize> {
-        let mut counts = vec![0usize; objects];
-        for &id in &self.ids {
-            if let Some(c) = (id as usize).checked_sub(1).and_then(|k| counts.get_mut(k)) {
-                *c += 1;
-            }
-        }
-        counts
-    }
-
-    pub fn write(&self, dir: &Path) -> Result<()> {
-        let (f, h, w) = (self.frames, self.height, self.width);
-        npy::write(&dir.join("depth.npy"), &[f, h, w], &self.depth)?;
-        npy::write(&dir.join("rgb.npy"), &[f, h, w, 3], &self.rgb)?;
-        npy::write(&dir.join("ids.npy"), &[f, h, w], &self.ids)?;
-        let poses: Vec<f32> = self
-            .poses
-            .iter()
-            .flat_map(|m| m.iter().flatten().copied())
-            .collect();
-        npy::write(&dir.join("poses.npy"), &[f, 4, 4], &poses)
-    }
-
-    /// Reads a stage folder. `ids.npy` may be absent (recorded frames know no object ids):
-    /// every pixel is then id 0.
-    pub fn read(dir: &Path) -> Result<Self> {
-        Self::read_stage(dir, true)
-    }
-
-    /// Reads a recorded stage folder: `depth.npy`, `rgb.npy` and `poses.npy`; an `ids.npy`
-    /// beside them is not read (every pixel is id 0).
-    pub fn read_recorded(dir: &Path) -> Result<Self> {
-        Self::read_stage(dir, false)
-    }
-
-    fn read_stage(dir: &Path, with_ids: bool) -> Result<Self> {
-        let depth = npy::read::<f32>(&dir.join("depth.npy"), 3)?;
-        let rgb = npy::read::<u8>(&dir.join("rgb.npy"), 4)?;
-        let ids_file = dir.join("ids.npy");
-        let ids = (with_ids && ids_file.exists())
-            .then(|| npy::read::<u32>(&ids_file, 3))
-            .transpose()?;
-        let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
-        Self::from_arrays(&|name| dir.join(name), depth, rgb, ids, poses)
-    }
-
-    /// A stage from its arrays (as the files hold them), checked: ranks, the frame count and
-    /// resolution they agree on (the one that differs is named), rigid camera poses.
-    /// `name("depth.npy")` names an array in errors.
-    pub fn from_arrays(
-        name: &dyn Fn(&str) -> std::path::PathBuf,
-        depth: npy::Array<f32>,
-        rgb: npy::Array<u8>,
-        ids: Option<npy::Array<u32>>,
-        poses: npy::Array<f32>,
-    ) -> Result<Self> {
-        let ranks = [
-            ("depth.npy", &depth.shape, 3, "[F, H, W]"),
-            ("rgb.npy", &rgb.shape, 4, "[F, H, W, 3]"),
-            ("poses.npy", &poses.shape, 3, "[F, 4, 4]"),
-        ];
-        let id_rank = ids.as_ref().map(|i| ("ids.npy", &i.shape, 3, "[F, H, W]"));
-        for (file, shape, rank, want) in ranks.into_iter().chain(id_rank) {
-            if shape.len() != rank {
-                return Err(Error::Format {
-                    path: name(file),
-                    msg: format!("shape {shape:?}, expected {want}"),
-                });
-            }
-        }
-        // The frame count and resolution most of the arrays agree on; the one that differs
-        // is named.
-        let mut counts = vec![depth.shape[0], rgb.shape[0], poses.shape[0]];
-        let mut sizes = vec![
-            [depth.shape[1], depth.shape[2]],
-            [rgb.shape[1], rgb.shape[2]],
-        ];
-        if let Some(ids) = &ids {
-            counts.push(ids.shape[0]);
-            sizes.push([ids.shape[1], ids.shape[2]]);
-        }
-        let f = majority(&counts);
-        let [h, w] = majority(&sizes);
-        let mut checks = vec![
-            ("depth.npy", &depth.shape, vec![f, h, w]),
-            ("rgb.npy", &rgb.shape, vec![f, h, w, 3]),
-            ("poses.npy", &poses.shape, vec![f, 4, 4]),
-        ];
-        if let Some(ids) = &ids {
-            checks.push(("ids.npy", &ids.shape, vec![f, h, w]));
-        }
-        for (file, got, want) in checks {
-            if *got != want {
-                return Err(Error::Format {
-                    path: name(file),
-                    msg: format!(
-                        "shape {got:?}, expected {want:?} (the frames and resolution of the \
-                         stage's other files)"
-                    ),
-                });
-            }
-        }
-        for (i, m) in poses.data.chunks(16).enumerate() {
-            if let Err(why) = rigid(m) {
-                return Err(Error::Format {
-                    path: name("poses.npy"),
-                    msg: format!("frame {i}: {why}"),
-                });
-            }
-        }
-        Ok(Self {
-            frames: f,
-            height: h,
-            width: w,
-            depth: depth.data,
-            rgb: rgb.data,
-            ids: ids.map_or_else(|| vec![0; f * h * w], |ids| ids.data),
-            poses: poses
-                .data
-                .chunks(16)
-                .map(|m| std::array::from_fn(|r| std::array::from_fn(|c| m[r * 4 + c])))
-                .collect(),
-        })
-    }
-}
-
-/// The most common of `values` (the first of those tied).
-fn majority<T: PartialEq + Copy>(values: &[T]) -> T {
-    let count = |v: &T| values.iter().filter(|x| *x == v).count();
-    let mut best = values[0];
-    for v in values {
-        if count(v) > count(&best) {
-            best = *v;
-        }
-    }
-    best
-}
-
-/// The farthest a camera may stand from the world origin, metres (houses are under 50 m).
-const MAX_POSITION: f32 = 1e4;
-
-/// How far R^T R of a camera pose may be from the identity.
-const RIGID_TOLERANCE: f32 = 1e-4;
-
-/// Whether a row-major 4x4 camera-to-world matrix is a rigid motion: R^T R = I within
-/// `RIGID_TOLERANCE`, det R = +1, last row (0, 0, 0, 1), finite translation.
-fn rigid(m: &[f32]) -> std::result::Result<(), String> {
-    if let Some(v) = m.iter().find(|v| !v.is_finite()) {
-        return Err(format!("element {v} is not finite"));
-    }
-    if let Some(t) = [m[3], m[7], m[11]].iter().find(|t| t.abs() > MAX_POSITION) {
-        return Err(format!("translation {t} m: beyond {MAX_POSITION} m"));
-    }
-    let r = |i: usize, j: usize| m[i * 4 + j];
-    for i in 0..3 {
-        for j in 0..3 {
-            let dot: f32 = (0..3).map(|k| r(k, i) * r(k, j)).sum();
-            let want = if i == j { 1.0 } else { 0.0 };
-            if (dot - want).abs() > RIGID_TOLERANCE {
-                return Err(format!("not a rotation (R^T R [{i}][{j}] = {dot})"));
-            }
-        }
-    }
-    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1))
-        - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
-        + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
-    if det < 0.0 {
-        return Err("a reflection (det R = -1)".into());
-    }
-    if m[12..16] != [0.0, 0.0, 0.0, 1.0] {
-        return Err(format!("last row {:?}, expected [0, 0, 0, 1]", &m[12..16]));
-    }
-    Ok(())
-}
-
 /// The fingerprint of the episode directory `dir` (16 hex digits): its episode.json's
 /// bytes, then the files of the stage folders beside it in name order (frames `gen
 /// --frames` stored), so that a token set knows the episodes it was perceived from.
@@ -338,7 +141,8 @@ pub fn stage_frames(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::episode::{Intrinsics, Split};
+    use crate::scene::camera::Intrinsics;
+    use crate::sim::episode::Split;
 
     #[test]
     fn frames_round_trip_and_fuse_onto_their_objects() {

@@ -2,8 +2,9 @@
 //! surfaces, drawers and doors (the openables), in a receptacle's local frame.
 
 use super::catalog::ReceptacleKind;
-use super::geometry::OrientedBox;
-use super::room::{Motion, Openable, Surface};
+use super::room::{Openable, Surface};
+use crate::scene::geometry::OrientedBox;
+use crate::scene::openable::{Motion, Openable as Part};
 
 /// What a receptacle is made of: solid parts, surfaces, openables (their indices in the room
 /// start at `first_openable`), and how far its openables reach forward.
@@ -160,13 +161,15 @@ impl Workshop<'_> {
                 let outline = self.span(ox, oy, oz);
                 self.out.openables.push(Openable {
                     receptacle: self.receptacle,
-                    category: "drawer".into(),
-                    motion: Motion::Slide {
-                        direction: self.b.rotate([0.0, 0.0, 1.0]),
-                        travel,
+                    part: Part {
+                        category: "drawer".into(),
+                        motion: Motion::Slide {
+                            direction: self.b.rotate([0.0, 0.0, 1.0]),
+                            travel,
+                        },
+                        parts,
+                        outline,
                     },
-                    parts,
-                    outline,
                     colour,
                     openness: 0.0,
                 });
@@ -199,13 +202,15 @@ impl Workshop<'_> {
                 self.out.reach = self.out.reach.max(ox[1] - ox[0] + FRONT);
                 self.out.openables.push(Openable {
                     receptacle: self.receptacle,
-                    category: category.into(),
-                    motion: Motion::Swing {
-                        hinge: [self.b.center[0] + r[0], 0.0, self.b.center[2] + r[2]],
-                        swing,
+                    part: Part {
+                        category: category.into(),
+                        motion: Motion::Swing {
+                            hinge: [self.b.center[0] + r[0], 0.0, self.b.center[2] + r[2]],
+                            swing,
+                        },
+                        parts: vec![panel],
+                        outline: panel,
                     },
-                    parts: vec![panel],
-                    outline: panel,
                     colour,
                     openness: 0.0,
                 });

@@ -3,13 +3,13 @@
 
 use super::catalog::{category, ReceptacleKind, RoomType};
 use super::furniture::build;
-use super::geometry::OrientedBox;
 use super::navigation::every_region_reachable;
 use super::room::{
     is_flat, place_among, Receptacle, Region, Room, RoomObject, Surface, OPEN_ENOUGH,
     RECEPTACLE_GAP, WALL_HEIGHT,
 };
 use crate::rng::Draw;
+use crate::scene::geometry::OrientedBox;
 
 fn within(b: &OrientedBox, region: &Region) -> bool {
     b.footprint().iter().all(|&p| region.contains(p, 0.0))

@@ -6,7 +6,6 @@ pub mod episode;
 pub mod explore;
 pub mod frames;
 pub mod furniture;
-pub mod geometry;
 pub mod layout;
 pub mod navigation;
 pub mod render;
@@ -18,10 +17,10 @@ pub mod topdown;
 #[cfg(test)]
 mod tests {
     use super::catalog::RoomType;
-    use super::geometry::iou_box_3d;
     use super::layout::{generate, generate_house};
     use super::room::Room;
     use super::shuffle::shuffle;
+    use crate::scene::geometry::iou_box_3d;
 
     /// 60 single rooms and 30 houses.
     fn rooms() -> impl Iterator<Item = (u64, Room)> {
@@ -128,7 +127,7 @@ mod tests {
             for (j, op) in room.openables.iter().enumerate() {
                 let own = &room.receptacles[op.receptacle];
                 for o in [0.0, 0.5, 1.0] {
-                    for part in op.parts_at(o) {
+                    for part in op.part.parts_at(o) {
                         for (r, other) in room.receptacles.iter().enumerate() {
                             if r != op.receptacle {
                                 assert!(
@@ -184,7 +183,7 @@ mod tests {
                 walls: house
                     .walls
                     .iter()
-                    .map(|w| super::geometry::OrientedBox {
+                    .map(|w| crate::scene::geometry::OrientedBox {
                         center: [w.center[0], 1.3, w.center[2]],
                         size: [w.size[0], 2.6, w.size[2]],
                         ..*w

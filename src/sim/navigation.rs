@@ -1,8 +1,8 @@
 //! Where the agent can stand and walk: the free cells of a 0.25 m floor grid (clear of walls
 //! and furniture by the agent's clearance) and their 4-connected parts.
 
-use super::geometry::OrientedBox;
 use super::room::Room;
+use crate::scene::geometry::OrientedBox;
 use std::collections::BTreeSet;
 
 pub const GRID: f64 = 0.25;

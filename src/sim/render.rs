@@ -9,11 +9,11 @@
 //! AI2-THOR's); camera-to-world is R = yaw_rotation * pitch_rotation.
 
 use super::catalog::Shape;
-use super::episode::{Episode, Stage};
-use super::geometry::OrientedBox;
+use super::episode::Episode;
 use super::room::{Room, WALL_HEIGHT};
-pub use crate::scene::camera::CameraPose;
-use crate::scene::camera::Intrinsics;
+use crate::scene::camera::{CameraPose, Intrinsics};
+use crate::scene::frames::Stage;
+use crate::scene::geometry::OrientedBox;
 use rayon::prelude::*;
 
 /// The scene of an episode's `stage`: its pickupables' poses and openables' openness.
@@ -321,7 +321,8 @@ impl Scene {
             let id = (poses.len() + j) as u32 + 1;
             let open = openness.get(j).copied().unwrap_or(0.0);
             prims.extend(
-                o.parts_at(open)
+                o.part
+                    .parts_at(open)
                     .map(|p| Primitive::new(Shape::Box, p, o.colour, id)),
             );
         }
@@ -502,9 +503,10 @@ pub fn render(scene: &Scene, intr: &Intrinsics, cam: &CameraPose) -> Frame {
 
 #[cfg(test)]
 mod tests {
-    use super::super::episode::{Episode, Intrinsics, Split};
+    use super::super::episode::{Episode, Split};
     use super::super::explore::trajectory;
     use super::*;
+    use crate::scene::camera::Intrinsics;
 
     /// Whether world point p lies within `tol` of the surface of solid (shape, b).
     fn on_surface(shape: Shape, b: &OrientedBox, p: [f64; 3], tol: f64) -> bool {
@@ -580,6 +582,7 @@ mod tests {
                         } else {
                             openable_pixels += 1;
                             room.openables[id - n - 1]
+                                .part
                                 .parts_at(open)
                                 .any(|b| on_surface(Shape::Box, &b, p, 2e-3))
                         };

@@ -4,8 +4,9 @@
 //! interpenetration (7-24 in a house). Everything is drawn from a seed.
 
 use super::catalog::{ReceptacleKind, RoomType, Shape, FLAT};
-use super::geometry::OrientedBox;
 use crate::rng::Draw;
+use crate::scene::geometry::OrientedBox;
+use crate::scene::openable::{openable_at, Motion, Openable as Part};
 use serde::{Deserialize, Serialize};
 
 /// Wall height, metres.
@@ -88,28 +89,14 @@ impl Receptacle {
     }
 }
 
-/// How an openable's moving parts follow its openness.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Motion {
-    /// A drawer: slides along `direction` (unit, world) by openness x `travel` metres.
-    Slide { direction: [f64; 3], travel: f64 },
-    /// A door: swings about the vertical line through `hinge` by openness x `swing` degrees
-    /// of yaw (+-90).
-    Swing { hinge: [f64; 3], swing: f64 },
-}
-
-/// An openable part of a receptacle (RoomR's Drawer, Cabinet, Fridge, Microwave).
+/// An openable part of a receptacle: its geometry and kinematics (`scene::openable`), the
+/// receptacle it belongs to, its colour and its goal openness. episode.json writes the
+/// part's fields beside the receptacle's index and the colour, as one object.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Openable {
     pub receptacle: usize,
-    /// "drawer", "cabinet", "fridge" or "microwave": the episode object's category.
-    pub category: String,
-    pub motion: Motion,
-    /// The moving parts when closed: a drawer's tray, a door's panel.
-    pub parts: Vec<OrientedBox>,
-    /// The moving part's outline when closed (its pose in episode.json follows the openness).
-    pub outline: OrientedBox,
+    #[serde(flatten)]
+    pub part: Part,
     pub colour: [f32; 3],
     /// Openness in the goal state; in episode.json it is the episode object's goal openness.
     #[serde(skip)]
@@ -119,103 +106,6 @@ pub struct Openable {
 /// Openness from which an enclosed surface can take objects (and an openness change flips a
 /// part between closed, 0, and at least this open).
 pub const OPEN_ENOUGH: f64 = 0.5;
-
-impl Openable {
-    /// Box `b` (closed) moved as the part moves at `openness`.
-    pub fn moved(&self, b: &OrientedBox, openness: f64) -> OrientedBox {
-        match self.motion {
-            Motion::Slide { direction, travel } => {
-                let t = openness * travel;
-                OrientedBox {
-                    center: std::array::from_fn(|a| b.center[a] + t * direction[a]),
-                    ..*b
-                }
-            }
-            Motion::Swing { hinge, swing } => {
-                let turn = OrientedBox {
-                    center: [0.0; 3],
-                    yaw: openness * swing,
-                    size: [0.0; 3],
-                };
-                let r = turn.rotate([b.center[0] - hinge[0], 0.0, b.center[2] - hinge[2]]);
-                OrientedBox {
-                    center: [hinge[0] + r[0], b.center[1], hinge[2] + r[2]],
-                    yaw: b.yaw + openness * swing,
-                    size: b.size,
-                }
-            }
-        }
-    }
-
-    /// Checks the geometry: at least one part; every box finite, within 10 km of the origin,
-    /// with sides of more than 0 and at most 50 m; a slide along a unit direction by 0 to 50 m,
-    /// a swing of at most 180 degrees about a finite hinge.
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        let check = |what: &str, b: &OrientedBox| {
-            let ok = b.center.iter().all(|c| c.is_finite() && c.abs() <= 1e4)
-                && b.yaw.is_finite()
-                && b.size
-                    .iter()
-                    .all(|s| s.is_finite() && *s > 0.0 && *s <= 50.0);
-            if ok {
-                Ok(())
-            } else {
-                Err(format!(
-                    "{what} {b:?}: centre within 10 km, sides of more than 0 to 50 m"
-                ))
-            }
-        };
-        if self.parts.is_empty() {
-            return Err("no parts".into());
-        }
-        for (k, p) in self.parts.iter().enumerate() {
-            check(&format!("parts[{k}]"), p)?;
-        }
-        check("outline", &self.outline)?;
-        match self.motion {
-            Motion::Slide { direction, travel } => {
-                let norm = direction.iter().map(|d| d * d).sum::<f64>().sqrt();
-                if !((norm - 1.0).abs() < 1e-3
-                    && travel.is_finite()
-                    && (0.0..=50.0).contains(&travel))
-                {
-                    return Err(format!(
-                        "slide along {direction:?} by {travel} m: a unit direction, 0 to 50 m"
-                    ));
-                }
-            }
-            Motion::Swing { hinge, swing } => {
-                if !(hinge.iter().all(|h| h.is_finite() && h.abs() <= 1e4)
-                    && swing.is_finite()
-                    && swing.abs() <= 180.0)
-                {
-                    return Err(format!(
-                        "swing of {swing} degrees about {hinge:?}: at most 180, a finite hinge"
-                    ));
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// The moving parts at `openness`.
-    pub fn parts_at(&self, openness: f64) -> impl Iterator<Item = OrientedBox> + '_ {
-        self.parts.iter().map(move |p| self.moved(p, openness))
-    }
-
-    /// The outline at `openness`.
-    pub fn outline_at(&self, openness: f64) -> OrientedBox {
-        self.moved(&self.outline, openness)
-    }
-
-    /// Distance from `p` to the outline anywhere on its sweep (sampled at 0, 1/4, ..., 1).
-    pub fn sweep_distance(&self, p: [f64; 3]) -> f64 {
-        [0.0, 0.25, 0.5, 0.75, 1.0]
-            .iter()
-            .map(|&o| self.outline_at(o).distance(p))
-            .fold(f64::INFINITY, f64::min)
-    }
-}
 
 /// A pickupable object of the room in its goal pose.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -269,19 +159,11 @@ pub struct Room {
     pub objects: Vec<RoomObject>,
 }
 
-/// How far from an openness action's point an openable part may be (at any openness), metres.
-pub const OPENABLE_RADIUS: f64 = 0.5;
-
 impl Room {
-    /// The openable (index into `self.openables`) whose part passes nearest `at` anywhere on its
-    /// sweep, within `OPENABLE_RADIUS`: what RoomR's `open` finds in view at a place. It reads the
-    /// room's geometry, never which openable changed.
+    /// The openable (index into `self.openables`) RoomR's `open` finds at `at`
+    /// (`scene::openable::openable_at`).
     pub fn openable_at(&self, at: [f64; 3]) -> Option<usize> {
-        (0..self.openables.len())
-            .map(|j| (j, self.openables[j].sweep_distance(at)))
-            .filter(|&(_, d)| d <= OPENABLE_RADIUS)
-            .min_by(|x, y| x.1.total_cmp(&y.1))
-            .map(|(j, _)| j)
+        openable_at(self.openables.iter().map(|o| &o.part), at)
     }
 
     /// The goal-state openness of every openable.
@@ -302,12 +184,12 @@ impl Room {
             return None;
         }
         let op = &self.openables[j];
-        let Motion::Slide { direction, .. } = op.motion else {
+        let Motion::Slide { direction, .. } = op.part.motion else {
             return Some(s.clone());
         };
         let body = &self.receptacles[op.receptacle].bounds;
         let front = body.rotate([0.0, 0.0, 0.5 * body.size[2]]);
-        let moved = op.moved(&s.rect, o);
+        let moved = op.part.moved(&s.rect, o);
         // Along the slide: where the rect's centre is past the front plane.
         let past: f64 = (0..3)
             .map(|a| (moved.center[a] - body.center[a] - front[a]) * direction[a])
@@ -335,7 +217,7 @@ impl Room {
     pub fn in_view(&self, s: &Surface, size: [f64; 3]) -> bool {
         let behind_door = s
             .openable
-            .is_some_and(|j| matches!(self.openables[j].motion, Motion::Swing { .. }));
+            .is_some_and(|j| matches!(self.openables[j].part.motion, Motion::Swing { .. }));
         let in_drawer = s.openable.is_some() && !behind_door;
         let y = s.y();
         let flat = is_flat(size);
@@ -349,7 +231,7 @@ impl Room {
     pub fn surface_colour(&self, i: usize) -> [f32; 3] {
         let s = &self.surfaces[i];
         match s.openable.map(|j| &self.openables[j]) {
-            Some(o) if matches!(o.motion, Motion::Slide { .. }) => o.colour,
+            Some(o) if matches!(o.part.motion, Motion::Slide { .. }) => o.colour,
             _ => self.receptacles[s.receptacle].colour,
         }
     }
@@ -363,7 +245,7 @@ impl Room {
             .chain(self.walls.iter().copied())
             .collect();
         for (j, o) in self.openables.iter().enumerate() {
-            solids.extend(o.parts_at(openness.get(j).copied().unwrap_or(0.0)));
+            solids.extend(o.part.parts_at(openness.get(j).copied().unwrap_or(0.0)));
         }
         solids
     }

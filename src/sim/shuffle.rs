@@ -4,9 +4,9 @@
 //! and may change yaw, is accepted only if iou_box_3d(goal, new) < 0.5 and the new pose
 //! interpenetrates nothing; most moves go to another receptacle anywhere in the room.
 
-use super::geometry::{iou_box_3d, OrientedBox};
 use super::room::{place_among, Room, Surface, OPEN_ENOUGH};
 use crate::rng::Draw;
+use crate::scene::geometry::{iou_box_3d, OrientedBox};
 
 /// Probability of an openness change in an episode (RoomR: 0.475 per episode).
 const OPENNESS_CHANGE: f64 = 0.475;

@@ -64,8 +64,8 @@ impl Stats {
     /// The statistics of `episodes`; `visible[e]`, where given, says per changed object of
     /// episode e (`Episode::changed`: moves, then openables) whether it was seen in both stages.
     pub fn of(episodes: &[Episode], visible: &[Vec<bool>]) -> Self {
-        use super::geometry::angle_between_yaws;
         use super::room::is_flat;
+        use crate::scene::geometry::angle_between_yaws;
         let n = episodes.len().max(1) as f64;
         let share = |a: usize, b: usize| a as f64 / b.max(1) as f64;
         let counts: Vec<usize> = episodes.iter().map(|e| e.pickupables().count()).collect();

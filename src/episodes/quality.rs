@@ -1,8 +1,9 @@
 //! Perception's quality against the simulator's ground truth: what `perceive` prints, and what
 //! the README's perception tables are made of.
 
-use super::pipeline::{Perceived, Perception};
+use crate::perception::pipeline::Perceived;
 use crate::sim::episode::Episode;
+use crate::sim::room::is_flat;
 
 /// Perception quality against the simulator's ground truth (`perceive`'s summary).
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
@@ -104,7 +105,7 @@ impl Quality {
                 if seen_here(i) {
                     findable += 1;
                     found_findable += hit as usize;
-                    let is_flat = crate::sim::room::is_flat(e.objects[k].goal.size);
+                    let is_flat = is_flat(e.objects[k].goal.size);
                     flat += is_flat as usize;
                     found_flat += (is_flat && hit) as usize;
                     let c: &mut [usize; 2] = by_category
@@ -159,17 +160,5 @@ impl Quality {
             openable_components_per_episode: openable_components as f64 / n,
             by_category,
         }
-    }
-}
-
-impl Perception {
-    pub fn quality(&self) -> Quality {
-        Quality::of(
-            &self.episodes,
-            &self.perceived,
-            &self.seen,
-            self.noise_components,
-            self.openable_components,
-        )
     }
 }

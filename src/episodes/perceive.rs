@@ -1,0 +1,129 @@
+//! Perceiving a directory of simulator episodes (what `perceive` and `eval` read): each
+//! episode's frames from disk or rendered, which changed objects its frames show, and the
+//! token data set with its labels and its quality against the simulator's truth.
+
+use super::labels::label;
+use super::quality::Quality;
+use super::scene;
+use crate::backend::Device;
+use crate::error::{Error, Result};
+use crate::io::Shard;
+use crate::perception::pipeline::{fit_mixtures, observe, token_set, Perceived, Record, Settings};
+use crate::scene::frames::Stage;
+use crate::sim::episode::Episode;
+use crate::sim::frames::{episode_fingerprint, stage_frames};
+use crate::tokens::TokenDataset;
+use std::path::{Path, PathBuf};
+
+/// Everything `perceive` produces for a set of episodes.
+pub struct Perception {
+    pub episodes: Vec<Episode>,
+    pub perceived: Vec<Perceived>,
+    /// Per episode and changed object (`Episode::changed`): seen in both stages.
+    pub seen: Vec<Vec<bool>>,
+    /// Noise components (under the minimum size), both sides, all episodes.
+    pub noise_components: usize,
+    /// Components recognised as openables' parts, both sides, all episodes.
+    pub openable_components: usize,
+}
+
+impl Perception {
+    pub fn quality(&self) -> Quality {
+        Quality::of(
+            &self.episodes,
+            &self.perceived,
+            &self.seen,
+            self.noise_components,
+            self.openable_components,
+        )
+    }
+}
+
+/// Perceives the episodes in `dirs` (frames from disk or rendered with `depth_noise`), fitting
+/// the mixtures of `batch` episodes at a time; `tick` is called after each episode.
+pub fn perceive(
+    dev: &Device,
+    dirs: &[PathBuf],
+    s: &Settings,
+    depth_noise: f64,
+    batch: usize,
+    tick: &mut dyn FnMut(),
+) -> Result<Perception> {
+    s.validate()?;
+    if !(depth_noise.is_finite() && (0.0..=1.0).contains(&depth_noise)) || batch == 0 {
+        return Err(Error::InvalidConfig(format!(
+            "depth noise {depth_noise} (0 to 1 m) and batch {batch} (at least 1)"
+        )));
+    }
+    let mut out = Perception {
+        episodes: Vec::with_capacity(dirs.len()),
+        perceived: Vec::with_capacity(dirs.len()),
+        seen: Vec::with_capacity(dirs.len()),
+        noise_components: 0,
+        openable_components: 0,
+    };
+    for chunk in dirs.chunks(batch.max(1)) {
+        let mut observed = Vec::with_capacity(chunk.len());
+        for dir in chunk {
+            let e = Episode::read(dir)?;
+            let frames = [Stage::Walkthrough, Stage::Unshuffle]
+                .map(|stage| stage_frames(dir, &e, stage, depth_noise));
+            let [w, u] = frames;
+            let (w, u) = (w?, u?);
+            let counts = [&w, &u].map(|f| f.pixel_counts(e.objects.len()));
+            let changed: Vec<usize> = e.changed().collect();
+            out.seen
+                .push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
+            let o = observe(dev, &scene(&e), [&w, &u], s)?;
+            out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
+            out.openable_components += o.sides.iter().map(|s| s.openable_components).sum::<usize>();
+            observed.push(o);
+            out.episodes.push(e);
+            tick();
+        }
+        out.perceived.extend(fit_mixtures(dev, &observed, &s.em)?);
+    }
+    Ok(out)
+}
+
+/// The episode directories of `dir` (in name order), the first `limit`, then shard `shard` of
+/// those; an empty selection is an error.
+pub fn select_episodes(
+    dir: &Path,
+    limit: Option<usize>,
+    shard: Option<Shard>,
+) -> Result<Vec<PathBuf>> {
+    let mut dirs = Episode::list(dir)?;
+    dirs.truncate(limit.unwrap_or(usize::MAX));
+    if let Some(s) = shard {
+        dirs = dirs[s.range(dirs.len())].to_vec();
+    }
+    if dirs.is_empty() {
+        return Err(Error::InvalidConfig(format!(
+            "no episodes to perceive in {}{}{}",
+            dir.display(),
+            limit.map_or(String::new(), |n| format!(" (--limit {n})")),
+            shard.map_or(String::new(), |s| format!(" (shard {s})")),
+        )));
+    }
+    Ok(dirs)
+}
+
+/// Perceives `dirs` with `record`'s settings (EM batches of `batch` episodes; `tick` after
+/// each episode): the token data set, its meta recording the settings, and its quality.
+pub fn perceive_set(
+    dev: &Device,
+    dirs: &[PathBuf],
+    record: &Record,
+    batch: usize,
+    tick: &mut dyn FnMut(),
+) -> Result<(TokenDataset, Quality)> {
+    let p = perceive(dev, dirs, &record.settings, record.depth_noise, batch, tick)?;
+    let mut set = label(&p.perceived, token_set(&p.perceived, record));
+    if let Some(meta) = set.batch.meta.as_mut() {
+        for (m, dir) in meta.episodes.iter_mut().zip(dirs) {
+            m.fingerprint = Some(episode_fingerprint(dir)?);
+        }
+    }
+    Ok((set, p.quality()))
+}
