@@ -45,9 +45,7 @@ pub struct Execution {
 }
 
 fn contains_point(s: &Surface, x: f64, z: f64) -> bool {
-    let (sn, cs) = s.rect.yaw.to_radians().sin_cos();
-    let (dx, dz) = (x - s.rect.center[0], z - s.rect.center[2]);
-    let (lx, lz) = (dx * cs - dz * sn, dx * sn + dz * cs);
+    let [lx, _, lz] = s.rect.local([x, s.rect.center[1], z]);
     lx.abs() <= 0.5 * s.rect.size[0] && lz.abs() <= 0.5 * s.rect.size[2]
 }
 

@@ -24,10 +24,8 @@
 
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::StageFrames;
+use glam::{DMat3, DVec3};
 use rayon::prelude::*;
-
-type V3 = [f64; 3];
-type M3 = [[f64; 3]; 3];
 
 /// Outlier thresholds of the Gauss-Newton iterations, metres: the first catches offsets of
 /// a decimetre, the last fits to millimetres.
@@ -57,79 +55,55 @@ const WEIGHT: f64 = 200.0 / (POINTS_PER_FRAME as f64 * SIGMA * SIGMA);
 const PRIOR_POSITION: f64 = 0.05;
 const PRIOR_ANGLE: f64 = 5.0 * std::f64::consts::PI / 180.0;
 
-fn add(a: V3, b: V3) -> V3 {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-fn sub(a: V3, b: V3) -> V3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn scale(a: V3, s: f64) -> V3 {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-fn dot(a: V3, b: V3) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn cross(a: V3, b: V3) -> V3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-fn norm(a: V3) -> f64 {
-    dot(a, a).sqrt()
-}
-fn mul(m: &M3, v: V3) -> V3 {
-    [dot(m[0], v), dot(m[1], v), dot(m[2], v)]
-}
-fn matmul(a: &M3, b: &M3) -> M3 {
-    std::array::from_fn(|r| std::array::from_fn(|c| (0..3).map(|k| a[r][k] * b[k][c]).sum()))
-}
-fn transpose(m: &M3) -> M3 {
-    std::array::from_fn(|r| std::array::from_fn(|c| m[c][r]))
-}
-
 /// The rotation by the vector `w` (axis times angle, radians): Rodrigues' formula.
-fn exp_rotation(w: V3) -> M3 {
-    let theta = norm(w);
+/// Written out rather than glam's `from_axis_angle`, whose (k k^T)(1 - cos) rounds otherwise.
+fn exp_rotation(w: DVec3) -> DMat3 {
+    let theta = w.length();
     if theta < 1e-12 {
-        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        return DMat3::IDENTITY;
     }
-    let k = scale(w, 1.0 / theta);
+    let k = w * (1.0 / theta);
     let (s, c) = theta.sin_cos();
-    std::array::from_fn(|r| {
+    let rows: [[f64; 3]; 3] = std::array::from_fn(|r| {
         std::array::from_fn(|col| {
             let skew = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]][r][col];
             let id = if r == col { 1.0 } else { 0.0 };
             id * c + s * skew + (1.0 - c) * k[r] * k[col]
         })
-    })
+    });
+    DMat3::from_cols_array_2d(&rows).transpose()
 }
 
 /// The axis-angle vector of a rotation near the identity (exact for angles under 180 deg).
-fn log_rotation(m: &M3) -> V3 {
-    let v = [m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]];
-    let s = 0.5 * norm(v);
-    let c = 0.5 * (m[0][0] + m[1][1] + m[2][2] - 1.0);
+fn log_rotation(m: &DMat3) -> DVec3 {
+    let at = |r: usize, c: usize| m.col(c)[r];
+    let v = DVec3::new(
+        at(2, 1) - at(1, 2),
+        at(0, 2) - at(2, 0),
+        at(1, 0) - at(0, 1),
+    );
+    let s = 0.5 * v.length();
+    let c = 0.5 * (at(0, 0) + at(1, 1) + at(2, 2) - 1.0);
     let theta = s.atan2(c);
     if s < 1e-12 {
-        return [0.0; 3];
+        return DVec3::ZERO;
     }
-    scale(v, 0.5 * theta / s)
+    v * (0.5 * theta / s)
 }
 
 /// A camera-to-world pose: world = r * camera + t (t is the camera's centre).
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Pose {
-    r: M3,
-    t: V3,
+    r: DMat3,
+    t: DVec3,
 }
 
 impl Pose {
     fn from_matrix(m: &[[f32; 4]; 4]) -> Self {
+        let rows: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| m[i][j] as f64));
         Self {
-            r: std::array::from_fn(|i| std::array::from_fn(|j| m[i][j] as f64)),
-            t: std::array::from_fn(|i| m[i][3] as f64),
+            r: DMat3::from_cols_array_2d(&rows).transpose(),
+            t: DVec3::from_array(std::array::from_fn(|i| m[i][3] as f64)),
         }
     }
 
@@ -137,7 +111,7 @@ impl Pose {
         let mut m = [[0.0f32; 4]; 4];
         for i in 0..3 {
             for j in 0..3 {
-                m[i][j] = self.r[i][j] as f32;
+                m[i][j] = self.r.col(j)[i] as f32;
             }
             m[i][3] = self.t[i] as f32;
         }
@@ -145,8 +119,8 @@ impl Pose {
         m
     }
 
-    fn apply(&self, p: V3) -> V3 {
-        add(mul(&self.r, p), self.t)
+    fn apply(&self, p: DVec3) -> DVec3 {
+        self.r * p + self.t
     }
 }
 
@@ -158,32 +132,32 @@ struct FramePoints {
     width: usize,
     height: usize,
     k: [f64; 4],
-    cells: Vec<Option<(V3, V3)>>,
+    cells: Vec<Option<(DVec3, DVec3)>>,
 }
 
 /// Neighbours this many pixels away give a point's normal.
 const NORMAL_SPAN: usize = 2;
 
 impl FramePoints {
-    fn points(&self) -> impl Iterator<Item = &(V3, V3)> {
+    fn points(&self) -> impl Iterator<Item = &(DVec3, DVec3)> {
         self.cells.iter().flatten()
     }
 
-    fn point(&self, u: usize, v: usize) -> Option<V3> {
+    fn point(&self, u: usize, v: usize) -> Option<DVec3> {
         let d = self.depth[v * self.width + u] as f64;
         let [fx, fy, cx, cy] = self.k;
         (d.is_finite() && d > 0.0).then(|| {
-            [
+            DVec3::new(
                 (u as f64 + 0.5 - cx) / fx * d,
                 -((v as f64 + 0.5 - cy) / fy) * d,
                 d,
-            ]
+            )
         })
     }
 
     /// Pixel (u, v)'s point and normal, from its neighbours `NORMAL_SPAN` away; none at a
     /// depth edge (a neighbour more than 5% nearer or farther) or the image's border.
-    fn surface(&self, u: usize, v: usize) -> Option<(V3, V3)> {
+    fn surface(&self, u: usize, v: usize) -> Option<(DVec3, DVec3)> {
         let s = NORMAL_SPAN;
         if u < s || v < s || u + s >= self.width || v + s >= self.height {
             return None;
@@ -193,19 +167,16 @@ impl FramePoints {
         let l = self.point(u - s, v)?;
         let d = self.point(u, v + s)?;
         let t = self.point(u, v - s)?;
-        if [r, l, d, t]
-            .iter()
-            .any(|q| (q[2] - p[2]).abs() > 0.05 * p[2])
-        {
+        if [r, l, d, t].iter().any(|q| (q.z - p.z).abs() > 0.05 * p.z) {
             return None;
         }
-        let n = cross(sub(r, l), sub(t, d));
-        let len = norm(n);
-        (len > 1e-12).then(|| (p, scale(n, if dot(n, p) > 0.0 { -1.0 } else { 1.0 } / len)))
+        let n = (r - l).cross(t - d);
+        let len = n.length();
+        (len > 1e-12).then(|| (p, n * (if n.dot(p) > 0.0 { -1.0 } else { 1.0 } / len)))
     }
 
     /// The surface at the pixel holding image position (u, v) (pixel centres at + 0.5).
-    fn at(&self, u: f64, v: f64) -> Option<(V3, V3)> {
+    fn at(&self, u: f64, v: f64) -> Option<(DVec3, DVec3)> {
         if u < 0.0 || v < 0.0 || u >= self.width as f64 || v >= self.height as f64 {
             return None;
         }
@@ -238,15 +209,15 @@ fn frame_points(frames: &StageFrames, f: usize, intr: &Intrinsics) -> FramePoint
 
 /// Where frame `b` (pose `pb`) saw the world point `x`: its surface point and normal
 /// there, world frame, if `x` projects into its image onto a surface.
-fn seen(x: V3, fb: &FramePoints, pb: &Pose, intr: &Intrinsics) -> Option<(V3, V3)> {
-    let c = mul(&transpose(&pb.r), sub(x, pb.t));
-    if c[2] < 0.1 {
+fn seen(x: DVec3, fb: &FramePoints, pb: &Pose, intr: &Intrinsics) -> Option<(DVec3, DVec3)> {
+    let c = pb.r.transpose() * (x - pb.t);
+    if c.z < 0.1 {
         return None;
     }
-    let u = c[0] / c[2] * intr.fx + intr.cx;
-    let v = intr.cy - c[1] / c[2] * intr.fy;
+    let u = c.x / c.z * intr.fx + intr.cx;
+    let v = intr.cy - c.y / c.z * intr.fy;
     let (q, n) = fb.at(u, v)?;
-    Some((pb.apply(q), mul(&pb.r, n)))
+    Some((pb.apply(q), pb.r * n))
 }
 
 /// The frames each frame is paired with: those that see the same surfaces (within 0.3 m) for
@@ -256,7 +227,7 @@ fn partners(points: &[FramePoints], poses: &[Pose], intr: &Intrinsics) -> Vec<Ve
     (0..points.len())
         .into_par_iter()
         .map(|a| {
-            let sample: Vec<V3> = points[a]
+            let sample: Vec<DVec3> = points[a]
                 .points()
                 .step_by(4)
                 .map(|(p, _)| poses[a].apply(*p))
@@ -267,7 +238,7 @@ fn partners(points: &[FramePoints], poses: &[Pose], intr: &Intrinsics) -> Vec<Ve
                         .iter()
                         .filter(|&&x| {
                             seen(x, &points[b], &poses[b], intr)
-                                .is_some_and(|(q, _)| norm(sub(x, q)) < 0.3)
+                                .is_some_and(|(q, _)| (x - q).length() < 0.3)
                         })
                         .count();
                     (b, hits as f64 / sample.len().max(1) as f64)
@@ -300,8 +271,8 @@ fn pair_system(
                 continue;
             };
             // The same surface, seen from both: normals within 30 degrees.
-            let r = dot(n, sub(x, q));
-            if r.abs() > threshold || dot(n, mul(&pf.r, *n_own)) < 0.87 {
+            let r = n.dot(x - q);
+            if r.abs() > threshold || n.dot(pf.r * *n_own) < 0.87 {
                 continue;
             }
             let weight = if r.abs() <= HUBER {
@@ -309,10 +280,10 @@ fn pair_system(
             } else {
                 HUBER / r.abs()
             } * WEIGHT;
-            let (ja, jb) = (cross(sub(x, pf.t), n), cross(sub(q, pt.t), n));
+            let (ja, jb) = ((x - pf.t).cross(n), (q - pt.t).cross(n));
             // r grows with `from`'s motion, shrinks with `to`'s; `sign` puts them in (a, b).
-            let j_from = [ja[0], ja[1], ja[2], n[0], n[1], n[2]];
-            let j_to = [-jb[0], -jb[1], -jb[2], -n[0], -n[1], -n[2]];
+            let j_from = [ja.x, ja.y, ja.z, n.x, n.y, n.z];
+            let j_to = [-jb.x, -jb.y, -jb.z, -n.x, -n.y, -n.z];
             let (ja, jb) = if sign > 0.0 {
                 (j_from, j_to)
             } else {
@@ -452,8 +423,8 @@ fn step(
         .collect();
     let (pa, pv) = (PRIOR_ANGLE.powi(-2), PRIOR_POSITION.powi(-2));
     for (f, (pose, rec)) in poses.iter().zip(recorded).enumerate() {
-        let w0 = log_rotation(&matmul(&pose.r, &transpose(&rec.r)));
-        let v0 = sub(pose.t, rec.t);
+        let w0 = log_rotation(&(pose.r * rec.r.transpose()));
+        let v0 = pose.t - rec.t;
         for i in 0..3 {
             h[(6 * f + i) * n + 6 * f + i] += pa;
             g[6 * f + i] -= pa * w0[i];
@@ -470,7 +441,7 @@ fn step(
         .map(|(f, p)| {
             // A trust region: a frame seen along few directions may still be asked to move
             // far along the others; it moves at most so far an iteration.
-            let clamp = |v: V3, max: f64| scale(v, (max / norm(v).max(1e-30)).min(1.0));
+            let clamp = |v: DVec3, max: f64| v * (max / v.length().max(1e-30)).min(1.0);
             let mut d = [0.0f64; 6];
             for e in &constrained[f] {
                 let along: f64 = (0..6).map(|i| e[i] * g[6 * f + i]).sum();
@@ -478,11 +449,11 @@ fn step(
                     d[i] += along * e[i];
                 }
             }
-            let w = clamp([d[0], d[1], d[2]], MAX_TURN);
-            let v = clamp([d[3], d[4], d[5]], MAX_SHIFT);
+            let w = clamp(DVec3::new(d[0], d[1], d[2]), MAX_TURN);
+            let v = clamp(DVec3::new(d[3], d[4], d[5]), MAX_SHIFT);
             Pose {
-                r: matmul(&exp_rotation(w), &p.r),
-                t: add(p.t, v),
+                r: exp_rotation(w) * p.r,
+                t: p.t + v,
             }
         })
         .collect()
@@ -494,19 +465,19 @@ fn step(
 /// corrections (recorded pose times registered inverse), taken about the mean camera centre.
 fn regauge(poses: &[Pose], recorded: &[Pose]) -> Vec<Pose> {
     let n = poses.len().max(1) as f64;
-    let centre = scale(poses.iter().fold([0.0; 3], |s, p| add(s, p.t)), 1.0 / n);
-    let (mut w, mut v) = ([0.0; 3], [0.0; 3]);
+    let centre = poses.iter().fold(DVec3::ZERO, |s, p| s + p.t) * (1.0 / n);
+    let (mut w, mut v) = (DVec3::ZERO, DVec3::ZERO);
     for (p, r) in poses.iter().zip(recorded) {
-        let turn = matmul(&r.r, &transpose(&p.r));
-        w = add(w, log_rotation(&turn));
-        v = add(v, sub(sub(r.t, centre), mul(&turn, sub(p.t, centre))));
+        let turn = r.r * p.r.transpose();
+        w += log_rotation(&turn);
+        v += (r.t - centre) - turn * (p.t - centre);
     }
-    let (turn, shift) = (exp_rotation(scale(w, 1.0 / n)), scale(v, 1.0 / n));
+    let (turn, shift) = (exp_rotation(w * (1.0 / n)), v * (1.0 / n));
     poses
         .iter()
         .map(|p| Pose {
-            r: matmul(&turn, &p.r),
-            t: add(add(mul(&turn, sub(p.t, centre)), centre), shift),
+            r: turn * p.r,
+            t: turn * (p.t - centre) + centre + shift,
         })
         .collect()
 }
@@ -579,7 +550,7 @@ mod tests {
     #[test]
     fn rotations_round_trip() {
         for w in [[0.01, -0.02, 0.03], [0.0, 0.0, 0.0], [0.5, 0.1, -0.3]] {
-            let back = log_rotation(&exp_rotation(w));
+            let back = log_rotation(&exp_rotation(DVec3::from_array(w)));
             assert!(
                 (0..3).all(|i| (back[i] - w[i]).abs() < 1e-12),
                 "{w:?} -> {back:?}"

@@ -5,7 +5,7 @@
 //! a component mean (the centre of what the cameras saw, a few centimetres off the box centre)
 //! cancels where both stages saw the object alike.
 
-use crate::scene::geometry::OrientedBox;
+use crate::scene::geometry::{turn, OrientedBox};
 use crate::tokens::{TokenBatch, PLACEMENT_POINTS};
 use serde::{Deserialize, Serialize};
 
@@ -31,15 +31,6 @@ const ITERATIONS: usize = 20;
 const REFINE: usize = 100;
 /// Share of correspondences kept (the nearest ones).
 const KEEP: f64 = 0.8;
-
-fn turn(yaw: f64, p: [f64; 3]) -> [f64; 3] {
-    OrientedBox {
-        center: [0.0; 3],
-        yaw,
-        size: [0.0; 3],
-    }
-    .rotate(p)
-}
 
 impl Alignment {
     pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {

@@ -2,6 +2,7 @@
 //! camera frame x right, y up, looking along +z; yaw about +y, clockwise from above; horizon
 //! in degrees, positive looks down).
 
+use super::geometry::turn;
 use serde::{Deserialize, Serialize};
 
 /// Pinhole intrinsics in pixels.
@@ -113,8 +114,7 @@ impl CameraPose {
         let (sp, cp) = self.horizon.to_radians().sin_cos();
         // Pitch about camera x: +horizon tilts the forward axis down.
         let p = [v[0], v[1] * cp - v[2] * sp, v[1] * sp + v[2] * cp];
-        let (sy, cy) = self.yaw.to_radians().sin_cos();
-        [p[0] * cy + p[2] * sy, p[1], -p[0] * sy + p[2] * cy]
+        turn(self.yaw, p)
     }
 
     /// The 4x4 camera-to-world matrix, row-major (`poses.npy` of SPEC section 9).

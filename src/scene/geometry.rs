@@ -12,11 +12,28 @@ pub struct OrientedBox {
     pub size: [f64; 3],
 }
 
+/// `v` turned by `yaw` degrees about +y: +yaw turns +z towards +x (clockwise seen from above,
+/// AI2-THOR's sense).
+pub fn turn(yaw: f64, v: [f64; 3]) -> [f64; 3] {
+    let (s, c) = yaw.to_radians().sin_cos();
+    [v[0] * c + v[2] * s, v[1], -v[0] * s + v[2] * c]
+}
+
+/// `v` turned back by `yaw` degrees: the inverse of [`turn`].
+pub fn turn_back(yaw: f64, v: [f64; 3]) -> [f64; 3] {
+    let (s, c) = yaw.to_radians().sin_cos();
+    [v[0] * c - v[2] * s, v[1], v[0] * s + v[2] * c]
+}
+
 impl OrientedBox {
-    /// A local offset (x, y, z) rotated by the yaw into the world frame: +yaw turns +z towards +x.
+    /// A local offset (x, y, z) rotated by the yaw into the world frame.
     pub fn rotate(&self, v: [f64; 3]) -> [f64; 3] {
-        let (s, c) = self.yaw.to_radians().sin_cos();
-        [v[0] * c + v[2] * s, v[1], -v[0] * s + v[2] * c]
+        turn(self.yaw, v)
+    }
+
+    /// World point `p` in the box's frame: from its centre, along its sides.
+    pub fn local(&self, p: [f64; 3]) -> [f64; 3] {
+        turn_back(self.yaw, std::array::from_fn(|a| p[a] - self.center[a]))
     }
 
     /// The 8 corners; corner i has local signs (bit 0: x, bit 1: y, bit 2: z; 0 = minus), so
@@ -35,14 +52,7 @@ impl OrientedBox {
 
     /// Distance from point `p` to the box (0 inside).
     pub fn distance(&self, p: [f64; 3]) -> f64 {
-        let (s, c) = self.yaw.to_radians().sin_cos();
-        let r = [
-            p[0] - self.center[0],
-            p[1] - self.center[1],
-            p[2] - self.center[2],
-        ];
-        // The inverse of `rotate`.
-        let local = [r[0] * c - r[2] * s, r[1], r[0] * s + r[2] * c];
+        let local = self.local(p);
         (0..3)
             .map(|a| (local[a].abs() - 0.5 * self.size[a]).max(0.0).powi(2))
             .sum::<f64>()
@@ -281,6 +291,30 @@ mod tests {
         assert!((angle_between_yaws(10.0, 350.0) - 20.0).abs() < 1e-9);
         assert!((angle_between_yaws(0.0, 180.0) - 180.0).abs() < 1e-9);
         assert!((angle_between_yaws(-90.0, 90.0) - 180.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn turning_back_undoes_a_turn_and_local_frames_put_corners_at_half_sizes() {
+        let v = [0.3, -1.2, 2.5];
+        for yaw in [0.0, 17.0, -90.0, 245.5] {
+            let back = turn_back(yaw, turn(yaw, v));
+            assert!(
+                (0..3).all(|a| (back[a] - v[a]).abs() < 1e-12),
+                "{yaw}: {back:?}"
+            );
+        }
+        let b = OrientedBox {
+            center: [1.0, 0.4, -2.0],
+            yaw: 33.0,
+            size: [0.4, 0.2, 0.6],
+        };
+        for (i, c) in b.corners().iter().enumerate() {
+            let l = b.local(*c);
+            for a in 0..3 {
+                let sign = if i >> a & 1 == 1 { 0.5 } else { -0.5 };
+                assert!((l[a] - sign * b.size[a]).abs() < 1e-12, "corner {i}: {l:?}");
+            }
+        }
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! their colour (`sim::room::Openable`), a recording's come from a JSON list
 //! (`plan::recorded::read_openables`).
 
-use super::geometry::OrientedBox;
+use super::geometry::{turn, OrientedBox};
 use serde::{Deserialize, Serialize};
 
 /// How an openable's moving parts follow its openness.
@@ -63,12 +63,10 @@ impl Openable {
                 }
             }
             Motion::Swing { hinge, swing } => {
-                let turn = OrientedBox {
-                    center: [0.0; 3],
-                    yaw: openness * swing,
-                    size: [0.0; 3],
-                };
-                let r = turn.rotate([b.center[0] - hinge[0], 0.0, b.center[2] - hinge[2]]);
+                let r = turn(
+                    openness * swing,
+                    [b.center[0] - hinge[0], 0.0, b.center[2] - hinge[2]],
+                );
                 OrientedBox {
                     center: [hinge[0] + r[0], b.center[1], hinge[2] + r[2]],
                     yaw: b.yaw + openness * swing,

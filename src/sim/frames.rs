@@ -162,13 +162,7 @@ mod tests {
         assert_eq!(cloud.xyz.len() + cloud.skipped, MAX_FRAMES * 48 * 40);
         for (p, &id) in cloud.xyz.iter().zip(&cloud.ids).filter(|(_, &id)| id > 0) {
             let b = e.objects[id as usize - 1].start.oriented_box();
-            let (s, c) = b.yaw.to_radians().sin_cos();
-            let r = [
-                p[0] as f64 - b.center[0],
-                p[1] as f64 - b.center[1],
-                p[2] as f64 - b.center[2],
-            ];
-            let l = [r[0] * c - r[2] * s, r[1], r[0] * s + r[2] * c];
+            let l = b.local(p.map(|v| v as f64));
             assert!(
                 (0..3).all(|a| l[a].abs() <= b.size[a] / 2.0 + 2e-3),
                 "point {p:?} off object {id}"

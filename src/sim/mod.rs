@@ -140,9 +140,7 @@ mod tests {
                         assert!(
                             part.footprint().iter().all(|&p| {
                                 let s = own.swept();
-                                let (sn, cs) = s.yaw.to_radians().sin_cos();
-                                let (dx, dz) = (p[0] - s.center[0], p[1] - s.center[2]);
-                                let (lx, lz) = (dx * cs - dz * sn, dx * sn + dz * cs);
+                                let [lx, _, lz] = s.local([p[0], s.center[1], p[1]]);
                                 lx.abs() <= 0.5 * s.size[0] + 0.03
                                     && lz.abs() <= 0.5 * s.size[2] + 0.03
                             }),

@@ -510,9 +510,7 @@ mod tests {
 
     /// Whether world point p lies within `tol` of the surface of solid (shape, b).
     fn on_surface(shape: Shape, b: &OrientedBox, p: [f64; 3], tol: f64) -> bool {
-        let (s, c) = b.yaw.to_radians().sin_cos();
-        let r = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
-        let l = [r[0] * c - r[2] * s, r[1], r[0] * s + r[2] * c];
+        let l = b.local(p);
         let half = [b.size[0] / 2.0, b.size[1] / 2.0, b.size[2] / 2.0];
         match shape {
             Shape::Box => {

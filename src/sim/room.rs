@@ -41,11 +41,8 @@ impl Surface {
 
     /// Whether `b`'s footprint lies inside the rectangle, `margin` from its edges.
     pub fn holds(&self, b: &OrientedBox, margin: f64) -> bool {
-        let (s, c) = self.rect.yaw.to_radians().sin_cos();
         b.footprint().iter().all(|p| {
-            let (dx, dz) = (p[0] - self.rect.center[0], p[1] - self.rect.center[2]);
-            // Inverse yaw: local x = dx cos - dz sin, local z = dx sin + dz cos.
-            let (lx, lz) = (dx * c - dz * s, dx * s + dz * c);
+            let [lx, _, lz] = self.rect.local([p[0], self.rect.center[1], p[1]]);
             lx.abs() <= 0.5 * self.rect.size[0] - margin
                 && lz.abs() <= 0.5 * self.rect.size[2] - margin
         })
