@@ -7,6 +7,7 @@
 
 use crate::scene::geometry::{turn, OrientedBox};
 use crate::tokens::{TokenBatch, PLACEMENT_POINTS};
+use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
 /// x -> rotate(yaw, x) + shift, with `OrientedBox::rotate`'s convention (+yaw turns +z towards
@@ -50,11 +51,12 @@ impl Alignment {
 
 fn mean(points: &[[f64; 3]]) -> [f64; 3] {
     let n = points.len().max(1) as f64;
-    std::array::from_fn(|a| points.iter().map(|p| p[a]).sum::<f64>() / n)
+    (points.iter().copied().map(DVec3::from).sum::<DVec3>() / n).to_array()
 }
 
+/// The squared distance of two points.
 fn d2(a: [f64; 3], b: [f64; 3]) -> f64 {
-    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum()
+    DVec3::from(a).distance_squared(b.into())
 }
 
 /// The yaw-only rigid motion that best carries `from` onto the paired `to` (least squares):

@@ -2,6 +2,7 @@
 //! left-handed; yaw in degrees about +y, clockwise seen from above) and the RoomR challenge's
 //! approximate 3D IoU (SPEC section 8), implemented once for shuffling and scoring.
 
+use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
 /// A yaw-only oriented box: its centre, yaw and size (x, y, z extents before the yaw).
@@ -144,43 +145,33 @@ const INSIDE_TOLERANCE: f64 = 1e-3;
 /// rotation difference (allenact's, see `challenge_rotation_difference`) under 10 count as
 /// IoU 1.
 pub fn iou_box_3d(goal: &OrientedBox, cur: &OrientedBox) -> f64 {
-    let dist = (0..3)
-        .map(|i| (goal.center[i] - cur.center[i]).powi(2))
-        .sum::<f64>()
-        .sqrt();
+    let dist = DVec3::from(goal.center).distance(cur.center.into());
     if dist < 0.01
         && challenge_rotation_difference(goal.yaw, cur.yaw) < 10.0
         && goal.size == cur.size
     {
         return 1.0;
     }
-    let (g, c) = (goal.corners(), cur.corners());
-    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let (g, c) = (
+        goal.corners().map(DVec3::from),
+        cur.corners().map(DVec3::from),
+    );
     // Goal's edges from corner 0: unit directions and lengths.
-    let g_axes: [([f64; 3], f64); 3] = [g[1], g[2], g[4]].map(|p| {
-        let e = sub(p, g[0]);
-        let len = dot(e, e).sqrt();
-        let unit = if len > 0.0 {
-            e.map(|v| v / len)
-        } else {
-            [0.0; 3]
-        };
-        (unit, len)
+    let g_axes: [(DVec3, f64); 3] = [g[1], g[2], g[4]].map(|p| {
+        let e = p - g[0];
+        let len = e.length();
+        (if len > 0.0 { e / len } else { DVec3::ZERO }, len)
     });
-    let c_axes = [sub(c[1], c[0]), sub(c[2], c[0]), sub(c[4], c[0])];
+    let c_axes = [c[1] - c[0], c[2] - c[0], c[4] - c[0]];
     let at = |i: usize| (2 * i + 1) as f64 / (2 * GRID) as f64;
     let mut inside = 0usize;
     for i in 0..GRID {
         for j in 0..GRID {
             for k in 0..GRID {
-                let (a, b, cc) = (at(i), at(j), at(k));
-                let p: [f64; 3] = std::array::from_fn(|d| {
-                    c[0][d] + a * c_axes[0][d] + b * c_axes[1][d] + cc * c_axes[2][d]
-                });
-                let rel = sub(p, g[0]);
+                let p = c[0] + c_axes[0] * at(i) + c_axes[1] * at(j) + c_axes[2] * at(k);
+                let rel = p - g[0];
                 let within = g_axes.iter().all(|&(unit, len)| {
-                    let u = dot(rel, unit);
+                    let u = rel.dot(unit);
                     u > -INSIDE_TOLERANCE && u <= len + INSIDE_TOLERANCE
                 });
                 inside += within as usize;
