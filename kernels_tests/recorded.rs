@@ -155,7 +155,7 @@ fn plans_from_recordings_take_most_moved_objects_home() {
                 id: "recording",
                 intrinsics: &e.intrinsics,
                 openables: if with_openables {
-                    unshuffle::episodes::scene(&e).openables
+                    unshuffle::episodes::scene(e).openables
                 } else {
                     Vec::new().into()
                 },

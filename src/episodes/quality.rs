@@ -1,6 +1,9 @@
 //! Perception's quality against the simulator's ground truth: what `perceive` prints, and what
 //! the README's perception tables are made of.
 
+// Sides and axes index several parallel arrays by one loop variable.
+#![allow(clippy::needless_range_loop)]
+
 use crate::perception::pipeline::Perceived;
 use crate::sim::episode::Episode;
 use crate::sim::room::is_flat;
