@@ -7,7 +7,10 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-/// The library's stages in order: each imports only stages before it (README, "Layout").
+/// The library's stages in order: each imports only stages before it (README, "Layout"). The
+/// simulator comes after perception and planning: a producer of frames, which they never
+/// import (the test tails aside, which `the_real_observation_path_imports_nothing_of_the_simulator`
+/// holds to the same rule).
 const STAGES: [&str; 19] = [
     "error",
     "gpu",
@@ -22,10 +25,10 @@ const STAGES: [&str; 19] = [
     "tokens",
     "model",
     "train",
-    "sim",
     "perception",
-    "episodes",
     "plan",
+    "sim",
+    "episodes",
     "eval",
     "bench",
 ];
@@ -157,36 +160,69 @@ fn module_graph(with_tests: bool) -> BTreeMap<Vec<String>, BTreeSet<Vec<String>>
         .collect();
     let mut graph = BTreeMap::new();
     for (module, text) in &texts {
-        let code = if with_tests {
-            text.as_str()
-        } else {
-            text.split("#[cfg(test)]\nmod tests").next().unwrap()
-        };
-        let code: String = code
-            .lines()
-            .map(|l| l.split("//").next().unwrap())
-            .collect::<Vec<_>>()
-            .join("\n");
+        let (code, tests) = split_tests(text);
         let mut deps = BTreeSet::new();
         let mut add = |path: Vec<String>| {
             if let Some(m) = resolve(&path).filter(|m| m != module) {
                 deps.insert(m);
             }
         };
-        for path in paths_after(&code, "crate::") {
-            // A name the crate root re-exports stands for its module.
-            match root_exports.get(&path[0]) {
-                Some(module) => add([module.clone(), path[1..].to_vec()].concat()),
-                None => add(path),
+        // The tests module sits one level below its file.
+        let parts = [(code, 0)]
+            .into_iter()
+            .chain(with_tests.then_some((tests, 1)));
+        for (code, depth) in parts {
+            for path in paths_after(&code, "crate::") {
+                // A name the crate root re-exports stands for its module.
+                match root_exports.get(&path[0]) {
+                    Some(module) => add([module.clone(), path[1..].to_vec()].concat()),
+                    None => add(path),
+                }
             }
-        }
-        let parent = &module[..module.len() - 1];
-        for path in paths_after(&code, "super::") {
-            add([parent.to_vec(), path].concat());
+            for (up, path) in super_paths(&code) {
+                // `super::` from a file is its parent; from its tests, the file.
+                let up = (up - depth).min(module.len());
+                add([module[..module.len() - up].to_vec(), path].concat());
+            }
         }
         graph.insert(module.clone(), deps);
     }
     graph
+}
+
+/// A file's code before its `#[cfg(test)] mod tests` and the tests, comments removed.
+fn split_tests(text: &str) -> (String, String) {
+    let strip = |t: &str| -> String {
+        t.lines()
+            .map(|l| l.split("//").next().unwrap())
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    match text.split_once("#[cfg(test)]\nmod tests") {
+        Some((code, tests)) => (strip(code), strip(tests)),
+        None => (strip(text), String::new()),
+    }
+}
+
+/// Every path after a chain of `super::` in `text`: how many levels up, and the path.
+fn super_paths(text: &str) -> Vec<(usize, Vec<String>)> {
+    let ident = |c: char| c.is_ascii_alphanumeric() || c == '_' || c == ':';
+    let mut out = Vec::new();
+    for (at, _) in text.match_indices("super::") {
+        if text[..at].ends_with(ident) {
+            continue; // inside a chain (`super::super::`) or a longer name
+        }
+        let mut rest = &text[at..];
+        let mut up = 0;
+        while let Some(r) = rest.strip_prefix("super::") {
+            up += 1;
+            rest = r;
+        }
+        let mut paths = Vec::new();
+        use_tree(rest, &[], &mut paths);
+        out.extend(paths.into_iter().map(|p| (up, p)));
+    }
+    out
 }
 
 /// The strongly connected sets of more than one node.
@@ -347,6 +383,68 @@ fn pytorch_parameter_names_are_spelled_in_model_net_alone() {
             assert!(!text.contains(name), "{} spells `{name}`", f.display());
         }
     }
+}
+
+/// No file of `SIMULATOR_FREE` names a `sim::` path anywhere in its code, tests included, and
+/// the crate root neither re-exports nor aliases `sim`: the import graph's rule above cannot be
+/// slipped by a path form it does not parse (`use crate as c; c::sim::...`).
+#[test]
+fn the_real_observation_path_names_no_simulator_path() {
+    let src = root().join("src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let ident = |c: char| c.is_ascii_alphanumeric() || c == '_';
+    let mut checked = 0;
+    for f in &files {
+        let Some(m) = module_of(&src, f) else {
+            continue;
+        };
+        if !SIMULATOR_FREE.contains(&m[0].as_str()) {
+            continue;
+        }
+        checked += 1;
+        let (code, tests) = split_tests(&std::fs::read_to_string(f).unwrap());
+        for part in [code, tests] {
+            let named = part
+                .match_indices("sim::")
+                .any(|(at, _)| !part[..at].ends_with(ident));
+            assert!(!named, "{} names a `sim::` path", f.display());
+        }
+    }
+    assert!(checked > 20, "{checked} files checked");
+    let (lib, _) = split_tests(&std::fs::read_to_string(src.join("lib.rs")).unwrap());
+    let mentions: Vec<&str> = lib
+        .lines()
+        .filter(|l| {
+            l.match_indices("sim")
+                .any(|(at, _)| !l[..at].ends_with(ident) && !l[at + 3..].starts_with(ident))
+        })
+        .collect();
+    assert_eq!(
+        mentions,
+        ["pub mod sim;"],
+        "lib.rs names sim only to declare it"
+    );
+}
+
+#[test]
+fn super_chains_climb_and_tests_sit_one_level_down() {
+    let text = "use super::a::B;\nuse super::super::sim::room::Room;\nlet x = super::{c, d::E};";
+    let got = super_paths(text);
+    let s = |p: &[&str]| p.iter().map(|s| s.to_string()).collect::<Vec<String>>();
+    assert_eq!(
+        got,
+        [
+            (1, s(&["a", "B"])),
+            (2, s(&["sim", "room", "Room"])),
+            (1, s(&["c"])),
+            (1, s(&["d", "E"])),
+        ]
+    );
+    let (code, tests) =
+        split_tests("use x;\n#[cfg(test)]\nmod tests {\n    use super::*; // all\n}");
+    assert_eq!(code, "use x;");
+    assert!(tests.contains("use super::*;") && !tests.contains("all"));
 }
 
 #[test]

@@ -1,11 +1,9 @@
 //! The renderer's rate: rays per second over whole exploration trajectories (both stages) of
 //! validation episodes, on the host's threads.
 
-use crate::sim::episode::{Episode, Split};
-
 use crate::scene::camera::Intrinsics;
-
 use crate::scene::frames::Stage;
+use crate::sim::episode::{Episode, Split};
 use crate::sim::explore::trajectory;
 use crate::sim::frames::MAX_FRAMES;
 use crate::sim::render::{render, stage_scene};

@@ -1,6 +1,6 @@
-//! Perceiving a directory of simulator episodes (what `perceive` and `eval` read): each
-//! episode's frames from disk or rendered, which changed objects its frames show, and the
-//! token data set with its labels and its quality against the simulator's truth.
+//! Perceiving a directory of simulator episodes (what `perceive` writes): each episode's frames
+//! from disk or rendered, which changed objects its frames show, and the token data set with
+//! its labels, its episodes' fingerprints and its quality against the simulator's truth.
 
 use super::labels::label;
 use super::quality::Quality;

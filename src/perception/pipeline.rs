@@ -173,7 +173,8 @@ impl Default for Settings {
 pub struct Side {
     pub xyz: Vec<[f32; 3]>,
     pub rgb: Vec<[u8; 3]>,
-    /// Object ids of the points (simulator ground truth; 0 = room and furniture).
+    /// Object ids of the points, as the frames carry them (a simulator's ground truth; 0 =
+    /// room and furniture, and every point of recorded frames).
     pub ids: Vec<u32>,
     pub label: Vec<u32>,
     pub components: usize,

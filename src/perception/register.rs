@@ -64,13 +64,17 @@ fn exp_rotation(w: DVec3) -> DMat3 {
     }
     let k = w * (1.0 / theta);
     let (s, c) = theta.sin_cos();
-    let rows: [[f64; 3]; 3] = std::array::from_fn(|r| {
+    from_rows(std::array::from_fn(|r| {
         std::array::from_fn(|col| {
             let skew = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]][r][col];
             let id = if r == col { 1.0 } else { 0.0 };
             id * c + s * skew + (1.0 - c) * k[r] * k[col]
         })
-    });
+    }))
+}
+
+/// The matrix with these rows (glam's are columns).
+fn from_rows(rows: [[f64; 3]; 3]) -> DMat3 {
     DMat3::from_cols_array_2d(&rows).transpose()
 }
 
@@ -100,9 +104,10 @@ struct Pose {
 
 impl Pose {
     fn from_matrix(m: &[[f32; 4]; 4]) -> Self {
-        let rows: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| m[i][j] as f64));
         Self {
-            r: DMat3::from_cols_array_2d(&rows).transpose(),
+            r: from_rows(std::array::from_fn(|i| {
+                std::array::from_fn(|j| m[i][j] as f64)
+            })),
             t: DVec3::from_array(std::array::from_fn(|i| m[i][3] as f64)),
         }
     }

@@ -25,7 +25,9 @@ impl Stage {
 }
 
 /// One stage's frames: `depth [F,H,W]` z-depth in metres (0 = no return), `rgb [F,H,W,3]`,
-/// `ids [F,H,W]` (0 = background, k = objects[k-1]), `poses [F,4,4]` camera to world.
+/// `ids [F,H,W]` (0 = background or unknown, k = object k - 1 where the producer knows its
+/// objects: the simulator's `objects[k-1]`; recorded frames carry none), `poses [F,4,4]`
+/// camera to world.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StageFrames {
     pub frames: usize,

@@ -77,8 +77,9 @@ pub struct EpisodeMeta {
     /// The openness changes perception recognised (plan actions, no tokens).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub openness: Vec<OpennessAction>,
-    /// The episode's fingerprint (``sim::frames::episode_fingerprint`: its episode.json and stored frames),
-    /// which `eval --tokens` holds against the episode it evaluates (version 3 on).
+    /// The episode's fingerprint (`sim::frames::episode_fingerprint`: its episode.json and
+    /// stored frames), which `eval --tokens` holds against the episode it evaluates (version 3
+    /// on).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fingerprint: Option<String>,
 }
