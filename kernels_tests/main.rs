@@ -21,6 +21,7 @@ mod model;
 mod norm;
 mod outputs;
 mod perception;
+mod photometric;
 mod pipeline;
 mod random;
 mod recorded;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::model::Weights;
 use unshuffle::perception::pipeline::Scene;
-use unshuffle::plan::recorded::{plan_recorded, PlanFile};
+use unshuffle::plan::recorded::{plan_recorded, Additions, PlanFile};
 use unshuffle::plan::PlanParams;
 use unshuffle::scene::frames::Stage;
 use unshuffle::scene::frames::StageFrames;
@@ -165,7 +165,7 @@ fn plans_from_recordings_take_most_moved_objects_home() {
                 &weights,
                 &scene,
                 [&frames[0], &frames[1]],
-                false,
+                Additions::default(),
                 SamplerConfig::default(),
                 &PlanParams::default(),
             )

@@ -13,7 +13,8 @@ use unshuffle::io::{DirKind, Output, Shard};
 use unshuffle::model::{sample_batch, Transformer, Weights};
 use unshuffle::perception::pipeline::{Record, Scene, Settings};
 use unshuffle::plan::recorded::{
-    check_frames, check_openables, plan_recorded, read_intrinsics, read_openables, PlanFile,
+    check_frames, check_openables, plan_recorded, read_intrinsics, read_openables, Additions,
+    PlanFile,
 };
 use unshuffle::plan::{Confidence, PlanParams};
 use unshuffle::scene::camera::{CameraPose, Intrinsics};
@@ -157,7 +158,7 @@ fn shard_of(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<Shard>> {
 /// episode.json's `room.openables` (a list or a JSON file). Returns plan.json's dict.
 #[pyfunction]
 #[pyo3(signature = (walkthrough, unshuffle, intrinsics, weights, *, openables=None,
-    register=false, sample_steps=200, chains=16, seed=0, move_threshold=None,
+    register=false, photometric=false, sample_steps=200, chains=16, seed=0, move_threshold=None,
     min_confidence=None, confidence="probability", backend=None))]
 #[allow(clippy::too_many_arguments)]
 fn plan<'py>(
@@ -168,6 +169,7 @@ fn plan<'py>(
     weights: PathBuf,
     openables: Option<&Bound<'py, PyAny>>,
     register: bool,
+    photometric: bool,
     sample_steps: usize,
     chains: usize,
     seed: u64,
@@ -233,7 +235,18 @@ fn plan<'py>(
                 intrinsics: &k,
                 openables: openables.into(),
             };
-            let p = plan_recorded(&dev, &weights, &scene, [&w, &u], register, sampler, &params)?;
+            let p = plan_recorded(
+                &dev,
+                &weights,
+                &scene,
+                [&w, &u],
+                Additions {
+                    register,
+                    photometric,
+                },
+                sampler,
+                &params,
+            )?;
             Ok(PlanFile::of(&p).to_json())
         })
         .map_err(err)?;

@@ -46,6 +46,11 @@ pub struct PerceptionArgs {
     /// poses that are not exact; README, "Hard conditions").
     #[arg(long)]
     pub register: bool,
+    /// Correct the unshuffle stage's colours by the gain where both stages agree, and raise
+    /// the colour threshold to the noise there (cameras whose exposure or white balance change
+    /// between the walks; README, "Photometric changes").
+    #[arg(long)]
+    pub photometric: bool,
 }
 
 impl PerceptionArgs {
@@ -62,6 +67,7 @@ impl PerceptionArgs {
             min_points: s.min_points,
             depth_noise: 0.0,
             register: s.register,
+            photometric: s.photometric,
         }
     }
 
@@ -79,6 +85,7 @@ impl PerceptionArgs {
             em: EmParams::default(),
             split_chroma: self.split_chroma,
             register: self.register,
+            photometric: self.photometric,
         }
     }
 }

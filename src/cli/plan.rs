@@ -7,7 +7,7 @@ use unshuffle::io::Output;
 use unshuffle::model::Weights;
 use unshuffle::perception::pipeline::Scene;
 use unshuffle::plan::recorded::{
-    check_frames, plan_recorded, read_intrinsics, read_openables, PlanFile,
+    check_frames, plan_recorded, read_intrinsics, read_openables, Additions, PlanFile,
 };
 use unshuffle::plan::{Confidence, PlanParams};
 use unshuffle::scene::frames::StageFrames;
@@ -37,6 +37,11 @@ pub struct PlanArgs {
     /// are not exact).
     #[arg(long)]
     register: bool,
+    /// Correct the unshuffle stage's colours by the gain where both stages agree, and widen
+    /// the colour threshold to their noise (a camera whose exposure or white balance changed
+    /// between the walks).
+    #[arg(long)]
+    photometric: bool,
     #[arg(long, default_value_t = SamplerConfig::default().sample_steps)]
     sample_steps: usize,
     #[arg(long, default_value_t = SamplerConfig::default().chains)]
@@ -112,7 +117,10 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
         &weights,
         &scene,
         [&frames[0], &frames[1]],
-        a.register,
+        Additions {
+            register: a.register,
+            photometric: a.photometric,
+        },
         sampler,
         &params,
     )?;

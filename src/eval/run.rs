@@ -288,7 +288,9 @@ fn perceive_all(
                     cfg.condition.observe(dir, &mut e)?;
                     let [w, u] = [Stage::Walkthrough, Stage::Unshuffle]
                         .map(|s| stage_frames(dir, &e, s, cfg.depth_noise));
-                    let (w, u) = (w?, u?);
+                    let (mut w, mut u) = (w?, u?);
+                    cfg.condition.photometric(&e, Stage::Walkthrough, &mut w);
+                    cfg.condition.photometric(&e, Stage::Unshuffle, &mut u);
                     let o = observe(dev, &scene(&e), [&w, &u], &cfg.perception)?;
                     if with_oracle {
                         let counts = [w, u].map(|f| f.pixel_counts(e.objects.len()));

@@ -176,13 +176,7 @@ pub fn fuse_posed(
     let (to_world, to_cam) = pose_rows(poses);
     let depth = dev.upload(&frames.depth, &[f, h * w])?;
     let rgb = dev.upload(&pack_rgb(&frames.rgb), &[f * h * w])?;
-    let cameras = poses
-        .iter()
-        .map(|m| Camera {
-            centre: [m[0][3], m[1][3], m[2][3]],
-            forward: [m[0][2], m[1][2], m[2][2]],
-        })
-        .collect();
+    let cameras = cameras(poses);
     let world_to_cam = dev.upload(bytemuck::cast_slice::<_, f32>(&to_cam), &[f * 3, 4])?;
     let (points, bounds) = match dev {
         Device::Cpu(_) => {
@@ -340,7 +334,18 @@ impl Cloud {
 const SAME_VIEW_DISTANCE: f32 = 0.3;
 const SAME_VIEW_COS: f32 = 0.966;
 /// `nearest` of a frame without a frame of the other stage close enough.
-const NO_FRAME: u32 = u32::MAX;
+pub(crate) const NO_FRAME: u32 = u32::MAX;
+
+/// The cameras (centre, forward axis) of camera-to-world poses.
+pub(crate) fn cameras(poses: &[[[f32; 4]; 4]]) -> Vec<Camera> {
+    poses
+        .iter()
+        .map(|m| Camera {
+            centre: [m[0][3], m[1][3], m[2][3]],
+            forward: [m[0][2], m[1][2], m[2][2]],
+        })
+        .collect()
+}
 
 /// For each camera of `a`, the camera of `b` nearest in position that looks the same way
 /// (within `SAME_VIEW_DISTANCE` and about 15 degrees), or `NO_FRAME`.

@@ -9,6 +9,7 @@ pub mod difference;
 pub mod fuse;
 pub mod gmm;
 pub mod openness;
+pub mod photometric;
 pub mod pipeline;
 pub mod real;
 pub mod register;

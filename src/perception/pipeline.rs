@@ -6,6 +6,7 @@ use super::difference::{difference, DiffParams, SEEN_THROUGH};
 use super::fuse::{fuse_posed, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, SidePoints};
+use super::photometric::{self, estimate};
 use super::register::register;
 use crate::backend::Device;
 use crate::error::{Error, Result};
@@ -33,6 +34,12 @@ pub struct Settings {
     /// (`perception::register`): for recorded poses that are not exact.
     #[serde(default)]
     pub register: bool,
+    /// Correct the unshuffle stage's colours by the gain the places both stages agree on
+    /// show, and raise the colour threshold to the noise they show (`perception::photometric`):
+    /// for cameras whose exposure, white balance or noise differ between the walks. Absent
+    /// from records before it: off.
+    #[serde(default)]
+    pub photometric: bool,
 }
 
 /// What a token set and a model's weights record of the perception their tokens came from.
@@ -54,6 +61,7 @@ impl Record {
                 em: EmParams::default(),
                 split_chroma: 0.0,
                 register: false,
+                photometric: false,
             },
             depth_noise: 0.0,
         }
@@ -164,6 +172,7 @@ impl Default for Settings {
             em: EmParams::default(),
             split_chroma: 0.04,
             register: false,
+            photometric: false,
         }
     }
 }
@@ -228,11 +237,23 @@ pub fn observe(
     } else {
         frames.map(|f| f.poses.clone())
     };
+    let (mut diff, mut split_chroma) = (s.diff, s.split_chroma);
+    let corrected;
+    let frames = if s.photometric {
+        let p = estimate(frames, [&poses[0], &poses[1]], scene.intrinsics, &s.diff);
+        // Colour noise widens what counts as the same colour, and as the same hue.
+        split_chroma *= p.colour / s.diff.colour.max(1e-6);
+        diff.colour = p.colour;
+        corrected = photometric::corrected(frames[1], p.gain);
+        [frames[0], &corrected]
+    } else {
+        frames
+    };
     let fused = [
         fuse_posed(dev, frames[0], &poses[0], scene.intrinsics)?,
         fuse_posed(dev, frames[1], &poses[1], scene.intrinsics)?,
     ];
-    let change = difference(dev, [&fused[0], &fused[1]], &s.diff)?;
+    let change = difference(dev, [&fused[0], &fused[1]], &diff)?;
     let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {
         std::array::from_fn(|a| 0.5 * (b[0][a] as f64 + b[1][a] as f64))
     });
@@ -250,7 +271,7 @@ pub fn observe(
     let components = [0, 1].map(|side| {
         let rgb = &rgb[side];
         let cluster = |xyz: &[[f32; 3]], rgb: &[[u8; 3]]| {
-            let colour = (s.split_chroma > 0.0).then_some((rgb, s.split_chroma));
+            let colour = (split_chroma > 0.0).then_some((rgb, split_chroma));
             components_by_colour(&change.grid, xyz, colour, s.min_points)
         };
         let c = cluster(&change.xyz[side], rgb);

@@ -145,8 +145,17 @@ pub fn check_frames(frames: [&StageFrames; 2], k: &Intrinsics, names: [&Path; 2]
     Ok(())
 }
 
-/// Plans one recorded scene: perception with the settings `weights` were trained on (pose
-/// registration added when `register`), the bridge sampler with `sampler` (the scene is
+/// What a recording's perception adds to the settings its weights were trained on.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Additions {
+    /// Pose registration (`perception::register`).
+    pub register: bool,
+    /// The photometric correction (`perception::photometric`).
+    pub photometric: bool,
+}
+
+/// Plans one recorded scene: perception with the settings `weights` were trained on (with
+/// `add`'s registration and photometric correction), the bridge sampler with `sampler` (the scene is
 /// episode 0 of its set: its noise is that of the first episode of an `eval`), and the plan
 /// rule of `params`. The frames are the caller's to check first ([`check_frames`], which
 /// names their files).
@@ -155,13 +164,14 @@ pub fn plan_recorded(
     weights: &Weights,
     scene: &Scene,
     frames: [&StageFrames; 2],
-    register: bool,
+    add: Additions,
     sampler: SamplerConfig,
     params: &PlanParams,
 ) -> Result<Plan> {
     let what = Path::new("the weights");
     let mut record = Record::from_json(weights.config.perception.as_ref(), what)?;
-    record.settings.register |= register;
+    record.settings.register |= add.register;
+    record.settings.photometric |= add.photometric;
     record.settings.validate()?;
     params.validate()?;
     sampler.validate()?;
