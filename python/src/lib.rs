@@ -155,7 +155,9 @@ fn shard_of(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<Shard>> {
 /// numpy arrays (`depth` [F,H,W] metres, `rgb` [F,H,W,3] uint8, `poses` [F,4,4] camera to
 /// world in AI2-THOR's frame), `intrinsics` a dict (width, height, fx, fy, cx, cy) or a JSON
 /// file, `weights` a safetensors file, `openables` (optional) the scene's openable parts as
-/// episode.json's `room.openables` (a list or a JSON file). Returns plan.json's dict.
+/// episode.json's `room.openables` (a list or a JSON file); `register` refines the camera
+/// poses, `photometric` corrects the unshuffle walk's exposure and white balance (as the
+/// command line's flags). Returns plan.json's dict.
 #[pyfunction]
 #[pyo3(signature = (walkthrough, unshuffle, intrinsics, weights, *, openables=None,
     register=false, photometric=false, sample_steps=200, chains=16, seed=0, move_threshold=None,
