@@ -215,12 +215,7 @@ mod tests {
             .map(|&k| {
                 let (s, g) = (&e.objects[k].start, &e.objects[k].goal);
                 let yaw = g.yaw - s.yaw;
-                let turned = OrientedBox {
-                    center: [0.0; 3],
-                    yaw,
-                    size: [0.0; 3],
-                }
-                .rotate(s.center);
+                let turned = crate::scene::geometry::turn(yaw, s.center);
                 Prediction {
                     from: s.center,
                     to: g.center,
@@ -267,8 +262,7 @@ mod tests {
         let p = PlanParams::default();
         let Execution { end, moves, .. } = execute(&e, &plan(&preds, &p), &[], &p);
         assert!(moves.iter().all(|m| m.object.is_some()), "{moves:?}");
-        let goal: Vec<Pose> = e.objects.iter().map(|o| o.goal.clone()).collect();
-        let start: Vec<Pose> = e.objects.iter().map(|o| o.start.clone()).collect();
+        let (goal, start) = (goal_of(&e), start_of(&e));
         // Round covariances keep the shuffled yaw, so a turned object is not fully fixed;
         // every moved object is at its goal position on its goal surface.
         for &k in &e.moved {
@@ -302,8 +296,7 @@ mod tests {
             .find(|e| !e.opened.is_empty() && !e.moved.is_empty())
             .expect("an episode with a move and an openness change");
         let k = e.opened[0];
-        let goal: Vec<Pose> = e.objects.iter().map(|o| o.goal.clone()).collect();
-        let start: Vec<Pose> = e.objects.iter().map(|o| o.start.clone()).collect();
+        let (goal, start) = (goal_of(&e), start_of(&e));
         let p = PlanParams::default();
         let restore = OpennessAction {
             at: e.objects[k].goal.center,

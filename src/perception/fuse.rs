@@ -117,7 +117,7 @@ pub fn check_depth(depth: &[f32]) -> std::result::Result<(), String> {
 }
 
 /// The camera point of pixel (u, v) at z-depth d, in f32 as the kernel computes it.
-fn camera_point(u: usize, v: usize, d: f32, k: &[f32; 4]) -> [f32; 4] {
+pub(crate) fn camera_point(u: usize, v: usize, d: f32, k: &[f32; 4]) -> [f32; 4] {
     let x = (u as f32 + 0.5 - k[2]) / k[0] * d;
     let y = -((v as f32 + 0.5 - k[3]) / k[1]) * d;
     [x, y, d, 1.0]

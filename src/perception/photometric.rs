@@ -15,7 +15,7 @@
 //! room's, not theirs. With too few agreeing places the settings' threshold and gain 1 stand.
 
 use super::difference::DiffParams;
-use super::fuse::{cameras, nearest_views, valid_depth, NO_FRAME};
+use super::fuse::{camera_point, cameras, nearest_views, valid_depth, NO_FRAME};
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::StageFrames;
 use rayon::prelude::*;
@@ -72,11 +72,7 @@ fn agreeing(
                     if !valid_depth(z) {
                         continue;
                     }
-                    let c = [
-                        (u as f32 + 0.5 - cx) / fx * z,
-                        -((v as f32 + 0.5 - cy) / fy) * z,
-                        z,
-                    ];
+                    let c = camera_point(u, v, z, &[fx, fy, cx, cy]);
                     let x: [f32; 3] = std::array::from_fn(|r| {
                         (0..3).map(|k| from[r][k] * c[k]).sum::<f32>() + from[r][3]
                     });
