@@ -11,6 +11,7 @@ mod bridge;
 mod cli;
 mod common;
 mod elementwise;
+mod fusion;
 mod fuzz;
 mod gmm;
 mod grad;

@@ -29,6 +29,8 @@ pub static FUSE: Shader = shader!("fuse");
 pub static VOXEL: Shader = shader!("voxel");
 pub static PROJECT: Shader = shader!("project");
 pub static GMM: Shader = shader!("gmm");
+pub static TSDF: Shader = shader!("tsdf", "volume");
+pub static RAYCAST: Shader = shader!("raycast", "volume");
 
 /// Every program the engine compiles.
 pub static ALL: &[&Shader] = &[
@@ -46,7 +48,9 @@ pub static ALL: &[&Shader] = &[
     &VOXEL,
     &PROJECT,
     &GMM,
+    &TSDF,
+    &RAYCAST,
 ];
 
 /// Files in `shaders/` that are only prepended to others (not programs of their own).
-pub static HELPERS: &[&str] = &["gelu", "philox"];
+pub static HELPERS: &[&str] = &["gelu", "philox", "volume"];

@@ -6,10 +6,12 @@ use super::{median, table};
 use crate::backend::Device;
 use crate::episodes::scene;
 use crate::error::Result;
-use crate::perception::difference::{difference, DiffParams};
+use crate::perception::difference::{difference, DiffParams, Rule};
 use crate::perception::fuse::fuse_dense;
 use crate::perception::gmm::{fit, EmBatch, EmParams};
 use crate::perception::pipeline::{fit_mixtures, observe, Settings};
+use crate::perception::raycast::render;
+use crate::perception::tsdf::{integrate, FusionParams, BLOCK_VOXELS};
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::Stage;
 use crate::sim::episode::{Episode, Split};
@@ -27,6 +29,15 @@ pub struct Report {
     /// components, openness recognition, EM: `observe` and `fit_mixtures` at the default
     /// settings), episodes per second (median).
     pub episodes_per_s: f64,
+    /// Rule v3 (`perception::tsdf`) on the same episodes' frames with 2 cm depth noise: voxel
+    /// updates (a voxel projected into one of its block's frames) per second of integration,
+    /// pixels read back per second, the volume's bytes for a stage (median), and perception's
+    /// own stages at that noise with v3 and with v2.
+    pub tsdf_updates_per_s: f64,
+    pub raycast_pixels_per_s: f64,
+    pub volume_bytes: f64,
+    pub v3_episodes_per_s: f64,
+    pub v2_noisy_episodes_per_s: f64,
     pub em: Vec<EmRow>,
 }
 
@@ -73,6 +84,8 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
     let intr = Intrinsics::with_fov(224, 224, 90.0);
     let (mut fuse_s, mut diff_s, mut episode_s, mut points) =
         (Vec::new(), Vec::new(), Vec::new(), 0);
+    let (mut updates, mut raycast, mut bytes, mut v3_s, mut v2_s) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..episodes.max(1) {
         let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
         let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
@@ -91,6 +104,37 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         let o = observe(dev, &scene(&e), [&frames[0], &frames[1]], &s)?;
         fit_mixtures(dev, &[o], &s.em)?;
         episode_s.push(t.elapsed().as_secs_f64());
+
+        const NOISE: f32 = 0.02;
+        let noisy =
+            [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, NOISE as f64));
+        let f = FusionParams::default();
+        dev.synchronize();
+        let t = Instant::now();
+        let v = integrate(
+            dev,
+            &noisy[0],
+            &noisy[0].poses,
+            &intr,
+            f.voxel,
+            f.truncation_at(NOISE),
+        )?;
+        dev.synchronize();
+        updates
+            .push(v.layout.frames.len() as f64 * BLOCK_VOXELS as f64 / t.elapsed().as_secs_f64());
+        bytes.push(v.bytes() as f64);
+        let t = Instant::now();
+        render(dev, &v, &noisy[0], &noisy[0].poses, &intr, false)?;
+        raycast.push(noisy[0].depth.len() as f64 / t.elapsed().as_secs_f64());
+        for (rule, times) in [(Rule::V3, &mut v3_s), (Rule::V2, &mut v2_s)] {
+            let mut s = Settings::default();
+            s.diff.rule = rule;
+            s.diff.depth_noise = NOISE;
+            let t = Instant::now();
+            let o = observe(dev, &scene(&e), [&noisy[0], &noisy[1]], &s)?;
+            fit_mixtures(dev, &[o], &s.em)?;
+            times.push(t.elapsed().as_secs_f64());
+        }
     }
     let mut em = Vec::new();
     for &scenes in em_batches {
@@ -121,6 +165,11 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         fuse_points_per_s: points as f64 / median(&mut fuse_s),
         difference_points_per_s: points as f64 / median(&mut diff_s),
         episodes_per_s: 1.0 / median(&mut episode_s),
+        tsdf_updates_per_s: median(&mut updates),
+        raycast_pixels_per_s: median(&mut raycast),
+        volume_bytes: median(&mut bytes),
+        v3_episodes_per_s: 1.0 / median(&mut v3_s),
+        v2_noisy_episodes_per_s: 1.0 / median(&mut v2_s),
         em,
     })
 }
@@ -135,6 +184,14 @@ impl Report {
             self.difference_points_per_s / 1e6,
             self.episodes_per_s
         );
+        out.push_str(&format!(
+            "rule v3 at 2 cm depth noise: integration {:.1} M voxel updates/s, read-back {:.2} M pixels/s, a stage's volume {:.1} MB; perception's own stages {:.2} episodes/s (v2 on the same frames {:.2})\n",
+            self.tsdf_updates_per_s / 1e6,
+            self.raycast_pixels_per_s / 1e6,
+            self.volume_bytes / 1e6,
+            self.v3_episodes_per_s,
+            self.v2_noisy_episodes_per_s
+        ));
         let rows: Vec<Vec<String>> = self
             .em
             .iter()

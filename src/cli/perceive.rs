@@ -9,6 +9,7 @@ use unshuffle::io::{npy, DirKind, Output, Shard};
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
 use unshuffle::perception::pipeline::{Record, Settings};
+use unshuffle::perception::tsdf::FusionParams;
 use unshuffle::{Device, Error};
 
 /// Perception settings (SPEC section 4 defaults).
@@ -21,8 +22,9 @@ pub struct PerceptionArgs {
     /// range, and the half-width of "the same place").
     #[arg(long, default_value_t = DiffParams::default().margin)]
     margin: f32,
-    /// Differencing rule: v1 (voxel neighbourhood and free space) or v2 (projection into the
-    /// other stage's frames: free space, or the same place in another colour).
+    /// Differencing rule: v1 (voxel neighbourhood and free space), v2 (projection into the
+    /// other stage's frames: free space, or the same place in another colour) or v3 (v2 on
+    /// each stage's fused volume).
     #[arg(long, value_enum, default_value_t = DiffParams::default().rule)]
     rule: Rule,
     /// v2: the margin grows by this much per metre of range.
@@ -51,6 +53,16 @@ pub struct PerceptionArgs {
     /// between the walks; README, "Photometric changes").
     #[arg(long)]
     pub photometric: bool,
+    /// v3: the voxel edge of each stage's fused volume, metres.
+    #[arg(long, default_value_t = FusionParams::default().voxel)]
+    fusion_voxel: f32,
+    /// v3: the volume's truncation distance without depth noise, metres (three standard
+    /// deviations of the stated noise join it).
+    #[arg(long, default_value_t = FusionParams::default().truncation)]
+    truncation: f32,
+    /// v3: take every pixel's colour from the volume too (averaged over the frames).
+    #[arg(long)]
+    fused_colour: bool,
 }
 
 impl PerceptionArgs {
@@ -68,6 +80,9 @@ impl PerceptionArgs {
             depth_noise: 0.0,
             register: s.register,
             photometric: s.photometric,
+            fusion_voxel: s.fusion.voxel,
+            truncation: s.fusion.truncation,
+            fused_colour: s.fusion.colour,
         }
     }
 
@@ -86,6 +101,11 @@ impl PerceptionArgs {
             split_chroma: self.split_chroma,
             register: self.register,
             photometric: self.photometric,
+            fusion: FusionParams {
+                voxel: self.fusion_voxel,
+                truncation: self.truncation,
+                colour: self.fused_colour,
+            },
         }
     }
 }

@@ -73,6 +73,9 @@ pub enum Rule {
     V1,
     /// Version 2: projected into the other stage's frames, seen through or recoloured.
     V2,
+    /// Version 3: version 2's rule on what each stage's fused volume says
+    /// (`perception::tsdf`): every frame's depth re-read from its stage's volume.
+    V3,
 }
 
 /// Differencing parameters; the defaults are the best measured (see `Default`). Fields after
@@ -265,7 +268,7 @@ fn params(grid: &Grid, p: &DiffParams, other: &Fused) -> Params {
 pub fn difference(dev: &Device, stages: [&Fused; 2], p: &DiffParams) -> Result<Change> {
     let bounds: Vec<Bounds> = stages.iter().filter_map(|s| s.bounds).collect();
     let grid = Grid::covering(&bounds, p.voxel)?;
-    if p.rule == Rule::V2 {
+    if p.rule != Rule::V1 {
         return project(dev, grid, stages, p);
     }
     let mut index: [Vec<u32>; 2] = Default::default();

@@ -129,7 +129,7 @@ pub(crate) fn dot4(a: &[f32; 4], b: &[f32; 4]) -> f32 {
 }
 
 /// Rows 0..2 of each camera-to-world pose, and of its inverse (R^T, -R^T t).
-fn pose_rows(poses: &[[[f32; 4]; 4]]) -> (Vec<[f32; 4]>, Vec<[f32; 4]>) {
+pub(crate) fn pose_rows(poses: &[[[f32; 4]; 4]]) -> (Vec<[f32; 4]>, Vec<[f32; 4]>) {
     let mut to_world = Vec::with_capacity(poses.len() * 3);
     let mut to_cam = Vec::with_capacity(poses.len() * 3);
     for m in poses {

@@ -11,5 +11,7 @@ pub mod gmm;
 pub mod openness;
 pub mod photometric;
 pub mod pipeline;
+pub mod raycast;
 pub mod real;
 pub mod register;
+pub mod tsdf;

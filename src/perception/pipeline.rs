@@ -2,12 +2,14 @@
 //! and the tokens of SPEC section 5 out, batched over episodes.
 
 use super::cluster::components_by_colour;
-use super::difference::{difference, DiffParams, SEEN_THROUGH};
+use super::difference::{difference, DiffParams, Rule, SEEN_THROUGH};
 use super::fuse::{fuse_posed, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, SidePoints};
 use super::photometric::{self, estimate};
+use super::raycast::refuse;
 use super::register::register;
+use super::tsdf::FusionParams;
 use crate::backend::Device;
 use crate::error::{Error, Result};
 use crate::scene::camera::Intrinsics;
@@ -40,6 +42,9 @@ pub struct Settings {
     /// from records before it: off.
     #[serde(default)]
     pub photometric: bool,
+    /// Rule v3's volumes (unused by v1 and v2, whose records predate it).
+    #[serde(default)]
+    pub fusion: FusionParams,
 }
 
 /// What a token set and a model's weights record of the perception their tokens came from.
@@ -62,6 +67,7 @@ impl Record {
                 split_chroma: 0.0,
                 register: false,
                 photometric: false,
+                fusion: FusionParams::default(),
             },
             depth_noise: 0.0,
         }
@@ -102,6 +108,8 @@ impl Settings {
         within("depth noise", d.depth_noise, 0.0, 1.0)?;
         within("colour", d.colour, 0.0, 2.0)?;
         within("split chroma", self.split_chroma, 0.0, 2.0)?;
+        within("fusion voxel", self.fusion.voxel, 0.002, 0.5)?;
+        within("truncation", self.fusion.truncation, self.fusion.voxel, 1.0)?;
         if self.min_points == 0 {
             return Err(Error::InvalidConfig("min points 0: at least 1".into()));
         }
@@ -116,6 +124,9 @@ impl Settings {
             let mut s = *s;
             s.diff.depth_noise = 0.0;
             s.register = false;
+            if s.diff.rule != Rule::V3 {
+                s.fusion = FusionParams::default();
+            }
             s
         };
         strip(self) == strip(other)
@@ -155,7 +166,11 @@ impl Settings {
         a.iter()
             .zip(&b)
             .filter(|((name, x), (_, y))| {
-                x != y && name != "diff.depth_noise" && name != "register"
+                let fusion_unused = self.diff.rule != Rule::V3 && other.diff.rule != Rule::V3;
+                x != y
+                    && name != "diff.depth_noise"
+                    && name != "register"
+                    && !(fusion_unused && name.starts_with("fusion."))
             })
             .map(|((name, x), (_, y))| format!("{name}: {x} vs {y}"))
             .collect()
@@ -173,6 +188,7 @@ impl Default for Settings {
             split_chroma: 0.04,
             register: false,
             photometric: false,
+            fusion: FusionParams::default(),
         }
     }
 }
@@ -249,6 +265,27 @@ pub fn observe(
     } else {
         frames
     };
+    // Rule v3 differences what each stage's volume says (its noise averaged over the frames),
+    // with margins for the noise left.
+    let surfaces;
+    let frames = if s.diff.rule == Rule::V3 {
+        let fuse = |i: usize| {
+            refuse(
+                dev,
+                frames[i],
+                &poses[i],
+                scene.intrinsics,
+                &s.fusion,
+                s.diff.depth_noise,
+            )
+        };
+        let (a, b) = (fuse(0)?, fuse(1)?);
+        diff.depth_noise = a.1.noise.max(b.1.noise);
+        surfaces = [a.0, b.0];
+        [&surfaces[0], &surfaces[1]]
+    } else {
+        frames
+    };
     let fused = [
         fuse_posed(dev, frames[0], &poses[0], scene.intrinsics)?,
         fuse_posed(dev, frames[1], &poses[1], scene.intrinsics)?,
@@ -275,7 +312,7 @@ pub fn observe(
             components_by_colour(&change.grid, xyz, colour, s.min_points)
         };
         let c = cluster(&change.xyz[side], rgb);
-        let keep = not_revealed(&change, side, &c, s.diff.depth_noise);
+        let keep = not_revealed(&change, side, &c, diff.depth_noise);
         if keep.iter().all(|&k| k) {
             return c;
         }
@@ -301,7 +338,7 @@ pub fn observe(
         label: &components[side].label,
         components: components[side].count(),
     });
-    let tolerance = OPENABLE_TOLERANCE + 3.0 * s.diff.depth_noise as f64;
+    let tolerance = OPENABLE_TOLERANCE + 3.0 * diff.depth_noise as f64;
     let recognised = recognise(&scene.openables, [&points[0], &points[1]], tolerance);
     let sides = [0, 1].map(|side| {
         let (f, c) = (frames[side], &components[side]);
