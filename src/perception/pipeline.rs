@@ -3,7 +3,7 @@
 
 use super::cluster::components_by_colour;
 use super::difference::{difference, DiffParams, Rule, SEEN_THROUGH};
-use super::fuse::{fuse_posed, Bounds};
+use super::fuse::{camera_point, dot4, fuse_posed, valid_depth, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, SidePoints};
 use super::photometric::{self, estimate};
@@ -265,10 +265,9 @@ pub fn observe(
     } else {
         frames
     };
-    // Rule v3 differences what each stage's volume says (its noise averaged over the frames),
-    // with margins for the noise left.
-    let surfaces;
-    let frames = if s.diff.rule == Rule::V3 {
+    // Rule v3: version 2's changes, their points placed on each stage's fused surface (the
+    // noise of the frames averaged over all of them), for the mixtures and the placement.
+    let surfaces = if s.diff.rule == Rule::V3 {
         let fuse = |i: usize| {
             refuse(
                 dev,
@@ -278,13 +277,11 @@ pub fn observe(
                 &s.fusion,
                 s.diff.depth_noise,
             )
+            .map(|(f, _)| f)
         };
-        let (a, b) = (fuse(0)?, fuse(1)?);
-        diff.depth_noise = a.1.noise.max(b.1.noise);
-        surfaces = [a.0, b.0];
-        [&surfaces[0], &surfaces[1]]
+        Some([fuse(0)?, fuse(1)?])
     } else {
-        frames
+        None
     };
     let fused = [
         fuse_posed(dev, frames[0], &poses[0], scene.intrinsics)?,
@@ -312,7 +309,7 @@ pub fn observe(
             components_by_colour(&change.grid, xyz, colour, s.min_points)
         };
         let c = cluster(&change.xyz[side], rgb);
-        let keep = not_revealed(&change, side, &c, diff.depth_noise);
+        let keep = not_revealed(&change, side, &c, s.diff.depth_noise);
         if keep.iter().all(|&k| k) {
             return c;
         }
@@ -338,7 +335,7 @@ pub fn observe(
         label: &components[side].label,
         components: components[side].count(),
     });
-    let tolerance = OPENABLE_TOLERANCE + 3.0 * diff.depth_noise as f64;
+    let tolerance = OPENABLE_TOLERANCE + 3.0 * s.diff.depth_noise as f64;
     let recognised = recognise(&scene.openables, [&points[0], &points[1]], tolerance);
     let sides = [0, 1].map(|side| {
         let (f, c) = (frames[side], &components[side]);
@@ -359,7 +356,11 @@ pub fn observe(
         };
         for (i, label) in c.label.iter().enumerate() {
             if let Some(l) = label.and_then(|l| renumber[l as usize]) {
-                out.xyz.push(change.xyz[side][i]);
+                let pixel = change.index[side][i] as usize;
+                let on_surface = surfaces
+                    .as_ref()
+                    .and_then(|sf| pixel_point(&sf[side], &poses[side], scene.intrinsics, pixel));
+                out.xyz.push(on_surface.unwrap_or(change.xyz[side][i]));
                 out.rgb.push(rgb[side][i]);
                 out.ids.push(f.ids[change.index[side][i] as usize]);
                 out.label.push(l);
@@ -373,6 +374,31 @@ pub fn observe(
         sides,
         openness: recognised.actions,
     })
+}
+
+/// The world point of pixel `pixel` (frame-major) of `frames` at `poses`, as fusion computes it;
+/// `None` for a depth that is not valid.
+fn pixel_point(
+    frames: &StageFrames,
+    poses: &[[[f32; 4]; 4]],
+    intr: &Intrinsics,
+    pixel: usize,
+) -> Option<[f32; 3]> {
+    let d = frames.depth[pixel];
+    if !valid_depth(d) {
+        return None;
+    }
+    let hw = frames.height * frames.width;
+    let (f, i) = (pixel / hw, pixel % hw);
+    let k = [
+        intr.fx as f32,
+        intr.fy as f32,
+        intr.cx as f32,
+        intr.cy as f32,
+    ];
+    let c = camera_point(i % frames.width, i / frames.width, d, &k);
+    let m = &poses[f];
+    Some([dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c)])
 }
 
 /// Which changed points of `side` to keep: all but the colour changes that lie behind what

@@ -275,7 +275,7 @@ pub struct Refused {
     /// fused surface (the others keep their own depth).
     pub pixels: usize,
     pub crossed: usize,
-    /// The standard deviation of the depth noise left (metres), for the margins.
+    /// The standard deviation of the depth noise left (metres), as `blend` models it.
     pub noise: f32,
 }
 
@@ -290,7 +290,8 @@ pub const EFFECTIVE_VIEWS: f32 = 6.0;
 /// How much of the fused depth a pixel takes, and the noise left, for frames of depth noise
 /// `sigma` and a volume of voxel `voxel`: the inverse-variance mean of the measured depth
 /// (variance sigma^2) and the fused one (discretisation plus sigma^2 / EFFECTIVE_VIEWS).
-/// Exact depth (sigma 0) is kept as it is.
+/// Exact depth (sigma 0) is kept as it is. (The error left is heavier-tailed than a
+/// Gaussian's: its 99th percentile is 4 of these deviations, at edges and thin parts.)
 pub fn blend(sigma: f32, voxel: f32) -> (f32, f32) {
     if sigma <= 0.0 {
         return (0.0, 0.0);
