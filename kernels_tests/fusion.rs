@@ -4,6 +4,8 @@
 
 use crate::common::*;
 use rand::Rng;
+use unshuffle::perception::difference::Rule;
+use unshuffle::perception::pipeline::{observe, Settings};
 use unshuffle::perception::raycast::{refuse, render, FUSED_ERROR_PER_VOXEL};
 use unshuffle::perception::tsdf::{integrate, FusionParams, Volume, BLOCK_VOXELS};
 use unshuffle::scene::camera::Intrinsics;
@@ -300,5 +302,42 @@ fn fusion_averages_depth_noise_away() {
             );
             assert!(blended < rms && (stats.noise as f64) < 0.5 * sigma as f64);
         }
+    }
+}
+
+/// Rule v3 finds what version 2 finds (the same changed points, components and object ids)
+/// and only moves those points onto the fused surfaces; on exact depth it is version 2.
+#[test]
+fn rule_v3_keeps_version_2s_changes_and_moves_their_points_only() {
+    let mut e = Episode::generate(Split::Val, 3, 1, false, Intrinsics::with_fov(64, 48, 90.0));
+    e.observation.frames_per_stage = 32;
+    let sc = unshuffle::episodes::scene(&e);
+    for sigma in [0.0f32, 0.02] {
+        let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, sigma as f64));
+        let mut s2 = Settings::default();
+        s2.diff.rule = Rule::V2;
+        s2.diff.depth_noise = sigma;
+        let mut s3 = s2;
+        s3.diff.rule = Rule::V3;
+        let v2 = observe(&cpu(), &sc, [&frames[0], &frames[1]], &s2).unwrap();
+        let v3 = observe(&cpu(), &sc, [&frames[0], &frames[1]], &s3).unwrap();
+        if sigma == 0.0 {
+            assert_eq!(v2, v3, "on exact depth v3 is v2");
+            continue;
+        }
+        let mut moved = 0;
+        for (a, b) in v2.sides.iter().zip(&v3.sides) {
+            assert_eq!((&a.label, &a.ids, a.components), (&b.label, &b.ids, b.components));
+            assert!(a.xyz.len() > 20, "{} changed points", a.xyz.len());
+            moved += a.xyz.iter().zip(&b.xyz).filter(|(p, q)| p != q).count();
+            // Points move along their rays by at most the truncation distance.
+            let t = s3.fusion.truncation_at(sigma);
+            for (p, q) in a.xyz.iter().zip(&b.xyz) {
+                let d = (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f32>().sqrt();
+                assert!(d <= 1.8 * t, "a point moved {d} m");
+            }
+        }
+        assert!(moved > 0, "no point was placed on a fused surface");
+        assert_eq!(v2.openness, v3.openness);
     }
 }
