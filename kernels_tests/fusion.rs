@@ -313,7 +313,8 @@ fn rule_v3_keeps_version_2s_changes_and_moves_their_points_only() {
     e.observation.frames_per_stage = 32;
     let sc = unshuffle::episodes::scene(&e);
     for sigma in [0.0f32, 0.02] {
-        let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, sigma as f64));
+        let frames =
+            [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, sigma as f64));
         let mut s2 = Settings::default();
         s2.diff.rule = Rule::V2;
         s2.diff.depth_noise = sigma;
@@ -327,7 +328,10 @@ fn rule_v3_keeps_version_2s_changes_and_moves_their_points_only() {
         }
         let mut moved = 0;
         for (a, b) in v2.sides.iter().zip(&v3.sides) {
-            assert_eq!((&a.label, &a.ids, a.components), (&b.label, &b.ids, b.components));
+            assert_eq!(
+                (&a.label, &a.ids, a.components),
+                (&b.label, &b.ids, b.components)
+            );
             assert!(a.xyz.len() > 20, "{} changed points", a.xyz.len());
             moved += a.xyz.iter().zip(&b.xyz).filter(|(p, q)| p != q).count();
             // Points move along their rays by at most the truncation distance.
@@ -339,5 +343,10 @@ fn rule_v3_keeps_version_2s_changes_and_moves_their_points_only() {
         }
         assert!(moved > 0, "no point was placed on a fused surface");
         assert_eq!(v2.openness, v3.openness);
+        // With fused colour the same points take the volume's colours (averaged over views).
+        let mut s3c = s3;
+        s3c.fusion.colour = true;
+        let v3c = observe(&cpu(), &sc, [&frames[0], &frames[1]], &s3c).unwrap();
+        assert!(v3c.sides.iter().zip(&v3.sides).any(|(a, b)| a.rgb != b.rgb));
     }
 }

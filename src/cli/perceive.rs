@@ -23,8 +23,8 @@ pub struct PerceptionArgs {
     #[arg(long, default_value_t = DiffParams::default().margin)]
     margin: f32,
     /// Differencing rule: v1 (voxel neighbourhood and free space), v2 (projection into the
-    /// other stage's frames: free space, or the same place in another colour) or v3 (v2 on
-    /// each stage's fused volume).
+    /// other stage's frames: free space, or the same place in another colour) or v3 (v2's
+    /// changes, their points placed on each stage's fused surface).
     #[arg(long, value_enum, default_value_t = DiffParams::default().rule)]
     rule: Rule,
     /// v2: the margin grows by this much per metre of range.

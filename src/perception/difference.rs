@@ -73,8 +73,8 @@ pub enum Rule {
     V1,
     /// Version 2: projected into the other stage's frames, seen through or recoloured.
     V2,
-    /// Version 3: version 2's rule on what each stage's fused volume says
-    /// (`perception::tsdf`): every frame's depth re-read from its stage's volume.
+    /// Version 3: version 2's rule and changes, each changed point placed on its stage's fused
+    /// surface (`perception::tsdf`, `perception::raycast::refuse`) for the mixtures.
     V3,
 }
 

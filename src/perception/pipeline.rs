@@ -291,9 +291,12 @@ pub fn observe(
     let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {
         std::array::from_fn(|a| 0.5 * (b[0][a] as f64 + b[1][a] as f64))
     });
-    // Per changed point: its pixel's colour.
+    // Per changed point: its pixel's colour (with `--fused-colour`, the fused surface's there).
     let rgb = [0, 1].map(|side| {
-        let f = frames[side];
+        let f = match &surfaces {
+            Some(sf) if s.fusion.colour => &sf[side],
+            _ => frames[side],
+        };
         change.index[side]
             .iter()
             .map(|&i| {

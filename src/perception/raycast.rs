@@ -1,6 +1,6 @@
 //! Reading a stage's volume back (`shaders/raycast.wgsl` and its native twin): every pixel's
 //! depth and colour where its ray crosses the fused surface near the depth it measured, and
-//! [`refuse`], which makes a stage's frames the volume's.
+//! [`refuse`], which blends a stage's depth with the volume's by their noise.
 
 use super::tsdf::{
     floor, integrate, intrinsics, pack, ray, FusionParams, Layout, Volume, MAX_RANGE,

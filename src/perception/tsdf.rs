@@ -1,14 +1,13 @@
 //! Perception v3's fusion: each stage's frames averaged into a sparse truncated signed-distance
-//! volume (`shaders/tsdf.wgsl`), and every frame's depth and colour re-read from the volume
-//! along its pixels' rays (`shaders/raycast.wgsl`), each with its native twin here. The 64 noisy
-//! views of a surface become one averaged surface, and the v2 rule differences what the
-//! volumes say instead of what each frame said.
+//! volume (`shaders/tsdf.wgsl`, its native twin here); `perception::raycast` reads every
+//! pixel's depth back from it. The 64 noisy views of a surface become one averaged surface,
+//! on which v3 places the points version 2's rule found changed.
 //!
 //! The host allocates the volume: every valid pixel marks the blocks of 8 x 8 x 8 voxels its
 //! ray crosses within the truncation distance (plus a voxel) of its depth; the blocks, sorted,
 //! get an open-addressing table (keys of 10 bits an axis, relative to the smallest block) and,
 //! per block, the ascending list of frames that marked it. Integration runs a voxel an
-//! invocation over its block's frames, so the order of the running means never depends on
+//! invocation over its block's frames, so the order of the weighted sums never depends on
 //! scheduling.
 
 use crate::backend::tensor::Tensor;
