@@ -283,8 +283,9 @@ pub struct Refused {
 /// (measured: 2.65 mm rms at 2 cm voxels, `kernels_tests/fusion.rs`; trilinear interpolation
 /// rounds corners and thin objects off).
 pub const FUSED_ERROR_PER_VOXEL: f32 = 0.13;
-/// Views a surface point's fused depth averages, in effect (measured: 2 cm noise leaves 8.7
-/// mm rms, i.e. (20^2 / 8.7^2 - 2.65^2 / 8.7^2)^-1... about 6 independent views).
+/// Independent views a point of the fused surface averages, in effect (measured: 2 cm noise
+/// leaves 8.7 mm rms beside the 2.65 mm of discretisation, and 20^2 / (8.7^2 - 2.65^2) is
+/// about 6).
 pub const EFFECTIVE_VIEWS: f32 = 6.0;
 
 /// How much of the fused depth a pixel takes, and the noise left, for frames of depth noise
