@@ -142,6 +142,39 @@ pub(crate) fn pose_rows(poses: &[[[f32; 4]; 4]]) -> (Vec<[f32; 4]>, Vec<[f32; 4]
     (to_world, to_cam)
 }
 
+/// An error unless `frames` match the camera `intr` and come with a pose each (`op` names the
+/// caller).
+pub(crate) fn check_posed(
+    op: &'static str,
+    frames: &StageFrames,
+    poses: &[[[f32; 4]; 4]],
+    intr: &Intrinsics,
+) -> Result<()> {
+    let (f, h, w) = (frames.frames, frames.height, frames.width);
+    if (w, h) != (intr.width as usize, intr.height as usize) || poses.len() != f {
+        return Err(Error::Shape {
+            op,
+            msg: format!(
+                "frames are {f} x {h} x {w} with {} poses; intrinsics say {} x {}",
+                poses.len(),
+                intr.height,
+                intr.width
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// The intrinsics as the kernels take them: (fx, fy, cx, cy) in f32.
+pub(crate) fn kernel_intrinsics(intr: &Intrinsics) -> [f32; 4] {
+    [
+        intr.fx as f32,
+        intr.fy as f32,
+        intr.cx as f32,
+        intr.cy as f32,
+    ]
+}
+
 /// Fuses one stage's frames on `dev`.
 pub fn fuse_dense(dev: &Device, frames: &StageFrames, intr: &Intrinsics) -> Result<Fused> {
     fuse_posed(dev, frames, &frames.poses, intr)
@@ -156,23 +189,8 @@ pub fn fuse_posed(
     intr: &Intrinsics,
 ) -> Result<Fused> {
     let (f, h, w) = (frames.frames, frames.height, frames.width);
-    if (w, h) != (intr.width as usize, intr.height as usize) || poses.len() != f {
-        return Err(Error::Shape {
-            op: "fuse",
-            msg: format!(
-                "frames are {f} x {h} x {w} with {} poses; intrinsics say {} x {}",
-                poses.len(),
-                intr.height,
-                intr.width
-            ),
-        });
-    }
-    let k = [
-        intr.fx as f32,
-        intr.fy as f32,
-        intr.cx as f32,
-        intr.cy as f32,
-    ];
+    check_posed("fuse", frames, poses, intr)?;
+    let k = kernel_intrinsics(intr);
     let (to_world, to_cam) = pose_rows(poses);
     let depth = dev.upload(&frames.depth, &[f, h * w])?;
     let rgb = dev.upload(&pack_rgb(&frames.rgb), &[f * h * w])?;

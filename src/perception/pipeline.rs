@@ -3,7 +3,7 @@
 
 use super::cluster::components_by_colour;
 use super::difference::{difference, DiffParams, Rule, SEEN_THROUGH};
-use super::fuse::{camera_point, dot4, fuse_posed, valid_depth, Bounds};
+use super::fuse::{camera_point, dot4, fuse_posed, kernel_intrinsics, valid_depth, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, SidePoints};
 use super::photometric::{self, estimate};
@@ -393,12 +393,7 @@ fn pixel_point(
     }
     let hw = frames.height * frames.width;
     let (f, i) = (pixel / hw, pixel % hw);
-    let k = [
-        intr.fx as f32,
-        intr.fy as f32,
-        intr.cx as f32,
-        intr.cy as f32,
-    ];
+    let k = kernel_intrinsics(intr);
     let c = camera_point(i % frames.width, i / frames.width, d, &k);
     let m = &poses[f];
     Some([dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c)])

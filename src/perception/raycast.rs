@@ -2,13 +2,11 @@
 //! depth and colour where its ray crosses the fused surface near the depth it measured, and
 //! [`refuse`], which blends a stage's depth with the volume's by their noise.
 
-use super::tsdf::{
-    floor, integrate, intrinsics, pack, ray, FusionParams, Layout, Volume, MAX_RANGE,
-};
+use super::tsdf::{floor, integrate, pack, ray, FusionParams, Layout, Volume, MAX_RANGE};
 use crate::backend::{check_binding, device_range, device_rows, Device};
-use crate::error::{shape_err, Result};
+use crate::error::Result;
 use crate::gpu::{Access, Kernel};
-use crate::perception::fuse::{pose_rows, unpack_rgb, valid_depth};
+use crate::perception::fuse::{check_posed, kernel_intrinsics, pose_rows, unpack_rgb, valid_depth};
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::StageFrames;
 use crate::shaders;
@@ -170,20 +168,12 @@ pub fn render(
     colour: bool,
 ) -> Result<(Vec<f32>, Vec<u32>)> {
     let (f, h, w) = (frames.frames, frames.height, frames.width);
-    if (w, h) != (intr.width as usize, intr.height as usize) || poses.len() != f {
-        return Err(shape_err!(
-            "render",
-            "frames are {f} x {h} x {w} with {} poses; intrinsics say {} x {}",
-            poses.len(),
-            intr.height,
-            intr.width
-        ));
-    }
+    check_posed("render", frames, poses, intr)?;
     let hw = h * w;
     if volume.layout.blocks.is_empty() {
         return Ok((vec![0.0; f * hw], vec![0; f * hw]));
     }
-    let k = intrinsics(intr);
+    let k = kernel_intrinsics(intr);
     let (voxel, truncation) = (volume.voxel, volume.truncation);
     let inv_voxel = 1.0 / voxel;
     match dev {

@@ -14,7 +14,10 @@ use crate::backend::tensor::Tensor;
 use crate::backend::{device_range, device_rows, Device};
 use crate::error::{shape_err, Error, Result};
 use crate::gpu::{Access, GpuContext, Kernel};
-use crate::perception::fuse::{camera_point, dot4, pack_rgb, pose_rows, unpack_rgb, valid_depth};
+use crate::perception::fuse::{
+    camera_point, check_posed, dot4, kernel_intrinsics, pack_rgb, pose_rows, unpack_rgb,
+    valid_depth,
+};
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::StageFrames;
 use crate::shaders;
@@ -154,15 +157,6 @@ pub(crate) fn ray(m: &[[f32; 4]], u: usize, v: usize, k: &[f32; 4]) -> ([f32; 3]
     (o, [w[0] - o[0], w[1] - o[1], w[2] - o[2]])
 }
 
-pub(crate) fn intrinsics(intr: &Intrinsics) -> [f32; 4] {
-    [
-        intr.fx as f32,
-        intr.fy as f32,
-        intr.cx as f32,
-        intr.cy as f32,
-    ]
-}
-
 /// Allocates the blocks that `frames` at `poses` see within `truncation` (and a voxel) of
 /// their surfaces, with the table and the frames of every block.
 pub fn allocate(
@@ -173,7 +167,7 @@ pub fn allocate(
     truncation: f32,
 ) -> Result<Layout> {
     let (h, w) = (frames.height, frames.width);
-    let k = intrinsics(intr);
+    let k = kernel_intrinsics(intr);
     let inv = 1.0 / voxel;
     let edge = BLOCK as f32 * voxel;
     let reach = truncation + voxel;
@@ -286,16 +280,8 @@ pub fn integrate(
     voxel: f32,
     truncation: f32,
 ) -> Result<Volume> {
-    let (f, h, w) = (frames.frames, frames.height, frames.width);
-    if (w, h) != (intr.width as usize, intr.height as usize) || poses.len() != f {
-        return Err(shape_err!(
-            "integrate",
-            "frames are {f} x {h} x {w} with {} poses; intrinsics say {} x {}",
-            poses.len(),
-            intr.height,
-            intr.width
-        ));
-    }
+    let (h, w) = (frames.height, frames.width);
+    check_posed("integrate", frames, poses, intr)?;
     let layout = allocate(frames, poses, intr, voxel, truncation)?;
     let (_, to_cam) = pose_rows(poses);
     if layout.blocks.is_empty() {
@@ -307,7 +293,7 @@ pub fn integrate(
             truncation,
         });
     }
-    let k = intrinsics(intr);
+    let k = kernel_intrinsics(intr);
     let n = layout.blocks.len() * BLOCK_VOXELS;
     let (tsdf, rgb) = match dev {
         Device::Cpu(_) => {
@@ -462,7 +448,7 @@ impl Block<'_> {
 /// is not valid or beyond `MAX_RANGE`.
 pub fn pixel_weights(frames: &StageFrames, intr: &Intrinsics) -> Vec<[f32; 2]> {
     let (h, w) = (frames.height, frames.width);
-    let k = intrinsics(intr);
+    let k = kernel_intrinsics(intr);
     let mut out = vec![[0.0f32; 2]; frames.depth.len()];
     out.par_chunks_mut((h * w).max(1))
         .zip(frames.depth.par_chunks((h * w).max(1)))
@@ -522,7 +508,7 @@ fn integrate_gpu(
     voxel: f32,
     truncation: f32,
 ) -> Result<(Tensor, Tensor<u32>)> {
-    let k = intrinsics(intr);
+    let k = kernel_intrinsics(intr);
     let (f, h, w) = (frames.frames, frames.height, frames.width);
     let nb = layout.blocks.len();
     // As the shader's vec4<i32>: the same bits carried as u32.
