@@ -3,7 +3,7 @@
 //! native twins, and what fusion is for (depth noise averaged away).
 
 use crate::common::*;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use unshuffle::perception::difference::Rule;
 use unshuffle::perception::pipeline::{observe, Settings};
 use unshuffle::perception::raycast::{refuse, render, FUSED_ERROR_PER_VOXEL};
@@ -62,7 +62,7 @@ fn a_wall_seen_straight_on_fuses_to_its_distance_and_reads_back_exactly() {
     let k = Intrinsics::with_fov(w as u32, h as u32, 70.0);
     let fr = wall_frames(&mut rng, 5, w, h, wall);
     let (voxel, truncation) = (0.02, 0.06);
-    let v = integrate(&cpu(), &fr, &fr.poses, &k, voxel, truncation).unwrap();
+    let v = integrate(&cpu(), &fr, &fr.poses, &k, voxel, truncation, None).unwrap();
     let (tsdf, _) = voxels(&cpu(), &v);
     let mut weighted = 0;
     for (b, block) in v.layout.blocks.iter().enumerate() {
@@ -88,7 +88,7 @@ fn a_wall_seen_straight_on_fuses_to_its_distance_and_reads_back_exactly() {
         weighted > 1000,
         "{weighted} voxels with weight (seed {seed})"
     );
-    let (depth, _) = render(&cpu(), &v, &fr, &fr.poses, &k, false).unwrap();
+    let (depth, _) = render(&cpu(), &v, &fr, &fr.poses, &k, false, None).unwrap();
     for (i, d) in depth.iter().enumerate() {
         let (u, v) = (i % w, i / w % h);
         if *d == 0.0 {
@@ -130,8 +130,8 @@ fn check_kernels(dev: &Device, reader: Option<&Device>, name: &str) {
     let (e, fr) = noisy_episode_frames(37, 23, 6, 0.01);
     let k = &e.intrinsics;
     let (voxel, truncation) = (0.03, 0.09);
-    let native = integrate(&cpu(), &fr, &fr.poses, k, voxel, truncation).unwrap();
-    let gpu = integrate(dev, &fr, &fr.poses, k, voxel, truncation).unwrap();
+    let native = integrate(&cpu(), &fr, &fr.poses, k, voxel, truncation, None).unwrap();
+    let gpu = integrate(dev, &fr, &fr.poses, k, voxel, truncation, None).unwrap();
     assert_eq!(native.layout, gpu.layout, "{name}: the host allocates both");
     let (t0, c0) = voxels(&cpu(), &native);
     let (t1, c1) = voxels(dev, &gpu);
@@ -167,9 +167,13 @@ fn check_kernels(dev: &Device, reader: Option<&Device>, name: &str) {
         voxel,
         truncation,
     };
-    for colour in [false, true] {
-        let (d0, r0) = render(&cpu(), &native, &fr, &fr.poses, k, colour).unwrap();
-        let (d1, r1) = render(dev, &shared, &fr, &fr.poses, k, colour).unwrap();
+    // All pixels, then a list of them in random order with repeats (the kernel's index path).
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let n = fr.depth.len() as u32;
+    let listed: Vec<u32> = (0..n / 3).map(|_| rng.random_range(0..n)).collect();
+    for (colour, pixels) in [(false, None), (true, None), (true, Some(&listed[..]))] {
+        let (d0, r0) = render(&cpu(), &native, &fr, &fr.poses, k, colour, pixels).unwrap();
+        let (d1, r1) = render(dev, &shared, &fr, &fr.poses, k, colour, pixels).unwrap();
         let mut disagree = 0;
         for i in 0..d0.len() {
             if (d0[i] > 0.0) != (d1[i] > 0.0) {
@@ -217,6 +221,65 @@ fn fusion_on_the_fallback_adapter_matches_native() {
     }
 }
 
+/// A volume built only for some pixels (`focus`: a patch of every frame, as v3 asks for its
+/// changed pixels) holds fewer blocks, and those pixels read back exactly what the whole
+/// volume gives them, on the native backend and through the kernels.
+#[test]
+fn a_focused_volume_reads_its_pixels_back_as_the_whole_volume_does() {
+    let (e, fr) = noisy_episode_frames(40, 30, 8, 0.02);
+    let k = &e.intrinsics;
+    let (voxel, truncation) = (0.02, 0.1);
+    let hw = (fr.height * fr.width) as u32;
+    // A 9 x 7 patch a frame, somewhere else in each.
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let mut focus = Vec::new();
+    for f in 0..fr.frames as u32 {
+        let (u0, v0) = (rng.random_range(0..31u32), rng.random_range(0..23u32));
+        for v in v0..v0 + 7 {
+            for u in u0..u0 + 9 {
+                focus.push(f * hw + v * fr.width as u32 + u);
+            }
+        }
+    }
+    let whole = integrate(&cpu(), &fr, &fr.poses, k, voxel, truncation, None).unwrap();
+    let (all, _) = render(&cpu(), &whole, &fr, &fr.poses, k, true, None).unwrap();
+    let mut devices = vec![("native", cpu())];
+    devices.extend(fallback().map(|d| ("fallback", d)));
+    for (name, dev) in &devices {
+        let part = integrate(dev, &fr, &fr.poses, k, voxel, truncation, Some(&focus)).unwrap();
+        assert!(
+            part.layout.blocks.len() < whole.layout.blocks.len(),
+            "{name}: {} of {} blocks",
+            part.layout.blocks.len(),
+            whole.layout.blocks.len()
+        );
+        let (got, _) = render(dev, &part, &fr, &fr.poses, k, true, Some(&focus)).unwrap();
+        let crossed = got.iter().filter(|&&d| d > 0.0).count();
+        assert!(
+            crossed * 10 > focus.len() * 9,
+            "{name}: {crossed} of {} read back",
+            focus.len()
+        );
+        for (j, &p) in focus.iter().enumerate() {
+            let want = all[p as usize];
+            // Native: the same blocks, frames and sums, bit for bit; the kernels: as
+            // `fusion_on_the_fallback_adapter_matches_native` allows (0.1 mm).
+            let tol = if *name == "native" { 0.0 } else { 1e-4 };
+            assert!(
+                (got[j] > 0.0) == (want > 0.0) && (got[j] - want).abs() <= tol,
+                "{name}: pixel {p}: focused {} against whole {want}",
+                got[j]
+            );
+        }
+        eprintln!(
+            "{name}: focused volume {} blocks of {}, {crossed} of {} pixels read back",
+            part.layout.blocks.len(),
+            whole.layout.blocks.len(),
+            focus.len()
+        );
+    }
+}
+
 /// RMS of `got - want` over the pixels where both hold a depth, and that count.
 fn rms_off(got: &[f32], want: &[f32]) -> (f64, usize) {
     let (mut sq, mut n) = (0.0f64, 0usize);
@@ -240,7 +303,7 @@ fn fusion_averages_depth_noise_away() {
         voxel: 0.02,
         ..FusionParams::default()
     };
-    let (same, stats) = refuse(&cpu(), &clean, &clean.poses, k, &p, 0.0).unwrap();
+    let (same, stats) = refuse(&cpu(), &clean, &clean.poses, k, &p, 0.0, None).unwrap();
     let bits = |f: &StageFrames| f.depth.iter().map(|d| d.to_bits()).collect::<Vec<u32>>();
     assert!(
         bits(&same) == bits(&clean) && same.rgb == clean.rgb && stats.noise == 0.0,
@@ -261,9 +324,10 @@ fn fusion_averages_depth_noise_away() {
             k,
             p.voxel,
             p.truncation_at(sigma),
+            None,
         )
         .unwrap();
-        let (fused, _) = render(&cpu(), &v, &noisy, &noisy.poses, k, false).unwrap();
+        let (fused, _) = render(&cpu(), &v, &noisy, &noisy.poses, k, false, None).unwrap();
         let (rms, n) = rms_off(&fused, &clean.depth);
         let (raw, valid) = rms_off(&noisy.depth, &clean.depth);
         let lost = 1.0 - n as f64 / valid as f64;
@@ -293,7 +357,8 @@ fn fusion_averages_depth_noise_away() {
             "volume depth {rms} m rms off the clean depth at noise {sigma}"
         );
         if sigma > 0.0 {
-            let (refused, stats) = refuse(&cpu(), &noisy, &noisy.poses, k, &p, sigma).unwrap();
+            let (refused, stats) =
+                refuse(&cpu(), &noisy, &noisy.poses, k, &p, sigma, None).unwrap();
             let (blended, _) = rms_off(&refused.depth, &clean.depth);
             eprintln!(
                 "  refused: {:.2} mm rms, noise left stated {:.2} mm",

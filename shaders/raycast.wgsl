@@ -1,7 +1,7 @@
 // Raycasting a truncated signed-distance volume (perception v3; `shaders/tsdf.wgsl` builds it
 // and says how it is laid out; `src/perception/tsdf.rs` is the native twin).
 //
-// `render`: one invocation a pixel. The volume is sampled (trilinear; a sample is unknown unless
+// `render`: one invocation a listed pixel (all of a stage's, or only those the caller reads). The volume is sampled (trilinear; a sample is unknown unless
 // its eight voxels all hold weight) at the pixel's measured depth d; from there the ray is
 // followed forward where the distance is positive, back where it is not, in steps of
 // max(voxel / 2, |distance| / 2), until the sign changes within the truncation distance of d.
@@ -10,8 +10,8 @@
 // or the ray meets unknown voxels first), and its colour the volume's there.
 
 struct Params {
-    pixels: u32,       // pixels of this chunk (whole frames)
-    first: u32,        // pixel index of the chunk's first pixel
+    pixels: u32,       // listed pixels of this chunk
+    _pad2: u32,
     width: u32,
     height: u32,
     fx: f32,
@@ -39,13 +39,14 @@ fn camera_point(u: u32, v: u32, d: f32) -> vec3<f32> {
 }
 
 @group(0) @binding(0) var<uniform> pr: Params;
-@group(0) @binding(1) var<storage, read> raw: array<f32>;               // this chunk's depth
-@group(0) @binding(2) var<storage, read> cam_to_world: array<vec4<f32>>; // [F, 3] rows, all
-@group(0) @binding(3) var<storage, read> table: array<u32>;             // (key, block) pairs
-@group(0) @binding(4) var<storage, read> volume: array<vec2<f32>>;      // all voxels
-@group(0) @binding(5) var<storage, read> volume_rgb: array<u32>;
-@group(0) @binding(6) var<storage, read_write> depth_out: array<f32>;   // this chunk's
-@group(0) @binding(7) var<storage, read_write> rgb_out: array<u32>;
+@group(0) @binding(1) var<storage, read> index: array<u32>;             // this chunk's pixels
+@group(0) @binding(2) var<storage, read> raw: array<f32>;               // and their depths
+@group(0) @binding(3) var<storage, read> cam_to_world: array<vec4<f32>>; // [F, 3] rows, all
+@group(0) @binding(4) var<storage, read> table: array<u32>;             // (key, block) pairs
+@group(0) @binding(5) var<storage, read> volume: array<vec2<f32>>;      // all voxels
+@group(0) @binding(6) var<storage, read> volume_rgb: array<u32>;
+@group(0) @binding(7) var<storage, read_write> depth_out: array<f32>;   // this chunk's
+@group(0) @binding(8) var<storage, read_write> rgb_out: array<u32>;
 
 // The voxel index of integer voxel coordinates g, or NONE outside the allocated blocks.
 fn voxel_at(g: vec3<i32>) -> u32 {
@@ -142,7 +143,7 @@ fn render(
         return;
     }
     let hw = pr.width * pr.height;
-    let pixel = pr.first + i;
+    let pixel = index[i]; // frame-major
     let f = pixel / hw;
     let u = (pixel % hw) % pr.width;
     let v = (pixel % hw) / pr.width;

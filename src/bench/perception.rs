@@ -118,13 +118,14 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
             &intr,
             f.voxel,
             f.truncation_at(NOISE),
+            None,
         )?;
         dev.synchronize();
         updates
             .push(v.layout.frames.len() as f64 * BLOCK_VOXELS as f64 / t.elapsed().as_secs_f64());
         bytes.push(v.bytes() as f64);
         let t = Instant::now();
-        render(dev, &v, &noisy[0], &noisy[0].poses, &intr, false)?;
+        render(dev, &v, &noisy[0], &noisy[0].poses, &intr, false, None)?;
         raycast.push(noisy[0].depth.len() as f64 / t.elapsed().as_secs_f64());
         for (rule, times) in [(Rule::V3, &mut v3_s), (Rule::V2, &mut v2_s)] {
             let mut s = Settings::default();

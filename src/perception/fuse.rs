@@ -142,6 +142,26 @@ pub(crate) fn pose_rows(poses: &[[[f32; 4]; 4]]) -> (Vec<[f32; 4]>, Vec<[f32; 4]
     (to_world, to_cam)
 }
 
+/// The world point of pixel (u, v) of the frame with camera-to-world rows `m`, at depth `z`,
+/// as `origin + ray z` (the shader's form).
+pub(crate) fn ray(m: &[[f32; 4]], u: usize, v: usize, k: &[f32; 4]) -> ([f32; 3], [f32; 3]) {
+    let o = [m[0][3], m[1][3], m[2][3]];
+    let c = camera_point(u, v, 1.0, k);
+    let w = [dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c)];
+    (o, [w[0] - o[0], w[1] - o[1], w[2] - o[2]])
+}
+
+/// floor(x) for |x| < 2^31, without the library call a baseline x86-64 build makes of it.
+#[inline]
+pub(crate) fn floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
 /// An error unless `frames` match the camera `intr` and come with a pose each (`op` names the
 /// caller).
 pub(crate) fn check_posed(

@@ -6,6 +6,7 @@
 
 pub mod cluster;
 pub mod difference;
+mod focus;
 pub mod fuse;
 pub mod gmm;
 pub mod openness;

@@ -265,10 +265,19 @@ pub fn observe(
     } else {
         frames
     };
+    let fused = [
+        fuse_posed(dev, frames[0], &poses[0], scene.intrinsics)?,
+        fuse_posed(dev, frames[1], &poses[1], scene.intrinsics)?,
+    ];
+    let change = difference(dev, [&fused[0], &fused[1]], &diff)?;
     // Rule v3: version 2's changes, their points placed on each stage's fused surface (the
-    // noise of the frames averaged over all of them), for the mixtures and the placement.
+    // noise of the frames averaged over all of them), for the mixtures and the placement. The
+    // volumes are built only where the changed pixels read them.
     let surfaces = if s.diff.rule == Rule::V3 {
         let fuse = |i: usize| {
+            let mut focus = change.index[i].clone();
+            focus.sort_unstable();
+            focus.dedup();
             refuse(
                 dev,
                 frames[i],
@@ -276,6 +285,7 @@ pub fn observe(
                 scene.intrinsics,
                 &s.fusion,
                 s.diff.depth_noise,
+                Some(&focus),
             )
             .map(|(f, _)| f)
         };
@@ -283,11 +293,6 @@ pub fn observe(
     } else {
         None
     };
-    let fused = [
-        fuse_posed(dev, frames[0], &poses[0], scene.intrinsics)?,
-        fuse_posed(dev, frames[1], &poses[1], scene.intrinsics)?,
-    ];
-    let change = difference(dev, [&fused[0], &fused[1]], &diff)?;
     let centre = fused[0].bounds.map_or([0.0; 3], |b: Bounds| {
         std::array::from_fn(|a| 0.5 * (b[0][a] as f64 + b[1][a] as f64))
     });

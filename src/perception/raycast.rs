@@ -2,11 +2,13 @@
 //! depth and colour where its ray crosses the fused surface near the depth it measured, and
 //! [`refuse`], which blends a stage's depth with the volume's by their noise.
 
-use super::tsdf::{floor, integrate, pack, ray, FusionParams, Layout, Volume, MAX_RANGE};
+use super::tsdf::{integrate, pack, FusionParams, Layout, Volume, MAX_RANGE};
 use crate::backend::{check_binding, device_range, device_rows, Device};
-use crate::error::Result;
+use crate::error::{shape_err, Result};
 use crate::gpu::{Access, Kernel};
-use crate::perception::fuse::{check_posed, kernel_intrinsics, pose_rows, unpack_rgb, valid_depth};
+use crate::perception::fuse::{
+    check_posed, floor, kernel_intrinsics, pose_rows, ray, unpack_rgb, valid_depth,
+};
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::StageFrames;
 use crate::shaders;
@@ -16,6 +18,7 @@ static RENDER: Kernel = Kernel {
     shader: &shaders::RAYCAST,
     entry: "render",
     bindings: &[
+        Access::Read,
         Access::Read,
         Access::Read,
         Access::Read,
@@ -137,7 +140,7 @@ impl Field<'_> {
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Params {
     pixels: u32,
-    first: u32,
+    _pad0: u32,
     width: u32,
     height: u32,
     fx: f32,
@@ -155,10 +158,11 @@ struct Params {
     _pad: [u32; 2],
 }
 
-/// Every pixel of `frames` (at `poses`) read back from `volume`: its depth where its ray
-/// crosses the surface nearest to its own depth, within the truncation distance (0 where it
-/// does not, or its own depth is not valid or beyond `MAX_RANGE`), and with `colour` the
-/// volume's colour there (packed; 0 otherwise).
+/// The pixels of `frames` (at `poses`) read back from `volume`, all of them or the frame-major
+/// indices `pixels`: each one's depth where its ray crosses the surface nearest to its own
+/// depth, within the truncation distance (0 where it does not, or its own depth is not valid
+/// or beyond `MAX_RANGE`), and with `colour` the volume's colour there (packed; 0 otherwise).
+/// An index past the frames is an error.
 pub fn render(
     dev: &Device,
     volume: &Volume,
@@ -166,12 +170,29 @@ pub fn render(
     poses: &[[[f32; 4]; 4]],
     intr: &Intrinsics,
     colour: bool,
+    pixels: Option<&[u32]>,
 ) -> Result<(Vec<f32>, Vec<u32>)> {
     let (f, h, w) = (frames.frames, frames.height, frames.width);
     check_posed("render", frames, poses, intr)?;
     let hw = h * w;
-    if volume.layout.blocks.is_empty() {
-        return Ok((vec![0.0; f * hw], vec![0; f * hw]));
+    let all: Vec<u32>;
+    let pixels = match pixels {
+        Some(p) => p,
+        None => {
+            all = (0..(f * hw) as u32).collect();
+            &all
+        }
+    };
+    if let Some(&p) = pixels.iter().find(|&&p| p as usize >= f * hw) {
+        return Err(shape_err!(
+            "render",
+            "pixel {p} is past the {} pixels of the frames",
+            f * hw
+        ));
+    }
+    let n = pixels.len();
+    if volume.layout.blocks.is_empty() || n == 0 {
+        return Ok((vec![0.0; n], vec![0; n]));
     }
     let k = kernel_intrinsics(intr);
     let (voxel, truncation) = (volume.voxel, volume.truncation);
@@ -184,23 +205,24 @@ pub fn render(
                 rgb: volume.rgb.host().expect("native tensors"),
                 inv_voxel,
             };
-            let mut depth = vec![0.0f32; f * hw];
-            let mut rgb = vec![0u32; f * hw];
+            let mut depth = vec![0.0f32; n];
+            let mut rgb = vec![0u32; n];
             depth
-                .par_chunks_mut(w.max(1))
-                .zip(rgb.par_chunks_mut(w.max(1)))
-                .enumerate()
-                .for_each(|(row, (dr, cr))| {
-                    let (fi, v) = (row / h, row % h);
-                    for u in 0..w {
-                        let d = frames.depth[row * w + u];
+                .par_chunks_mut(256)
+                .zip(rgb.par_chunks_mut(256))
+                .zip(pixels.par_chunks(256))
+                .for_each(|((dr, cr), list)| {
+                    for (j, &p) in list.iter().enumerate() {
+                        let p = p as usize;
+                        let d = frames.depth[p];
                         if !valid_depth(d) || d > MAX_RANGE {
                             continue;
                         }
-                        let (o, r) = ray(&poses[fi][..3], u, v, &k);
+                        let (fi, i) = (p / hw, p % hw);
+                        let (o, r) = ray(&poses[fi][..3], i % w, i / w, &k);
                         if let Some((z, c)) = field.cross(o, r, d, (voxel, truncation), colour) {
-                            dr[u] = z;
-                            cr[u] = c;
+                            dr[j] = z;
+                            cr[j] = c;
                         }
                     }
                 });
@@ -208,20 +230,21 @@ pub fn render(
         }
         Device::Gpu(ctx) => {
             let (to_world, _) = pose_rows(poses);
-            let raw = dev.upload(&frames.depth, &[f, hw])?;
+            let listed: Vec<f32> = pixels.iter().map(|&p| frames.depth[p as usize]).collect();
+            let raw = dev.upload(&listed, &[n, 1])?;
+            let index = dev.upload(pixels, &[n, 1])?;
             let to_world = dev.upload(bytemuck::cast_slice::<_, f32>(&to_world), &[f * 3, 4])?;
             let table = dev.upload(&volume.layout.table, &[volume.layout.table.len()])?;
             check_binding("render", ctx, "table", &table)?;
             check_binding("render", ctx, "volume", &volume.tsdf)?;
             check_binding("render", ctx, "volume colours", &volume.rgb)?;
-            let depth = Device::output_gpu::<f32>(ctx, &[f, hw]);
-            let rgb = Device::output_gpu::<u32>(ctx, &[f, hw]);
+            let depth = Device::output_gpu::<f32>(ctx, &[n, 1]);
+            let rgb = Device::output_gpu::<u32>(ctx, &[n, 1]);
             let slots = volume.layout.table.len() / 2;
-            let row = hw as u64 * 4;
-            for chunk in ctx.row_chunks(f, &[row, row, row], usize::MAX) {
+            for chunk in ctx.row_chunks(n, &[4], usize::MAX) {
                 let params = Params {
-                    pixels: (chunk.len() * hw) as u32,
-                    first: (chunk.start * hw) as u32,
+                    pixels: chunk.len() as u32,
+                    _pad0: 0,
                     width: w as u32,
                     height: h as u32,
                     fx: k[0],
@@ -239,6 +262,7 @@ pub fn render(
                     _pad: [0; 2],
                 };
                 let buffers = [
+                    device_rows("render", &index, chunk.clone())?,
                     device_rows("render", &raw, chunk.clone())?,
                     device_range("render", &to_world)?,
                     device_range("render", &table)?,
@@ -247,7 +271,7 @@ pub fn render(
                     device_rows("render", &depth, chunk.clone())?,
                     device_rows("render", &rgb, chunk.clone())?,
                 ];
-                let groups = ctx.grid(((chunk.len() * hw) as u32).div_ceil(256));
+                let groups = ctx.grid((chunk.len() as u32).div_ceil(256));
                 ctx.dispatch(&RENDER, &params, &buffers, groups);
             }
             Ok((dev.to_vec(&depth)?, dev.to_vec(&rgb)?))
@@ -292,10 +316,11 @@ pub fn blend(sigma: f32, voxel: f32) -> (f32, f32) {
     (raw / (raw + fused), (raw * fused / (raw + fused)).sqrt())
 }
 
-/// `frames` at `poses` as their volume sees them: every depth within `MAX_RANGE` moved towards
-/// the fused surface along its ray as far as the depth noise `noise` (standard deviation,
-/// metres; it also widens the truncation) makes the fused depth the better estimate
-/// ([`blend`]); with `p.colour` every such pixel's colour becomes the volume's.
+/// `frames` at `poses` as their volume sees them: every depth within `MAX_RANGE` (with
+/// `focus`, every one of those frame-major pixels; the volume is then built only where they
+/// read it) moved towards the fused surface along its ray as far as the depth noise `noise`
+/// (standard deviation, metres; it also widens the truncation) makes the fused depth the
+/// better estimate ([`blend`]); with `p.colour` every such pixel's colour becomes the volume's.
 pub fn refuse(
     dev: &Device,
     frames: &StageFrames,
@@ -303,6 +328,7 @@ pub fn refuse(
     intr: &Intrinsics,
     p: &FusionParams,
     noise: f32,
+    focus: Option<&[u32]>,
 ) -> Result<(StageFrames, Refused)> {
     let (share, left) = blend(noise, p.voxel);
     if share == 0.0 && !p.colour {
@@ -310,8 +336,8 @@ pub fn refuse(
         return Ok((frames.clone(), Refused::default()));
     }
     let truncation = p.truncation_at(noise);
-    let volume = integrate(dev, frames, poses, intr, p.voxel, truncation)?;
-    let (depth, rgb) = render(dev, &volume, frames, poses, intr, p.colour)?;
+    let volume = integrate(dev, frames, poses, intr, p.voxel, truncation, focus)?;
+    let (depth, rgb) = render(dev, &volume, frames, poses, intr, p.colour, focus)?;
     let mut out = frames.clone();
     let mut stats = Refused {
         blocks: volume.layout.blocks.len(),
@@ -319,16 +345,25 @@ pub fn refuse(
         noise: left,
         ..Refused::default()
     };
-    for (i, &d) in frames.depth.iter().enumerate() {
+    let all: Vec<u32>;
+    let pixels = match focus {
+        Some(f) => f,
+        None => {
+            all = (0..frames.depth.len() as u32).collect();
+            &all
+        }
+    };
+    for (j, &i) in pixels.iter().enumerate() {
+        let (i, d) = (i as usize, frames.depth[i as usize]);
         if !valid_depth(d) || d > MAX_RANGE {
             continue;
         }
         stats.pixels += 1;
-        if depth[i] > 0.0 {
+        if depth[j] > 0.0 {
             stats.crossed += 1;
-            out.depth[i] = d + share * (depth[i] - d);
+            out.depth[i] = d + share * (depth[j] - d);
             if p.colour {
-                let c = rgb[i];
+                let c = rgb[j];
                 out.rgb[i * 3..i * 3 + 3].copy_from_slice(&[
                     c as u8,
                     (c >> 8) as u8,

@@ -8,15 +8,17 @@
 //! get an open-addressing table (keys of 10 bits an axis, relative to the smallest block) and,
 //! per block, the ascending list of frames that marked it. Integration runs a voxel an
 //! invocation over its block's frames, so the order of the weighted sums never depends on
-//! scheduling.
+//! scheduling. v3 asks for a focused volume: only the blocks its changed pixels read back
+//! (`perception::focus`), a tenth or less of a stage's.
 
+use super::focus::{wanted_blocks, Camera, Wanted, TILE};
 use crate::backend::tensor::Tensor;
 use crate::backend::{device_range, device_rows, Device};
 use crate::error::{shape_err, Error, Result};
 use crate::gpu::{Access, GpuContext, Kernel};
 use crate::perception::fuse::{
-    camera_point, check_posed, dot4, kernel_intrinsics, pack_rgb, pose_rows, unpack_rgb,
-    valid_depth,
+    camera_point, check_posed, dot4, floor, kernel_intrinsics, pack_rgb, pose_rows, ray,
+    unpack_rgb, valid_depth,
 };
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::StageFrames;
@@ -148,37 +150,59 @@ impl Volume {
     }
 }
 
-/// The world point of pixel (u, v) of the frame with camera-to-world rows `m`, at depth `z`,
-/// as `origin + ray z` (the shader's form).
-pub(crate) fn ray(m: &[[f32; 4]], u: usize, v: usize, k: &[f32; 4]) -> ([f32; 3], [f32; 3]) {
-    let o = [m[0][3], m[1][3], m[2][3]];
-    let c = camera_point(u, v, 1.0, k);
-    let w = [dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c)];
-    (o, [w[0] - o[0], w[1] - o[1], w[2] - o[2]])
-}
-
 /// Allocates the blocks that `frames` at `poses` see within `truncation` (and a voxel) of
-/// their surfaces, with the table and the frames of every block.
+/// their surfaces, with the table and the frames of every block. With `focus` (frame-major
+/// pixel indices) only the blocks that reading those pixels back can touch are kept: each
+/// focus pixel's ray is walked over the same band in steps of at most a voxel, and every block
+/// within 2 voxels of a step is wanted (what a trilinear sample between two steps reads).
+/// Kept blocks have the frames they have without a focus, so they integrate to the same values
+/// and those pixels read back the same depths.
 pub fn allocate(
     frames: &StageFrames,
     poses: &[[[f32; 4]; 4]],
     intr: &Intrinsics,
     voxel: f32,
     truncation: f32,
+    focus: Option<&[u32]>,
 ) -> Result<Layout> {
     let (h, w) = (frames.height, frames.width);
     let k = kernel_intrinsics(intr);
     let inv = 1.0 / voxel;
     let edge = BLOCK as f32 * voxel;
     let reach = truncation + voxel;
+    let wanted = focus.map(|focus| {
+        let usable = |&&p: &&u32| {
+            frames
+                .depth
+                .get(p as usize)
+                .is_some_and(|&d| d <= MAX_RANGE)
+        };
+        let focus: Vec<u32> = focus.iter().filter(usable).copied().collect();
+        Wanted::new(wanted_blocks(frames, poses, &k, voxel, reach, &focus))
+    });
+    let (_, to_cam) = pose_rows(poses);
     let per_frame: Vec<Vec<[i32; 3]>> = (0..frames.frames)
         .into_par_iter()
         .map(|f| {
             let m = &poses[f][..3];
+            let depth = &frames.depth[f * h * w..][..h * w];
+            let tiles = wanted.as_ref().map(|wanted| {
+                // No ray sample of this frame is nearer than this.
+                let nearest = depth
+                    .iter()
+                    .filter(|&&d| valid_depth(d) && d <= MAX_RANGE)
+                    .fold(f32::MAX, |m, &d| m.min(d));
+                let cam = Camera { k, w, h, edge };
+                wanted.tiles(&to_cam[f * 3..f * 3 + 3], &cam, nearest - reach)
+            });
             let mut marked = Vec::new();
             let mut recent = [None; 64];
             for (i, &d) in frames.depth[f * h * w..][..h * w].iter().enumerate() {
                 if !valid_depth(d) || d > MAX_RANGE {
+                    continue;
+                }
+                let tile = (i / w / TILE) * w.div_ceil(TILE) + i % w / TILE;
+                if tiles.as_ref().is_some_and(|t| !t[tile]) {
                     continue;
                 }
                 let (o, r) = ray(m, i % w, i / w, &k);
@@ -188,6 +212,9 @@ pub fn allocate(
                     let z = near + (far - near) * s as f32 / steps as f32;
                     let b: [i32; 3] =
                         std::array::from_fn(|a| floor((o[a] + r[a] * z) * inv) as i32 >> 3);
+                    if wanted.as_ref().is_some_and(|wanted| !wanted.holds(b)) {
+                        continue;
+                    }
                     // Neighbouring pixels mark the same blocks: a small cache keeps most
                     // repeats out of the list.
                     let slot = (b[0].wrapping_mul(73) ^ b[1].wrapping_mul(19) ^ b[2]) as usize & 63;
@@ -271,7 +298,8 @@ pub fn allocate(
     Ok(layout)
 }
 
-/// Fuses one stage's frames at `poses` into its volume on `dev`.
+/// Fuses one stage's frames at `poses` into its volume on `dev` (with `focus`, only where
+/// reading those pixels back needs it: [`allocate`]).
 pub fn integrate(
     dev: &Device,
     frames: &StageFrames,
@@ -279,10 +307,11 @@ pub fn integrate(
     intr: &Intrinsics,
     voxel: f32,
     truncation: f32,
+    focus: Option<&[u32]>,
 ) -> Result<Volume> {
     let (h, w) = (frames.height, frames.width);
     check_posed("integrate", frames, poses, intr)?;
-    let layout = allocate(frames, poses, intr, voxel, truncation)?;
+    let layout = allocate(frames, poses, intr, voxel, truncation, focus)?;
     let (_, to_cam) = pose_rows(poses);
     if layout.blocks.is_empty() {
         return Ok(Volume {
@@ -462,17 +491,6 @@ pub fn pixel_weights(frames: &StageFrames, intr: &Intrinsics) -> Vec<[f32; 2]> {
             }
         });
     out
-}
-
-/// floor(x) for |x| < 2^31, without the library call a baseline x86-64 build makes of it.
-#[inline]
-pub(crate) fn floor(x: f32) -> f32 {
-    let t = x as i32 as f32;
-    if t > x {
-        t - 1.0
-    } else {
-        t
-    }
 }
 
 /// A colour of 0..1 channels packed as the kernels pack it.
