@@ -10,7 +10,7 @@ use crate::perception::difference::{difference, DiffParams, Rule};
 use crate::perception::fuse::fuse_dense;
 use crate::perception::gmm::{fit, EmBatch, EmParams};
 use crate::perception::pipeline::{fit_mixtures, observe, Settings};
-use crate::perception::raycast::render;
+use crate::perception::raycast::{refuse, render};
 use crate::perception::tsdf::{integrate, FusionParams, BLOCK_VOXELS};
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::Stage;
@@ -31,11 +31,13 @@ pub struct Report {
     pub episodes_per_s: f64,
     /// Rule v3 (`perception::tsdf`) on the same episodes' frames with 2 cm depth noise: voxel
     /// updates (a voxel projected into one of its block's frames) per second of integration,
-    /// pixels read back per second, the volume's bytes for a stage (median), and perception's
+    /// pixels read back per second, the whole volume's bytes for a stage and the focused
+    /// one's that v3 builds (only where its changed pixels read it; medians), and perception's
     /// own stages at that noise with v3 and with v2.
     pub tsdf_updates_per_s: f64,
     pub raycast_pixels_per_s: f64,
     pub volume_bytes: f64,
+    pub focused_volume_bytes: f64,
     pub v3_episodes_per_s: f64,
     pub v2_noisy_episodes_per_s: f64,
     pub em: Vec<EmRow>,
@@ -86,6 +88,7 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         (Vec::new(), Vec::new(), Vec::new(), 0);
     let (mut updates, mut raycast, mut bytes, mut v3_s, mut v2_s) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut focused = Vec::new();
     for i in 0..episodes.max(1) {
         let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
         let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
@@ -127,6 +130,28 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         let t = Instant::now();
         render(dev, &v, &noisy[0], &noisy[0].poses, &intr, false, None)?;
         raycast.push(noisy[0].depth.len() as f64 / t.elapsed().as_secs_f64());
+        // The focused volume: v2's changed pixels of the walkthrough at this noise.
+        let change = {
+            let diff = DiffParams {
+                depth_noise: NOISE,
+                ..DiffParams::default()
+            };
+            let a = fuse_dense(dev, &noisy[0], &intr)?;
+            let b = fuse_dense(dev, &noisy[1], &intr)?;
+            difference(dev, [&a, &b], &diff)?
+        };
+        let mut focus = change.index[0].clone();
+        focus.sort_unstable();
+        let (_, stats) = refuse(
+            dev,
+            &noisy[0],
+            &noisy[0].poses,
+            &intr,
+            &f,
+            NOISE,
+            Some(&focus),
+        )?;
+        focused.push(stats.bytes as f64);
         for (rule, times) in [(Rule::V3, &mut v3_s), (Rule::V2, &mut v2_s)] {
             let mut s = Settings::default();
             s.diff.rule = rule;
@@ -169,6 +194,7 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         tsdf_updates_per_s: median(&mut updates),
         raycast_pixels_per_s: median(&mut raycast),
         volume_bytes: median(&mut bytes),
+        focused_volume_bytes: median(&mut focused),
         v3_episodes_per_s: 1.0 / median(&mut v3_s),
         v2_noisy_episodes_per_s: 1.0 / median(&mut v2_s),
         em,
@@ -186,10 +212,11 @@ impl Report {
             self.episodes_per_s
         );
         out.push_str(&format!(
-            "rule v3 at 2 cm depth noise: integration {:.1} M voxel updates/s, read-back {:.2} M pixels/s, a stage's volume {:.1} MB; perception's own stages {:.2} episodes/s (v2 on the same frames {:.2})\n",
+            "rule v3 at 2 cm depth noise: integration {:.1} M voxel updates/s, read-back {:.2} M pixels/s, a stage's volume {:.1} MB (focused, as v3 builds it: {:.1} MB); perception's own stages {:.2} episodes/s (v2 on the same frames {:.2})\n",
             self.tsdf_updates_per_s / 1e6,
             self.raycast_pixels_per_s / 1e6,
             self.volume_bytes / 1e6,
+            self.focused_volume_bytes / 1e6,
             self.v3_episodes_per_s,
             self.v2_noisy_episodes_per_s
         ));
