@@ -337,14 +337,6 @@ pub fn refuse(
     }
     let truncation = p.truncation_at(noise);
     let volume = integrate(dev, frames, poses, intr, p.voxel, truncation, focus)?;
-    let (depth, rgb) = render(dev, &volume, frames, poses, intr, p.colour, focus)?;
-    let mut out = frames.clone();
-    let mut stats = Refused {
-        blocks: volume.layout.blocks.len(),
-        bytes: volume.bytes(),
-        noise: left,
-        ..Refused::default()
-    };
     let all: Vec<u32>;
     let pixels = match focus {
         Some(f) => f,
@@ -352,6 +344,14 @@ pub fn refuse(
             all = (0..frames.depth.len() as u32).collect();
             &all
         }
+    };
+    let (depth, rgb) = render(dev, &volume, frames, poses, intr, p.colour, Some(pixels))?;
+    let mut out = frames.clone();
+    let mut stats = Refused {
+        blocks: volume.layout.blocks.len(),
+        bytes: volume.bytes(),
+        noise: left,
+        ..Refused::default()
     };
     for (j, &i) in pixels.iter().enumerate() {
         let (i, d) = (i as usize, frames.depth[i as usize]);

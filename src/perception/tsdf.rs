@@ -197,7 +197,7 @@ pub fn allocate(
             });
             let mut marked = Vec::new();
             let mut recent = [None; 64];
-            for (i, &d) in frames.depth[f * h * w..][..h * w].iter().enumerate() {
+            for (i, &d) in depth.iter().enumerate() {
                 if !valid_depth(d) || d > MAX_RANGE {
                     continue;
                 }
