@@ -15,4 +15,5 @@ pub mod pipeline;
 pub mod raycast;
 pub mod real;
 pub mod register;
+pub mod revealed;
 pub mod tsdf;

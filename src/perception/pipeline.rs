@@ -9,6 +9,7 @@ use super::openness::{recognise, SidePoints};
 use super::photometric::{self, estimate};
 use super::raycast::refuse;
 use super::register::register;
+use super::revealed::{contrast, not_revealed};
 use super::tsdf::FusionParams;
 use crate::backend::Device;
 use crate::error::{Error, Result};
@@ -317,7 +318,10 @@ pub fn observe(
             components_by_colour(&change.grid, xyz, colour, s.min_points)
         };
         let c = cluster(&change.xyz[side], rgb);
-        let keep = not_revealed(&change, side, &c, s.diff.depth_noise);
+        // Rule v3 asks the colour too where the noise leaves a flat object's gap undecided.
+        let contrast = (s.diff.rule == Rule::V3 && s.diff.depth_noise > 0.0)
+            .then(|| contrast(frames[side], &change, side, &c, s.diff.base_margin()));
+        let keep = not_revealed(&change, side, &c, s.diff.depth_noise, contrast.as_deref());
         if keep.iter().all(|&k| k) {
             return c;
         }
@@ -402,50 +406,6 @@ fn pixel_point(
     let c = camera_point(i % frames.width, i / frames.width, d, &k);
     let m = &poses[f];
     Some([dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c)])
-}
-
-/// Which changed points of `side` to keep: all but the colour changes that lie behind what
-/// the other stage saw there (gap < 0: the table a moved card revealed, not the card). A gap
-/// beyond three standard deviations of the depth noise decides for its point alone; within
-/// them (noise flips a 1 mm gap) the median gap of the point's component decides.
-fn not_revealed(
-    change: &super::difference::Change,
-    side: usize,
-    c: &super::cluster::Components,
-    depth_noise: f32,
-) -> Vec<bool> {
-    let gap = &change.gap[side];
-    let mut keep = vec![true; gap.len()];
-    if gap.iter().all(|&g| g == SEEN_THROUGH) {
-        return keep;
-    }
-    let clear = 3.0 * depth_noise;
-    let mut gaps: Vec<Vec<f32>> = vec![Vec::new(); c.count()];
-    for (i, l) in c.label.iter().enumerate() {
-        if let Some(l) = l {
-            if gap[i] != SEEN_THROUGH {
-                gaps[*l as usize].push(gap[i]);
-            }
-        }
-    }
-    let behind: Vec<bool> = gaps
-        .iter_mut()
-        .map(|g| {
-            g.sort_by(f32::total_cmp);
-            !g.is_empty() && g[g.len() / 2] < 0.0
-        })
-        .collect();
-    for (i, g) in gap.iter().enumerate() {
-        if *g == SEEN_THROUGH {
-            continue;
-        }
-        keep[i] = if g.abs() > clear {
-            *g > 0.0
-        } else {
-            c.label[i].is_none_or(|l| !behind[l as usize])
-        };
-    }
-    keep
 }
 
 /// A fitted component with what its tokens and diagnostics need.
