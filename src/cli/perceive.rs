@@ -63,6 +63,10 @@ pub struct PerceptionArgs {
     /// v3: take every pixel's colour from the volume too (averaged over the frames).
     #[arg(long)]
     fused_colour: bool,
+    /// v3: change components seen in fewer frames of their stage are noise (one frame posed
+    /// wrongly makes such a component).
+    #[arg(long, default_value_t = FusionParams::default().min_views)]
+    min_views: usize,
 }
 
 impl PerceptionArgs {
@@ -83,6 +87,7 @@ impl PerceptionArgs {
             fusion_voxel: s.fusion.voxel,
             truncation: s.fusion.truncation,
             fused_colour: s.fusion.colour,
+            min_views: s.fusion.min_views,
         }
     }
 
@@ -105,6 +110,7 @@ impl PerceptionArgs {
                 voxel: self.fusion_voxel,
                 truncation: self.truncation,
                 colour: self.fused_colour,
+                min_views: self.min_views,
             },
         }
     }

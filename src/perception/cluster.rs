@@ -22,6 +22,41 @@ impl Components {
     pub fn count(&self) -> usize {
         self.sizes.len()
     }
+
+    /// These components without those whose points `frame_of` puts in fewer than `min_views`
+    /// frames (they join the noise; the others keep their order, numbered anew).
+    pub fn seen_in(self, frame_of: impl Fn(usize) -> usize, min_views: usize) -> Components {
+        let mut views: Vec<std::collections::BTreeSet<usize>> =
+            vec![Default::default(); self.count()];
+        for (i, l) in self.label.iter().enumerate() {
+            if let Some(l) = l {
+                if views[*l as usize].len() < min_views {
+                    views[*l as usize].insert(frame_of(i));
+                }
+            }
+        }
+        let mut renumber = vec![None; self.count()];
+        let mut out = Components {
+            label: Vec::new(),
+            sizes: Vec::new(),
+            ..self
+        };
+        for (l, v) in views.iter().enumerate() {
+            if v.len() >= min_views {
+                renumber[l] = Some(out.sizes.len() as u32);
+                out.sizes.push(self.sizes[l]);
+            } else {
+                out.noise_points += self.sizes[l];
+                out.noise_components += 1;
+            }
+        }
+        out.label = self
+            .label
+            .iter()
+            .map(|l| l.and_then(|l| renumber[l as usize]))
+            .collect();
+        out
+    }
 }
 
 fn find(parent: &mut [u32], mut i: u32) -> u32 {
@@ -257,5 +292,27 @@ mod tests {
             components_by_colour(&grid, &pts, Some((&shaded, 0.08)), 1).count(),
             1
         );
+    }
+
+    /// A component whose points come from one frame joins the noise; the others keep their
+    /// order, renumbered, and noise stays noise.
+    #[test]
+    fn components_seen_in_too_few_frames_are_noise() {
+        let c = Components {
+            label: vec![Some(0), Some(1), Some(0), None, Some(2), Some(1), Some(2)],
+            sizes: vec![2, 2, 2],
+            noise_points: 1,
+            noise_components: 1,
+        };
+        // Point i lies in frame frame[i]: component 1 is frame 5's alone.
+        let frame = [0, 5, 1, 3, 2, 5, 2];
+        let got = c.clone().seen_in(|i| frame[i], 2);
+        assert_eq!(got.sizes, vec![2]);
+        assert_eq!(
+            got.label,
+            vec![Some(0), None, Some(0), None, None, None, None]
+        );
+        assert_eq!((got.noise_points, got.noise_components), (5, 3));
+        assert_eq!(c.clone().seen_in(|i| frame[i], 1), c);
     }
 }

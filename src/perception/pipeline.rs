@@ -111,6 +111,9 @@ impl Settings {
         within("split chroma", self.split_chroma, 0.0, 2.0)?;
         within("fusion voxel", self.fusion.voxel, 0.002, 0.5)?;
         within("truncation", self.fusion.truncation, self.fusion.voxel, 1.0)?;
+        if self.fusion.min_views == 0 {
+            return Err(Error::InvalidConfig("min views 0: at least 1".into()));
+        }
         if self.min_points == 0 {
             return Err(Error::InvalidConfig("min points 0: at least 1".into()));
         }
@@ -337,6 +340,18 @@ pub fn observe(
         }
         super::cluster::Components { label, ..again }
     });
+    // Rule v3: a change seen from too few frames of its stage is one frame's error (a pose
+    // that registration could not pin down, as a frame facing one wall), not a moved object.
+    let components = if s.diff.rule == Rule::V3 && s.fusion.min_views > 1 {
+        let [a, b] = components;
+        let hw = |side: usize| frames[side].height * frames[side].width;
+        [
+            a.seen_in(|i| change.index[0][i] as usize / hw(0), s.fusion.min_views),
+            b.seen_in(|i| change.index[1][i] as usize / hw(1), s.fusion.min_views),
+        ]
+    } else {
+        components
+    };
     let through = change
         .gap
         .each_ref()

@@ -53,7 +53,7 @@ pub const MAX_RANGE: f32 = 20.0;
 /// surface (noise, a unit error) and fusion stops with an error instead of exhausting memory.
 pub const MAX_BLOCKS: usize = 1 << 16;
 
-/// What fusion is asked for (perception v3; absent from v2's records).
+/// What fusion is asked for, and rule v3's other settings (absent from v2's records).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FusionParams {
     /// Voxel edge of the volume, metres.
@@ -63,6 +63,15 @@ pub struct FusionParams {
     pub truncation: f32,
     /// Take each pixel's colour from the volume too (else the frame's own is kept).
     pub colour: bool,
+    /// A change component must hold points of at least this many frames of its stage (a
+    /// component one badly posed frame makes is seen in that frame alone). Absent from the
+    /// records before it: 1, no such test.
+    #[serde(default = "one")]
+    pub min_views: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Default for FusionParams {
@@ -71,6 +80,7 @@ impl Default for FusionParams {
             voxel: 0.02,
             truncation: 0.04,
             colour: false,
+            min_views: 3,
         }
     }
 }
