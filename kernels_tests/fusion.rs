@@ -370,8 +370,10 @@ fn fusion_averages_depth_noise_away() {
     }
 }
 
-/// Rule v3 finds what version 2 finds (the same changed points, components and object ids)
-/// and only moves those points onto the fused surfaces; on exact depth it is version 2.
+/// Rule v3 finds what version 2 finds (the same changed points; in this room its
+/// revealed-surface and view rules change no component either, so the same components and
+/// object ids) and only moves those points onto the fused surfaces; on exact depth it is
+/// version 2.
 #[test]
 fn rule_v3_keeps_version_2s_changes_and_moves_their_points_only() {
     let mut e = Episode::generate(Split::Val, 3, 1, false, Intrinsics::with_fov(64, 48, 90.0));
@@ -414,4 +416,46 @@ fn rule_v3_keeps_version_2s_changes_and_moves_their_points_only() {
         let v3c = observe(&cpu(), &sc, [&frames[0], &frames[1]], &s3c).unwrap();
         assert!(v3c.sides.iter().zip(&v3.sides).any(|(a, b)| a.rgb != b.rgb));
     }
+}
+
+/// One frame whose recorded pose is 8 degrees off (6 pixels at this resolution) (what registration leaves of a frame that
+/// sees one wall): version 2 finds changes all over what it sees; v3 drops the components that
+/// frame makes alone (seen in fewer than `min_views` frames) and keeps the room's own.
+#[test]
+fn a_component_one_badly_posed_frame_makes_is_noise_under_v3() {
+    let mut e = Episode::generate(Split::Val, 3, 1, false, Intrinsics::with_fov(64, 48, 90.0));
+    e.observation.frames_per_stage = 32;
+    let sc = unshuffle::episodes::scene(&e);
+    let clean = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
+    let mut turned = clean[1].clone();
+    let (c, s) = (8.0f32.to_radians().cos(), 8.0f32.to_radians().sin());
+    let m = turned.poses[10];
+    // The pose times a turn about the camera's own vertical axis.
+    for r in 0..3 {
+        let (x, z) = (m[r][0], m[r][2]);
+        turned.poses[10][r][0] = c * x - s * z;
+        turned.poses[10][r][2] = s * x + c * z;
+    }
+    let mut s2 = Settings::default();
+    s2.diff.rule = Rule::V2;
+    let mut s3 = s2;
+    s3.diff.rule = Rule::V3;
+    let count = |st: &Settings, unshuffle: &StageFrames| {
+        let o = observe(&cpu(), &sc, [&clean[0], unshuffle], st).unwrap();
+        o.sides.map(|s| s.components)
+    };
+    let (v2_clean, v2_turned) = (count(&s2, &clean[1]), count(&s2, &turned));
+    let (v3_clean, v3_turned) = (count(&s3, &clean[1]), count(&s3, &turned));
+    assert_eq!(
+        v3_clean, v2_clean,
+        "clean frames: every component is seen in several frames"
+    );
+    assert!(
+        v2_turned[0] + v2_turned[1] > v2_clean[0] + v2_clean[1],
+        "v2 finds no change the turned frame makes: {v2_turned:?} against {v2_clean:?}"
+    );
+    assert_eq!(
+        v3_turned, v3_clean,
+        "v3 keeps a component the turned frame made"
+    );
 }
