@@ -24,7 +24,8 @@ pub struct PerceptionArgs {
     margin: f32,
     /// Differencing rule: v1 (voxel neighbourhood and free space), v2 (projection into the
     /// other stage's frames: free space, or the same place in another colour) or v3 (v2's
-    /// changes, their points placed on each stage's fused surface).
+    /// changes, their points placed on each stage's fused surface; colour against the
+    /// surroundings for revealed surfaces under noise, components seen in few frames dropped).
     #[arg(long, value_enum, default_value_t = DiffParams::default().rule)]
     rule: Rule,
     /// v2: the margin grows by this much per metre of range.

@@ -74,7 +74,9 @@ pub enum Rule {
     /// Version 2: projected into the other stage's frames, seen through or recoloured.
     V2,
     /// Version 3: version 2's rule and changes, each changed point placed on its stage's fused
-    /// surface (`perception::tsdf`, `perception::raycast::refuse`) for the mixtures.
+    /// surface (`perception::tsdf`, `perception::raycast::refuse`) for the mixtures; under
+    /// depth noise colour helps decide revealed surfaces (`perception::revealed`), and
+    /// components seen in too few frames are noise (`FusionParams::min_views`).
     V3,
 }
 
