@@ -213,6 +213,7 @@ impl Grid {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Change {
     pub grid: Grid,
+    /// Per side: the changed points' pixel indices (frame-major), ascending, each once.
     pub index: [Vec<u32>; 2],
     pub xyz: [Vec<[f32; 3]>; 2],
     /// Per changed point: `SEEN_THROUGH` when the other stage saw through it, else (version 2's
@@ -339,6 +340,7 @@ pub fn difference(dev: &Device, stages: [&Fused; 2], p: &DiffParams) -> Result<C
         }
     }
     let gap = index.each_ref().map(|i| vec![SEEN_THROUGH; i.len()]);
+    debug_assert!(index.iter().all(|i| i.windows(2).all(|w| w[0] < w[1])));
     Ok(Change {
         grid,
         index,
@@ -470,6 +472,7 @@ fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Res
             gap[side].push(g);
         }
     }
+    debug_assert!(index.iter().all(|i| i.windows(2).all(|w| w[0] < w[1])));
     Ok(Change {
         grid,
         index,

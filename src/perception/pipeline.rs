@@ -279,9 +279,6 @@ pub fn observe(
     // volumes are built only where the changed pixels read them.
     let surfaces = if s.diff.rule == Rule::V3 {
         let fuse = |i: usize| {
-            let mut focus = change.index[i].clone();
-            focus.sort_unstable();
-            focus.dedup();
             refuse(
                 dev,
                 frames[i],
@@ -289,7 +286,7 @@ pub fn observe(
                 scene.intrinsics,
                 &s.fusion,
                 s.diff.depth_noise,
-                Some(&focus),
+                Some(&change.index[i]),
             )
             .map(|(f, _)| f)
         };

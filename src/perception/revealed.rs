@@ -95,8 +95,6 @@ pub fn contrast(
     let (w, h) = (frames.width as i64, frames.height as i64);
     let hw = (w * h) as usize;
     let index = &change.index[side];
-    let mut changed = index.clone();
-    changed.sort_unstable();
     let n = c.count();
     let (mut own, mut around) = (vec![[0.0f64; 4]; n], vec![[0.0f64; 4]; n]);
     let add = |sum: &mut [f64; 4], px: usize| {
@@ -126,7 +124,7 @@ pub fn contrast(
                 let d = frames.depth[q];
                 if valid_depth(d)
                     && (d - frames.depth[p]).abs() <= margin
-                    && changed.binary_search(&(q as u32)).is_err()
+                    && index.binary_search(&(q as u32)).is_err()
                 {
                     add(&mut around[l], q);
                 }
