@@ -18,7 +18,9 @@ use crate::backend::{check_binding, device_range, device_rows};
 use crate::error::{shape_err, Result};
 use crate::gpu::{Access, BufferRange, GpuContext, Kernel};
 use crate::shaders;
+use clap::ValueEnum;
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicU32, Ordering};
 
 static OCCUPY: Kernel = Kernel {
@@ -54,17 +56,7 @@ static DIFFERENCE: Kernel = Kernel {
 };
 
 /// Which rule decides that a point changed (a record without one is version 1's).
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    serde::Serialize,
-    serde::Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Rule {
     /// Version 1: no point of the other stage in the 27 voxels around, and seen through.
@@ -83,7 +75,7 @@ pub enum Rule {
 /// Differencing parameters; the defaults are the best measured (see `Default`). Fields after
 /// `margin` are version 2's (absent from settings recorded before it: serde defaults, which
 /// read as version 1).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DiffParams {
     /// Voxel edge, metres (version 1's occupancy; components use it in both).
     pub voxel: f32,
