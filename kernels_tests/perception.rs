@@ -9,7 +9,7 @@ use unshuffle::perception::difference::{
 };
 use unshuffle::perception::fuse::{fuse_dense, Fused};
 use unshuffle::perception::pipeline::{observe, Settings};
-use unshuffle::perception::register::register;
+use unshuffle::perception::register::{common_motion_removed, pose_error, register};
 use unshuffle::scene::camera::{CameraPose, Intrinsics};
 use unshuffle::scene::frames::{Stage, StageFrames};
 use unshuffle::sim::episode::{Episode, Split, MAX_FRAMES};
@@ -567,28 +567,11 @@ fn differencing_on_the_fallback_adapter_matches_native() {
     }
 }
 
-/// Rotation angle (degrees) and centre distance (metres) between two camera-to-world poses:
-/// the angle of A B^T from its trace and skew part (atan2, exact near zero).
-fn pose_error(a: &[[f32; 4]; 4], b: &[[f32; 4]; 4]) -> (f64, f64) {
-    let r = |m: &[[f32; 4]; 4], i: usize, j: usize| m[i][j] as f64;
-    let ab = |i: usize, j: usize| (0..3).map(|k| r(a, i, k) * r(b, j, k)).sum::<f64>();
-    let skew = [
-        ab(2, 1) - ab(1, 2),
-        ab(0, 2) - ab(2, 0),
-        ab(1, 0) - ab(0, 1),
-    ];
-    let s = 0.5 * skew.iter().map(|v| v * v).sum::<f64>().sqrt();
-    let c = 0.5 * (ab(0, 0) + ab(1, 1) + ab(2, 2) - 1.0);
-    let d = (0..3)
-        .map(|i| (r(a, i, 3) - r(b, i, 3)).powi(2))
-        .sum::<f64>();
-    (s.atan2(c).to_degrees(), d.sqrt())
-}
-
 /// The episode's frames rendered with 2 cm / 2 degree pose noise: registered poses are
-/// much nearer the true ones than the recorded ones are (measured: 2.5 deg and 3.1 cm off
-/// on average before, 0.14 deg and 7.7 mm after), and on clean poses registration moves
-/// nothing by more than a few millimetres or a tenth of a degree.
+/// much nearer the true ones than the recorded ones are (measured at 112 x 112: 2.46 deg and
+/// 3.1 cm off on average before, 0.15 deg and 7.0 mm after, 0.10 deg and 4.1 mm with the
+/// common motion that no registration can know removed), and on clean poses registration
+/// moves nothing by more than a few millimetres or a tenth of a degree.
 #[test]
 fn registration_removes_most_of_the_pose_noise() {
     let intr = Intrinsics::with_fov(112, 112, 90.0);
@@ -616,7 +599,7 @@ fn registration_removes_most_of_the_pose_noise() {
     let [w, u] = register([&clean[0], &clean[1]], &e.intrinsics);
     let (deg, m) = mean(&[errors(&w), errors(&u)].concat());
     // What moved between the stages and the frames that see one wall leave a little:
-    // measured 0.06 degrees and 1.4 mm on average at 112 x 112 pixels.
+    // measured 0.06 degrees and 1.9 mm on average at 112 x 112 pixels.
     assert!(
         deg < 0.1 && m < 0.003,
         "clean poses moved by {deg} deg, {m} m"
@@ -627,8 +610,22 @@ fn registration_removes_most_of_the_pose_noise() {
     let before = mean(&[errors(&noisy[0].poses), errors(&noisy[1].poses)].concat());
     let [w, u] = register([&noisy[0], &noisy[1]], &e.intrinsics);
     let after = mean(&[errors(&w), errors(&u)].concat());
+    // Relative to each other (the common motion, which no registration can know, removed).
+    let both = [w, u].concat();
+    let truth2 = [truth.clone(), truth.clone()].concat();
+    let relative = mean(
+        &common_motion_removed(&both, &truth2)
+            .iter()
+            .zip(&truth2)
+            .map(|(p, t)| pose_error(p, t))
+            .collect::<Vec<_>>(),
+    );
     assert!(
         after.0 < 0.1 * before.0 && after.1 < 0.4 * before.1,
         "recorded {before:?} (deg, m) from the truth, registered {after:?}"
+    );
+    assert!(
+        relative.0 < 0.06 * before.0 && relative.1 < 0.2 * before.1,
+        "recorded {before:?} (deg, m) from the truth, registered and moved onto it {relative:?}"
     );
 }

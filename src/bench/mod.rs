@@ -6,6 +6,7 @@ pub mod fuzz;
 pub mod kernels;
 pub mod machine;
 pub mod perception;
+pub mod register;
 pub mod render;
 pub mod train;
 

@@ -1,7 +1,7 @@
 //! `unshuffle bench ...`: every benchmark, its report as a table or JSON.
 
 use super::{print_report, progress, CliResult};
-use unshuffle::bench::{chains, fuzz, kernels, perception, render, train};
+use unshuffle::bench::{chains, fuzz, kernels, perception, register, render, train};
 use unshuffle::model::ModelConfig;
 use unshuffle::Device;
 
@@ -62,6 +62,15 @@ pub enum Bench {
         /// EM batch sizes in scenes (repeatable); default 1, 64, 1024.
         #[arg(long = "scenes")]
         scenes: Vec<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Camera pose registration: seconds an episode and pose error before and after, at clean
+    /// poses and at 1 cm / 1 degree and 2 cm / 2 degrees of pose noise.
+    Register {
+        /// Validation episodes to register at each noise (the median time is reported).
+        #[arg(long, default_value_t = 3)]
+        episodes: usize,
         #[arg(long)]
         json: bool,
     },
@@ -139,6 +148,7 @@ fn check(what: &Bench) -> CliResult {
             1.0,
             [named("--episodes", &[*episodes]), named("--scenes", scenes)].concat(),
         ),
+        Bench::Register { episodes, .. } => (1.0, named("--episodes", &[*episodes])),
         Bench::Render {
             episodes,
             resolution,
@@ -235,6 +245,10 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
         } => {
             let scenes = or_default(scenes, vec![1, 64, 1024]);
             let report = perception::run(&open()?, episodes, &scenes)?;
+            print_report(json, &report, report.to_table())
+        }
+        Bench::Register { episodes, json } => {
+            let report = register::run(episodes);
             print_report(json, &report, report.to_table())
         }
         Bench::Render {

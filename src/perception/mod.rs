@@ -9,6 +9,7 @@ pub mod difference;
 mod focus;
 pub mod fuse;
 pub mod gmm;
+mod linalg;
 pub mod openness;
 pub mod photometric;
 pub mod pipeline;

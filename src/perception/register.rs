@@ -16,12 +16,23 @@
 //! work here: a frame's nearest neighbour is its twin in the other stage, so it copies its
 //! twin's error. The partner's surface is taken at the pixel of the projection, at full
 //! resolution: snapping to its sample grid instead left 0.2 degrees of bias, and on 20 test
-//! episodes that took clean-pose Success from 85% to 35%. Host f64, 800 points a frame.
+//! episodes that took clean-pose Success from 85% to 35%.
 //!
-//! Measured on five 224 x 224 test rooms: 1 cm / 1 degree noise (1.2-1.3 degrees, 1.5 cm off
-//! on average) is brought to 0.07-0.13 degrees and 5-6 mm; clean poses move by 0.02 degrees
-//! and 1 mm.
+//! Cost: host f64, 200 points a frame, 6 partners a frame, 7 iterations; the normal equations
+//! (768 unknowns for 2 x 64 frames) are solved densely (`perception::linalg`: the pairs span
+//! the whole walk, so the factor fills in whatever the order). `unshuffle bench register`
+//! times it and measures the poses against the truth; on 2 cores (AMD EPYC, AVX2) it takes
+//! 0.21-0.23 s an episode at 224 x 224. 800 points and 12 partners cost 1.0-1.4 s and were no
+//! more accurate; leaving alone only directions under 0.3% of a frame's best (1% before)
+//! halved what remains at 2 cm / 2 degrees.
+//!
+//! Measured on three validation rooms (`bench register`, the poses moved as one body onto
+//! the truth, which registration cannot know and differencing does not need): 1 cm / 1 degree
+//! of noise (1.24 degrees and 15.3 mm off on average) is brought to 0.03 degrees and 1.9 mm,
+//! 2 cm / 2 degrees (2.49 degrees, 30.7 mm) to 0.05 degrees and 4.4 mm; clean poses move by
+//! 0.01 degrees and 0.6 mm.
 
+use super::linalg::{eigen6, solve};
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::StageFrames;
 use glam::{DMat3, DVec3};
@@ -31,14 +42,14 @@ use rayon::prelude::*;
 /// a decimetre, the last fits to millimetres.
 const THRESHOLDS: [f64; 7] = [0.2, 0.1, 0.05, 0.03, 0.02, 0.01, 0.01];
 /// About this many points a frame is sampled to (a regular pixel grid).
-const POINTS_PER_FRAME: usize = 800;
+const POINTS_PER_FRAME: usize = 200;
 /// A frame is paired with at most this many others, those that see most of what it sees.
-const PARTNERS: usize = 12;
+const PARTNERS: usize = 6;
 /// ... and only with those that see at least this share of its points.
 const MIN_OVERLAP: f64 = 0.2;
 /// A frame's direction of motion whose information is under this share of its best
 /// direction's is left alone.
-const DEGENERATE: f64 = 0.01;
+const DEGENERATE: f64 = 0.003;
 /// The largest step a frame takes in one iteration: radians and metres.
 const MAX_TURN: f64 = 2.0 * std::f64::consts::PI / 180.0;
 const MAX_SHIFT: f64 = 0.05;
@@ -132,32 +143,26 @@ impl Pose {
 /// A frame: its depth image, and a sample of it on a pixel grid (every `stride` pixels):
 /// per grid cell the point and normal (camera frame, normals facing the camera), `None`
 /// where the depth is missing or at an edge.
-struct FramePoints {
-    depth: Vec<f32>,
+struct FramePoints<'a> {
+    depth: &'a [f32],
     width: usize,
     height: usize,
-    k: [f64; 4],
+    /// Per column and per row, the camera-frame x and y of a pixel centre's ray at unit depth.
+    rays: [Vec<f64>; 2],
     cells: Vec<Option<(DVec3, DVec3)>>,
 }
 
 /// Neighbours this many pixels away give a point's normal.
 const NORMAL_SPAN: usize = 2;
 
-impl FramePoints {
+impl FramePoints<'_> {
     fn points(&self) -> impl Iterator<Item = &(DVec3, DVec3)> {
         self.cells.iter().flatten()
     }
 
     fn point(&self, u: usize, v: usize) -> Option<DVec3> {
         let d = self.depth[v * self.width + u] as f64;
-        let [fx, fy, cx, cy] = self.k;
-        (d.is_finite() && d > 0.0).then(|| {
-            DVec3::new(
-                (u as f64 + 0.5 - cx) / fx * d,
-                -((v as f64 + 0.5 - cy) / fy) * d,
-                d,
-            )
-        })
+        (d.is_finite() && d > 0.0).then(|| DVec3::new(self.rays[0][u] * d, self.rays[1][v] * d, d))
     }
 
     /// Pixel (u, v)'s point and normal, from its neighbours `NORMAL_SPAN` away; none at a
@@ -190,14 +195,21 @@ impl FramePoints {
 }
 
 /// Frame `f` and its sample every `stride` pixels, about `POINTS_PER_FRAME` points.
-fn frame_points(frames: &StageFrames, f: usize, intr: &Intrinsics) -> FramePoints {
+fn frame_points<'a>(frames: &'a StageFrames, f: usize, intr: &Intrinsics) -> FramePoints<'a> {
     let (w, h) = (frames.width, frames.height);
     let stride = (((w * h) as f64 / POINTS_PER_FRAME as f64).sqrt() as usize).max(1);
     let mut fp = FramePoints {
-        depth: frames.depth[f * w * h..(f + 1) * w * h].to_vec(),
+        depth: &frames.depth[f * w * h..(f + 1) * w * h],
         width: w,
         height: h,
-        k: [intr.fx, intr.fy, intr.cx, intr.cy],
+        rays: [
+            (0..w)
+                .map(|u| (u as f64 + 0.5 - intr.cx) / intr.fx)
+                .collect(),
+            (0..h)
+                .map(|v| -(v as f64 + 0.5 - intr.cy) / intr.fy)
+                .collect(),
+        ],
         cells: Vec::new(),
     };
     let (columns, rows) = (w / stride, h / stride);
@@ -214,7 +226,7 @@ fn frame_points(frames: &StageFrames, f: usize, intr: &Intrinsics) -> FramePoint
 
 /// Where frame `b` (pose `pb`) saw the world point `x`: its surface point and normal
 /// there, world frame, if `x` projects into its image onto a surface.
-fn seen(x: DVec3, fb: &FramePoints, pb: &Pose, intr: &Intrinsics) -> Option<(DVec3, DVec3)> {
+fn seen(x: DVec3, fb: &FramePoints<'_>, pb: &Pose, intr: &Intrinsics) -> Option<(DVec3, DVec3)> {
     let c = pb.r.transpose() * (x - pb.t);
     if c.z < 0.1 {
         return None;
@@ -228,7 +240,7 @@ fn seen(x: DVec3, fb: &FramePoints, pb: &Pose, intr: &Intrinsics) -> Option<(DVe
 /// The frames each frame is paired with: those that see the same surfaces (within 0.3 m) for
 /// at least `MIN_OVERLAP` of its points (every fourth tested), the `PARTNERS` best. Pairs are
 /// kept once, from the lower index.
-fn partners(points: &[FramePoints], poses: &[Pose], intr: &Intrinsics) -> Vec<Vec<usize>> {
+fn partners(points: &[FramePoints<'_>], poses: &[Pose], intr: &Intrinsics) -> Vec<Vec<usize>> {
     (0..points.len())
         .into_par_iter()
         .map(|a| {
@@ -261,7 +273,7 @@ fn partners(points: &[FramePoints], poses: &[Pose], intr: &Intrinsics) -> Vec<Ve
 /// gradient), from a's points against b's surfaces and b's against a's.
 fn pair_system(
     (a, b): (usize, usize),
-    points: &[FramePoints],
+    points: &[FramePoints<'_>],
     poses: &[Pose],
     intr: &Intrinsics,
     threshold: f64,
@@ -295,93 +307,17 @@ fn pair_system(
                 (j_to, j_from)
             };
             let j: [f64; 12] = std::array::from_fn(|i| if i < 6 { ja[i] } else { jb[i - 6] });
+            // The whole square, not the lower triangle: rows of 12 vectorise.
             for i in 0..12 {
-                g[i] += weight * j[i] * r;
-                for k in 0..=i {
-                    h[i][k] += weight * j[i] * j[k];
+                let wj = weight * j[i];
+                g[i] += wj * r;
+                for k in 0..12 {
+                    h[i][k] += wj * j[k];
                 }
             }
-        }
-    }
-    for i in 0..12 {
-        for k in i + 1..12 {
-            h[i][k] = h[k][i];
         }
     }
     (h, g)
-}
-
-/// Eigenvalues and unit eigenvectors (rows) of a symmetric 6 x 6 matrix (cyclic Jacobi).
-fn eigen6(m: &[[f64; 6]; 6]) -> ([f64; 6], [[f64; 6]; 6]) {
-    let mut a = *m;
-    let mut v = [[0.0f64; 6]; 6];
-    for i in 0..6 {
-        v[i][i] = 1.0;
-    }
-    for _sweep in 0..30 {
-        let off: f64 = (0..6)
-            .flat_map(|i| (0..6).filter(move |&j| j != i).map(move |j| (i, j)))
-            .map(|(i, j)| a[i][j] * a[i][j])
-            .sum();
-        if off < 1e-22 * (0..6).map(|i| a[i][i] * a[i][i]).sum::<f64>() {
-            break;
-        }
-        for p in 0..6 {
-            for q in p + 1..6 {
-                if a[p][q] == 0.0 {
-                    continue;
-                }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-                let sign = if theta < 0.0 { -1.0 } else { 1.0 };
-                let t = sign / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                for k in 0..6 {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
-                }
-                for k in 0..6 {
-                    let (apk, aqk) = (a[p][k], a[q][k]);
-                    a[p][k] = c * apk - s * aqk;
-                    a[q][k] = s * apk + c * aqk;
-                }
-                for k in 0..6 {
-                    let (vpk, vqk) = (v[p][k], v[q][k]);
-                    v[p][k] = c * vpk - s * vqk;
-                    v[q][k] = s * vpk + c * vqk;
-                }
-            }
-        }
-    }
-    (std::array::from_fn(|i| a[i][i]), v)
-}
-
-/// Solves the symmetric positive definite system `a x = b` in place of `b` (Cholesky, `a`
-/// overwritten by its factor); `None` if `a` is not positive definite.
-fn solve(a: &mut [f64], b: &mut [f64]) -> Option<()> {
-    let n = b.len();
-    for j in 0..n {
-        let d = a[j * n + j] - (0..j).map(|k| a[j * n + k] * a[j * n + k]).sum::<f64>();
-        if d <= 0.0 {
-            return None;
-        }
-        let d = d.sqrt();
-        a[j * n + j] = d;
-        let (done, rest) = a.split_at_mut((j + 1) * n);
-        let row_j = &done[j * n..j * n + j];
-        rest.par_chunks_mut(n).for_each(|row| {
-            let s: f64 = (0..j).map(|k| row[k] * row_j[k]).sum();
-            row[j] = (row[j] - s) / d;
-        });
-    }
-    for i in 0..n {
-        b[i] = (b[i] - (0..i).map(|k| a[i * n + k] * b[k]).sum::<f64>()) / a[i * n + i];
-    }
-    for i in (0..n).rev() {
-        b[i] = (b[i] - (i + 1..n).map(|k| a[k * n + i] * b[k]).sum::<f64>()) / a[i * n + i];
-    }
-    Some(())
 }
 
 /// One Gauss-Newton step of every frame at once: each moves by exp(w) (x - c) + c + v about
@@ -389,7 +325,7 @@ fn solve(a: &mut [f64], b: &mut [f64]) -> Option<()> {
 /// correction from the recorded pose.
 fn step(
     pairs: &[(usize, usize)],
-    points: &[FramePoints],
+    points: &[FramePoints<'_>],
     poses: &[Pose],
     recorded: &[Pose],
     intr: &Intrinsics,
@@ -488,7 +424,7 @@ fn regauge(poses: &[Pose], recorded: &[Pose]) -> Vec<Pose> {
 }
 
 /// Every frame's pose after the Gauss-Newton iterations (one a threshold).
-fn refine(points: &[FramePoints], recorded: &[Pose], intr: &Intrinsics) -> Vec<Pose> {
+fn refine(points: &[FramePoints<'_>], recorded: &[Pose], intr: &Intrinsics) -> Vec<Pose> {
     let pairs: Vec<(usize, usize)> = partners(points, recorded, intr)
         .into_iter()
         .enumerate()
@@ -522,35 +458,41 @@ pub fn register(stages: [&StageFrames; 2], intr: &Intrinsics) -> [Vec<[[f32; 4];
     out
 }
 
+/// `poses` (camera to world) moved as one rigid body to where `reference` is on average: what
+/// registration cannot know (where the whole room is) taken from the reference, so that the
+/// remaining errors against it are those of the poses relative to each other.
+pub fn common_motion_removed(
+    poses: &[[[f32; 4]; 4]],
+    reference: &[[[f32; 4]; 4]],
+) -> Vec<[[f32; 4]; 4]> {
+    let of = |m: &[[[f32; 4]; 4]]| m.iter().map(Pose::from_matrix).collect::<Vec<_>>();
+    regauge(&of(poses), &of(reference))
+        .iter()
+        .map(Pose::matrix)
+        .collect()
+}
+
+/// Rotation angle (degrees) and centre distance (metres) between two camera-to-world poses:
+/// the angle of A B^T from its trace and skew part (atan2, exact near zero).
+pub fn pose_error(a: &[[f32; 4]; 4], b: &[[f32; 4]; 4]) -> (f64, f64) {
+    let r = |m: &[[f32; 4]; 4], i: usize, j: usize| m[i][j] as f64;
+    let ab = |i: usize, j: usize| (0..3).map(|k| r(a, i, k) * r(b, j, k)).sum::<f64>();
+    let skew = [
+        ab(2, 1) - ab(1, 2),
+        ab(0, 2) - ab(2, 0),
+        ab(1, 0) - ab(0, 1),
+    ];
+    let s = 0.5 * skew.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let c = 0.5 * (ab(0, 0) + ab(1, 1) + ab(2, 2) - 1.0);
+    let d = (0..3)
+        .map(|i| (r(a, i, 3) - r(b, i, 3)).powi(2))
+        .sum::<f64>();
+    (s.atan2(c).to_degrees(), d.sqrt())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn eigen_decomposition_reconstructs_the_matrix() {
-        let m: [[f64; 6]; 6] = std::array::from_fn(|i| {
-            std::array::from_fn(|j| {
-                if i == j {
-                    10.0 + i as f64
-                } else {
-                    1.0 / (1 + i + j) as f64
-                }
-            })
-        });
-        let (values, vectors) = eigen6(&m);
-        for i in 0..6 {
-            for j in 0..6 {
-                let back: f64 = (0..6)
-                    .map(|k| values[k] * vectors[k][i] * vectors[k][j])
-                    .sum();
-                assert!(
-                    (back - m[i][j]).abs() < 1e-10,
-                    "{i},{j}: {back} vs {}",
-                    m[i][j]
-                );
-            }
-        }
-    }
 
     #[test]
     fn rotations_round_trip() {
