@@ -447,11 +447,20 @@ fn silent_wrong_answers_are_errors() {
     );
     assert!(!s.0.join("x.ply").exists());
 
-    // A token set perceived from other episodes that share the ids (twins).
+    // A token set perceived from other episodes that share the ids (twins), with the shipped
+    // model's rule (v3 tokens are refused for it on their settings, before the ids).
     let a = s.0.join("a");
     copy_episodes(&a, &["test_000_00"]);
     let tok = s.path("tok");
-    let (code, _, err) = unshuffle(&args(&["perceive", "--episodes", &path(&a), "--out", &tok]));
+    let (code, _, err) = unshuffle(&args(&[
+        "perceive",
+        "--episodes",
+        &path(&a),
+        "--out",
+        &tok,
+        "--rule",
+        "v2",
+    ]));
     assert_eq!(code, Some(0), "{err}");
     let twin = s.0.join("twin");
     copy_episodes(&twin, &["test_000_00"]);

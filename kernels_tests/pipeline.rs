@@ -8,12 +8,13 @@ use unshuffle::bridge::SamplerConfig;
 use unshuffle::eval::baselines::GeometryCost;
 use unshuffle::eval::run::{evaluate, EvalConfig, Method};
 use unshuffle::model::Weights;
+use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::pipeline::Settings;
 use unshuffle::plan::PlanParams;
 use unshuffle::sim::episode::Episode;
 
 /// Few chains and steps (lavapipe runs the transformer at ~1 GFLOP/s) and the shipped tokens'
-/// perception settings (the defaults).
+/// perception settings (the defaults with version 2's rule).
 fn small_run() -> EvalConfig {
     EvalConfig {
         samplers: vec![SamplerConfig {
@@ -24,7 +25,13 @@ fn small_run() -> EvalConfig {
         }],
         plans: vec![PlanParams::default()],
         geometry: vec![GeometryCost::default()],
-        perception: Settings::default(),
+        perception: Settings {
+            diff: DiffParams {
+                rule: Rule::V2,
+                ..DiffParams::default()
+            },
+            ..Settings::default()
+        },
         depth_noise: 0.0,
         batch: 1,
         tokens: None,
@@ -41,7 +48,7 @@ fn small_run() -> EvalConfig {
 fn a_model_of_other_perception_settings_is_refused() {
     let (_, dirs, weights) = shipped(0, 1);
     let mut cfg = small_run();
-    cfg.perception.diff.rule = unshuffle::perception::difference::Rule::V1;
+    cfg.perception.diff.rule = Rule::V1;
     let models = [("pointer".to_string(), weights)];
     let err = evaluate(&cpu(), &dirs, &models, &[Method::Direct], &cfg, &mut || {})
         .unwrap_err()

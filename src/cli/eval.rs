@@ -256,6 +256,22 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
         }
         None => None,
     };
+    let models = a
+        .weights
+        .iter()
+        .map(|p| {
+            let name = p
+                .file_stem()
+                .map_or("model".into(), |s| s.to_string_lossy().to_string());
+            Ok((name, Weights::load(p)?))
+        })
+        .collect::<Result<Vec<_>, unshuffle::Error>>()?;
+    // Without --rule, the models' own (run: the shipped v2 models perceive as they were
+    // trained; README, "Perception v3").
+    let a = &EvalArgs {
+        perception: a.perception.following(&models)?,
+        ..a.clone()
+    };
     let all = Episode::list(&a.episodes)?;
     let record = match dump {
         Some(_) => run_record(a, &all)?,
@@ -291,16 +307,6 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
         .skip(a.skip)
         .take(a.limit.unwrap_or(usize::MAX))
         .collect();
-    let models = a
-        .weights
-        .iter()
-        .map(|p| {
-            let name = p
-                .file_stem()
-                .map_or("model".into(), |s| s.to_string_lossy().to_string());
-            Ok((name, Weights::load(p)?))
-        })
-        .collect::<Result<Vec<_>, unshuffle::Error>>()?;
     let methods = if a.methods.is_empty() {
         vec![
             Method::Diffusion,

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use unshuffle::episodes::perceive::{perceive_set, select_episodes};
 use unshuffle::episodes::quality::Quality;
 use unshuffle::io::{npy, DirKind, Output, Shard};
+use unshuffle::model::Weights;
 use unshuffle::perception::difference::{DiffParams, Rule};
 use unshuffle::perception::gmm::{self, EmBatch, EmParams};
 use unshuffle::perception::pipeline::{Record, Settings};
@@ -26,8 +27,10 @@ pub struct PerceptionArgs {
     /// other stage's frames: free space, or the same place in another colour) or v3 (v2's
     /// changes, their points placed on each stage's fused surface; colour against the
     /// surroundings for revealed surfaces under noise, components seen in few frames dropped).
-    #[arg(long, value_enum, default_value_t = DiffParams::default().rule)]
-    rule: Rule,
+    /// Default v3; `eval` with `--weights` and without it perceives as the first model's
+    /// training tokens were (the shipped models': v2).
+    #[arg(long, value_enum)]
+    rule: Option<Rule>,
     /// v2: the margin grows by this much per metre of range.
     #[arg(long, default_value_t = DiffParams::default().margin_per_metre)]
     margin_per_metre: f32,
@@ -71,13 +74,13 @@ pub struct PerceptionArgs {
 }
 
 impl PerceptionArgs {
-    /// The defaults, noise-free (what the shipped models' training tokens were perceived with).
+    /// The defaults, noise-free, with the rule left to `following` (or v3).
     pub fn defaults() -> Self {
         let s = Settings::default();
         Self {
             voxel: s.diff.voxel,
             margin: s.diff.margin,
-            rule: s.diff.rule,
+            rule: None,
             margin_per_metre: s.diff.margin_per_metre,
             colour: s.diff.colour,
             split_chroma: s.split_chroma,
@@ -92,12 +95,23 @@ impl PerceptionArgs {
         }
     }
 
+    /// These arguments with the rule, where none was given, that `models[0]`'s training tokens
+    /// were perceived with (a model without a record: version 1's, as `eval` warns).
+    pub fn following(&self, models: &[(String, Weights)]) -> Result<Self, Error> {
+        let mut out = self.clone();
+        if let (None, Some((name, w))) = (self.rule, models.first()) {
+            let record = Record::from_json(w.config.perception.as_ref(), Path::new(name))?;
+            out.rule = Some(record.settings.diff.rule);
+        }
+        Ok(out)
+    }
+
     pub fn settings(&self) -> Settings {
         Settings {
             diff: DiffParams {
                 voxel: self.voxel,
                 margin: self.margin,
-                rule: self.rule,
+                rule: self.rule.unwrap_or(DiffParams::default().rule),
                 margin_per_metre: self.margin_per_metre,
                 depth_noise: self.depth_noise as f32,
                 colour: self.colour,

@@ -106,7 +106,7 @@ impl Default for DiffParams {
         Self {
             voxel: 0.02,
             margin: 0.03,
-            rule: Rule::V2,
+            rule: Rule::V3,
             margin_per_metre: 0.01,
             depth_noise: 0.0,
             colour: default_colour(),
