@@ -320,6 +320,48 @@ fn eval_prints_the_table_and_dumps_every_episode() {
     std::fs::remove_dir_all(&dump).unwrap();
 }
 
+/// `eval --weights` without `--rule` perceives with the rule the model's training tokens were
+/// made with (the shipped model's: v2, though v3 is the default), and with `--rule v3` it is
+/// refused, naming the difference, unless `--allow-settings-mismatch` is given.
+#[test]
+fn eval_with_a_model_perceives_with_its_rule_unless_told() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("data");
+    let d = |name: &str| data.join(name).to_string_lossy().to_string();
+    let (episodes, weights) = (d("episodes"), d("pointer.safetensors"));
+    let eval = |rule: &[&str]| {
+        let mut a = vec![
+            "eval",
+            "--episodes",
+            &episodes,
+            "--limit",
+            "1",
+            "--weights",
+            &weights,
+            "--method",
+            "direct",
+        ];
+        a.extend_from_slice(rule);
+        unshuffle(&a)
+    };
+    let followed = eval(&[]);
+    assert!(
+        followed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&followed.stderr)
+    );
+    let told = eval(&["--rule", "v3"]);
+    let err = String::from_utf8_lossy(&told.stderr);
+    assert!(
+        !told.status.success()
+            && err.contains("diff.rule: \"v2\" vs \"v3\"")
+            && err.contains("--allow-settings-mismatch"),
+        "{err}"
+    );
+    let allowed = eval(&["--rule", "v3", "--allow-settings-mismatch"]);
+    let err = String::from_utf8_lossy(&allowed.stderr);
+    assert!(allowed.status.success() && err.contains("warning"), "{err}");
+}
+
 /// A run split in shards (`--skip/--limit`, a dump each) and merged gives the whole run's
 /// metrics, diffusion included (its noise is keyed by the episode's index in the whole set);
 /// overlapping shards are refused.
