@@ -267,7 +267,7 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
         })
         .collect::<Result<Vec<_>, unshuffle::Error>>()?;
     // Without --rule, the models' own (run: the shipped v2 models perceive as they were
-    // trained; README, "Perception v3").
+    // trained; README, "Fused surfaces").
     let a = &EvalArgs {
         perception: a.perception.following(&models)?,
         ..a.clone()

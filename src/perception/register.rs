@@ -22,7 +22,7 @@
 //! (768 unknowns for 2 x 64 frames) are solved densely (`perception::linalg`: the pairs span
 //! the whole walk, so the factor fills in whatever the order). `unshuffle bench register`
 //! times it and measures the poses against the truth; on 2 cores (AMD EPYC, AVX2) it takes
-//! 0.21-0.23 s an episode at 224 x 224. 800 points and 12 partners cost 1.0-1.4 s and were no
+//! 0.21-0.28 s an episode at 224 x 224. 800 points and 12 partners cost 1.0-1.4 s and were no
 //! more accurate; leaving alone only directions under 0.3% of a frame's best (1% before)
 //! halved what remains at 2 cm / 2 degrees.
 //!
