@@ -33,12 +33,14 @@ pub struct Report {
     /// updates (a voxel projected into one of its block's frames) per second of integration,
     /// pixels read back per second, the whole volume's bytes for a stage and the focused
     /// one's that v3 builds (only where its changed pixels read it; medians), and perception's
-    /// own stages at that noise with v3 and with v2.
+    /// own stages at that noise with v3, with v3 and pose registration (`--register`: the
+    /// frames' poses refined against each other first), and with v2.
     pub tsdf_updates_per_s: f64,
     pub raycast_pixels_per_s: f64,
     pub volume_bytes: f64,
     pub focused_volume_bytes: f64,
     pub v3_episodes_per_s: f64,
+    pub v3_registered_episodes_per_s: f64,
     pub v2_noisy_episodes_per_s: f64,
     pub em: Vec<EmRow>,
 }
@@ -88,6 +90,7 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         (Vec::new(), Vec::new(), Vec::new(), 0);
     let (mut updates, mut raycast, mut bytes, mut v3_s, mut v2_s) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut v3_registered_s = Vec::new();
     let mut focused = Vec::new();
     for i in 0..episodes.max(1) {
         let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
@@ -152,9 +155,14 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
             Some(&focus),
         )?;
         focused.push(stats.bytes as f64);
-        for (rule, times) in [(Rule::V3, &mut v3_s), (Rule::V2, &mut v2_s)] {
+        for (rule, register, times) in [
+            (Rule::V3, false, &mut v3_s),
+            (Rule::V3, true, &mut v3_registered_s),
+            (Rule::V2, false, &mut v2_s),
+        ] {
             let mut s = Settings::default();
             s.diff.rule = rule;
+            s.register = register;
             s.diff.depth_noise = NOISE;
             let t = Instant::now();
             let o = observe(dev, &scene(&e), [&noisy[0], &noisy[1]], &s)?;
@@ -196,6 +204,7 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         volume_bytes: median(&mut bytes),
         focused_volume_bytes: median(&mut focused),
         v3_episodes_per_s: 1.0 / median(&mut v3_s),
+        v3_registered_episodes_per_s: 1.0 / median(&mut v3_registered_s),
         v2_noisy_episodes_per_s: 1.0 / median(&mut v2_s),
         em,
     })
@@ -212,12 +221,13 @@ impl Report {
             self.episodes_per_s
         );
         out.push_str(&format!(
-            "rule v3 at 2 cm depth noise: integration {:.1} M voxel updates/s, read-back {:.2} M pixels/s, a stage's volume {:.1} MB (focused, as v3 builds it: {:.1} MB); perception's own stages {:.2} episodes/s (v2 on the same frames {:.2})\n",
+            "rule v3 at 2 cm depth noise: integration {:.1} M voxel updates/s, read-back {:.2} M pixels/s, a stage's volume {:.1} MB (focused, as v3 builds it: {:.1} MB); perception's own stages {:.2} episodes/s, registered {:.2} (v2 on the same frames {:.2})\n",
             self.tsdf_updates_per_s / 1e6,
             self.raycast_pixels_per_s / 1e6,
             self.volume_bytes / 1e6,
             self.focused_volume_bytes / 1e6,
             self.v3_episodes_per_s,
+            self.v3_registered_episodes_per_s,
             self.v2_noisy_episodes_per_s
         ));
         let rows: Vec<Vec<String>> = self

@@ -15,6 +15,7 @@ use std::time::Instant;
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Report {
     pub episodes: usize,
+    pub depth_noise: f64,
     pub threads: usize,
     pub rows: Vec<Row>,
 }
@@ -32,8 +33,9 @@ pub struct Row {
     pub relative: (f64, f64),
 }
 
-/// Registers both stages of `episodes` validation episodes (layouts in turn) at each noise.
-pub fn run(episodes: usize) -> Report {
+/// Registers both stages of `episodes` validation episodes (layouts in turn) at each pose
+/// noise, their depth with Gaussian noise of `depth_noise` metres.
+pub fn run(episodes: usize, depth_noise: f64) -> Report {
     let intr = Intrinsics::with_fov(224, 224, 90.0);
     let noises = [[0.0, 0.0, 0.0], [0.01, 1.0, 1.0], [0.02, 2.0, 2.0]];
     let rows = noises
@@ -52,8 +54,8 @@ pub fn run(episodes: usize) -> Report {
                     .iter()
                     .map(|c| c.matrix())
                     .collect();
-                let frames =
-                    [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
+                let frames = [Stage::Walkthrough, Stage::Unshuffle]
+                    .map(|s| render_stage(&e, s, depth_noise));
                 let t = Instant::now();
                 let registered = register([&frames[0], &frames[1]], &intr);
                 seconds.push(t.elapsed().as_secs_f64());
@@ -85,6 +87,7 @@ pub fn run(episodes: usize) -> Report {
         .collect();
     Report {
         episodes: episodes.max(1),
+        depth_noise,
         threads: rayon::current_num_threads(),
         rows,
     }
@@ -107,7 +110,8 @@ impl Report {
             })
             .collect();
         format!(
-            "registration of both stages (2 x 64 frames, 224 x 224), {} episodes, {} threads\n{}",
+            "registration of both stages (2 x 64 frames, 224 x 224, depth noise {} m), {} episodes, {} threads\n{}",
+            self.depth_noise,
             self.episodes,
             self.threads,
             table(

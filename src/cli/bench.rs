@@ -71,6 +71,9 @@ pub enum Bench {
         /// Validation episodes to register at each noise (the median time is reported).
         #[arg(long, default_value_t = 3)]
         episodes: usize,
+        /// Gaussian noise added to the frames' depth, metres.
+        #[arg(long, default_value_t = 0.0)]
+        depth_noise: f64,
         #[arg(long)]
         json: bool,
     },
@@ -247,8 +250,15 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
             let report = perception::run(&open()?, episodes, &scenes)?;
             print_report(json, &report, report.to_table())
         }
-        Bench::Register { episodes, json } => {
-            let report = register::run(episodes);
+        Bench::Register {
+            episodes,
+            depth_noise,
+            json,
+        } => {
+            if !(depth_noise.is_finite() && (0.0..=1.0).contains(&depth_noise)) {
+                return Err(format!("--depth-noise {depth_noise}: 0 to 1 m").into());
+            }
+            let report = register::run(episodes, depth_noise);
             print_report(json, &report, report.to_table())
         }
         Bench::Render {
