@@ -207,9 +207,10 @@ mod tests {
         (a, (0..n).map(|_| draw.range(-1.0, 1.0)).collect())
     }
 
-    /// Sizes below, at and between multiples of the block: the residual of the solution is at
-    /// the rounding of f64 times the matrix's condition (M M^T + I of a random 1 x 1 M is
-    /// conditioned near n^2, so 1e-9 relative leaves a wide margin over 1e-16 n^2).
+    /// Sizes below, at and between multiples of the block. Cholesky is backward stable: the
+    /// residual is about n eps |A| |x|, and M M^T + I (M's entries in [-1, 1]) has eigenvalues
+    /// from 1 to about 4n/3, so |x| <= |b| and the residual is near 1e-12 |b| at n = 100;
+    /// 1e-9 leaves a wide margin and fails on any wrong entry of the factor.
     #[test]
     fn solves_spd_systems_of_any_size() {
         for (seed, n) in [1, 31, 32, 33, 77, 100].into_iter().enumerate() {
