@@ -143,8 +143,6 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
             let b = fuse_dense(dev, &noisy[1], &intr)?;
             difference(dev, [&a, &b], &diff)?
         };
-        let mut focus = change.index[0].clone();
-        focus.sort_unstable();
         let (_, stats) = refuse(
             dev,
             &noisy[0],
@@ -152,7 +150,7 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
             &intr,
             &f,
             NOISE,
-            Some(&focus),
+            Some(&change.index[0]),
         )?;
         focused.push(stats.bytes as f64);
         for (rule, register, times) in [
