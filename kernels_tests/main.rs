@@ -18,6 +18,7 @@ mod grad;
 mod hostile;
 mod kill;
 mod linear;
+mod median;
 mod model;
 mod norm;
 mod outputs;

@@ -31,6 +31,7 @@ pub static PROJECT: Shader = shader!("project");
 pub static GMM: Shader = shader!("gmm");
 pub static TSDF: Shader = shader!("tsdf", "volume");
 pub static RAYCAST: Shader = shader!("raycast", "volume");
+pub static MEDIAN: Shader = shader!("median");
 
 /// Every program the engine compiles.
 pub static ALL: &[&Shader] = &[
@@ -50,6 +51,7 @@ pub static ALL: &[&Shader] = &[
     &GMM,
     &TSDF,
     &RAYCAST,
+    &MEDIAN,
 ];
 
 /// Files in `shaders/` that are only prepended to others (not programs of their own).

@@ -71,6 +71,13 @@ pub struct PerceptionArgs {
     /// wrongly makes such a component).
     #[arg(long, default_value_t = FusionParams::default().min_views)]
     min_views: usize,
+    /// v3 under depth noise: each frame's depth first becomes the median of the window of this
+    /// radius around it, pixels (0 to 3; 0: none).
+    #[arg(long, default_value_t = FusionParams::default().median)]
+    median: usize,
+    /// v3 after the median: the change rule's margins take this share of the depth noise.
+    #[arg(long, default_value_t = FusionParams::default().median_noise)]
+    median_noise: f32,
 }
 
 impl PerceptionArgs {
@@ -92,6 +99,8 @@ impl PerceptionArgs {
             truncation: s.fusion.truncation,
             fused_colour: s.fusion.colour,
             min_views: s.fusion.min_views,
+            median: s.fusion.median,
+            median_noise: s.fusion.median_noise,
         }
     }
 
@@ -126,6 +135,8 @@ impl PerceptionArgs {
                 truncation: self.truncation,
                 colour: self.fused_colour,
                 min_views: self.min_views,
+                median: self.median,
+                median_noise: self.median_noise,
             },
         }
     }

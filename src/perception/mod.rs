@@ -5,6 +5,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod cluster;
+pub mod denoise;
 pub mod difference;
 mod focus;
 pub mod fuse;

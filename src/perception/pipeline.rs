@@ -2,6 +2,7 @@
 //! and the tokens of SPEC section 5 out, batched over episodes.
 
 use super::cluster::components_by_colour;
+use super::denoise::{median_depth, residual_noise, MAX_RADIUS};
 use super::difference::{difference, DiffParams, Rule, SEEN_THROUGH};
 use super::fuse::{camera_point, dot4, fuse_posed, kernel_intrinsics, valid_depth, Bounds};
 use super::gmm::{fit, EmBatch, EmParams, Mixtures};
@@ -111,6 +112,13 @@ impl Settings {
         within("split chroma", self.split_chroma, 0.0, 2.0)?;
         within("fusion voxel", self.fusion.voxel, 0.002, 0.5)?;
         within("truncation", self.fusion.truncation, self.fusion.voxel, 1.0)?;
+        within("median noise", self.fusion.median_noise, 0.0, 1.0)?;
+        if self.fusion.median > MAX_RADIUS {
+            return Err(Error::InvalidConfig(format!(
+                "median {}: at most {MAX_RADIUS}",
+                self.fusion.median
+            )));
+        }
         if self.fusion.min_views == 0 {
             return Err(Error::InvalidConfig("min views 0: at least 1".into()));
         }
@@ -269,6 +277,22 @@ pub fn observe(
     } else {
         frames
     };
+    // Rule v3 under depth noise: the median of each frame's depth first (`denoise`), and the
+    // change rule's margins (`diff`) and the volume's blend (`fusion_noise`) take what is left.
+    let mut fusion_noise = s.diff.depth_noise;
+    let filtered;
+    let frames = if s.diff.rule == Rule::V3 && fusion_noise > 0.0 && s.fusion.median > 0 {
+        let r = s.fusion.median;
+        filtered = [
+            median_depth(dev, frames[0], r)?,
+            median_depth(dev, frames[1], r)?,
+        ];
+        fusion_noise = residual_noise(fusion_noise, r);
+        diff.depth_noise *= s.fusion.median_noise;
+        [&filtered[0], &filtered[1]]
+    } else {
+        frames
+    };
     let fused = [
         fuse_posed(dev, frames[0], &poses[0], scene.intrinsics)?,
         fuse_posed(dev, frames[1], &poses[1], scene.intrinsics)?,
@@ -285,7 +309,7 @@ pub fn observe(
                 &poses[i],
                 scene.intrinsics,
                 &s.fusion,
-                s.diff.depth_noise,
+                fusion_noise,
                 Some(&change.index[i]),
             )
             .map(|(f, _)| f)
@@ -319,9 +343,9 @@ pub fn observe(
         };
         let c = cluster(&change.xyz[side], rgb);
         // Rule v3 asks the colour too where the noise leaves a flat object's gap undecided.
-        let contrast = (s.diff.rule == Rule::V3 && s.diff.depth_noise > 0.0)
-            .then(|| contrast(frames[side], &change, side, &c, s.diff.base_margin()));
-        let keep = not_revealed(&change, side, &c, s.diff.depth_noise, contrast.as_deref());
+        let contrast = (s.diff.rule == Rule::V3 && diff.depth_noise > 0.0)
+            .then(|| contrast(frames[side], &change, side, &c, diff.base_margin()));
+        let keep = not_revealed(&change, side, &c, diff.depth_noise, contrast.as_deref());
         if keep.iter().all(|&k| k) {
             return c;
         }
@@ -359,7 +383,7 @@ pub fn observe(
         label: &components[side].label,
         components: components[side].count(),
     });
-    let tolerance = OPENABLE_TOLERANCE + 3.0 * s.diff.depth_noise as f64;
+    let tolerance = OPENABLE_TOLERANCE + 3.0 * diff.depth_noise as f64;
     let recognised = recognise(&scene.openables, [&points[0], &points[1]], tolerance);
     let sides = [0, 1].map(|side| {
         let (f, c) = (frames[side], &components[side]);

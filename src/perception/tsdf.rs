@@ -68,10 +68,23 @@ pub struct FusionParams {
     /// records before it: 1, no such test.
     #[serde(default = "one")]
     pub min_views: usize,
+    /// Under stated depth noise, each frame's depth first becomes the median of the window of
+    /// this radius around it, pixels (`perception::denoise`; 0: none). Absent from the records
+    /// before it: 0.
+    #[serde(default)]
+    pub median: usize,
+    /// After the median, the change rule's margins take this share of the stated depth noise
+    /// (the median's own 0.31 at radius 2 leaves its heavy tails at edges as changes).
+    #[serde(default = "half")]
+    pub median_noise: f32,
 }
 
 fn one() -> usize {
     1
+}
+
+fn half() -> f32 {
+    0.5
 }
 
 impl Default for FusionParams {
@@ -81,6 +94,8 @@ impl Default for FusionParams {
             truncation: 0.04,
             colour: false,
             min_views: 3,
+            median: 2,
+            median_noise: half(),
         }
     }
 }
