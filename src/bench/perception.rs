@@ -6,6 +6,7 @@ use super::{median, table};
 use crate::backend::Device;
 use crate::episodes::scene;
 use crate::error::Result;
+use crate::perception::denoise::median_depth;
 use crate::perception::difference::{difference, DiffParams, Rule};
 use crate::perception::fuse::fuse_dense;
 use crate::perception::gmm::{fit, EmBatch, EmParams};
@@ -42,6 +43,11 @@ pub struct Report {
     pub v3_episodes_per_s: f64,
     pub v3_registered_episodes_per_s: f64,
     pub v2_noisy_episodes_per_s: f64,
+    /// v3's median of noisy depth (`perception::denoise`, the default radius): a stage's
+    /// pixels per second; and perception's own stages at 5 cm of depth noise, where v3 takes
+    /// it, episodes per second.
+    pub median_pixels_per_s: f64,
+    pub v3_median_episodes_per_s: f64,
     pub em: Vec<EmRow>,
 }
 
@@ -91,6 +97,7 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
     let (mut updates, mut raycast, mut bytes, mut v3_s, mut v2_s) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut v3_registered_s = Vec::new();
+    let (mut median_px, mut v3_median_s) = (Vec::new(), Vec::new());
     let mut focused = Vec::new();
     for i in 0..episodes.max(1) {
         let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
@@ -153,6 +160,19 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
             Some(&change.index[0]),
         )?;
         focused.push(stats.bytes as f64);
+        dev.synchronize();
+        let t = Instant::now();
+        median_depth(dev, &noisy[0], FusionParams::default().median)?;
+        median_px.push(noisy[0].depth.len() as f64 / t.elapsed().as_secs_f64());
+        const MEDIAN_NOISE: f32 = 0.05;
+        let very = [Stage::Walkthrough, Stage::Unshuffle]
+            .map(|s| render_stage(&e, s, MEDIAN_NOISE as f64));
+        let mut s = Settings::default();
+        s.diff.depth_noise = MEDIAN_NOISE;
+        let t = Instant::now();
+        let o = observe(dev, &scene(&e), [&very[0], &very[1]], &s)?;
+        fit_mixtures(dev, &[o], &s.em)?;
+        v3_median_s.push(t.elapsed().as_secs_f64());
         for (rule, register, times) in [
             (Rule::V3, false, &mut v3_s),
             (Rule::V3, true, &mut v3_registered_s),
@@ -204,6 +224,8 @@ pub fn run(dev: &Device, episodes: usize, em_batches: &[usize]) -> Result<Report
         v3_episodes_per_s: 1.0 / median(&mut v3_s),
         v3_registered_episodes_per_s: 1.0 / median(&mut v3_registered_s),
         v2_noisy_episodes_per_s: 1.0 / median(&mut v2_s),
+        median_pixels_per_s: median(&mut median_px),
+        v3_median_episodes_per_s: 1.0 / median(&mut v3_median_s),
         em,
     })
 }
@@ -227,6 +249,11 @@ impl Report {
             self.v3_episodes_per_s,
             self.v3_registered_episodes_per_s,
             self.v2_noisy_episodes_per_s
+        ));
+        out.push_str(&format!(
+            "rule v3 at 5 cm depth noise: the median of noisy depth {:.2} M pixels/s; perception's own stages {:.2} episodes/s\n",
+            self.median_pixels_per_s / 1e6,
+            self.v3_median_episodes_per_s
         ));
         let rows: Vec<Vec<String>> = self
             .em

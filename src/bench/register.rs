@@ -3,19 +3,24 @@
 //! noise of 1 cm / 1 degree and 2 cm / 2 degrees: seconds an episode (median) and how far
 //! the poses are from the true ones before and after (mean over frames).
 
-use super::{median, table};
+use super::{median as median_of, table};
+use crate::error::Result;
+use crate::perception::denoise::median_depth;
 use crate::perception::register::{common_motion_removed, pose_error, register};
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::Stage;
 use crate::sim::episode::{Episode, PoseNoise, Split, MAX_FRAMES};
 use crate::sim::explore::trajectory;
 use crate::sim::frames::render_stage;
+use crate::Device;
 use std::time::Instant;
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Report {
     pub episodes: usize,
     pub depth_noise: f64,
+    /// The radius of the median taken of the noisy depth first (0: none).
+    pub median: usize,
     pub threads: usize,
     pub rows: Vec<Row>,
 }
@@ -34,8 +39,9 @@ pub struct Row {
 }
 
 /// Registers both stages of `episodes` validation episodes (layouts in turn) at each pose
-/// noise, their depth with Gaussian noise of `depth_noise` metres.
-pub fn run(episodes: usize, depth_noise: f64) -> Report {
+/// noise, their depth with Gaussian noise of `depth_noise` metres and, with `median` over 0,
+/// the median of each window of that radius taken first (`perception::denoise`, not timed).
+pub fn run(episodes: usize, depth_noise: f64, median: usize) -> Result<Report> {
     let intr = Intrinsics::with_fov(224, 224, 90.0);
     let noises = [[0.0, 0.0, 0.0], [0.01, 1.0, 1.0], [0.02, 2.0, 2.0]];
     let rows = noises
@@ -54,8 +60,13 @@ pub fn run(episodes: usize, depth_noise: f64) -> Report {
                     .iter()
                     .map(|c| c.matrix())
                     .collect();
-                let frames = [Stage::Walkthrough, Stage::Unshuffle]
+                let mut frames = [Stage::Walkthrough, Stage::Unshuffle]
                     .map(|s| render_stage(&e, s, depth_noise));
+                if median > 0 {
+                    for f in &mut frames {
+                        *f = median_depth(&Device::cpu(), f, median)?;
+                    }
+                }
                 let t = Instant::now();
                 let registered = register([&frames[0], &frames[1]], &intr);
                 seconds.push(t.elapsed().as_secs_f64());
@@ -76,21 +87,22 @@ pub fn run(episodes: usize, depth_noise: f64) -> Report {
                     e.iter().map(|x| x.1).sum::<f64>() / n,
                 )
             };
-            Row {
+            Ok(Row {
                 pose_noise: [position, yaw, horizon],
-                seconds_per_episode: median(&mut seconds),
+                seconds_per_episode: median_of(&mut seconds),
                 before: mean(&before),
                 after: mean(&after),
                 relative: mean(&relative),
-            }
+            })
         })
-        .collect();
-    Report {
+        .collect::<Result<_>>()?;
+    Ok(Report {
         episodes: episodes.max(1),
         depth_noise,
+        median,
         threads: rayon::current_num_threads(),
         rows,
-    }
+    })
 }
 
 impl Report {
@@ -110,8 +122,9 @@ impl Report {
             })
             .collect();
         format!(
-            "registration of both stages (2 x 64 frames, 224 x 224, depth noise {} m), {} episodes, {} threads\n{}",
+            "registration of both stages (2 x 64 frames, 224 x 224, depth noise {} m, median radius {}), {} episodes, {} threads\n{}",
             self.depth_noise,
+            self.median,
             self.episodes,
             self.threads,
             table(

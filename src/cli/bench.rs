@@ -74,6 +74,10 @@ pub enum Bench {
         /// Gaussian noise added to the frames' depth, metres.
         #[arg(long, default_value_t = 0.0)]
         depth_noise: f64,
+        /// Each frame's depth first becomes the median of the window of this radius around it,
+        /// pixels, as rule v3 does under depth noise (0: none; at most 3).
+        #[arg(long, default_value_t = 0)]
+        median: usize,
         #[arg(long)]
         json: bool,
     },
@@ -253,12 +257,13 @@ pub fn bench(open: &dyn Fn() -> unshuffle::Result<Device>, what: Bench) -> CliRe
         Bench::Register {
             episodes,
             depth_noise,
+            median,
             json,
         } => {
             if !(depth_noise.is_finite() && (0.0..=1.0).contains(&depth_noise)) {
                 return Err(format!("--depth-noise {depth_noise}: 0 to 1 m").into());
             }
-            let report = register::run(episodes, depth_noise);
+            let report = register::run(episodes, depth_noise, median)?;
             print_report(json, &report, report.to_table())
         }
         Bench::Render {

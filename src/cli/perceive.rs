@@ -75,6 +75,9 @@ pub struct PerceptionArgs {
     /// radius around it, pixels (0 to 3; 0: none).
     #[arg(long, default_value_t = FusionParams::default().median)]
     median: usize,
+    /// v3: the median is taken from this depth noise up, metres.
+    #[arg(long, default_value_t = FusionParams::default().median_from)]
+    median_from: f32,
     /// v3 after the median: the change rule's margins take this share of the depth noise.
     #[arg(long, default_value_t = FusionParams::default().median_noise)]
     median_noise: f32,
@@ -100,6 +103,7 @@ impl PerceptionArgs {
             fused_colour: s.fusion.colour,
             min_views: s.fusion.min_views,
             median: s.fusion.median,
+            median_from: s.fusion.median_from,
             median_noise: s.fusion.median_noise,
         }
     }
@@ -136,6 +140,7 @@ impl PerceptionArgs {
                 colour: self.fused_colour,
                 min_views: self.min_views,
                 median: self.median,
+                median_from: self.median_from,
                 median_noise: self.median_noise,
             },
         }

@@ -94,26 +94,33 @@ pub fn median_depth(dev: &Device, frames: &StageFrames, radius: usize) -> Result
     })
 }
 
-/// One frame (`w` pixels a row) of [`median_depth`], every element of `out` written.
+/// One frame (`w` pixels a row) of [`median_depth`], every element of `out` written. Valid
+/// depths are positive and finite, so their bits order as the values do; the window is
+/// selected as integers.
 fn median_frame(frame: &[f32], out: &mut [f32], w: usize, radius: usize) {
     let h = frame.len() / w.max(1);
-    let mut window = Vec::with_capacity((2 * radius + 1).pow(2));
+    let mut window = [0u32; (2 * MAX_RADIUS + 1) * (2 * MAX_RADIUS + 1)];
     for v in 0..h {
+        let rows = v.saturating_sub(radius)..(v + radius + 1).min(h);
         for u in 0..w {
             let d = frame[v * w + u];
             if !valid_depth(d) {
                 out[v * w + u] = d;
                 continue;
             }
-            window.clear();
-            for y in v.saturating_sub(radius)..(v + radius + 1).min(h) {
-                let row = &frame[y * w..(y + 1) * w];
-                let cols = u.saturating_sub(radius)..(u + radius + 1).min(w);
-                window.extend(row[cols].iter().filter(|&&q| valid_depth(q)));
+            let cols = u.saturating_sub(radius)..(u + radius + 1).min(w);
+            let mut n = 0;
+            for y in rows.clone() {
+                for &q in &frame[y * w + cols.start..y * w + cols.end] {
+                    if valid_depth(q) {
+                        window[n] = q.to_bits();
+                        n += 1;
+                    }
+                }
             }
             // The centre is valid, so the window is not empty.
-            let mid = (window.len() - 1) / 2;
-            out[v * w + u] = *window.select_nth_unstable_by(mid, f32::total_cmp).1;
+            let (_, m, _) = window[..n].select_nth_unstable((n - 1) / 2);
+            out[v * w + u] = f32::from_bits(*m);
         }
     }
 }

@@ -113,6 +113,7 @@ impl Settings {
         within("fusion voxel", self.fusion.voxel, 0.002, 0.5)?;
         within("truncation", self.fusion.truncation, self.fusion.voxel, 1.0)?;
         within("median noise", self.fusion.median_noise, 0.0, 1.0)?;
+        within("median from", self.fusion.median_from, 0.0, 1.0)?;
         if self.fusion.median > MAX_RADIUS {
             return Err(Error::InvalidConfig(format!(
                 "median {}: at most {MAX_RADIUS}",
@@ -260,28 +261,14 @@ pub fn observe(
             Error::InvalidConfig(format!("episode {}, {stage} stage: {msg}", scene.id))
         })?;
     }
-    let poses = if s.register {
-        register(frames, scene.intrinsics)
-    } else {
-        frames.map(|f| f.poses.clone())
-    };
-    let (mut diff, mut split_chroma) = (s.diff, s.split_chroma);
-    let corrected;
-    let frames = if s.photometric {
-        let p = estimate(frames, [&poses[0], &poses[1]], scene.intrinsics, &s.diff);
-        // Colour noise widens what counts as the same colour, and as the same hue.
-        split_chroma *= p.colour / s.diff.colour.max(1e-6);
-        diff.colour = p.colour;
-        corrected = photometric::corrected(frames[1], p.gain);
-        [frames[0], &corrected]
-    } else {
-        frames
-    };
-    // Rule v3 under depth noise: the median of each frame's depth first (`denoise`), and the
-    // change rule's margins (`diff`) and the volume's blend (`fusion_noise`) take what is left.
+    // Rule v3 under depth noise of a few centimetres: the median of each frame's depth first
+    // (`denoise`), before registration too; the change rule's margins (`diff`) and the
+    // volume's blend (`fusion_noise`) take what is left.
+    let mut diff = s.diff;
     let mut fusion_noise = s.diff.depth_noise;
     let filtered;
-    let frames = if s.diff.rule == Rule::V3 && fusion_noise > 0.0 && s.fusion.median > 0 {
+    let noisy = fusion_noise > 0.0 && fusion_noise >= s.fusion.median_from;
+    let frames = if s.diff.rule == Rule::V3 && noisy && s.fusion.median > 0 {
         let r = s.fusion.median;
         filtered = [
             median_depth(dev, frames[0], r)?,
@@ -290,6 +277,23 @@ pub fn observe(
         fusion_noise = residual_noise(fusion_noise, r);
         diff.depth_noise *= s.fusion.median_noise;
         [&filtered[0], &filtered[1]]
+    } else {
+        frames
+    };
+    let poses = if s.register {
+        register(frames, scene.intrinsics)
+    } else {
+        frames.map(|f| f.poses.clone())
+    };
+    let mut split_chroma = s.split_chroma;
+    let corrected;
+    let frames = if s.photometric {
+        let p = estimate(frames, [&poses[0], &poses[1]], scene.intrinsics, &s.diff);
+        // Colour noise widens what counts as the same colour, and as the same hue.
+        split_chroma *= p.colour / s.diff.colour.max(1e-6);
+        diff.colour = p.colour;
+        corrected = photometric::corrected(frames[1], p.gain);
+        [frames[0], &corrected]
     } else {
         frames
     };

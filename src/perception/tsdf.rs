@@ -68,11 +68,15 @@ pub struct FusionParams {
     /// records before it: 1, no such test.
     #[serde(default = "one")]
     pub min_views: usize,
-    /// Under stated depth noise, each frame's depth first becomes the median of the window of
-    /// this radius around it, pixels (`perception::denoise`; 0: none). Absent from the records
-    /// before it: 0.
+    /// Under stated depth noise of at least `median_from`, each frame's depth first becomes the
+    /// median of the window of this radius around it, pixels (`perception::denoise`; 0: none).
+    /// Absent from the records before it: 0.
     #[serde(default)]
     pub median: usize,
+    /// The depth noise (standard deviation, metres) from which the median is taken: below it the
+    /// median's rounding of edges and thin parts costs more than the noise it removes.
+    #[serde(default = "median_from")]
+    pub median_from: f32,
     /// After the median, the change rule's margins take this share of the stated depth noise
     /// (the median's own 0.31 at radius 2 leaves its heavy tails at edges as changes).
     #[serde(default = "half")]
@@ -87,6 +91,10 @@ fn half() -> f32 {
     0.5
 }
 
+fn median_from() -> f32 {
+    0.03
+}
+
 impl Default for FusionParams {
     fn default() -> Self {
         Self {
@@ -95,6 +103,7 @@ impl Default for FusionParams {
             colour: false,
             min_views: 3,
             median: 2,
+            median_from: median_from(),
             median_noise: half(),
         }
     }
