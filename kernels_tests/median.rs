@@ -87,9 +87,9 @@ fn check(dev: &Device, name: &str) {
         }
     }
     let fr = frames_of(vec![1.0; 4], 1, 2, 2);
-    let err = median_depth(dev, &fr, MAX_RADIUS + 1)
-        .err()
-        .expect("radius refused");
+    let Err(err) = median_depth(dev, &fr, MAX_RADIUS + 1) else {
+        panic!("{name}: radius {} accepted", MAX_RADIUS + 1)
+    };
     assert!(err.to_string().contains("radius 4"), "{err}");
 }
 
