@@ -477,3 +477,34 @@ fn bench_chains_compares_in_rounds_against_the_pytorch_script() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// v3's median settings out of range are refused by name before any episode is perceived.
+#[test]
+fn perceive_refuses_a_median_its_kernel_cannot_take() {
+    let out = std::env::temp_dir().join(format!("unshuffle-cli-median-{}", std::process::id()));
+    let out = out.to_string_lossy().to_string();
+    for (flag, value, says) in [
+        ("--median", "4", "median 4: at most 3"),
+        ("--median-noise", "1.5", "median noise 1.5"),
+        ("--median-from", "2", "median from 2"),
+    ] {
+        let run = unshuffle(&[
+            "perceive",
+            "--episodes",
+            "data/episodes",
+            "--out",
+            &out,
+            flag,
+            value,
+        ]);
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert!(
+            !run.status.success() && err.contains(says) && !err.contains("panicked"),
+            "{flag} {value}: {err}"
+        );
+        assert!(
+            !std::path::Path::new(&out).exists(),
+            "{flag} {value}: output written"
+        );
+    }
+}
