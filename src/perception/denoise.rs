@@ -1,8 +1,7 @@
 //! Rule v3's first step under stated depth noise of a few centimetres (`FusionParams::median`,
-//! from `median_from`), as KinectFusion
-//! filters each raw depth map before it tracks and fuses: every valid depth replaced by the
-//! median of the valid depths in a square window around it (`shaders/median.wgsl`, its native
-//! twin here). A median keeps a step edge where it is (the side holding the window's centre
+//! from `median_from`), as KinectFusion filters each raw depth map before it tracks and fuses:
+//! every valid depth replaced by the median of the valid depths in a square window around it
+//! (`shaders/median.wgsl`, its native twin here). A median keeps a step edge where it is (the side holding the window's centre
 //! holds most of the window) and, on a surface planar across the window, the centre's depth;
 //! it divides independent pixel noise by about 3.2 at radius 2 ([`residual_noise`]). Structures
 //! narrower than the radius go (a chair leg a pixel wide), and corners round off.
