@@ -3,6 +3,7 @@
 use rand::{rngs::StdRng, Rng, SeedableRng};
 use std::process::Command;
 use std::sync::OnceLock;
+use unshuffle::scene::frames::StageFrames;
 use unshuffle::{BackendKind, Device};
 
 /// The software adapter with output poisoning on, or `None` (with the reason printed) where
@@ -47,6 +48,26 @@ pub fn fresh_fallback() -> Option<Device> {
     let d = Device::open(wgpu_kind(), None).expect("second fallback device");
     d.set_poison(true);
     Some(d)
+}
+
+/// Frames of `depth` (frame-major, `h` x `w` each) at `poses`, black and of no object.
+pub fn depth_frames(depth: Vec<f32>, poses: Vec<[[f32; 4]; 4]>, h: usize, w: usize) -> StageFrames {
+    let n = poses.len() * h * w;
+    assert_eq!(
+        depth.len(),
+        n,
+        "depth for {} frames of {h} x {w}",
+        poses.len()
+    );
+    StageFrames {
+        frames: poses.len(),
+        height: h,
+        width: w,
+        depth,
+        rgb: vec![0; n * 3],
+        ids: vec![0; n],
+        poses,
+    }
 }
 
 /// The native backend with output poisoning on.

@@ -9,15 +9,7 @@ use unshuffle::scene::frames::StageFrames;
 use unshuffle::Device;
 
 fn frames_of(depth: Vec<f32>, f: usize, h: usize, w: usize) -> StageFrames {
-    StageFrames {
-        frames: f,
-        height: h,
-        width: w,
-        depth,
-        rgb: vec![0; f * h * w * 3],
-        ids: vec![0; f * h * w],
-        poses: vec![[[0.0; 4]; 4]; f],
-    }
+    depth_frames(depth, vec![[[0.0; 4]; 4]; f], h, w)
 }
 
 /// The reference: each valid depth's window gathered and fully sorted.

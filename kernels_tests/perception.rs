@@ -41,15 +41,7 @@ fn random_frames(rng: &mut rand::rngs::StdRng, f: usize, h: usize, w: usize) -> 
             .matrix()
         })
         .collect();
-    StageFrames {
-        frames: f,
-        height: h,
-        width: w,
-        depth,
-        rgb: vec![0; f * h * w * 3],
-        ids: vec![0; f * h * w],
-        poses,
-    }
+    depth_frames(depth, poses, h, w)
 }
 
 /// The f64 back-projection of SPEC section 4, (x, y, z, valid) per pixel.
