@@ -9,7 +9,7 @@ use unshuffle::perception::difference::{
 };
 use unshuffle::perception::fuse::{fuse_dense, Fused};
 use unshuffle::perception::pipeline::{observe, Settings};
-use unshuffle::perception::register::{common_motion_removed, pose_error, register, Registration};
+use unshuffle::perception::register::{common_motion_removed, pose_error, register};
 use unshuffle::scene::camera::{CameraPose, Intrinsics};
 use unshuffle::scene::frames::{Stage, StageFrames};
 use unshuffle::sim::episode::{Episode, Split, MAX_FRAMES};
@@ -588,7 +588,7 @@ fn registration_removes_most_of_the_pose_noise() {
     };
     // Clean: nothing to correct.
     let clean = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
-    let [w, u] = register([&clean[0], &clean[1]], &e.intrinsics, Registration::Joint);
+    let [w, u] = register([&clean[0], &clean[1]], &e.intrinsics);
     let (deg, m) = mean(&[errors(&w), errors(&u)].concat());
     // What moved between the stages and the frames that see one wall leave a little:
     // measured 0.06 degrees and 1.9 mm on average at 112 x 112 pixels.
@@ -600,7 +600,7 @@ fn registration_removes_most_of_the_pose_noise() {
     e.observation.pose_noise = "0.02,2,2".parse().unwrap();
     let noisy = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(&e, s, 0.0));
     let before = mean(&[errors(&noisy[0].poses), errors(&noisy[1].poses)].concat());
-    let [w, u] = register([&noisy[0], &noisy[1]], &e.intrinsics, Registration::Joint);
+    let [w, u] = register([&noisy[0], &noisy[1]], &e.intrinsics);
     let after = mean(&[errors(&w), errors(&u)].concat());
     // Relative to each other (the common motion, which no registration can know, removed).
     let both = [w, u].concat();

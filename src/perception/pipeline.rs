@@ -9,7 +9,7 @@ use super::gmm::{fit, EmBatch, EmParams, Mixtures};
 use super::openness::{recognise, SidePoints};
 use super::photometric::{self, estimate};
 use super::raycast::refuse;
-use super::register::{register, Registration};
+use super::register::register;
 use super::revealed::{contrast, not_revealed};
 use super::tsdf::FusionParams;
 use crate::backend::Device;
@@ -281,7 +281,7 @@ pub fn observe(
         frames
     };
     let poses = if s.register {
-        register(frames, scene.intrinsics, Registration::Joint)
+        register(frames, scene.intrinsics)
     } else {
         frames.map(|f| f.poses.clone())
     };
