@@ -116,6 +116,31 @@ fn fusion_matches_the_f64_back_projection() {
     }
 }
 
+/// A depth is valid when finite and positive on every backend (SPEC section 4), the largest
+/// finite f32 included: the shaders once cut at 3.0e38 where the native twin did not. The
+/// principal pixel of an odd frame at the identity pose keeps such a point finite.
+fn check_largest_depths(dev: &Device, name: &str) {
+    let depth = vec![f32::MAX, 3.2e38, 1e-30, f32::INFINITY];
+    let identity: [[f32; 4]; 4] =
+        std::array::from_fn(|i| std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 }));
+    let fr = depth_frames(depth, vec![identity; 4], 1, 1);
+    let k = Intrinsics::with_fov(1, 1, 90.0);
+    let got = dev
+        .to_vec(&fuse_dense(dev, &fr, &k).unwrap().points)
+        .unwrap();
+    let valid: Vec<f32> = got.chunks(4).map(|p| p[3]).collect();
+    assert_eq!(valid, [1.0, 1.0, 1.0, 0.0], "fuse {name}: valid depths");
+    assert_eq!(got[2], f32::MAX, "fuse {name}: the largest depth's z");
+}
+
+#[test]
+fn the_largest_finite_depths_are_valid_on_every_backend() {
+    check_largest_depths(&cpu(), "cpu");
+    if let Some(dev) = fallback() {
+        check_largest_depths(&dev, "fallback");
+    }
+}
+
 /// The first validation episode (layouts in turn, episode indices below `indices` within each)
 /// at `w` x `h` with a moved object that `pick` accepts, reduced to that one move.
 fn first_move(

@@ -50,8 +50,8 @@ fn fuse(
     if (i < p.frames * hw) {
         let d = depth[i];
         var out = vec4<f32>(0.0);
-        // d == d rejects NaN; the bound rejects inf.
-        if (d == d && d > 0.0 && d <= 3.0e38) {
+        // d == d rejects NaN; the bound (the largest finite f32) rejects inf.
+        if (d == d && d > 0.0 && d <= 3.4028235e38) {
             let f = i / hw;
             let u = (i % hw) % p.width;
             let v = (i % hw) / p.width;

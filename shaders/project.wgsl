@@ -87,7 +87,7 @@ fn look(f: u32, c: vec4<f32>, colour_a: vec3<f32>) -> Look {
             let pv = u32(clamp(iv + dv, 0, i32(p.height) - 1));
             let px = (f * p.height + pv) * p.width + pu;
             let d = depth_b[px];
-            let valid = d == d && d > 0.0 && d < 3.0e38;
+            let valid = d == d && d > 0.0 && d <= 3.4028235e38;
             through = through && valid && d > z + m;
             if (valid && abs(d - z) <= m) {
                 out.band += 1u;
