@@ -1,5 +1,6 @@
 //! Sharded runs (`--shard I/N`, `unshuffle merge`): perceive's shards merge into the whole
-//! run's token set byte for byte, and eval's shards give the whole run's episodes.
+//! run's token set byte for byte, and eval's shards give the whole run's episodes; a missing,
+//! repeated or foreign shard is refused by name.
 
 use crate::common::*;
 use std::path::{Path, PathBuf};
@@ -61,19 +62,37 @@ fn sharded_perceive_merges_into_the_whole_run_byte_for_byte() {
         );
         assert_eq!(Some(a), b.ok(), "{f:?} differs");
     }
-    // A shard given twice is refused, naming it.
-    let out = unshuffle(&[
-        "merge",
-        &s(&shards[0]),
-        &s(&shards[0]),
-        "--out",
-        &s(&dir.join("twice")),
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("must not overlap"),
-        "{err}"
+    // A shard given twice, a shard missing, a shard of another selection and a whole run
+    // beside shards are refused, each named.
+    let foreign = dir.join("foreign");
+    perceive(&["--shard", "3/4"], &foreign);
+    let refused = |inputs: &[&PathBuf], want: &[&str]| {
+        let out_dir = s(&dir.join("refused"));
+        let mut args: Vec<String> = vec!["merge".into()];
+        args.extend(inputs.iter().map(|p| s(p)));
+        args.extend(["--out".into(), out_dir]);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = unshuffle(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} merged");
+        for w in want {
+            assert!(err.contains(w), "{args:?}: {err}");
+        }
+        assert!(!dir.join("refused").exists(), "{args:?} wrote");
+    };
+    refused(
+        &[&shards[0], &shards[1], &shards[0]],
+        &["shard 0/3 is also", "give each shard once"],
     );
+    refused(
+        &[&shards[2], &shards[0]],
+        &["shard 1/3 (episodes 1 to 2 of the set)", "missing"],
+    );
+    refused(
+        &[&shards[0], &shards[1], &foreign],
+        &["foreign", "shards of another run do not merge"],
+    );
+    refused(&[&shards[0], &whole], &["records no shard"]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -137,5 +156,13 @@ fn sharded_eval_gives_the_whole_runs_episodes() {
         }
         assert_eq!(n, 3, "{method}");
     }
+    // One shard alone is refused, naming the missing one.
+    let out = unshuffle(&["merge", &s(&a)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("shard 1/2 (episodes 1 to 2 of the set)"),
+        "{err}"
+    );
+    ok(&["merge", &s(&b), &s(&a)]);
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -273,13 +273,13 @@ fn perceive<'py>(
     let text = py
         .detach(|| -> unshuffle::Result<String> {
             let out = Output::dir(&out, DirKind::Tokens, &[episodes.as_path()], false)?;
-            let dirs = select_episodes(&episodes, limit, shard)?;
+            let selection = select_episodes(&episodes, limit, shard)?;
             let record = Record {
                 settings: Settings::default(),
                 depth_noise: 0.0,
             };
             let dev = device(backend)?;
-            let (set, quality) = perceive_set(&dev, &dirs, &record, batch, &mut || {})?;
+            let (set, quality) = perceive_set(&dev, &selection, &record, batch, &mut || {})?;
             set.write_to(&out)?;
             Ok(serde_json::to_string(&quality).expect("quality serialises"))
         })

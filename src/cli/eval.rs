@@ -10,7 +10,8 @@ use unshuffle::eval::baselines::GeometryCost;
 use unshuffle::eval::condition::Condition;
 use unshuffle::eval::run::{evaluate, EvalConfig, Method};
 use unshuffle::io::fingerprint::Fingerprint;
-use unshuffle::io::{DirKind, Output, Shard};
+use unshuffle::io::shard::episode_set;
+use unshuffle::io::{DirKind, Output, Shard, ShardOf};
 use unshuffle::model::Weights;
 use unshuffle::plan::{Confidence, Placement, PlanParams};
 use unshuffle::sim::episode::Episode;
@@ -200,11 +201,6 @@ fn run_record(
     all: &[PathBuf],
 ) -> unshuffle::Result<serde_json::Map<String, serde_json::Value>> {
     use serde_json::json;
-    let mut set = Fingerprint::default();
-    for dir in all {
-        let name = dir.file_name().unwrap_or_default().to_string_lossy();
-        set = set.bytes(name.as_bytes()).file(&dir.join("episode.json"))?;
-    }
     let file = |p: &Path| Ok::<_, unshuffle::Error>(Fingerprint::default().file(p)?.hex());
     let weights = a
         .weights
@@ -218,7 +214,7 @@ fn run_record(
         .transpose()?;
     let strings = |v: &mut dyn Iterator<Item = String>| v.collect::<Vec<String>>();
     let record = json!({
-        "episode_set": set.hex(),
+        "episode_set": episode_set(all)?,
         "episodes_in_set": all.len(),
         "weights": weights,
         "tokens": tokens,
@@ -273,9 +269,12 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
         ..a.clone()
     };
     let all = Episode::list(&a.episodes)?;
-    let record = match dump {
-        Some(_) => run_record(a, &all)?,
-        None => serde_json::Map::new(),
+    let (record, shard) = match (&dump, a.shard) {
+        (Some(_), s) => (
+            run_record(a, &all)?,
+            s.map(|s| ShardOf::new(s, &all)).transpose()?,
+        ),
+        (None, _) => (serde_json::Map::new(), None),
     };
     let (skip, limit) = match a.shard {
         Some(s) => {
@@ -344,7 +343,7 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
     }
     let all: Vec<_> = rows.iter().flatten().cloned().collect();
     if let Some(dump) = &dump {
-        write_dump(dump, record, &all)?;
+        write_dump(dump, record, shard, &all)?;
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&all)?);

@@ -179,14 +179,14 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
     // Beside the directory, which is replaced whole at the end (refused now, not after the
     // work, when it holds other files).
     let out = Output::dir(&a.out, DirKind::Tokens, &[&a.episodes], a.replace.force)?;
-    let dirs = select_episodes(&a.episodes, a.limit, a.shard)?;
-    let bar = progress(dirs.len() as u64, "episodes");
+    let selection = select_episodes(&a.episodes, a.limit, a.shard)?;
+    let bar = progress(selection.dirs.len() as u64, "episodes");
     let t0 = std::time::Instant::now();
     let record = Record {
         settings: a.perception.settings(),
         depth_noise: a.perception.depth_noise,
     };
-    let (set, q) = perceive_set(dev, &dirs, &record, a.batch, &mut || bar.inc(1))?;
+    let (set, q) = perceive_set(dev, &selection, &record, a.batch, &mut || bar.inc(1))?;
     bar.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     set.write_to(&out)?;

@@ -9,7 +9,8 @@ use unshuffle::bench::table;
 use unshuffle::eval::condition::Condition;
 use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, Summary};
 use unshuffle::eval::run::MethodResult;
-use unshuffle::io::{DirKind, Output};
+use unshuffle::io::shard::check_shards;
+use unshuffle::io::{DirKind, Output, ShardOf};
 use unshuffle::Error;
 
 /// One row of a table: a method's metrics per episode (in episode order) and its speed.
@@ -156,6 +157,9 @@ pub fn condition_table(conditions: &[Condition], rows: &[Vec<MethodResult>]) -> 
 #[derive(Serialize, Deserialize)]
 struct DumpRecord {
     run: serde_json::Map<String, serde_json::Value>,
+    /// Which shard of the run (`eval --shard`); absent for a whole run or `--skip/--limit`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    shard: Option<ShardOf>,
     rows: Vec<RowRecord>,
 }
 
@@ -174,6 +178,7 @@ const ROWS_FILE: &str = "rows.json";
 pub fn write_dump(
     out: &Output,
     run: serde_json::Map<String, serde_json::Value>,
+    shard: Option<ShardOf>,
     rows: &[MethodResult],
 ) -> CliResult {
     let slug = |m: &str| m.replace([' ', '(', ')', '+', ',', '>', '=', '/', ':'], "_");
@@ -202,7 +207,11 @@ pub fn write_dump(
                 unshuffle::io::write_atomic(&file, text.as_bytes())?;
             }
         }
-        let dump = DumpRecord { run, rows: records };
+        let dump = DumpRecord {
+            run,
+            shard,
+            rows: records,
+        };
         let text = serde_json::to_string_pretty(&dump).expect("rows serialise");
         unshuffle::io::write_atomic(&tmp.join(ROWS_FILE), text.as_bytes())
     })?;
@@ -233,6 +242,7 @@ pub fn merge_dumps(dumps: &[PathBuf]) -> unshuffle::Result<Vec<Row>> {
     let mut first_run: Option<(PathBuf, serde_json::Map<String, serde_json::Value>)> = None;
     let mut rows: BTreeMap<String, (Vec<(String, EpisodeMetrics)>, f64)> = BTreeMap::new();
     let mut seen: BTreeMap<(String, String), PathBuf> = BTreeMap::new();
+    let mut shards = Vec::new();
     for dump in dumps {
         let rows_file = dump.join(ROWS_FILE);
         let text = std::fs::read_to_string(&rows_file).map_err(Error::io(&rows_file))?;
@@ -244,8 +254,12 @@ pub fn merge_dumps(dumps: &[PathBuf]) -> unshuffle::Result<Vec<Row>> {
                     .into(),
             ));
         }
-        let DumpRecord { run, rows: records } =
-            serde_json::from_str(&text).map_err(|e| bad(&rows_file, format!("invalid: {e}")))?;
+        let DumpRecord {
+            run,
+            shard,
+            rows: records,
+        } = serde_json::from_str(&text).map_err(|e| bad(&rows_file, format!("invalid: {e}")))?;
+        shards.push((rows_file.clone(), shard));
         match &first_run {
             None => first_run = Some((rows_file.clone(), run)),
             Some((first_file, first)) => {
@@ -319,6 +333,7 @@ pub fn merge_dumps(dumps: &[PathBuf]) -> unshuffle::Result<Vec<Row>> {
             }
         }
     }
+    check_shards(&shards)?;
     let order = order.ok_or_else(|| Error::InvalidConfig("no dumps to merge".into()))?;
     let mut out: Vec<Row> = Vec::new();
     for method in order {

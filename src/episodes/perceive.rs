@@ -7,7 +7,7 @@ use super::quality::Quality;
 use super::scene;
 use crate::backend::Device;
 use crate::error::{Error, Result};
-use crate::io::Shard;
+use crate::io::{Shard, ShardOf};
 use crate::perception::pipeline::{fit_mixtures, observe, token_set, Perceived, Record, Settings};
 use crate::scene::frames::Stage;
 use crate::sim::episode::Episode;
@@ -86,16 +86,24 @@ pub fn perceive(
     Ok(out)
 }
 
+/// The episodes a `perceive` takes, and which shard of which selection they are.
+pub struct Selection {
+    pub dirs: Vec<PathBuf>,
+    pub shard: Option<ShardOf>,
+}
+
 /// The episode directories of `dir` (in name order), the first `limit`, then shard `shard` of
-/// those; an empty selection is an error.
+/// those with its record; an empty selection is an error.
 pub fn select_episodes(
     dir: &Path,
     limit: Option<usize>,
     shard: Option<Shard>,
-) -> Result<Vec<PathBuf>> {
+) -> Result<Selection> {
     let mut dirs = Episode::list(dir)?;
     dirs.truncate(limit.unwrap_or(usize::MAX));
+    let mut record = None;
     if let Some(s) = shard {
+        record = Some(ShardOf::new(s, &dirs)?);
         dirs = dirs[s.range(dirs.len())].to_vec();
     }
     if dirs.is_empty() {
@@ -106,24 +114,30 @@ pub fn select_episodes(
             shard.map_or(String::new(), |s| format!(" (shard {s})")),
         )));
     }
-    Ok(dirs)
+    Ok(Selection {
+        dirs,
+        shard: record,
+    })
 }
 
-/// Perceives `dirs` with `record`'s settings (EM batches of `batch` episodes; `tick` after
-/// each episode): the token data set, its meta recording the settings, and its quality.
+/// Perceives the selected episodes with `record`'s settings (EM batches of `batch` episodes;
+/// `tick` after each episode): the token data set, its meta recording the settings and the
+/// shard, and its quality.
 pub fn perceive_set(
     dev: &Device,
-    dirs: &[PathBuf],
+    selection: &Selection,
     record: &Record,
     batch: usize,
     tick: &mut dyn FnMut(),
 ) -> Result<(TokenDataset, Quality)> {
+    let dirs = &selection.dirs;
     let p = perceive(dev, dirs, &record.settings, record.depth_noise, batch, tick)?;
     let mut set = label(&p.perceived, token_set(&p.perceived, record));
     if let Some(meta) = set.batch.meta.as_mut() {
         for (m, dir) in meta.episodes.iter_mut().zip(dirs) {
             m.fingerprint = Some(episode_fingerprint(dir)?);
         }
+        meta.shard = selection.shard.clone();
     }
     Ok((set, p.quality()))
 }

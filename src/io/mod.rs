@@ -11,7 +11,7 @@ pub mod shard;
 
 pub use lock::OutputLock;
 pub use output::{DirKind, Output};
-pub use shard::Shard;
+pub use shard::{Shard, ShardOf};
 
 use crate::error::{Error, Result};
 use std::io::Write;

@@ -624,6 +624,7 @@ pub fn tokens(episodes: &[Perceived]) -> TokenBatch {
                 })
                 .collect(),
             perception: None,
+            shard: None,
         }),
         points: None,
     };

@@ -28,6 +28,10 @@ pub struct BatchMeta {
     /// JSON; absent in token sets made before they were recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub perception: Option<serde_json::Value>,
+    /// Which shard of which run the set is (`perceive --shard`); absent in a whole run's set
+    /// (and in a merged one, which is the whole run's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<crate::io::ShardOf>,
 }
 
 impl BatchMeta {
@@ -249,8 +253,10 @@ impl TokenBatch {
             context: rows(&self.context, nc),
             query_mask: masks(&self.query_mask, nq),
             context_mask: masks(&self.context_mask, nc),
+            // Some of a shard's episodes are no longer that shard.
             meta: self.meta.as_ref().map(|m| BatchMeta {
                 episodes: picked.iter().map(|&e| m.episodes[e].clone()).collect(),
+                shard: None,
                 ..m.clone()
             }),
             points: self.points.as_ref().map(|p| {
@@ -311,6 +317,7 @@ mod tests {
                     },
                 ],
                 perception: None,
+                shard: None,
             }),
             points: Some(
                 (0..2 * 7 * PLACEMENT_POINTS * 3)

@@ -5,6 +5,7 @@
 use super::batch::{TokenBatch, TokenDataset, PLACEMENT_POINTS};
 use super::TOKEN;
 use crate::error::{Error, Result};
+use crate::io::shard::check_shards;
 use std::path::PathBuf;
 
 /// The token sets in `dirs` (shards of one `perceive`, in any order) as one, in the order of
@@ -25,8 +26,8 @@ pub fn merge_dirs(dirs: &[PathBuf]) -> Result<TokenDataset> {
 }
 
 /// `parts` (each with the directory it was read from, for errors) as one set, in order. Their
-/// meta must agree (version, position scale, perception settings) and no episode id may
-/// appear twice.
+/// meta must agree (version, position scale, perception settings), no episode id may appear
+/// twice, and shards of a run must be all of its shards, once each.
 pub fn concat(parts: &[(PathBuf, TokenDataset)]) -> Result<TokenDataset> {
     let Some((first_dir, first)) = parts.first() else {
         return Err(Error::InvalidConfig("no token sets to merge".into()));
@@ -38,6 +39,11 @@ pub fn concat(parts: &[(PathBuf, TokenDataset)]) -> Result<TokenDataset> {
         })
     };
     let meta0 = &meta_of(first_dir, first)?;
+    let shards = parts
+        .iter()
+        .map(|(dir, p)| Ok((dir.join("meta.json"), meta_of(dir, p)?.shard)))
+        .collect::<Result<Vec<_>>>()?;
+    check_shards(&shards)?;
     let nq = parts
         .iter()
         .map(|(_, p)| p.batch.query_tokens)
@@ -60,8 +66,10 @@ pub fn concat(parts: &[(PathBuf, TokenDataset)]) -> Result<TokenDataset> {
             context: Vec::with_capacity(b * nc * TOKEN),
             query_mask: Vec::with_capacity(b * nq),
             context_mask: Vec::with_capacity(b * nc),
+            // The whole run's set, which records no shard.
             meta: Some(super::BatchMeta {
                 episodes: Vec::with_capacity(b),
+                shard: None,
                 ..meta0.clone()
             }),
             points: with_points.then(|| Vec::with_capacity(b * (nq + nc) * per_token)),
