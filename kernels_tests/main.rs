@@ -10,6 +10,7 @@ mod backend;
 mod bridge;
 mod cli;
 mod common;
+mod conditions;
 mod elementwise;
 mod fusion;
 mod fuzz;

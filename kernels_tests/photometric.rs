@@ -2,8 +2,8 @@
 //! threshold estimated where both stages agree, on rendered episodes with the `eval`
 //! conditions' exposure and colour noise.
 
+use unshuffle::episodes::condition::Condition;
 use unshuffle::episodes::scene;
-use unshuffle::eval::condition::Condition;
 use unshuffle::perception::difference::DiffParams;
 use unshuffle::perception::photometric::estimate;
 use unshuffle::perception::pipeline::{observe, Settings};

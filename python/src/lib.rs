@@ -7,6 +7,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
+use unshuffle::episodes::condition::Condition;
 use unshuffle::episodes::perceive::{perceive_set, select_episodes};
 use unshuffle::io::npy::Array;
 use unshuffle::io::{DirKind, Output, Shard};
@@ -279,7 +280,14 @@ fn perceive<'py>(
                 depth_noise: 0.0,
             };
             let dev = device(backend)?;
-            let (set, quality) = perceive_set(&dev, &selection, &record, batch, &mut || {})?;
+            let (set, quality) = perceive_set(
+                &dev,
+                &selection,
+                &record,
+                &Condition::default(),
+                batch,
+                &mut || {},
+            )?;
             set.write_to(&out)?;
             Ok(serde_json::to_string(&quality).expect("quality serialises"))
         })

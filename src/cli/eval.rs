@@ -6,8 +6,8 @@ use super::results::{condition_table, metrics_table, paired_table, write_dump, R
 use super::{progress, CliResult, Replace};
 use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
+use unshuffle::episodes::condition::Condition;
 use unshuffle::eval::baselines::GeometryCost;
-use unshuffle::eval::condition::Condition;
 use unshuffle::eval::run::{evaluate, EvalConfig, Method};
 use unshuffle::io::fingerprint::Fingerprint;
 use unshuffle::io::shard::episode_set;

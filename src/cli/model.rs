@@ -3,10 +3,12 @@
 
 use super::{progress, CliResult, Replace};
 use indicatif::ProgressStyle;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
 use unshuffle::io::{npy, DirKind, Output};
+use unshuffle::model::config::TrainingSet;
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
+use unshuffle::perception::pipeline::Record;
 use unshuffle::tokens::{TokenBatch, TokenDataset, TOKEN};
 use unshuffle::train::{train, RunFiles, Start, TrainConfig};
 use unshuffle::Device;
@@ -147,8 +149,11 @@ pub fn sample(dev: &Device, a: SampleArgs) -> CliResult {
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
-    #[arg(long)]
-    data: PathBuf,
+    /// The training token set; given more than once, their mixture (each set's episodes
+    /// once, an episode of several conditions once in each): sets of one perception's tokens
+    /// (settings alike but for depth noise and registration), recorded in the weights.
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
     #[arg(long)]
     val: PathBuf,
     #[arg(long, default_value = "small")]
@@ -190,14 +195,63 @@ pub struct TrainArgs {
     coordinates_only: bool,
 }
 
+/// The training sets as one (`tokens::merge::mix`) and what the weights record of them: each
+/// set's record when several are given or one is of a condition. Sets whose perception makes
+/// other tokens than the first's are refused, naming the settings that differ.
+fn training_data(dirs: &[PathBuf]) -> unshuffle::Result<(TokenDataset, Vec<TrainingSet>)> {
+    let parts = dirs
+        .iter()
+        .map(|d| Ok((d.clone(), TokenDataset::read(d)?)))
+        .collect::<unshuffle::Result<Vec<_>>>()?;
+    let perception = |p: &TokenDataset| p.batch.meta.as_ref().and_then(|m| m.perception.clone());
+    let record = |d: &Path, p: &TokenDataset| {
+        Record::from_json(perception(p).as_ref(), &d.join("meta.json"))
+    };
+    let first = record(&parts[0].0, &parts[0].1)?;
+    for (d, p) in &parts[1..] {
+        let r = record(d, p)?;
+        if !r.settings.same_tokens(&first.settings) {
+            return Err(unshuffle::Error::Format {
+                path: d.join("meta.json"),
+                msg: format!(
+                    "perceived with other settings than {} ({}): one model trains on one \
+                     perception's tokens",
+                    parts[0].0.display(),
+                    r.settings.differences(&first.settings).join(", ")
+                ),
+            });
+        }
+    }
+    let sets: Vec<TrainingSet> = parts
+        .iter()
+        .map(|(d, p)| TrainingSet {
+            path: d.display().to_string(),
+            episodes: p.batch.episodes,
+            condition: p
+                .batch
+                .meta
+                .as_ref()
+                .and_then(|m| m.condition.clone())
+                .unwrap_or_else(|| "clean".into()),
+            perception: perception(p),
+        })
+        .collect();
+    if let [(_, one)] = &parts[..] {
+        let clean = sets[0].condition == "clean";
+        return Ok((one.clone(), if clean { Vec::new() } else { sets }));
+    }
+    Ok((unshuffle::tokens::merge::mix(&parts)?, sets))
+}
+
 pub fn train_model(a: TrainArgs) -> CliResult {
-    let data = TokenDataset::read(&a.data)?;
+    let (data, training_sets) = training_data(&a.data)?;
     let val = TokenDataset::read(&a.val)?;
     // The weights record the perception settings of their training tokens.
     let mut model = ModelConfig {
         decoder: a.decoder,
         objective: a.objective,
         perception: data.batch.meta.as_ref().and_then(|m| m.perception.clone()),
+        training_sets,
         ..ModelConfig::preset(&a.config)?
     };
     if a.coordinates_only {
@@ -221,7 +275,7 @@ pub fn train_model(a: TrainArgs) -> CliResult {
             .expect("progress template"),
     );
     let files = RunFiles {
-        inputs: vec![a.data.clone(), a.val.clone()],
+        inputs: [&a.data[..], std::slice::from_ref(&a.val)].concat(),
         ..RunFiles::beside(&a.out)
     };
     let report = train(

@@ -3,6 +3,7 @@
 
 use super::{progress, CliResult, Replace};
 use std::path::{Path, PathBuf};
+use unshuffle::episodes::condition::Condition;
 use unshuffle::episodes::perceive::{perceive_set, select_episodes};
 use unshuffle::episodes::quality::Quality;
 use unshuffle::io::{npy, DirKind, Output, Shard};
@@ -165,6 +166,12 @@ pub struct PerceiveArgs {
     replace: Replace,
     #[command(flatten)]
     perception: PerceptionArgs,
+    /// Observe the episodes under this condition, as `eval --condition` does (`frames=N`,
+    /// `depth=METRES`, `pose=POSITION_M,YAW_DEG,HORIZON_DEG`, `register`, `exposure=G`,
+    /// `colour-noise=N`, joined by `+`; its depth noise replaces --depth-noise), recorded in
+    /// the token set: a training set for that condition.
+    #[arg(long, default_value = "clean")]
+    condition: Condition,
     /// Episodes per EM batch.
     #[arg(long, default_value_t = 64)]
     batch: usize,
@@ -186,7 +193,9 @@ pub fn run_perceive(dev: &Device, a: PerceiveArgs) -> CliResult {
         settings: a.perception.settings(),
         depth_noise: a.perception.depth_noise,
     };
-    let (set, q) = perceive_set(dev, &selection, &record, a.batch, &mut || bar.inc(1))?;
+    let (set, q) = perceive_set(dev, &selection, &record, &a.condition, a.batch, &mut || {
+        bar.inc(1)
+    })?;
     bar.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     set.write_to(&out)?;

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use unshuffle::bench::table;
-use unshuffle::eval::condition::Condition;
+use unshuffle::episodes::condition::Condition;
 use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, Summary};
 use unshuffle::eval::run::MethodResult;
 use unshuffle::io::shard::check_shards;

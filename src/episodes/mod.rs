@@ -4,6 +4,7 @@
 //! (`perceive`), the training pairs are labelled from the simulator's object ids (`labels`),
 //! and perception is scored against the simulator's truth (`quality`).
 
+pub mod condition;
 pub mod labels;
 pub mod perceive;
 pub mod quality;

@@ -2,6 +2,7 @@
 //! from disk or rendered, which changed objects its frames show, and the token data set with
 //! its labels, its episodes' fingerprints and its quality against the simulator's truth.
 
+use super::condition::Condition;
 use super::labels::label;
 use super::quality::Quality;
 use super::scene;
@@ -39,13 +40,16 @@ impl Perception {
     }
 }
 
-/// Perceives the episodes in `dirs` (frames from disk or rendered with `depth_noise`), fitting
-/// the mixtures of `batch` episodes at a time; `tick` is called after each episode.
+/// Perceives the episodes in `dirs` (frames from disk or rendered with `depth_noise`) as
+/// `condition` observes them (its depth noise and registration already in `s` and
+/// `depth_noise`: `Condition::record`), fitting the mixtures of `batch` episodes at a time;
+/// `tick` is called after each episode.
 pub fn perceive(
     dev: &Device,
     dirs: &[PathBuf],
     s: &Settings,
     depth_noise: f64,
+    condition: &Condition,
     batch: usize,
     tick: &mut dyn FnMut(),
 ) -> Result<Perception> {
@@ -65,11 +69,14 @@ pub fn perceive(
     for chunk in dirs.chunks(batch.max(1)) {
         let mut observed = Vec::with_capacity(chunk.len());
         for dir in chunk {
-            let e = Episode::read(dir)?;
+            let mut e = Episode::read(dir)?;
+            condition.observe(dir, &mut e)?;
             let frames = [Stage::Walkthrough, Stage::Unshuffle]
                 .map(|stage| stage_frames(dir, &e, stage, depth_noise));
             let [w, u] = frames;
-            let (w, u) = (w?, u?);
+            let (mut w, mut u) = (w?, u?);
+            condition.photometric(&e, Stage::Walkthrough, &mut w);
+            condition.photometric(&e, Stage::Unshuffle, &mut u);
             let counts = [&w, &u].map(|f| f.pixel_counts(e.objects.len()));
             let changed: Vec<usize> = e.changed().collect();
             out.seen
@@ -120,24 +127,36 @@ pub fn select_episodes(
     })
 }
 
-/// Perceives the selected episodes with `record`'s settings (EM batches of `batch` episodes;
-/// `tick` after each episode): the token data set, its meta recording the settings and the
+/// Perceives the selected episodes with `record`'s settings under `condition` (EM batches of
+/// `batch` episodes; `tick` after each episode): the token data set, its meta recording the
+/// settings (the condition's depth noise and registration in them), the condition and the
 /// shard, and its quality.
 pub fn perceive_set(
     dev: &Device,
     selection: &Selection,
     record: &Record,
+    condition: &Condition,
     batch: usize,
     tick: &mut dyn FnMut(),
 ) -> Result<(TokenDataset, Quality)> {
     let dirs = &selection.dirs;
-    let p = perceive(dev, dirs, &record.settings, record.depth_noise, batch, tick)?;
-    let mut set = label(&p.perceived, token_set(&p.perceived, record));
+    let record = condition.record(record);
+    let p = perceive(
+        dev,
+        dirs,
+        &record.settings,
+        record.depth_noise,
+        condition,
+        batch,
+        tick,
+    )?;
+    let mut set = label(&p.perceived, token_set(&p.perceived, &record));
     if let Some(meta) = set.batch.meta.as_mut() {
         for (m, dir) in meta.episodes.iter_mut().zip(dirs) {
             m.fingerprint = Some(episode_fingerprint(dir)?);
         }
         meta.shard = selection.shard.clone();
+        meta.condition = (*condition != Condition::default()).then(|| condition.to_string());
     }
     Ok((set, p.quality()))
 }

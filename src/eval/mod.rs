@@ -2,7 +2,6 @@
 //! episodes, their plans executed in the simulator, and the RoomR metrics with intervals.
 
 pub mod baselines;
-pub mod condition;
 pub mod execute;
 pub mod metrics;
 pub mod run;

@@ -2,16 +2,16 @@
 //! predictions, plans, execution and metrics (SPEC section 8's comparison table).
 
 use super::baselines::{direct, km_embedding, km_geometry, Embeddings, GeometryCost};
-use super::condition::Condition;
 use super::execute::{execute, Execution, Move, Opened};
 use super::metrics::{score, EpisodeMetrics, Summary};
 use crate::backend::Device;
 use crate::bridge::SamplerConfig;
+use crate::episodes::condition::Condition;
 use crate::episodes::scene;
 use crate::error::{Error, Result};
 use crate::model::{sample_batch, Decoder, Transformer, Weights};
 use crate::perception::pipeline::{
-    fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Settings,
+    fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Record, Settings,
 };
 use crate::plan::{
     nearest_partners, paired, plan, predictions, OpennessAction, PlanParams, Prediction,
@@ -81,14 +81,16 @@ impl EvalConfig {
                  leave out --tokens"
             )));
         }
-        let mut out = self.clone();
-        out.condition = *c;
-        if let Some(d) = c.depth_noise {
-            out.depth_noise = d;
-            out.perception.diff.depth_noise = d as f32;
-        }
-        out.perception.register |= c.register;
-        Ok(out)
+        let record = c.record(&Record {
+            settings: self.perception,
+            depth_noise: self.depth_noise,
+        });
+        Ok(EvalConfig {
+            condition: *c,
+            perception: record.settings,
+            depth_noise: record.depth_noise,
+            ..self.clone()
+        })
     }
 }
 

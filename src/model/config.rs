@@ -49,6 +49,24 @@ pub struct ModelConfig {
     /// as JSON; absent in the version 1 models, which are taken to be of v1's settings).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub perception: Option<serde_json::Value>,
+    /// The token sets it was trained on, when several or of a condition (`train --data A
+    /// --data B`): their mixture, each set's own record. Absent for one clean set, whose
+    /// record is `perception`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub training_sets: Vec<TrainingSet>,
+}
+
+/// One token set of a model's training mixture.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainingSet {
+    /// The set's directory, as given to `train`.
+    pub path: String,
+    pub episodes: usize,
+    /// The condition its episodes were observed under (`perceive --condition`).
+    pub condition: String,
+    /// Its perception settings and depth noise (`perception::pipeline::Record` as JSON).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub perception: Option<serde_json::Value>,
 }
 
 impl ModelConfig {
@@ -84,6 +102,7 @@ impl ModelConfig {
             position_scale: POSITION_SCALE,
             token_mask: vec![1; TOKEN],
             perception: None,
+            training_sets: Vec::new(),
         }
     }
 

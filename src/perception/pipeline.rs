@@ -625,6 +625,7 @@ pub fn tokens(episodes: &[Perceived]) -> TokenBatch {
                 .collect(),
             perception: None,
             shard: None,
+            condition: None,
         }),
         points: None,
     };

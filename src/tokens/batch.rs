@@ -32,6 +32,10 @@ pub struct BatchMeta {
     /// (and in a merged one, which is the whole run's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<crate::io::ShardOf>,
+    /// The condition the episodes were observed under (`perceive --condition`, as `eval`'s
+    /// `--condition` writes it); absent when clean.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub condition: Option<String>,
 }
 
 impl BatchMeta {
@@ -318,6 +322,7 @@ mod tests {
                 ],
                 perception: None,
                 shard: None,
+                condition: None,
             }),
             points: Some(
                 (0..2 * 7 * PLACEMENT_POINTS * 3)

@@ -36,6 +36,7 @@ pub fn synthetic_dataset(seed: u64, episodes: usize, max_objects: usize) -> Toke
                 .collect(),
             perception: None,
             shard: None,
+            condition: None,
         }),
         points: None,
     };

@@ -1,9 +1,11 @@
-//! The hard conditions of the results issue as one `eval` invocation: each condition changes
-//! the observations of the same episodes before perception (the exploration budget, depth
+//! The hard conditions of the results issue (`eval --condition`, `perceive --condition`): each
+//! changes the observations of the episodes before perception (the exploration budget, depth
 //! noise, camera pose noise, the unshuffle walk's exposure, colour noise) and how perception
-//! treats them (pose registration), so its rows are paired with every other condition's.
+//! treats them (pose registration), so `eval`'s rows are paired with every other condition's
+//! and `perceive` makes a training set of each.
 
 use crate::error::{Error, Result};
+use crate::perception::pipeline::Record;
 use crate::rng::{key_of, philox4x32_10};
 use crate::scene::frames::{Stage, StageFrames};
 use crate::sim::episode::{Episode, PoseNoise, MAX_FRAMES};
@@ -115,6 +117,19 @@ impl std::fmt::Display for Condition {
 }
 
 impl Condition {
+    /// `record` (perception's settings and the frames' depth noise) under this condition: its
+    /// depth noise, with the margins' share of it as `--depth-noise` gives, and registration
+    /// added.
+    pub fn record(&self, record: &Record) -> Record {
+        let mut out = *record;
+        if let Some(d) = self.depth_noise {
+            out.depth_noise = d;
+            out.settings.diff.depth_noise = d as f32;
+        }
+        out.settings.register |= self.register;
+        out
+    }
+
     /// Whether the condition changes the episodes' observations (not only perception).
     fn observes(&self) -> bool {
         self.frames.is_some() || self.pose_noise.is_some()
