@@ -2,7 +2,6 @@
 //! camera frame x right, y up, looking along +z; yaw about +y, clockwise from above; horizon
 //! in degrees, positive looks down).
 
-use super::geometry::turn;
 use serde::{Deserialize, Serialize};
 
 /// Pinhole intrinsics in pixels.
@@ -87,6 +86,25 @@ impl Intrinsics {
     }
 }
 
+/// A camera's rotation: pitch by the horizon about camera x, then yaw about +y.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Rotation {
+    sp: f64,
+    cp: f64,
+    sy: f64,
+    cy: f64,
+}
+
+impl Rotation {
+    /// Camera frame to world: +horizon tilts the forward axis down, then the yaw turns it as
+    /// `geometry::turn` does.
+    pub fn apply(&self, v: [f64; 3]) -> [f64; 3] {
+        let (sp, cp, s, c) = (self.sp, self.cp, self.sy, self.cy);
+        let p = [v[0], v[1] * cp - v[2] * sp, v[1] * sp + v[2] * cp];
+        [p[0] * c + p[2] * s, p[1], -p[0] * s + p[2] * c]
+    }
+}
+
 /// A camera pose in the world.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CameraPose {
@@ -111,10 +129,15 @@ impl CameraPose {
 
     /// Camera-to-world rotation applied to a camera-frame direction.
     pub fn to_world(&self, v: [f64; 3]) -> [f64; 3] {
+        self.rotation().apply(v)
+    }
+
+    /// The camera-to-world rotation, its sines and cosines taken once (a renderer turns
+    /// every pixel's ray by it).
+    pub fn rotation(&self) -> Rotation {
         let (sp, cp) = self.horizon.to_radians().sin_cos();
-        // Pitch about camera x: +horizon tilts the forward axis down.
-        let p = [v[0], v[1] * cp - v[2] * sp, v[1] * sp + v[2] * cp];
-        turn(self.yaw, p)
+        let (sy, cy) = self.yaw.to_radians().sin_cos();
+        Rotation { sp, cp, sy, cy }
     }
 
     /// The 4x4 camera-to-world matrix, row-major (`poses.npy` of SPEC section 9).
@@ -137,6 +160,23 @@ impl CameraPose {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The rotation taken once turns as the pitch then `geometry::turn` did, bit for bit.
+    #[test]
+    fn a_rotation_taken_once_turns_as_pitch_then_yaw() {
+        for (yaw, horizon) in [(0.0, 0.0), (90.0, 30.0), (-137.5, -12.25), (359.9, 60.0)] {
+            let cam = CameraPose {
+                position: [0.0; 3],
+                yaw,
+                horizon,
+            };
+            for v in [[1.0, 0.0, 0.0], [0.3, -0.7, 1.0], [-1.2, 0.4, 1.0]] {
+                let (sp, cp) = f64::to_radians(horizon).sin_cos();
+                let p = [v[0], v[1] * cp - v[2] * sp, v[1] * sp + v[2] * cp];
+                assert_eq!(cam.to_world(v), super::super::geometry::turn(yaw, p));
+            }
+        }
+    }
 
     fn close(a: &[f32], b: &[f32]) -> bool {
         a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6)
