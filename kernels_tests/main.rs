@@ -7,6 +7,7 @@
 
 mod attention;
 mod backend;
+mod bounded;
 mod bridge;
 mod cli;
 mod common;

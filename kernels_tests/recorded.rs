@@ -20,7 +20,7 @@ fn data() -> PathBuf {
 
 /// Writes episode `e`'s two stages into `dir` as a recording: `walkthrough/` and `unshuffle/`
 /// without ids, `intrinsics.json` and `openables.json`. Returns the frames.
-fn record(e: &Episode, dir: &Path) -> [StageFrames; 2] {
+pub(crate) fn record(e: &Episode, dir: &Path) -> [StageFrames; 2] {
     let frames = [Stage::Walkthrough, Stage::Unshuffle].map(|s| render_stage(e, s, 0.0));
     for (f, stage) in frames.iter().zip([Stage::Walkthrough, Stage::Unshuffle]) {
         let sub = dir.join(stage.dir_name());

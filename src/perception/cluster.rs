@@ -2,8 +2,8 @@
 //! under a minimum point count dropped as noise, the rest ordered by their smallest voxel
 //! index, so the order never depends on thread scheduling.
 
+use super::caps::MAX_CLUSTERS;
 use super::difference::Grid;
-use super::gmm::MAX_COMPONENTS;
 
 /// Components of one side's changed points.
 #[derive(Clone, Debug, PartialEq)]
@@ -178,17 +178,15 @@ pub fn components_by_colour(
             noise_components += 1;
         }
     }
-    // More components than a mixture may hold (a misregistered pair of stages gives hundreds
-    // of slivers): the largest are kept, in their order, and the rest count as noise.
-    if sizes.len() > MAX_COMPONENTS {
+    // More components than a side keeps (a misregistered pair of stages gives hundreds of
+    // slivers): the largest are kept, in their order, and the rest count as noise.
+    if sizes.len() > MAX_CLUSTERS {
         let mut by_size: Vec<usize> = (0..sizes.len()).collect();
         by_size.sort_by(|&a, &b| sizes[b].cmp(&sizes[a]).then(a.cmp(&b)));
         let mut keep = vec![false; sizes.len()];
-        by_size[..MAX_COMPONENTS]
-            .iter()
-            .for_each(|&c| keep[c] = true);
+        by_size[..MAX_CLUSTERS].iter().for_each(|&c| keep[c] = true);
         let mut renumber = vec![None; sizes.len()];
-        let mut kept_sizes = Vec::with_capacity(MAX_COMPONENTS);
+        let mut kept_sizes = Vec::with_capacity(MAX_CLUSTERS);
         for (c, &n) in sizes.iter().enumerate() {
             if keep[c] {
                 renumber[c] = Some(kept_sizes.len() as u32);
@@ -225,16 +223,16 @@ mod tests {
             pts.extend(std::iter::repeat_n(v, 1 + i % 7));
         }
         let got = components(&grid, &pts, 1);
-        assert_eq!(got.count(), MAX_COMPONENTS);
+        assert_eq!(got.count(), MAX_CLUSTERS);
         let mut all: Vec<usize> = (0..300).map(|i| 1 + i % 7).collect();
         all.sort_unstable_by(|a, b| b.cmp(a));
         let mut kept = got.sizes.clone();
         kept.sort_unstable_by(|a, b| b.cmp(a));
-        assert_eq!(kept, all[..MAX_COMPONENTS]);
-        let dropped: usize = all[MAX_COMPONENTS..].iter().sum();
+        assert_eq!(kept, all[..MAX_CLUSTERS]);
+        let dropped: usize = all[MAX_CLUSTERS..].iter().sum();
         assert_eq!(
             (got.noise_components, got.noise_points),
-            (300 - MAX_COMPONENTS, dropped)
+            (300 - MAX_CLUSTERS, dropped)
         );
         // Labels stay dense and agree with the sizes.
         for (c, &n) in got.sizes.iter().enumerate() {

@@ -4,6 +4,7 @@
 // Sides, scenes and axes index several parallel arrays by one loop variable.
 #![allow(clippy::needless_range_loop)]
 
+pub mod caps;
 pub mod cluster;
 pub mod denoise;
 pub mod difference;

@@ -1,6 +1,7 @@
 //! The perception pipeline as one API: episodes' frames in, Gaussian mixtures of what changed
 //! and the tokens of SPEC section 5 out, batched over episodes.
 
+use super::caps::{em_stride, largest_tokens, warn_if_misaligned};
 use super::cluster::components_by_colour;
 use super::denoise::{median_depth, residual_noise, MAX_RADIUS};
 use super::difference::{difference, DiffParams, Rule, SEEN_THROUGH};
@@ -302,6 +303,8 @@ pub fn observe(
         fuse_posed(dev, frames[1], &poses[1], scene.intrinsics)?,
     ];
     let change = difference(dev, [&fused[0], &fused[1]], &diff)?;
+    let valid = frames.map(|f| f.depth.iter().filter(|&&d| valid_depth(d)).count());
+    warn_if_misaligned(scene.id, [0, 1].map(|s| change.xyz[s].len()), valid);
     // Rule v3: version 2's changes, their points placed on each stage's fused surface (the
     // noise of the frames averaged over all of them), for the mixtures and the placement. The
     // volumes are built only where the changed pixels read them.
@@ -406,17 +409,22 @@ pub fn observe(
             openable_components: c.count() - n as usize,
             ..Side::default()
         };
-        for (i, label) in c.label.iter().enumerate() {
-            if let Some(l) = label.and_then(|l| renumber[l as usize]) {
-                let pixel = change.index[side][i] as usize;
-                let on_surface = surfaces
-                    .as_ref()
-                    .and_then(|sf| pixel_point(&sf[side], &poses[side], scene.intrinsics, pixel));
-                out.xyz.push(on_surface.unwrap_or(change.xyz[side][i]));
-                out.rgb.push(rgb[side][i]);
-                out.ids.push(f.ids[change.index[side][i] as usize]);
-                out.label.push(l);
-            }
+        let kept = |label: &Option<u32>| label.and_then(|l| renumber[l as usize]);
+        let stride = em_stride(scene.id, side, c.label.iter().filter_map(kept).count());
+        let labelled = c
+            .label
+            .iter()
+            .enumerate()
+            .filter_map(|(i, l)| Some((i, kept(l)?)));
+        for (i, l) in labelled.step_by(stride) {
+            let pixel = change.index[side][i] as usize;
+            let on_surface = surfaces
+                .as_ref()
+                .and_then(|sf| pixel_point(&sf[side], &poses[side], scene.intrinsics, pixel));
+            out.xyz.push(on_surface.unwrap_or(change.xyz[side][i]));
+            out.rgb.push(rgb[side][i]);
+            out.ids.push(f.ids[pixel]);
+            out.label.push(l);
         }
         out
     });
@@ -528,6 +536,7 @@ pub fn fit_mixtures(dev: &Device, observed: &[Observed], em: &EmParams) -> Resul
                     .into_iter()
                     .filter(|g| g.weight > 0.0 && g.hard_count > 0)
                     .collect();
+                let kept = largest_tokens(&o.id, side, kept, |g| g.hard_count);
                 dropped += sides[scene].components - kept.len();
                 kept
             });

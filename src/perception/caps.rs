@@ -1,0 +1,86 @@
+//! Bounds on perception's work whatever the input (issue 31): a recording whose poses do not
+//! agree (all frames given one pose, a wrong convention, unregistered pose noise) differs
+//! almost everywhere, and EM over millions of changed points and 256 components ran for
+//! minutes in gigabytes. Such stages are said to look misaligned, and EM fits a regular
+//! sample of a side's points past `MAX_EM_POINTS`, of its `MAX_CLUSTERS` largest components;
+//! the sampler, whose work grows with the square of the tokens, gets a side's `MAX_TOKENS`
+//! largest. Each is a warning naming the episode (the clusters' cut counts the rest as
+//! noise components).
+
+/// The most changed points of a side EM fits: past it, every n-th (in the order differencing
+/// gives them). The 20 shipped test episodes and 60 of the benchmark's test split have at
+/// most about 20 thousand a side, clean or at 5 cm of depth noise.
+pub const MAX_EM_POINTS: usize = 1 << 16;
+
+/// The most components a side keeps (the largest; the rest are noise). A clean episode has
+/// under 10; 256 slivers of a misaligned pair made EM's work 256 times a component's.
+pub const MAX_CLUSTERS: usize = 64;
+
+/// A stage whose share of changed points is over this looks misaligned with the other (a
+/// clean recording changes well under 2%: the moved objects and what they revealed).
+pub const MISALIGNED: f64 = 0.25;
+
+/// Warns when a stage's changed points (of its valid ones) are more than `MISALIGNED`.
+pub fn warn_if_misaligned(id: &str, changed: [usize; 2], valid: [usize; 2]) {
+    for (side, stage) in ["walkthrough", "unshuffle"].iter().enumerate() {
+        let share = changed[side] as f64 / valid[side].max(1) as f64;
+        if share > MISALIGNED {
+            eprintln!(
+                "warning: episode {id}: the {stage} stage differs from the other at {:.0}% of its \
+                 points (a clean recording: under 2%): the camera poses look misaligned (or the depth is not in metres, or coarse). Poses \
+                 must be camera-to-world in AI2-THOR's frame, one per frame, the same convention \
+                 for both stages; --register refines poses that are a little off. Perception goes \
+                 on with the {MAX_CLUSTERS} largest components and at most {MAX_EM_POINTS} points a side",
+                100.0 * share,
+            );
+        }
+    }
+}
+
+/// The stride of the sample EM fits of a side's `points` (1: all of them), with a warning
+/// when it is over 1.
+pub fn em_stride(id: &str, side: usize, points: usize) -> usize {
+    let stride = points.div_ceil(MAX_EM_POINTS).max(1);
+    if stride > 1 {
+        eprintln!(
+            "warning: episode {id}: {points} changed points on the {} side, more than \
+             {MAX_EM_POINTS}: EM fits every {stride}th",
+            ["goal", "shuffled"][side]
+        );
+    }
+    stride
+}
+
+/// The most tokens (components) a side gives the sampler: a RoomR episode moves at most five
+/// objects and changes a few openables, and the shipped test episodes give at most 6 a side.
+pub const MAX_TOKENS: usize = 16;
+
+/// `items` (a side's components, in order) cut to the `MAX_TOKENS` of largest `size` (ties:
+/// the first), in their order, with a warning when any is dropped.
+pub fn largest_tokens<T>(
+    id: &str,
+    side: usize,
+    items: Vec<T>,
+    size: impl Fn(&T) -> usize,
+) -> Vec<T> {
+    if items.len() <= MAX_TOKENS {
+        return items;
+    }
+    let mut by_size: Vec<usize> = (0..items.len()).collect();
+    by_size.sort_by_key(|&i| std::cmp::Reverse(size(&items[i])));
+    let mut keep = vec![false; items.len()];
+    for &i in &by_size[..MAX_TOKENS] {
+        keep[i] = true;
+    }
+    eprintln!(
+        "warning: episode {id}: {} components on the {} side, more than {MAX_TOKENS}: the \
+         sampler gets the {MAX_TOKENS} largest",
+        items.len(),
+        ["goal", "shuffled"][side]
+    );
+    items
+        .into_iter()
+        .zip(keep)
+        .filter_map(|(g, k)| k.then_some(g))
+        .collect()
+}
