@@ -85,6 +85,9 @@ fn edit(dir: &Path, stage: &str, file: &str, edit: impl Fn(&mut [f32], usize)) {
     npy::write(&path, &a.shape, &a.data).unwrap();
 }
 
+/// What a case does to a recording's directory.
+type Spoil<'a> = &'a dyn Fn(&Path);
+
 #[test]
 fn bad_recordings_plan_within_bounds_and_say_why() {
     let scratch = Scratch::new("bounded");
@@ -92,7 +95,7 @@ fn bad_recordings_plan_within_bounds_and_say_why() {
     // Half the trajectory, so the test profile stays within the limits measured in release
     // at 64 frames (README).
     e.observation.frames_per_stage = 32;
-    let cases: [(&str, &dyn Fn(&Path)); 3] = [
+    let cases: [(&str, Spoil); 3] = [
         ("all poses identical", &|d: &Path| {
             for s in ["walkthrough", "unshuffle"] {
                 let p0 =
