@@ -236,9 +236,10 @@ fn training_data(dirs: &[PathBuf]) -> unshuffle::Result<(TokenDataset, Vec<Train
             perception: perception(p),
         })
         .collect();
-    if let [(_, one)] = &parts[..] {
+    if parts.len() == 1 {
         let clean = sets[0].condition == "clean";
-        return Ok((one.clone(), if clean { Vec::new() } else { sets }));
+        let one = parts.into_iter().next().expect("one set").1;
+        return Ok((one, if clean { Vec::new() } else { sets }));
     }
     Ok((unshuffle::tokens::merge::mix(&parts)?, sets))
 }

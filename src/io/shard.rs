@@ -79,6 +79,9 @@ impl ShardOf {
     }
 }
 
+/// The most shards a recorded run may have (a count beyond it is a damaged file).
+const MAX_SHARDS: usize = 1 << 20;
+
 /// The fingerprint of a set of episode directories: each one's name and episode.json, in
 /// order (the frames are not read: a set of stored frames would be read whole per shard).
 pub fn episode_set(dirs: &[PathBuf]) -> Result<String> {
@@ -104,6 +107,17 @@ pub fn check_shards(parts: &[(PathBuf, Option<ShardOf>)]) -> Result<()> {
         path: path.to_path_buf(),
         msg,
     };
+    // A count read from a file is held to a bound before anything is sized or counted by it.
+    if let Some((path, s)) = parts.iter().find_map(|(p, s)| {
+        s.as_ref()
+            .filter(|s| s.count == 0 || s.count > MAX_SHARDS)
+            .map(|s| (p, s))
+    }) {
+        return Err(bad(
+            path,
+            format!("shard count {}: 1 to {MAX_SHARDS}", s.count),
+        ));
+    }
     let mut seen: Vec<Option<&Path>> = vec![None; first.count];
     for (path, shard) in parts {
         let Some(s) = shard else {
@@ -237,5 +251,8 @@ mod tests {
         assert!(e.contains("3/4 (episodes 1 to 1"), "{e}");
         // Whole runs merge as before.
         assert!(check_shards(&[part("a", None), part("b", None)]).is_ok());
+        // A damaged count is refused before anything is sized by it.
+        let e = err(&[part("a", of(0, usize::MAX, "s", 2))]);
+        assert!(e.contains("shard count"), "{e}");
     }
 }
