@@ -5,7 +5,7 @@
 
 use super::episode::Episode;
 use super::explore::trajectory;
-use super::render::{render, stage_scene};
+use super::render::{render_into, stage_scene};
 use crate::error::{Error, Result};
 use crate::io::fingerprint::Fingerprint;
 use crate::rng::{key_of, normal, normal_f64};
@@ -29,20 +29,23 @@ pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames 
         frames: cams.len(),
         height: h,
         width: w,
-        depth: Vec::with_capacity(cams.len() * w * h),
-        rgb: Vec::with_capacity(cams.len() * w * h * 3),
-        ids: Vec::with_capacity(cams.len() * w * h),
+        depth: vec![0.0; cams.len() * w * h],
+        rgb: vec![0; cams.len() * w * h * 3],
+        ids: vec![0; cams.len() * w * h],
         poses: cams
             .iter()
             .enumerate()
             .map(|(f, c)| noisy_pose(e, stage, f, c).matrix())
             .collect(),
     };
-    for cam in &cams {
-        let frame = render(&scene, &e.intrinsics, cam);
-        out.depth.extend(frame.depth);
-        out.rgb.extend(frame.rgb);
-        out.ids.extend(frame.ids);
+    // Each frame rendered into its slices of the stage's buffers.
+    let frames = out
+        .depth
+        .chunks_mut(w * h)
+        .zip(out.rgb.chunks_mut(w * h * 3))
+        .zip(out.ids.chunks_mut(w * h));
+    for (cam, ((depth, rgb), ids)) in cams.iter().zip(frames) {
+        render_into(&scene, &e.intrinsics, cam, depth, rgb, ids);
     }
     add_depth_noise(&mut out, e, stage, depth_noise);
     out

@@ -478,10 +478,32 @@ const LIGHT: [f64; 3] = [0.27, 0.92, 0.28];
 /// Renders what the camera sees. Pixel (u, v) looks along ((u + 1/2 - cx)/fx, -(v + 1/2 -
 /// cy)/fy, 1) in the camera frame; its depth is the hit's distance along the optical axis.
 pub fn render(scene: &Scene, intr: &Intrinsics, cam: &CameraPose) -> Frame {
+    let n = intr.width as usize * intr.height as usize;
+    let mut f = Frame {
+        depth: vec![0.0; n],
+        rgb: vec![0; n * 3],
+        ids: vec![0; n],
+    };
+    render_into(scene, intr, cam, &mut f.depth, &mut f.rgb, &mut f.ids);
+    f
+}
+
+/// `render` into a frame's slices of a stage's buffers (`[H, W]`, `[H, W, 3]`, `[H, W]`): a
+/// stage is rendered without a frame allocated and copied a view. Pixels that see nothing get
+/// depth 0, black and id 0.
+pub fn render_into(
+    scene: &Scene,
+    intr: &Intrinsics,
+    cam: &CameraPose,
+    depth: &mut [f32],
+    rgb: &mut [u8],
+    ids: &mut [u32],
+) {
     let (w, h) = (intr.width as usize, intr.height as usize);
-    let mut depth = vec![0.0f32; w * h];
-    let mut rgb = vec![0u8; w * h * 3];
-    let mut ids = vec![0u32; w * h];
+    assert!(
+        depth.len() == w * h && rgb.len() == w * h * 3 && ids.len() == w * h,
+        "a frame's buffers are [H, W], [H, W, 3] and [H, W]"
+    );
     let rotation = cam.rotation();
     let columns: Vec<f64> = (0..w)
         .map(|u| (u as f64 + 0.5 - intr.cx) / intr.fx)
@@ -496,22 +518,25 @@ pub fn render(scene: &Scene, intr: &Intrinsics, cam: &CameraPose) -> Frame {
             let y = -(v as f64 + 0.5 - intr.cy) / intr.fy;
             for u in 0..w {
                 let d = rotation.apply([columns[u], y, 1.0]);
-                if let Some(hit) = scene.trace_with(&mut stack, cam.position, d) {
-                    // d has unit z in the camera frame, so t is the z-depth.
-                    drow[u] = hit.t as f32;
-                    irow[u] = hit.id;
-                    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                    let n = hit.normal;
-                    let lambert = (n[0] * LIGHT[0] + n[1] * LIGHT[1] + n[2] * LIGHT[2]).max(0.0);
-                    let head = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
-                    let shade = (0.25 + 0.45 * lambert + 0.3 * head) as f32;
-                    for c in 0..3 {
-                        crow[u * 3 + c] = (hit.colour[c] * shade * 255.0).clamp(0.0, 255.0) as u8;
-                    }
+                let Some(hit) = scene.trace_with(&mut stack, cam.position, d) else {
+                    drow[u] = 0.0;
+                    irow[u] = 0;
+                    crow[u * 3..u * 3 + 3].fill(0);
+                    continue;
+                };
+                // d has unit z in the camera frame, so t is the z-depth.
+                drow[u] = hit.t as f32;
+                irow[u] = hit.id;
+                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                let n = hit.normal;
+                let lambert = (n[0] * LIGHT[0] + n[1] * LIGHT[1] + n[2] * LIGHT[2]).max(0.0);
+                let head = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
+                let shade = (0.25 + 0.45 * lambert + 0.3 * head) as f32;
+                for c in 0..3 {
+                    crow[u * 3 + c] = (hit.colour[c] * shade * 255.0).clamp(0.0, 255.0) as u8;
                 }
             }
         });
-    Frame { depth, rgb, ids }
 }
 
 #[cfg(test)]
