@@ -1,11 +1,11 @@
-//! Bounds on perception's work whatever the input (issue 31): a recording whose poses do not
-//! agree (all frames given one pose, a wrong convention, unregistered pose noise) differs
-//! almost everywhere, and EM over millions of changed points and 256 components ran for
-//! minutes in gigabytes. Such stages are said to look misaligned, and EM fits a regular
-//! sample of a side's points past `MAX_EM_POINTS`, of its `MAX_CLUSTERS` largest components;
-//! the sampler, whose work grows with the square of the tokens, gets a side's `MAX_TOKENS`
-//! largest. Each is a warning naming the episode (the clusters' cut counts the rest as
-//! noise components).
+//! Bounds on perception's work whatever the input (issue 31). A recording whose stages do not
+//! agree (all frames given one pose, a wrong convention, unregistered pose noise, depth in the
+//! wrong units) differs almost everywhere, and EM over millions of changed points and 256
+//! components ran for minutes in gigabytes. Now such a stage is said to look misaligned; a
+//! side keeps its `MAX_CLUSTERS` largest components (`perception::cluster`; the rest count as
+//! noise); EM fits a regular sample of a side's points past `MAX_EM_POINTS`; and the sampler,
+//! whose work grows with the square of the tokens, gets a side's `MAX_TOKENS` largest. The
+//! misalignment, the sample and the tokens' cut are warnings naming the episode.
 
 /// The most changed points of a side EM fits: past it, every n-th (in the order differencing
 /// gives them). The 20 shipped test episodes and 60 of the benchmark's test split have at
@@ -26,11 +26,12 @@ pub fn warn_if_misaligned(id: &str, changed: [usize; 2], valid: [usize; 2]) {
         let share = changed[side] as f64 / valid[side].max(1) as f64;
         if share > MISALIGNED {
             eprintln!(
-                "warning: episode {id}: the {stage} stage differs from the other at {:.0}% of its \
-                 points (a clean recording: under 2%): the camera poses look misaligned (or the depth is not in metres, or coarse). Poses \
-                 must be camera-to-world in AI2-THOR's frame, one per frame, the same convention \
-                 for both stages; --register refines poses that are a little off. Perception goes \
-                 on with the {MAX_CLUSTERS} largest components and at most {MAX_EM_POINTS} points a side",
+                "warning: episode {id}: the {stage} stage differs from the other at {:.0}% of \
+                 its points (a clean recording: under 2%): the camera poses look misaligned, or \
+                 the depth is coarse or not in metres. Poses must be camera-to-world in \
+                 AI2-THOR's frame, one per frame, the same convention for both stages; \
+                 --register refines poses that are a little off. Perception goes on with the \
+                 {MAX_CLUSTERS} largest components and at most {MAX_EM_POINTS} points a side",
                 100.0 * share,
             );
         }
@@ -44,7 +45,7 @@ pub fn em_stride(id: &str, side: usize, points: usize) -> usize {
     if stride > 1 {
         eprintln!(
             "warning: episode {id}: {points} changed points on the {} side, more than \
-             {MAX_EM_POINTS}: EM fits every {stride}th",
+             {MAX_EM_POINTS}: EM fits one in {stride}",
             ["goal", "shuffled"][side]
         );
     }
