@@ -93,13 +93,13 @@ pub fn valid_depth(d: f32) -> bool {
 /// almost nothing and differencing would find no change, an empty plan with no error.
 pub const MIN_VALID_DEPTH_SHARE: f64 = 0.01;
 
-/// Checks that `depth` (a stage's frames) has enough valid samples to fuse: the message says
-/// how many it has and what counts as valid.
-pub fn check_depth(depth: &[f32]) -> std::result::Result<(), String> {
+/// Checks that `depth` (a stage's frames) has enough valid samples to fuse, and gives how
+/// many: the message says how many it has and what counts as valid.
+pub fn check_depth(depth: &[f32]) -> std::result::Result<usize, String> {
     let valid = depth.iter().filter(|&&d| valid_depth(d)).count();
     let need = ((depth.len() as f64 * MIN_VALID_DEPTH_SHARE).ceil() as usize).max(1);
     if valid >= need {
-        return Ok(());
+        return Ok(valid);
     }
     let (zero, negative, not_finite) = depth.iter().fold((0, 0, 0), |(z, n, f), &d| {
         (

@@ -257,8 +257,10 @@ pub fn observe(
     frames: [&StageFrames; 2],
     s: &Settings,
 ) -> Result<Observed> {
-    for (f, stage) in frames.iter().zip(["walkthrough", "unshuffle"]) {
-        crate::perception::fuse::check_depth(&f.depth).map_err(|msg| {
+    // Each stage's valid depths (the median below keeps which are valid).
+    let mut valid = [0; 2];
+    for (side, stage) in ["walkthrough", "unshuffle"].iter().enumerate() {
+        valid[side] = crate::perception::fuse::check_depth(&frames[side].depth).map_err(|msg| {
             Error::InvalidConfig(format!("episode {}, {stage} stage: {msg}", scene.id))
         })?;
     }
@@ -303,7 +305,6 @@ pub fn observe(
         fuse_posed(dev, frames[1], &poses[1], scene.intrinsics)?,
     ];
     let change = difference(dev, [&fused[0], &fused[1]], &diff)?;
-    let valid = frames.map(|f| f.depth.iter().filter(|&&d| valid_depth(d)).count());
     warn_if_misaligned(scene.id, [0, 1].map(|s| change.xyz[s].len()), valid);
     // Rule v3: version 2's changes, their points placed on each stage's fused surface (the
     // noise of the frames averaged over all of them), for the mixtures and the placement. The
