@@ -102,6 +102,35 @@ fn look(f: u32, c: vec4<f32>, colour_a: vec3<f32>) -> Look {
     return out;
 }
 
+// look(f, c, _).through alone: the centre pixel first (it rejects most frames that see the
+// point at all), and the first pixel not beyond the point ends the test.
+fn seen_through(f: u32, c: vec4<f32>) -> bool {
+    let z = dot(world_to_cam_b[f * 3u + 2u], c);
+    if (z <= 0.0) {
+        return false;
+    }
+    let u = p.fx * dot(world_to_cam_b[f * 3u], c) / z + p.cx;
+    let v = p.cy - p.fy * dot(world_to_cam_b[f * 3u + 1u], c) / z;
+    if (u < 0.0 || v < 0.0 || u >= f32(p.width) || v >= f32(p.height)) {
+        return false;
+    }
+    let beyond = z + (p.margin + p.margin_per_metre * z);
+    let iu = i32(u);
+    let iv = i32(v);
+    for (var k = 0; k < 9; k++) {
+        // The centre (k = 0) first, then the eight around it.
+        let j = (k + 4) % 9;
+        let pu = u32(clamp(iu + j % 3 - 1, 0, i32(p.width) - 1));
+        let pv = u32(clamp(iv + j / 3 - 1, 0, i32(p.height) - 1));
+        let d = depth_b[(f * p.height + pv) * p.width + pu];
+        let valid = d == d && d > 0.0 && d <= 3.4028235e38;
+        if (!(valid && d > beyond)) {
+            return false;
+        }
+    }
+    return true;
+}
+
 fn emit(x: vec3<f32>, pixel: u32, gap: f32) {
     let slot = atomicAdd(&counter, 1u);
     if (slot < p.capacity) {
@@ -143,7 +172,7 @@ fn project(
         }
     }
     for (var f = 0u; f < p.frames; f++) {
-        if (f != near && look(f, c, colour_a).through) {
+        if (f != near && seen_through(f, c)) {
             emit(x.xyz, pixel, SEEN_THROUGH);
             return;
         }

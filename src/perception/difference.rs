@@ -12,6 +12,8 @@
 //!
 //! The dense points are chunked under the binding limit.
 
+mod observed;
+
 use super::fuse::{dot4, nearest_views, unpack_rgb, valid_depth, Bounds, Fused};
 use crate::backend::Device;
 use crate::backend::{check_binding, device_range, device_rows};
@@ -19,6 +21,7 @@ use crate::error::{shape_err, Result};
 use crate::gpu::{Access, BufferRange, GpuContext, Kernel};
 use crate::shaders;
 use clap::ValueEnum;
+use observed::View;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -527,99 +530,6 @@ fn project_gpu(
         .chunks_exact(2)
         .map(|r| (r[0][3].to_bits(), [r[0][0], r[0][1], r[0][2]], r[1][0]))
         .collect())
-}
-
-/// What the other stage observed (version 2's native twin of `shaders/project.wgsl`).
-struct View<'a> {
-    p: &'a ProjectParams,
-    depth: &'a [f32],
-    rgb: &'a [u32],
-    to_cam: &'a [[f32; 4]],
-}
-
-/// What one frame shows around a point's projection (`look` in the shader).
-#[derive(Default)]
-struct Look {
-    through: bool,
-    same: bool,
-    band: u32,
-    gap: f32,
-}
-
-impl View<'_> {
-    fn look(&self, f: usize, c: &[f32; 4], colour: [f32; 3]) -> Look {
-        let p = self.p;
-        let mut out = Look::default();
-        let z = dot4(&self.to_cam[f * 3 + 2], c);
-        if z <= 0.0 {
-            return out;
-        }
-        let u = p.fx * dot4(&self.to_cam[f * 3], c) / z + p.cx;
-        let v = p.cy - p.fy * dot4(&self.to_cam[f * 3 + 1], c) / z;
-        if u < 0.0 || v < 0.0 || u >= p.width as f32 || v >= p.height as f32 {
-            return out;
-        }
-        let m = p.margin + p.margin_per_metre * z;
-        let (iu, iv) = (u as i32, v as i32);
-        let same_colour = |px: usize| {
-            let b = unpack_rgb(self.rgb[px]);
-            let (dr, dg, db) = (b[0] - colour[0], b[1] - colour[1], b[2] - colour[2]);
-            (dr * dr + dg * dg + db * db).sqrt() <= p.colour
-        };
-        // Most points are what the frame saw at their own pixel: the window cannot be seen
-        // through there, and the colour matches. `judge` then decides as the full window
-        // would (not seen through, same colour); band and gap are left unset, which it does
-        // not read in that case.
-        let centre = (f * p.height as usize + iv as usize) * p.width as usize + iu as usize;
-        let d = self.depth[centre];
-        if valid_depth(d) && (d - z).abs() <= m && same_colour(centre) {
-            out.same = true;
-            return out;
-        }
-        let mut through = true;
-        for dv in -1..=1 {
-            for du in -1..=1 {
-                let pu = (iu + du).clamp(0, p.width as i32 - 1) as usize;
-                let pv = (iv + dv).clamp(0, p.height as i32 - 1) as usize;
-                let px = (f * p.height as usize + pv) * p.width as usize + pu;
-                let d = self.depth[px];
-                let valid = valid_depth(d);
-                through = through && valid && d > z + m;
-                if valid && (d - z).abs() <= m {
-                    out.band += 1;
-                    out.gap += d - z;
-                    if same_colour(px) {
-                        out.same = true;
-                    }
-                }
-            }
-        }
-        out.through = through;
-        out
-    }
-
-    /// The point's gap if it changed (`SEEN_THROUGH`, or a colour change's depth gap).
-    fn judge(&self, x: &[f32; 4], colour: [f32; 3], near: u32) -> Option<f32> {
-        if x[3] == 0.0 {
-            return None;
-        }
-        let c = [x[0], x[1], x[2], 1.0];
-        if near < self.p.frames {
-            let l = self.look(near as usize, &c, colour);
-            if l.through {
-                return Some(SEEN_THROUGH);
-            }
-            if l.same {
-                return None;
-            }
-            if l.band > 0 {
-                return Some(l.gap / l.band as f32);
-            }
-        }
-        (0..self.p.frames as usize)
-            .any(|f| f as u32 != near && self.look(f, &c, colour).through)
-            .then_some(SEEN_THROUGH)
-    }
 }
 
 /// The rows a kernel appended to `changed` (`per_point` vec4 rows a point), as many points as

@@ -1,0 +1,124 @@
+//! What the other stage observed at a point's place: version 2's rule (`shaders/project.wgsl`),
+//! its native twin.
+
+use super::{ProjectParams, SEEN_THROUGH};
+use crate::perception::fuse::{dot4, unpack_rgb, valid_depth};
+
+/// What the other stage observed (version 2's native twin of `shaders/project.wgsl`).
+pub(super) struct View<'a> {
+    pub(super) p: &'a ProjectParams,
+    pub(super) depth: &'a [f32],
+    pub(super) rgb: &'a [u32],
+    pub(super) to_cam: &'a [[f32; 4]],
+}
+
+/// What one frame shows around a point's projection (`look` in the shader).
+#[derive(Default)]
+struct Look {
+    through: bool,
+    same: bool,
+    band: u32,
+    gap: f32,
+}
+
+impl View<'_> {
+    fn look(&self, f: usize, c: &[f32; 4], colour: [f32; 3]) -> Look {
+        let p = self.p;
+        let mut out = Look::default();
+        let z = dot4(&self.to_cam[f * 3 + 2], c);
+        if z <= 0.0 {
+            return out;
+        }
+        let u = p.fx * dot4(&self.to_cam[f * 3], c) / z + p.cx;
+        let v = p.cy - p.fy * dot4(&self.to_cam[f * 3 + 1], c) / z;
+        if u < 0.0 || v < 0.0 || u >= p.width as f32 || v >= p.height as f32 {
+            return out;
+        }
+        let m = p.margin + p.margin_per_metre * z;
+        let (iu, iv) = (u as i32, v as i32);
+        let same_colour = |px: usize| {
+            let b = unpack_rgb(self.rgb[px]);
+            let (dr, dg, db) = (b[0] - colour[0], b[1] - colour[1], b[2] - colour[2]);
+            (dr * dr + dg * dg + db * db).sqrt() <= p.colour
+        };
+        // Most points are what the frame saw at their own pixel: the window cannot be seen
+        // through there, and the colour matches. `judge` then decides as the full window
+        // would (not seen through, same colour); band and gap are left unset, which it does
+        // not read in that case.
+        let centre = (f * p.height as usize + iv as usize) * p.width as usize + iu as usize;
+        let d = self.depth[centre];
+        if valid_depth(d) && (d - z).abs() <= m && same_colour(centre) {
+            out.same = true;
+            return out;
+        }
+        let mut through = true;
+        for dv in -1..=1 {
+            for du in -1..=1 {
+                let pu = (iu + du).clamp(0, p.width as i32 - 1) as usize;
+                let pv = (iv + dv).clamp(0, p.height as i32 - 1) as usize;
+                let px = (f * p.height as usize + pv) * p.width as usize + pu;
+                let d = self.depth[px];
+                let valid = valid_depth(d);
+                through = through && valid && d > z + m;
+                if valid && (d - z).abs() <= m {
+                    out.band += 1;
+                    out.gap += d - z;
+                    if same_colour(px) {
+                        out.same = true;
+                    }
+                }
+            }
+        }
+        out.through = through;
+        out
+    }
+
+    /// `look(f, c, _).through` without the rest of the window's figures: the centre pixel
+    /// first, which rejects most frames that see a point at all, and the first pixel that is
+    /// not beyond the point ends the test.
+    fn seen_through(&self, f: usize, c: &[f32; 4]) -> bool {
+        let p = self.p;
+        let z = dot4(&self.to_cam[f * 3 + 2], c);
+        if z <= 0.0 {
+            return false;
+        }
+        let u = p.fx * dot4(&self.to_cam[f * 3], c) / z + p.cx;
+        let v = p.cy - p.fy * dot4(&self.to_cam[f * 3 + 1], c) / z;
+        if u < 0.0 || v < 0.0 || u >= p.width as f32 || v >= p.height as f32 {
+            return false;
+        }
+        let beyond = z + (p.margin + p.margin_per_metre * z);
+        let (iu, iv) = (u as i32, v as i32);
+        let frame = f * p.height as usize;
+        let at = |du: i32, dv: i32| {
+            let pu = (iu + du).clamp(0, p.width as i32 - 1) as usize;
+            let pv = (iv + dv).clamp(0, p.height as i32 - 1) as usize;
+            let d = self.depth[(frame + pv) * p.width as usize + pu];
+            valid_depth(d) && d > beyond
+        };
+        at(0, 0) && (-1..=1).all(|dv| (-1..=1).all(|du| (du == 0 && dv == 0) || at(du, dv)))
+    }
+
+    /// The point's gap if it changed (`SEEN_THROUGH`, or a colour change's depth gap).
+    pub(super) fn judge(&self, x: &[f32; 4], colour: [f32; 3], near: u32) -> Option<f32> {
+        if x[3] == 0.0 {
+            return None;
+        }
+        let c = [x[0], x[1], x[2], 1.0];
+        if near < self.p.frames {
+            let l = self.look(near as usize, &c, colour);
+            if l.through {
+                return Some(SEEN_THROUGH);
+            }
+            if l.same {
+                return None;
+            }
+            if l.band > 0 {
+                return Some(l.gap / l.band as f32);
+            }
+        }
+        (0..self.p.frames as usize)
+            .any(|f| f as u32 != near && self.seen_through(f, &c))
+            .then_some(SEEN_THROUGH)
+    }
+}
