@@ -2,7 +2,7 @@
 // observed at its place, projected into B's frames; no voxel occupancy test.
 //   A valid point x of A at camera depth z in a frame of B, margin m(z) = margin +
 //   margin_per_metre z (the host folds the depth noise into `margin`):
-//   - seen through: in some frame of B the 3x3 pixels around x's projection all hold valid
+//   - seen through: in some frame of B (every `stride`-th, a bound on the work) the 3x3 pixels around x's projection all hold valid
 //     depths beyond z + m (the window keeps silhouette edges, where one pixel sees past an
 //     edge, out) -> changed;
 //   - in the frame of B nearest to x's own frame (`nearest`, chosen on the host: identical
@@ -22,7 +22,7 @@ struct Params {
     width: u32,        // of B's frames
     height: u32,
     pixels_a: u32,     // pixels of one frame of A: a point's frame is its pixel index / pixels_a
-    _pad: u32,
+    stride: u32,       // the frames of B tested for seen-through: every stride-th
     fx: f32,
     fy: f32,
     cx: f32,
@@ -171,7 +171,7 @@ fn project(
             return;
         }
     }
-    for (var f = 0u; f < p.frames; f++) {
+    for (var f = 0u; f < p.frames; f += p.stride) {
         if (f != near && seen_through(f, c)) {
             emit(x.xyz, pixel, SEEN_THROUGH);
             return;

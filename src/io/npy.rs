@@ -4,6 +4,7 @@
 use super::write_atomic;
 use crate::error::{Error, Result};
 use npyz::WriterBuilder;
+use std::io::{Read, Seek};
 use std::path::Path;
 
 /// An array read from disk: its shape and elements.
@@ -20,59 +21,52 @@ fn format(path: &Path, msg: impl Into<String>) -> Error {
     }
 }
 
-/// Reads an array of element type `T` (`f32`, `u32`, `i32`, `u8`) and rank `rank`.
-pub fn read<T>(path: &Path, rank: usize) -> Result<Array<T>>
-where
-    T: npyz::Deserialize + npyz::AutoSerialize + bytemuck::Pod,
-{
-    let bytes = std::fs::read(path).map_err(Error::io(path))?;
-    // npyz multiplies the header's shape out without a check: refuse a shape the bytes
-    // cannot hold before it sees the file.
-    if let Some(shape) = header_shape(&bytes) {
-        let need = shape
-            .iter()
-            .try_fold(std::mem::size_of::<T>() as u64, |n, &d| n.checked_mul(d));
-        if need.is_none_or(|need| need > bytes.len() as u64) {
-            return Err(format(
-                path,
-                format!(
-                    "shape {shape:?} needs more than the file's {} bytes",
-                    bytes.len()
-                ),
-            ));
-        }
-    }
-    // The header, parsed once; `rest` is what follows it (the elements).
-    let mut rest = &bytes[..];
+/// The most bytes a header may take (numpy writes them under 4 KiB).
+const MAX_HEADER: u64 = 1 << 16;
+
+/// An array file whose header passed every check: its shape, and where its elements start.
+struct Opened {
+    file: std::fs::File,
+    shape: Vec<usize>,
+    /// The byte offset of the first element.
+    start: u64,
+}
+
+/// Opens an array of element type `T` and rank `rank` and checks its header: dtype, rank, C
+/// order, and a shape the file's bytes hold (npyz multiplies a shape out with wrapping
+/// arithmetic, so this is checked before anything is allocated).
+fn open<T: npyz::AutoSerialize>(path: &Path, rank: usize) -> Result<Opened> {
+    let mut file = std::fs::File::open(path).map_err(Error::io(path))?;
+    let len = file.metadata().map_err(Error::io(path))?.len();
+    let mut head = Vec::new();
+    (&mut file)
+        .take(MAX_HEADER)
+        .read_to_end(&mut head)
+        .map_err(Error::io(path))?;
+    let mut rest = &head[..];
     let header = npyz::NpyHeader::from_reader(&mut rest)
         .map_err(|e| format(path, format!("not a valid .npy file: {e}")))?;
-    let file = npyz::NpyFile::with_header(header, rest);
-    let shape: Vec<usize> = file
+    let start = (head.len() - rest.len()) as u64;
+    let npy = npyz::NpyFile::with_header(header, rest);
+    let shape: Vec<usize> = npy
         .shape()
         .iter()
         .map(|&d| usize::try_from(d))
         .collect::<std::result::Result<_, _>>()
-        .map_err(|_| {
-            format(
-                path,
-                format!("shape {:?} does not fit memory", file.shape()),
-            )
-        })?;
-    // The header's shape is checked against the bytes present before anything is allocated
-    // (npyz would multiply it out with wrapping arithmetic).
-    let elements = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
-    let size = std::mem::size_of::<T>();
-    match elements.and_then(|n| n.checked_mul(size)) {
-        Some(need) if need <= bytes.len() => {}
-        _ => {
-            return Err(format(
-                path,
-                format!(
-                    "shape {shape:?} needs more than the file's {} bytes",
-                    bytes.len()
-                ),
-            ))
-        }
+        .map_err(|_| format(path, format!("shape {:?} does not fit memory", npy.shape())))?;
+    let need = shape
+        .iter()
+        .try_fold(std::mem::size_of::<T>(), |n, &d| n.checked_mul(d))
+        .ok_or_else(|| format(path, format!("shape {shape:?} does not fit memory")))?;
+    if need as u64 > len - start {
+        return Err(format(
+            path,
+            format!(
+                "cannot read the elements: shape {shape:?} needs {need} bytes, the file \
+                 holds {} after its header",
+                len - start
+            ),
+        ));
     }
     if shape.len() != rank {
         return Err(format(
@@ -80,61 +74,80 @@ where
             format!("expected {rank} dimensions, found shape {shape:?}"),
         ));
     }
-    if file.order() != npyz::Order::C {
+    if npy.order() != npyz::Order::C {
         return Err(format(
             path,
             "Fortran-ordered arrays are not supported; save with C order",
         ));
     }
     let want = T::default_dtype();
-    if file.dtype() != want {
+    if npy.dtype() != want {
         return Err(format(
             path,
             format!(
                 "expected dtype {}, found {}",
                 want.descr(),
-                file.dtype().descr()
+                npy.dtype().descr()
             ),
         ));
     }
-    let data = if cfg!(target_endian = "little") {
-        // The dtype is T's own little-endian one (checked above): the elements are the bytes
-        // after the header as they lie, copied at once (npyz decodes them one by one).
-        let need = elements.unwrap_or(0) * size;
-        if rest.len() < need {
-            return Err(format(
-                path,
-                format!("cannot read the elements: {} bytes for {need}", rest.len()),
-            ));
-        }
-        bytemuck::pod_collect_to_vec(&rest[..need])
-    } else {
-        file.into_vec::<T>()
-            .map_err(|e| format(path, format!("cannot read the elements: {e}")))?
-    };
-    if Some(data.len()) != elements {
-        return Err(format(
-            path,
-            format!("{} elements for shape {shape:?}", data.len()),
-        ));
-    }
-    Ok(Array { shape, data })
+    Ok(Opened { file, shape, start })
 }
 
-/// The `'shape': (..)` of a `.npy` header, if the header has one that parses (a malformed
-/// header is left to npyz to describe).
-fn header_shape(bytes: &[u8]) -> Option<Vec<u64>> {
-    let text = &bytes[..bytes.len().min(4096)];
-    let text = String::from_utf8_lossy(text);
-    let start = text.find("'shape'")?;
-    let open = start + text[start..].find('(')?;
-    let close = open + text[open..].find(')')?;
-    text[open + 1..close]
-        .split(',')
-        .map(str::trim)
-        .filter(|d| !d.is_empty())
-        .map(|d| d.trim_end_matches('L').parse::<u64>().ok())
-        .collect()
+/// The shape of an array of element type `T` and rank `rank`, its header checked as `read`
+/// checks it; the elements are not read.
+pub fn shape<T: npyz::AutoSerialize>(path: &Path, rank: usize) -> Result<Vec<usize>> {
+    open::<T>(path, rank).map(|o| o.shape)
+}
+
+/// Reads an array of element type `T` (`f32`, `u32`, `i32`, `u8`) and rank `rank`.
+pub fn read<T>(path: &Path, rank: usize) -> Result<Array<T>>
+where
+    T: npyz::AutoSerialize + bytemuck::Pod,
+{
+    read_every(path, rank, 1)
+}
+
+/// Reads rows 0, `stride`, 2 `stride`, ... of an array's first axis (`stride` 1: the whole
+/// array), and only those rows' bytes: a recording of thousands of frames is thinned without
+/// being held whole.
+pub fn read_every<T>(path: &Path, rank: usize, stride: usize) -> Result<Array<T>>
+where
+    T: npyz::AutoSerialize + bytemuck::Pod,
+{
+    assert!(stride >= 1, "a stride of at least 1");
+    let Opened {
+        mut file,
+        mut shape,
+        start,
+    } = open::<T>(path, rank)?;
+    let row: usize = shape.iter().skip(1).product();
+    if let Some(rows) = shape.first_mut() {
+        *rows = rows.div_ceil(stride);
+    }
+    let mut data = vec![T::zeroed(); shape.iter().product()];
+    let row_bytes = (row * std::mem::size_of::<T>()) as u64;
+    let failed = |e: std::io::Error| format(path, format!("cannot read the elements: {e}"));
+    let mut read_at = |at: u64, into: &mut [T]| -> Result<()> {
+        file.seek(std::io::SeekFrom::Start(at)).map_err(failed)?;
+        file.read_exact(bytemuck::cast_slice_mut(into))
+            .map_err(failed)
+    };
+    if stride == 1 || row == 0 {
+        read_at(start, &mut data)?;
+    } else {
+        for (k, out) in data.chunks_mut(row).enumerate() {
+            read_at(start + (k * stride) as u64 * row_bytes, out)?;
+        }
+    }
+    if cfg!(target_endian = "big") {
+        // The dtype is the little-endian one (checked): each element's bytes reversed.
+        let size = std::mem::size_of::<T>();
+        for e in bytemuck::cast_slice_mut::<T, u8>(&mut data).chunks_mut(size) {
+            e.reverse();
+        }
+    }
+    Ok(Array { shape, data })
 }
 
 /// Reads an f32 array and rejects NaN or infinite elements (they would travel on silently).

@@ -163,21 +163,25 @@ pub fn episodes_per_chunk(
 pub fn sample_memory(dev: &Device, model: &Transformer, batch: &TokenBatch, chains: usize) -> u64 {
     let (b, c) = (batch.episodes as u64, chains as u64);
     let (nq, nc) = (batch.query_tokens as u64, batch.context_tokens as u64);
-    let (t, width, f) = ((nq + nc).max(1), nc + 1, 4u64);
+    // The outputs have the batch's columns, the work those some episode uses.
+    let trimmed = batch.trimmed();
+    let work = trimmed.as_ref().unwrap_or(batch);
+    let (wq, wc) = (work.query_tokens as u64, work.context_tokens as u64);
+    let (t, f) = ((wq + wc).max(1), 4u64);
     let (d, h) = (model.config.d as u64, model.config.heads as u64);
     let pointer = model.config.decoder == Decoder::Pointer;
     let outputs = b * c * nq * STATE as u64 * f
         + if pointer {
-            b * c * nq * f + b * nq * width * f
+            b * c * nq * f + b * nq * (nc + 1) * f
         } else {
             0
         };
-    let e = (episodes_per_chunk(dev, model, batch, chains) as u64).min(b.max(1));
-    let states = e * c * nq * (STATE as u64 + if pointer { width } else { 0 }) * f;
+    let e = (episodes_per_chunk(dev, model, work, chains) as u64).min(b.max(1));
+    let states = e * c * wq * (STATE as u64 + if pointer { wc + 1 } else { 0 }) * f;
     let chunk = if dev.gpu().is_some() {
         2 * states
     } else {
-        let part = (episodes_per_part(dev, batch, chains) as u64).min(e);
+        let part = (episodes_per_part(dev, work, chains) as u64).min(e);
         let at_once = (rayon::current_num_threads() as u64).min(e.div_ceil(part));
         let per_row = f * (TOKEN as u64 + 12 * d + h * t);
         at_once * part * c * t * per_row + e * c * t * f * (TOKEN as u64 + d) + 4 * states
@@ -198,8 +202,13 @@ pub fn sample_batch(
     on_chunk: &mut dyn FnMut(usize),
 ) -> Result<SampleOutput> {
     config.validate()?;
+    // The work follows the columns: trailing ones no episode uses are left out, and the
+    // outputs padded back as the sampler leaves masked tokens.
+    let full = batch;
+    let trimmed = full.trimmed();
+    let batch = trimmed.as_ref().unwrap_or(full);
     crate::backend::memory::check(
-        sample_memory(dev, model, batch, config.chains),
+        sample_memory(dev, model, full, config.chains),
         &format!(
             "sampling {} episodes x {} chains",
             batch.episodes, config.chains
@@ -260,8 +269,66 @@ pub fn sample_batch(
         .meta
         .as_ref()
         .map_or(model.config.position_scale, |m| m.position_scale);
+    let (x0, assignment, choices) = match &trimmed {
+        Some(t) => padded_back(full, t, config.chains, x0, assignment, choices),
+        None => (x0, assignment, choices),
+    };
+    let nq = full.query_tokens;
     let mut out = SampleOutput::aggregate(x0, [batch.episodes, config.chains, nq], scale);
     out.assignment = assignment;
     out.choices = choices;
     Ok(out)
+}
+
+/// A trimmed batch's sampler outputs (`x0 [E, C, Nq', 10]`, the chain-averaged assignment
+/// `[E, Nq', Nc' + 1]`, the choices `[E, C, Nq']`) as the full batch's would be: masked
+/// tokens stay at x_T and have no assignment (choice 0); context column j stays j and the stay
+/// column moves to the end.
+fn padded_back(
+    full: &TokenBatch,
+    trimmed: &TokenBatch,
+    chains: usize,
+    x0: Vec<f32>,
+    assignment: Option<Vec<f32>>,
+    choices: Option<Vec<u32>>,
+) -> (Vec<f32>, Option<Vec<f32>>, Option<Vec<u32>>) {
+    let (fq, fc) = (full.query_tokens, full.context_tokens);
+    let (nq, width) = (trimmed.query_tokens, trimmed.context_tokens + 1);
+    let x_big_t = full.x_big_t();
+    let x0 = (0..full.episodes * chains * fq)
+        .flat_map(|r| {
+            let (e, k) = (r / (chains * fq), r % fq);
+            if k < nq {
+                &x0[((r / fq) * nq + k) * STATE..][..STATE]
+            } else {
+                &x_big_t[(e * fq + k) * STATE..][..STATE]
+            }
+        })
+        .copied()
+        .collect();
+    let assignment = assignment.map(|a| {
+        let mut out = vec![0.0; full.episodes * fq * (fc + 1)];
+        for (r, o) in out.chunks_mut(fc + 1).enumerate() {
+            let k = r % fq;
+            if k < nq {
+                let p = &a[((r / fq) * nq + k) * width..][..width];
+                o[..width - 1].copy_from_slice(&p[..width - 1]);
+                o[fc] = p[width - 1];
+            }
+        }
+        out
+    });
+    let choices = choices.map(|ch| {
+        (0..full.episodes * chains * fq)
+            .map(|r| {
+                let k = r % fq;
+                match (k < nq).then(|| ch[(r / fq) * nq + k] as usize) {
+                    Some(j) if j == width - 1 => fc as u32,
+                    Some(j) => j as u32,
+                    None => 0,
+                }
+            })
+            .collect()
+    });
+    (x0, assignment, choices)
 }

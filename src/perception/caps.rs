@@ -2,15 +2,63 @@
 //! agree (all frames given one pose, a wrong convention, unregistered pose noise, depth in the
 //! wrong units) differs almost everywhere, and EM over millions of changed points and 256
 //! components ran for minutes in gigabytes. Now such a stage is said to look misaligned; a
-//! side keeps its `MAX_CLUSTERS` largest components (`perception::cluster`; the rest count as
-//! noise); EM fits a regular sample of a side's points past `MAX_EM_POINTS`; and the sampler,
-//! whose work grows with the square of the tokens, gets a side's `MAX_TOKENS` largest. The
-//! misalignment, the sample and the tokens' cut are warnings naming the episode.
+//! side keeps a regular sample of at most `MAX_CHANGED_POINTS` changed points and its
+//! `MAX_CLUSTERS` largest components (`perception::cluster`; the rest count as noise); EM fits
+//! a regular sample of a side's points past `MAX_EM_POINTS`; the sampler, whose work grows with
+//! the square of the tokens, gets a side's `MAX_TOKENS` largest; and a point is tested for
+//! seen-through in at most `MAX_THROUGH_FRAMES` of the other stage's frames.
+//! Each is a warning naming the episode. (A recording's frames are bounded before perception:
+//! `scene::frames::MAX_STAGE_PIXELS`.)
+
+/// The most changed points a side keeps after differencing (every n-th, in pixel order, past
+/// it): a misaligned pair changes millions, and connected components over 8.5 million points
+/// a side took 7 s of one thread. A clean episode changes under 20 thousand a side.
+pub const MAX_CHANGED_POINTS: usize = 1 << 20;
+
+/// The stride that keeps a side's `points` changed points within `MAX_CHANGED_POINTS` (1: all
+/// of them), with a warning when it is over 1.
+pub fn changed_stride(id: &str, side: usize, points: usize) -> usize {
+    let stride = points.div_ceil(MAX_CHANGED_POINTS).max(1);
+    if stride > 1 {
+        eprintln!(
+            "warning: episode {id}: {points} changed points on the {} side, more than \
+             {MAX_CHANGED_POINTS}: perception keeps one in {stride}",
+            ["goal", "shuffled"][side]
+        );
+    }
+    stride
+}
 
 /// The most changed points of a side EM fits: past it, every n-th (in the order differencing
 /// gives them). The 20 shipped test episodes and 60 of the benchmark's test split have at
 /// most about 20 thousand a side, clean or at 5 cm of depth noise.
 pub const MAX_EM_POINTS: usize = 1 << 16;
+
+/// The most frames of the other stage in which differencing looks for one that saw through a
+/// point its nearest frame leaves undecided: past it, every n-th. A misaligned pair leaves
+/// nearly every point undecided, and 256 frames made that 28 s of a plan; a RoomR stage has
+/// 64 frames, all tested.
+pub const MAX_THROUGH_FRAMES: usize = 64;
+
+/// The stride of the frames tested for seen-through among `frames` (1: all of them).
+pub fn through_stride(frames: usize) -> usize {
+    frames.saturating_sub(1).div_ceil(MAX_THROUGH_FRAMES).max(1)
+}
+
+/// Warns when a stage of `frames` frames is tested for seen-through in every n-th alone.
+pub fn warn_if_thinned(id: &str, frames: [usize; 2]) {
+    for (side, stage) in ["walkthrough", "unshuffle"].iter().enumerate() {
+        let stride = through_stride(frames[side]);
+        if stride > 1 {
+            eprintln!(
+                "warning: episode {id}: the {stage} stage has {} frames, more than \
+                 {MAX_THROUGH_FRAMES}: differencing looks for views that saw through a point \
+                 in every {stride}th",
+                frames[side]
+            );
+        }
+    }
+}
 
 /// The most components a side keeps (the largest; the rest are noise). A clean episode has
 /// under 10; 256 slivers of a misaligned pair made EM's work 256 times a component's.

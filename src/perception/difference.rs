@@ -14,6 +14,7 @@
 
 mod observed;
 
+use super::caps::through_stride;
 use super::fuse::{dot4, nearest_views, unpack_rgb, valid_depth, Bounds, Fused};
 use crate::backend::Device;
 use crate::backend::{check_binding, device_range, device_rows};
@@ -216,6 +217,23 @@ pub struct Change {
     pub gap: [Vec<f32>; 2],
 }
 
+impl Change {
+    /// Every `stride[side]`-th changed point of each side (in pixel order).
+    pub fn thinned(mut self, stride: [usize; 2]) -> Self {
+        fn every<T: Copy>(v: &mut Vec<T>, stride: usize) {
+            *v = v.iter().step_by(stride).copied().collect();
+        }
+        for side in 0..2 {
+            if stride[side] > 1 {
+                every(&mut self.index[side], stride[side]);
+                every(&mut self.xyz[side], stride[side]);
+                every(&mut self.gap[side], stride[side]);
+            }
+        }
+        self
+    }
+}
+
 /// The gap of a point that the other stage saw through.
 pub const SEEN_THROUGH: f32 = 1e30;
 
@@ -397,7 +415,9 @@ struct ProjectParams {
     width: u32,
     height: u32,
     pixels_a: u32,
-    _pad: u32,
+    /// The other stage's frames tested for seen-through are every `stride`-th
+    /// (`caps::through_stride`).
+    stride: u32,
     fx: f32,
     fy: f32,
     cx: f32,
@@ -425,7 +445,7 @@ fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Res
             width: other.width as u32,
             height: other.height as u32,
             pixels_a: (this.width * this.height).max(1) as u32,
-            _pad: 0,
+            stride: through_stride(other.frames) as u32,
             fx: k.fx as f32,
             fy: k.fy as f32,
             cx: k.cx as f32,

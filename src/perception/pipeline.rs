@@ -1,7 +1,7 @@
 //! The perception pipeline as one API: episodes' frames in, Gaussian mixtures of what changed
 //! and the tokens of SPEC section 5 out, batched over episodes.
 
-use super::caps::{em_stride, largest_tokens, warn_if_misaligned};
+use super::caps::{changed_stride, em_stride, largest_tokens, warn_if_misaligned, warn_if_thinned};
 use super::cluster::components_by_colour;
 use super::denoise::{median_depth, residual_noise, MAX_RADIUS};
 use super::difference::{difference, DiffParams, Rule, SEEN_THROUGH};
@@ -306,6 +306,9 @@ pub fn observe(
     ];
     let change = difference(dev, [&fused[0], &fused[1]], &diff)?;
     warn_if_misaligned(scene.id, [0, 1].map(|s| change.xyz[s].len()), valid);
+    warn_if_thinned(scene.id, [fused[0].frames, fused[1].frames]);
+    let stride = [0, 1].map(|side| changed_stride(scene.id, side, change.index[side].len()));
+    let change = change.thinned(stride);
     // Rule v3: version 2's changes, their points placed on each stage's fused surface (the
     // noise of the frames averaged over all of them), for the mixtures and the placement. The
     // volumes are built only where the changed pixels read them.

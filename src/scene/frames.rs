@@ -77,19 +77,36 @@ impl StageFrames {
     }
 
     fn read_stage(dir: &Path, with_ids: bool) -> Result<Self> {
-        let depth = npy::read::<f32>(&dir.join("depth.npy"), 3)?;
-        let rgb = npy::read::<u8>(&dir.join("rgb.npy"), 4)?;
+        let name = |file: &str| dir.join(file);
         let ids_file = dir.join("ids.npy");
-        let ids = (with_ids && ids_file.exists())
-            .then(|| npy::read::<u32>(&ids_file, 3))
+        let with_ids = with_ids && ids_file.exists();
+        // The headers first: their shapes agree, and how many frames the budget takes.
+        let ids_shape = with_ids
+            .then(|| npy::shape::<u32>(&ids_file, 3))
             .transpose()?;
-        let poses = npy::read_f32(&dir.join("poses.npy"), 3)?;
-        Self::from_arrays(&|name| dir.join(name), depth, rgb, ids, poses)
+        let [f, h, w] = agreed_shape(
+            &name,
+            &npy::shape::<f32>(&name("depth.npy"), 3)?,
+            &npy::shape::<u8>(&name("rgb.npy"), 4)?,
+            ids_shape.as_deref(),
+            &npy::shape::<f32>(&name("poses.npy"), 3)?,
+        )?;
+        let stride = thinning(&dir.display().to_string(), f, h * w)?;
+        let depth = npy::read_every::<f32>(&name("depth.npy"), 3, stride)?;
+        let rgb = npy::read_every::<u8>(&name("rgb.npy"), 4, stride)?;
+        let ids = with_ids
+            .then(|| npy::read_every::<u32>(&ids_file, 3, stride))
+            .transpose()?;
+        let mut poses = npy::read_f32(&name("poses.npy"), 3)?;
+        poses.data = every(poses.data, 16, stride);
+        poses.shape[0] = poses.shape[0].div_ceil(stride);
+        Self::from_arrays(&name, depth, rgb, ids, poses)
     }
 
     /// A stage from its arrays (as the files hold them), checked: ranks, the frame count and
-    /// resolution they agree on (the one that differs is named), rigid camera poses.
-    /// `name("depth.npy")` names an array in errors.
+    /// resolution they agree on (the one that differs is named), rigid camera poses. A stage
+    /// over `MAX_STAGE_PIXELS` keeps every n-th frame, with a warning. `name("depth.npy")`
+    /// names an array in errors.
     pub fn from_arrays(
         name: &dyn Fn(&str) -> std::path::PathBuf,
         depth: npy::Array<f32>,
@@ -97,52 +114,13 @@ impl StageFrames {
         ids: Option<npy::Array<u32>>,
         poses: npy::Array<f32>,
     ) -> Result<Self> {
-        let ranks = [
-            ("depth.npy", &depth.shape, 3, "[F, H, W]"),
-            ("rgb.npy", &rgb.shape, 4, "[F, H, W, 3]"),
-            ("poses.npy", &poses.shape, 3, "[F, 4, 4]"),
-        ];
-        let id_rank = ids.as_ref().map(|i| ("ids.npy", &i.shape, 3, "[F, H, W]"));
-        for (file, shape, rank, want) in ranks.into_iter().chain(id_rank) {
-            if shape.len() != rank {
-                return Err(Error::Format {
-                    path: name(file),
-                    msg: format!("shape {shape:?}, expected {want}"),
-                });
-            }
-        }
-        // The frame count and resolution most of the arrays agree on; the one that differs
-        // is named.
-        let mut counts = vec![depth.shape[0], rgb.shape[0], poses.shape[0]];
-        let mut sizes = vec![
-            [depth.shape[1], depth.shape[2]],
-            [rgb.shape[1], rgb.shape[2]],
-        ];
-        if let Some(ids) = &ids {
-            counts.push(ids.shape[0]);
-            sizes.push([ids.shape[1], ids.shape[2]]);
-        }
-        let f = majority(&counts);
-        let [h, w] = majority(&sizes);
-        let mut checks = vec![
-            ("depth.npy", &depth.shape, vec![f, h, w]),
-            ("rgb.npy", &rgb.shape, vec![f, h, w, 3]),
-            ("poses.npy", &poses.shape, vec![f, 4, 4]),
-        ];
-        if let Some(ids) = &ids {
-            checks.push(("ids.npy", &ids.shape, vec![f, h, w]));
-        }
-        for (file, got, want) in checks {
-            if *got != want {
-                return Err(Error::Format {
-                    path: name(file),
-                    msg: format!(
-                        "shape {got:?}, expected {want:?} (the frames and resolution of the \
-                         stage's other files)"
-                    ),
-                });
-            }
-        }
+        let [f, h, w] = agreed_shape(
+            name,
+            &depth.shape,
+            &rgb.shape,
+            ids.as_ref().map(|i| &i.shape[..]),
+            &poses.shape,
+        )?;
         for (i, m) in poses.data.chunks(16).enumerate() {
             if let Err(why) = rigid(m) {
                 return Err(Error::Format {
@@ -151,20 +129,121 @@ impl StageFrames {
                 });
             }
         }
+        let stride = thinning(&name("depth.npy").display().to_string(), f, h * w)?;
+        let poses = every(poses.data, 16, stride);
         Ok(Self {
-            frames: f,
+            frames: f.div_ceil(stride),
             height: h,
             width: w,
-            depth: depth.data,
-            rgb: rgb.data,
-            ids: ids.map_or_else(|| vec![0; f * h * w], |ids| ids.data),
+            depth: every(depth.data, h * w, stride),
+            rgb: every(rgb.data, h * w * 3, stride),
+            ids: ids.map_or_else(
+                || vec![0; f.div_ceil(stride) * h * w],
+                |ids| every(ids.data, h * w, stride),
+            ),
             poses: poses
-                .data
                 .chunks(16)
                 .map(|m| std::array::from_fn(|r| std::array::from_fn(|c| m[r * 4 + c])))
                 .collect(),
         })
     }
+}
+
+/// The most pixels of one stage perception takes: 256 frames of 224 x 224, four times a
+/// RoomR stage. Perception's time and memory follow a stage's pixels (and registration's
+/// the square of its frames); a longer recording keeps every n-th frame.
+pub const MAX_STAGE_PIXELS: usize = 256 * 224 * 224;
+
+/// The stride that thins `frames` frames of `pixels` pixels each to `MAX_STAGE_PIXELS` (1:
+/// all of them), with a warning naming `what` when it is over 1; an error when one frame is
+/// over the budget.
+fn thinning(what: &str, frames: usize, pixels: usize) -> Result<usize> {
+    if pixels > MAX_STAGE_PIXELS {
+        return Err(Error::Format {
+            path: what.into(),
+            msg: format!(
+                "frames of {pixels} pixels, more than the {MAX_STAGE_PIXELS} a stage may \
+                 have in all: record at a lower resolution"
+            ),
+        });
+    }
+    let fit = MAX_STAGE_PIXELS / pixels.max(1);
+    let stride = frames.div_ceil(fit).max(1);
+    if stride > 1 {
+        eprintln!(
+            "warning: {what}: {frames} frames of {pixels} pixels, more than the \
+             {MAX_STAGE_PIXELS} pixels a stage may have: perception keeps every \
+             {stride}th frame ({} of them)",
+            frames.div_ceil(stride)
+        );
+    }
+    Ok(stride)
+}
+
+/// Rows 0, `stride`, 2 `stride`, ... of `data` in rows of `row` elements.
+fn every<T: Copy>(data: Vec<T>, row: usize, stride: usize) -> Vec<T> {
+    if stride == 1 {
+        return data;
+    }
+    data.chunks(row.max(1))
+        .step_by(stride)
+        .flatten()
+        .copied()
+        .collect()
+}
+
+/// The frame count and resolution `[F, H, W]` of a stage's arrays, from their shapes (as the
+/// files hold them): ranks checked, and the count and resolution most of them agree on (the
+/// array that differs is named).
+fn agreed_shape(
+    name: &dyn Fn(&str) -> std::path::PathBuf,
+    depth: &[usize],
+    rgb: &[usize],
+    ids: Option<&[usize]>,
+    poses: &[usize],
+) -> Result<[usize; 3]> {
+    let ranks = [
+        ("depth.npy", depth, 3, "[F, H, W]"),
+        ("rgb.npy", rgb, 4, "[F, H, W, 3]"),
+        ("poses.npy", poses, 3, "[F, 4, 4]"),
+    ];
+    let id_rank = ids.map(|i| ("ids.npy", i, 3, "[F, H, W]"));
+    for (file, shape, rank, want) in ranks.into_iter().chain(id_rank) {
+        if shape.len() != rank {
+            return Err(Error::Format {
+                path: name(file),
+                msg: format!("shape {shape:?}, expected {want}"),
+            });
+        }
+    }
+    let mut counts = vec![depth[0], rgb[0], poses[0]];
+    let mut sizes = vec![[depth[1], depth[2]], [rgb[1], rgb[2]]];
+    if let Some(ids) = ids {
+        counts.push(ids[0]);
+        sizes.push([ids[1], ids[2]]);
+    }
+    let f = majority(&counts);
+    let [h, w] = majority(&sizes);
+    let mut checks = vec![
+        ("depth.npy", depth, vec![f, h, w]),
+        ("rgb.npy", rgb, vec![f, h, w, 3]),
+        ("poses.npy", poses, vec![f, 4, 4]),
+    ];
+    if let Some(ids) = ids {
+        checks.push(("ids.npy", ids, vec![f, h, w]));
+    }
+    for (file, got, want) in checks {
+        if *got != want[..] {
+            return Err(Error::Format {
+                path: name(file),
+                msg: format!(
+                    "shape {got:?}, expected {want:?} (the frames and resolution of the \
+                     stage's other files)"
+                ),
+            });
+        }
+    }
+    Ok([f, h, w])
 }
 
 /// The most common of `values` (the first of those tied).

@@ -232,6 +232,51 @@ impl TokenBatch {
         self.select(&range.collect::<Vec<_>>())
     }
 
+    /// The batch without the trailing query and context columns that no episode uses (masked
+    /// in all), one of each kept; `None` when nothing is left out. The sampler's work follows
+    /// the columns, so a set padded to thousands of tokens would cost that much.
+    pub fn trimmed(&self) -> Option<Self> {
+        let used = |mask: &[u8], n: usize| {
+            let last = mask
+                .chunks(n.max(1))
+                .filter_map(|m| m.iter().rposition(|&v| v != 0))
+                .max();
+            last.map_or(1, |i| i + 1).min(n)
+        };
+        let (nq, nc) = (self.query_tokens, self.context_tokens);
+        let (kq, kc) = (used(&self.query_mask, nq), used(&self.context_mask, nc));
+        if (kq, kc) == (nq, nc) {
+            return None;
+        }
+        // Each episode's first `keep` of `n` rows of `per` values.
+        fn cut<T: Copy>(data: &[T], n: usize, keep: usize, per: usize) -> Vec<T> {
+            data.chunks(n * per)
+                .flat_map(|e| &e[..keep * per])
+                .copied()
+                .collect()
+        }
+        let pp = PLACEMENT_POINTS * 3;
+        Some(Self {
+            episodes: self.episodes,
+            query_tokens: kq,
+            context_tokens: kc,
+            query: cut(&self.query, nq, kq, TOKEN),
+            context: cut(&self.context, nc, kc, TOKEN),
+            query_mask: cut(&self.query_mask, nq, kq, 1),
+            context_mask: cut(&self.context_mask, nc, kc, 1),
+            meta: self.meta.clone(),
+            points: self.points.as_ref().map(|p| {
+                p.chunks((nq + nc) * pp)
+                    .flat_map(|e| {
+                        let (q, c) = e.split_at(nq * pp);
+                        q[..kq * pp].iter().chain(&c[..kc * pp])
+                    })
+                    .copied()
+                    .collect()
+            }),
+        })
+    }
+
     /// Episodes `picked` (indices, in that order) as a batch of their own.
     pub fn select(&self, picked: &[usize]) -> Self {
         let (nq, nc) = (self.query_tokens, self.context_tokens);

@@ -118,6 +118,7 @@ impl View<'_> {
             }
         }
         (0..self.p.frames as usize)
+            .step_by(self.p.stride as usize)
             .any(|f| f as u32 != near && self.seen_through(f, &c))
             .then_some(SEEN_THROUGH)
     }
