@@ -466,6 +466,7 @@ fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Res
                     depth: host(&other.depth),
                     rgb: other.rgb.host().expect("native tensors"),
                     to_cam: bytemuck::cast_slice(host(&other.world_to_cam)),
+                    colour_squared: observed::sqrt_at_most(prm.colour),
                 };
                 let rgb_a = this.rgb.host().expect("native tensors");
                 points

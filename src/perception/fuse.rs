@@ -76,12 +76,20 @@ pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
 
 /// An rgb word (r | g << 8 | b << 16) as 0..1 channels, as `shaders/project.wgsl` unpacks it.
 pub fn unpack_rgb(c: u32) -> [f32; 3] {
-    [
-        (c & 255) as f32 / 255.0,
-        ((c >> 8) & 255) as f32 / 255.0,
-        ((c >> 16) & 255) as f32 / 255.0,
-    ]
+    let unit = |shift: u32| UNIT[((c >> shift) & 255) as usize];
+    [unit(0), unit(8), unit(16)]
 }
+
+/// `i as f32 / 255.0` for every byte i (a table: differencing unpacks a colour a point).
+const UNIT: [f32; 256] = {
+    let mut t = [0.0; 256];
+    let mut i = 0;
+    while i < 256 {
+        t[i] = i as f32 / 255.0;
+        i += 1;
+    }
+    t
+};
 
 /// The valid-depth test of SPEC section 4 (0, NaN and inf are skipped).
 pub fn valid_depth(d: f32) -> bool {
@@ -220,6 +228,13 @@ pub fn fuse_posed(
         Device::Cpu(_) => {
             // Written in place a frame per task, each task's bounds folded on the way.
             let mut pts = vec![0.0f32; f * h * w * 4];
+            // Per pixel of a frame: camera_point's ratios (x / z, y / z).
+            let ratio_x: Vec<f32> = (0..h * w)
+                .map(|i| camera_point(i % w, 0, 1.0, &k)[0])
+                .collect();
+            let ratio_y: Vec<f32> = (0..h * w)
+                .map(|i| camera_point(0, i / w, 1.0, &k)[1])
+                .collect();
             let bounds = pts
                 .par_chunks_mut((h * w * 4).max(1))
                 .enumerate()
@@ -227,9 +242,11 @@ pub fn fuse_posed(
                     let m = &to_world[fi * 3..fi * 3 + 3];
                     let depth = &frames.depth[fi * h * w..][..h * w];
                     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
-                    for (i, (o, &d)) in out.chunks_exact_mut(4).zip(depth).enumerate() {
+                    let pixels = out.chunks_exact_mut(4).zip(depth);
+                    for (i, (o, &d)) in pixels.enumerate() {
                         if valid_depth(d) {
-                            let c = camera_point(i % w, i / w, d, &k);
+                            // camera_point(u, v, d, &k), its ratios taken once.
+                            let c = [ratio_x[i] * d, ratio_y[i] * d, d, 1.0];
                             let p = [dot4(&m[0], &c), dot4(&m[1], &c), dot4(&m[2], &c)];
                             for a in 0..3 {
                                 lo[a] = lo[a].min(p[a]);

@@ -71,18 +71,26 @@ impl Primitive {
         }
     }
 
-    /// The nearest hit distance along the ray (origin o, direction d) below `t_max`, and the
-    /// world normal there.
-    fn hit(&self, o: [f64; 3], d: [f64; 3], t_max: f64) -> Option<(f64, [f64; 3])> {
-        // To the local frame: translate, then rotate by -yaw.
+    /// World vector v in the local frame: rotated by -yaw.
+    fn to_local(&self, v: [f64; 3]) -> [f64; 3] {
         let (s, c) = (self.sin, self.cos);
-        let rel = [
+        [v[0] * c - v[2] * s, v[1], v[0] * s + v[2] * c]
+    }
+
+    /// A ray origin o in the local frame: translated, then rotated by -yaw.
+    fn local_origin(&self, o: [f64; 3]) -> [f64; 3] {
+        self.to_local([
             o[0] - self.center[0],
             o[1] - self.center[1],
             o[2] - self.center[2],
-        ];
-        let inv = |v: [f64; 3]| [v[0] * c - v[2] * s, v[1], v[0] * s + v[2] * c];
-        let (lo, ld) = (inv(rel), inv(d));
+        ])
+    }
+
+    /// The nearest hit distance along the ray (origin `lo` in the local frame, world
+    /// direction d) below `t_max`, and the world normal there.
+    fn hit(&self, lo: [f64; 3], d: [f64; 3], t_max: f64) -> Option<(f64, [f64; 3])> {
+        let (s, c) = (self.sin, self.cos);
+        let ld = self.to_local(d);
         let half = self.half;
         let (t, n) = match self.shape {
             Shape::Box => {
@@ -269,11 +277,13 @@ fn build(prims: &mut [Primitive], offset: usize, depth: usize, nodes: &mut Vec<N
     index
 }
 
-/// The ray's entry distance into the axis-aligned box, if it enters before `t_max`.
-fn slab(lo: &[f64; 3], hi: &[f64; 3], o: [f64; 3], inv_d: [f64; 3], t_max: f64) -> Option<f64> {
+/// The ray's entry distance into the axis-aligned box `[lo, hi]` (less the ray's origin), if
+/// it enters before `t_max`.
+fn slab(bounds: &[[f64; 3]; 2], inv_d: [f64; 3], t_max: f64) -> Option<f64> {
+    let [lo, hi] = bounds;
     let (mut t0, mut t1) = (0.0f64, t_max);
     for a in 0..3 {
-        let (mut ta, mut tb) = ((lo[a] - o[a]) * inv_d[a], (hi[a] - o[a]) * inv_d[a]);
+        let (mut ta, mut tb) = (lo[a] * inv_d[a], hi[a] * inv_d[a]);
         if ta > tb {
             std::mem::swap(&mut ta, &mut tb);
         }
@@ -341,17 +351,44 @@ impl Scene {
 
     /// The nearest hit of the ray from `o` along `d`.
     pub fn trace(&self, o: [f64; 3], d: [f64; 3]) -> Option<Hit> {
-        self.trace_with(&mut [(0, 0.0); STACK], o, d)
+        Eye::new(self, o).trace(&mut [(0, 0.0); STACK], d)
+    }
+}
+
+/// The scene as seen from one point: what every ray from there shares, taken once (a frame's
+/// rays share their origin). Each figure is the same f64 operation a ray would do, so the
+/// frames are the same to the bit: the shell's planes, each node's bounds and each
+/// primitive's local frame, all less the origin.
+struct Eye<'a> {
+    scene: &'a Scene,
+    /// Whether the origin is inside the shell, and the shell's bounds less the origin.
+    inside: bool,
+    shell: [[f64; 3]; 2],
+    nodes: Vec<[[f64; 3]; 2]>,
+    /// The origin in each primitive's local frame.
+    local: Vec<[f64; 3]>,
+}
+
+impl<'a> Eye<'a> {
+    fn new(scene: &'a Scene, o: [f64; 3]) -> Self {
+        let less = |v: &[f64; 3]| std::array::from_fn(|a| v[a] - o[a]);
+        Self {
+            scene,
+            inside: (0..3).all(|a| o[a] >= 0.0 && o[a] <= scene.shell_hi[a]),
+            shell: [less(&[0.0; 3]), less(&scene.shell_hi)],
+            nodes: scene
+                .nodes
+                .iter()
+                .map(|n| [less(&n.lo), less(&n.hi)])
+                .collect(),
+            local: scene.prims.iter().map(|p| p.local_origin(o)).collect(),
+        }
     }
 
-    /// `trace` with the traversal's stack given: a renderer keeps one a thread rather than
-    /// zero 1 KiB a ray (13% of the rendering's time).
-    fn trace_with(
-        &self,
-        stack: &mut [(usize, f64); STACK],
-        o: [f64; 3],
-        d: [f64; 3],
-    ) -> Option<Hit> {
+    /// The nearest hit along `d`, with the traversal's stack given: a renderer keeps one a
+    /// thread rather than zero 1 KiB a ray (13% of the rendering's time).
+    fn trace(&self, stack: &mut [(usize, f64); STACK], d: [f64; 3]) -> Option<Hit> {
+        let scene = self.scene;
         let inv_d = d.map(|v| {
             if v.abs() > 1e-300 {
                 1.0 / v
@@ -363,12 +400,11 @@ impl Scene {
         // it heads for. Its distance bounds the search of the hierarchy.
         let mut best: Option<Hit> = None;
         let mut t_max = f64::INFINITY;
-        let inside = (0..3).all(|a| o[a] >= 0.0 && o[a] <= self.shell_hi[a]);
-        if inside {
+        if self.inside {
             let mut axis = 0;
             for a in 0..3 {
-                let bound = if d[a] > 0.0 { self.shell_hi[a] } else { 0.0 };
-                let t = (bound - o[a]) * inv_d[a];
+                let bound = self.shell[usize::from(d[a] > 0.0)][a];
+                let t = bound * inv_d[a];
                 if t < t_max {
                     t_max = t;
                     axis = a;
@@ -390,14 +426,13 @@ impl Scene {
                 });
             }
         }
-        if self.nodes.is_empty() {
+        if scene.nodes.is_empty() {
             return best;
         }
         // Front to back: the nearer child is visited first, so most far boxes are culled by
         // the hit found there.
         let mut top = 0;
-        let root = &self.nodes[0];
-        if let Some(t) = slab(&root.lo, &root.hi, o, inv_d, t_max) {
+        if let Some(t) = slab(&self.nodes[0], inv_d, t_max) {
             stack[0] = (0, t);
             top = 1;
         }
@@ -407,10 +442,11 @@ impl Scene {
             if entry > t_max {
                 continue;
             }
-            let node = &self.nodes[index];
+            let node = &scene.nodes[index];
             if node.count > 0 {
-                for p in &self.prims[node.start..node.start + node.count] {
-                    if let Some((t, normal)) = p.hit(o, d, t_max) {
+                let range = node.start..node.start + node.count;
+                for (p, lo) in scene.prims[range.clone()].iter().zip(&self.local[range]) {
+                    if let Some((t, normal)) = p.hit(*lo, d, t_max) {
                         t_max = t;
                         best = Some(Hit {
                             t,
@@ -422,9 +458,8 @@ impl Scene {
                 }
                 continue;
             }
-            let (l, r) = (&self.nodes[node.start], &self.nodes[node.right]);
-            let tl = slab(&l.lo, &l.hi, o, inv_d, t_max);
-            let tr = slab(&r.lo, &r.hi, o, inv_d, t_max);
+            let tl = slab(&self.nodes[node.start], inv_d, t_max);
+            let tr = slab(&self.nodes[node.right], inv_d, t_max);
             let mut push = |i: usize, t: f64| {
                 stack[top] = (i, t);
                 top += 1;
@@ -505,6 +540,7 @@ pub fn render_into(
         "a frame's buffers are [H, W], [H, W, 3] and [H, W]"
     );
     let rotation = cam.rotation();
+    let eye = Eye::new(scene, cam.position);
     let columns: Vec<f64> = (0..w)
         .map(|u| (u as f64 + 0.5 - intr.cx) / intr.fx)
         .collect();
@@ -513,30 +549,55 @@ pub fn render_into(
         .zip(rgb.par_chunks_mut(w * 3))
         .zip(ids.par_chunks_mut(w))
         .enumerate()
-        .for_each(|(v, ((drow, crow), irow))| {
-            let mut stack = [(0, 0.0); STACK];
-            let y = -(v as f64 + 0.5 - intr.cy) / intr.fy;
-            for u in 0..w {
-                let d = rotation.apply([columns[u], y, 1.0]);
-                let Some(hit) = scene.trace_with(&mut stack, cam.position, d) else {
-                    drow[u] = 0.0;
-                    irow[u] = 0;
-                    crow[u * 3..u * 3 + 3].fill(0);
-                    continue;
-                };
-                // d has unit z in the camera frame, so t is the z-depth.
-                drow[u] = hit.t as f32;
-                irow[u] = hit.id;
-                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                let n = hit.normal;
-                let lambert = (n[0] * LIGHT[0] + n[1] * LIGHT[1] + n[2] * LIGHT[2]).max(0.0);
-                let head = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
-                let shade = (0.25 + 0.45 * lambert + 0.3 * head) as f32;
-                for c in 0..3 {
-                    crow[u * 3 + c] = (hit.colour[c] * shade * 255.0).clamp(0.0, 255.0) as u8;
+        .for_each_init(
+            || {
+                (
+                    [(0, 0.0); STACK],
+                    Vec::with_capacity(w),
+                    Vec::with_capacity(w),
+                )
+            },
+            |(stack, dirs, hits), (v, ((drow, crow), irow))| {
+                // A row in three passes: its rays' directions, their hits, their shading. The
+                // traversal's branches then never stall on the shading's divisions, which
+                // run side by side for the whole row.
+                let y = -(v as f64 + 0.5 - intr.cy) / intr.fy;
+                dirs.clear();
+                dirs.extend(columns.iter().map(|&x| rotation.apply([x, y, 1.0])));
+                hits.clear();
+                hits.extend(dirs.iter().map(|&d| eye.trace(stack, d)));
+                for (u, (d, hit)) in dirs.iter().zip(hits.iter()).enumerate() {
+                    shade(
+                        *d,
+                        hit.as_ref(),
+                        &mut drow[u],
+                        &mut crow[u * 3..u * 3 + 3],
+                        &mut irow[u],
+                    );
                 }
-            }
-        });
+            },
+        );
+}
+
+/// A pixel from its ray's direction `d` (unit z in the camera frame, so a hit's t is its
+/// z-depth) and hit: depth, shaded colour and id; 0, black and 0 where it saw nothing.
+fn shade(d: [f64; 3], hit: Option<&Hit>, depth: &mut f32, rgb: &mut [u8], id: &mut u32) {
+    let Some(hit) = hit else {
+        *depth = 0.0;
+        *id = 0;
+        rgb.fill(0);
+        return;
+    };
+    *depth = hit.t as f32;
+    *id = hit.id;
+    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let n = hit.normal;
+    let lambert = (n[0] * LIGHT[0] + n[1] * LIGHT[1] + n[2] * LIGHT[2]).max(0.0);
+    let head = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
+    let shade = (0.25 + 0.45 * lambert + 0.3 * head) as f32;
+    for c in 0..3 {
+        rgb[c] = (hit.colour[c] * shade * 255.0).clamp(0.0, 255.0) as u8;
+    }
 }
 
 #[cfg(test)]

@@ -10,6 +10,27 @@ pub(super) struct View<'a> {
     pub(super) depth: &'a [f32],
     pub(super) rgb: &'a [u32],
     pub(super) to_cam: &'a [[f32; 4]],
+    /// `sqrt_at_most(p.colour)`.
+    pub(super) colour_squared: f32,
+}
+
+/// The largest f32 whose square root is at most `c`: as sqrt is correctly rounded and never
+/// decreasing, `x.sqrt() <= c` exactly when `x <= sqrt_at_most(c)`, for every x >= 0.
+pub(super) fn sqrt_at_most(c: f32) -> f32 {
+    if c.is_nan() || c == f32::INFINITY {
+        return c;
+    }
+    if c < 0.0 {
+        return -1.0;
+    }
+    let mut t = c * c;
+    while t.sqrt() > c {
+        t = t.next_down();
+    }
+    while t.next_up().sqrt() <= c {
+        t = t.next_up();
+    }
+    t
 }
 
 /// What one frame shows around a point's projection (`look` in the shader).
@@ -39,7 +60,8 @@ impl View<'_> {
         let same_colour = |px: usize| {
             let b = unpack_rgb(self.rgb[px]);
             let (dr, dg, db) = (b[0] - colour[0], b[1] - colour[1], b[2] - colour[2]);
-            (dr * dr + dg * dg + db * db).sqrt() <= p.colour
+            // (...).sqrt() <= p.colour
+            dr * dr + dg * dg + db * db <= self.colour_squared
         };
         // Most points are what the frame saw at their own pixel: the window cannot be seen
         // through there, and the colour matches. `judge` then decides as the full window
@@ -121,5 +143,39 @@ impl View<'_> {
             .step_by(self.p.stride as usize)
             .any(|f| f as u32 != near && self.seen_through(f, &c))
             .then_some(SEEN_THROUGH)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sqrt_at_most;
+
+    /// `x.sqrt() <= c` and `x <= sqrt_at_most(c)` agree on every x near c^2, for thresholds
+    /// around differencing's colour tolerance and odd ones.
+    #[test]
+    fn the_squared_threshold_decides_as_the_square_root_does() {
+        for c in [
+            0.0f32,
+            1e-30,
+            0.05,
+            0.1,
+            0.12,
+            0.15,
+            0.2,
+            0.3,
+            1.0,
+            1.7,
+            1e18,
+            f32::MAX,
+        ] {
+            let t = sqrt_at_most(c);
+            let around = (c * c).min(f32::MAX).to_bits();
+            for bits in around.saturating_sub(64)..=around.saturating_add(64).min(0x7f7f_ffff) {
+                let x = f32::from_bits(bits);
+                assert_eq!(x.sqrt() <= c, x <= t, "c {c}, x {x}");
+            }
+        }
+        assert!(!(0.0 <= sqrt_at_most(-1.0)) && !(0.0 <= sqrt_at_most(f32::NAN)));
+        assert!(f32::MAX <= sqrt_at_most(f32::INFINITY));
     }
 }
