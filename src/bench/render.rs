@@ -1,12 +1,15 @@
 //! The renderer's rate: rays per second over whole exploration trajectories (both stages) of
-//! validation episodes, on the host's threads.
+//! validation episodes, on the host's threads, by each traversal in the same run: one ray at
+//! a time through the hierarchy (the renderer before tiles) and a tile of rays at a time,
+//! alternating frame by frame so a busy machine slows both alike. The frames of the two are
+//! compared pixel by pixel.
 
 use crate::scene::camera::Intrinsics;
 use crate::scene::frames::Stage;
 use crate::sim::episode::{Episode, Split};
 use crate::sim::explore::trajectory;
 use crate::sim::frames::MAX_FRAMES;
-use crate::sim::render::{render, stage_scene};
+use crate::sim::render::{render_with, stage_scene, Traversal};
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Report {
@@ -14,44 +17,64 @@ pub struct Report {
     pub resolution: u32,
     pub frames: usize,
     pub rays: usize,
-    pub seconds: f64,
+    /// Seconds one ray at a time and by tiles.
+    pub one_ray_seconds: f64,
+    pub tiles_seconds: f64,
+    /// Pixels whose depth, colour or id differ between the two.
+    pub pixels_differing: usize,
     pub threads: usize,
 }
 
 impl Report {
-    pub fn rays_per_s(&self) -> f64 {
-        self.rays as f64 / self.seconds
+    pub fn rays_per_s(&self, seconds: f64) -> f64 {
+        self.rays as f64 / seconds
     }
 
     pub fn to_table(&self) -> String {
         format!(
-            "{} rays in {:.2} s: {:.1} M rays/s on {} threads ({r}x{r}, {} episodes x 2 stages, {} frames)",
+            "{} rays ({r}x{r}, {} episodes x 2 stages, {} frames) on {} threads:\n  one ray at a \
+             time: {:.1} M rays/s\n  tiles of {t}x{t}: {:.1} M rays/s ({:.2}x)\n  pixels \
+             differing: {}",
             self.rays,
-            self.seconds,
-            self.rays_per_s() / 1e6,
-            self.threads,
             self.episodes,
             self.frames,
-            r = self.resolution
+            self.threads,
+            self.rays_per_s(self.one_ray_seconds) / 1e6,
+            self.rays_per_s(self.tiles_seconds) / 1e6,
+            self.one_ray_seconds / self.tiles_seconds,
+            self.pixels_differing,
+            r = self.resolution,
+            t = crate::sim::render::TILE,
         )
     }
 }
 
 /// Renders both stages of `episodes` validation episodes (layouts in turn) at
-/// `resolution`², timing the rendering alone.
+/// `resolution`², each frame by both traversals, timing the rendering alone.
 pub fn run(episodes: usize, resolution: u32) -> Report {
     let intr = Intrinsics::with_fov(resolution, resolution, 90.0);
-    let (mut rays, mut frames, mut seconds) = (0usize, 0usize, 0.0);
+    let (mut rays, mut frames, mut seconds, mut differing) = (0usize, 0usize, [0.0; 2], 0usize);
     for i in 0..episodes {
         let e = Episode::generate(Split::Val, i % Split::Val.layouts(), 0, false, intr);
         let cams = trajectory(&e.goal_room(), MAX_FRAMES);
         for stage in [Stage::Walkthrough, Stage::Unshuffle] {
             let scene = stage_scene(&e, stage);
-            let t = std::time::Instant::now();
             for cam in &cams {
-                std::hint::black_box(render(&scene, &intr, cam));
+                let mut timed = |k: usize, how| {
+                    let t = std::time::Instant::now();
+                    let f = render_with(&scene, &intr, cam, how);
+                    seconds[k] += t.elapsed().as_secs_f64();
+                    f
+                };
+                let (a, b) = (timed(0, Traversal::OneRay), timed(1, Traversal::Tiles));
+                differing += (0..a.ids.len())
+                    .filter(|&p| {
+                        a.depth[p].to_bits() != b.depth[p].to_bits()
+                            || a.ids[p] != b.ids[p]
+                            || a.rgb[p * 3..p * 3 + 3] != b.rgb[p * 3..p * 3 + 3]
+                    })
+                    .count();
             }
-            seconds += t.elapsed().as_secs_f64();
             frames += cams.len();
             rays += cams.len() * (resolution * resolution) as usize;
         }
@@ -61,7 +84,9 @@ pub fn run(episodes: usize, resolution: u32) -> Report {
         resolution,
         frames,
         rays,
-        seconds,
+        one_ray_seconds: seconds[0],
+        tiles_seconds: seconds[1],
+        pixels_differing: differing,
         threads: rayon::current_num_threads(),
     }
 }

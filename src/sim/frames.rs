@@ -5,7 +5,7 @@
 
 use super::episode::Episode;
 use super::explore::trajectory;
-use super::render::{render_into, stage_scene};
+use super::render::{render_into, stage_scene, Traversal};
 use crate::error::{Error, Result};
 use crate::io::fingerprint::Fingerprint;
 use crate::rng::{key_of, normal, normal_f64};
@@ -45,7 +45,15 @@ pub fn render_stage(e: &Episode, stage: Stage, depth_noise: f64) -> StageFrames 
         .zip(out.rgb.chunks_mut(w * h * 3))
         .zip(out.ids.chunks_mut(w * h));
     for (cam, ((depth, rgb), ids)) in cams.iter().zip(frames) {
-        render_into(&scene, &e.intrinsics, cam, depth, rgb, ids);
+        render_into(
+            &scene,
+            &e.intrinsics,
+            cam,
+            Traversal::Tiles,
+            depth,
+            rgb,
+            ids,
+        );
     }
     add_depth_noise(&mut out, e, stage, depth_noise);
     out

@@ -8,13 +8,18 @@
 //! clockwise from above, as objects) and a horizon (degrees, positive looks down, as
 //! AI2-THOR's); camera-to-world is R = yaw_rotation * pitch_rotation.
 
+mod eye;
+mod solids;
+
 use super::catalog::Shape;
 use super::episode::Episode;
 use super::room::{Room, WALL_HEIGHT};
 use crate::scene::camera::{CameraPose, Intrinsics};
 use crate::scene::frames::Stage;
 use crate::scene::geometry::OrientedBox;
+use eye::Eye;
 use rayon::prelude::*;
+use solids::{build, Node, Primitive, STACK};
 
 /// The scene of an episode's `stage`: its pickupables' poses and openables' openness.
 pub fn stage_scene(e: &Episode, stage: Stage) -> Scene {
@@ -31,156 +36,6 @@ pub fn stage_scene(e: &Episode, stage: Stage) -> Scene {
     Scene::new(&room, &poses, &e.openness(stage))
 }
 
-/// One solid of the scene, with its local frame precomputed.
-#[derive(Clone, Debug)]
-struct Primitive {
-    shape: Shape,
-    center: [f64; 3],
-    /// sin and cos of the yaw.
-    sin: f64,
-    cos: f64,
-    half: [f64; 3],
-    colour: [f32; 3],
-    id: u32,
-    /// Axis-aligned bounds (min, max).
-    lo: [f64; 3],
-    hi: [f64; 3],
-}
-
-impl Primitive {
-    fn new(shape: Shape, b: OrientedBox, colour: [f32; 3], id: u32) -> Self {
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for p in b.corners() {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
-        let (sin, cos) = b.yaw.to_radians().sin_cos();
-        Self {
-            shape,
-            center: b.center,
-            sin,
-            cos,
-            half: b.size.map(|v| v / 2.0),
-            colour,
-            id,
-            lo,
-            hi,
-        }
-    }
-
-    /// World vector v in the local frame: rotated by -yaw.
-    fn to_local(&self, v: [f64; 3]) -> [f64; 3] {
-        let (s, c) = (self.sin, self.cos);
-        [v[0] * c - v[2] * s, v[1], v[0] * s + v[2] * c]
-    }
-
-    /// A ray origin o in the local frame: translated, then rotated by -yaw.
-    fn local_origin(&self, o: [f64; 3]) -> [f64; 3] {
-        self.to_local([
-            o[0] - self.center[0],
-            o[1] - self.center[1],
-            o[2] - self.center[2],
-        ])
-    }
-
-    /// The nearest hit distance along the ray (origin `lo` in the local frame, world
-    /// direction d) below `t_max`, and the world normal there.
-    fn hit(&self, lo: [f64; 3], d: [f64; 3], t_max: f64) -> Option<(f64, [f64; 3])> {
-        let (s, c) = (self.sin, self.cos);
-        let ld = self.to_local(d);
-        let half = self.half;
-        let (t, n) = match self.shape {
-            Shape::Box => {
-                let (mut t0, mut t1, mut axis, mut sign) = (1e-9, t_max, 0, 0.0);
-                for a in 0..3 {
-                    if ld[a].abs() < 1e-15 {
-                        if lo[a].abs() > half[a] {
-                            return None;
-                        }
-                        continue;
-                    }
-                    let (mut ta, mut tb) = ((-half[a] - lo[a]) / ld[a], (half[a] - lo[a]) / ld[a]);
-                    let mut sg = -1.0;
-                    if ta > tb {
-                        std::mem::swap(&mut ta, &mut tb);
-                        sg = 1.0;
-                    }
-                    if ta > t0 {
-                        t0 = ta;
-                        axis = a;
-                        sign = sg;
-                    }
-                    t1 = t1.min(tb);
-                    if t0 > t1 {
-                        return None;
-                    }
-                }
-                if sign == 0.0 {
-                    return None; // origin inside the box
-                }
-                let mut n = [0.0; 3];
-                n[axis] = sign;
-                (t0, n)
-            }
-            Shape::Cylinder => {
-                let r = half[0];
-                let mut best: Option<(f64, [f64; 3])> = None;
-                // The side: (x + t dx)^2 + (z + t dz)^2 = r^2.
-                let a = ld[0] * ld[0] + ld[2] * ld[2];
-                if a > 1e-15 {
-                    let b = lo[0] * ld[0] + lo[2] * ld[2];
-                    let cc = lo[0] * lo[0] + lo[2] * lo[2] - r * r;
-                    let disc = b * b - a * cc;
-                    if disc >= 0.0 {
-                        let t = (-b - disc.sqrt()) / a;
-                        let y = lo[1] + t * ld[1];
-                        if t > 1e-9 && t < t_max && y.abs() <= half[1] {
-                            let (x, z) = (lo[0] + t * ld[0], lo[2] + t * ld[2]);
-                            best = Some((t, [x / r, 0.0, z / r]));
-                        }
-                    }
-                }
-                // The caps.
-                if ld[1].abs() > 1e-15 {
-                    for (cap, ny) in [(half[1], 1.0), (-half[1], -1.0)] {
-                        let t = (cap - lo[1]) / ld[1];
-                        let (x, z) = (lo[0] + t * ld[0], lo[2] + t * ld[2]);
-                        if t > 1e-9
-                            && t < t_max
-                            && x * x + z * z <= r * r
-                            && best.is_none_or(|(bt, _)| t < bt)
-                        {
-                            best = Some((t, [0.0, ny, 0.0]));
-                        }
-                    }
-                }
-                best?
-            }
-        };
-        if t >= t_max {
-            return None;
-        }
-        // Back to the world frame: rotate by +yaw.
-        Some((t, [n[0] * c + n[2] * s, n[1], -n[0] * s + n[2] * c]))
-    }
-}
-
-/// A bounding-volume hierarchy node: a leaf holds primitives `start..start + count`.
-#[derive(Clone, Debug)]
-struct Node {
-    lo: [f64; 3],
-    hi: [f64; 3],
-    /// Leaf: first primitive; inner: index of the left child.
-    start: usize,
-    /// Primitives of a leaf; 0 for inner nodes.
-    count: usize,
-    /// Inner: index of the right child.
-    right: usize,
-}
-
 /// The scene of one stage: the room's shell (floor, walls, ceiling: the inside of one
 /// axis-aligned box, hit analytically), its interior walls and furniture, and the objects in
 /// given poses, the last three in a bounding-volume hierarchy. Keeping the shell out of the
@@ -194,107 +49,6 @@ pub struct Scene {
 const FLOOR: [f32; 3] = [0.6, 0.5, 0.4];
 const CEILING: [f32; 3] = [0.95, 0.95, 0.95];
 const WALL: [f32; 3] = [0.85, 0.83, 0.78];
-
-/// Largest leaf the hierarchy keeps, and the cost of visiting a node relative to testing one
-/// primitive (surface-area heuristic).
-const LEAF: usize = 4;
-/// The traversal's stack: deep enough for the hierarchy `build` makes (it halves below 40).
-const STACK: usize = 64;
-const TRAVERSAL_COST: f64 = 1.0;
-
-fn half_area(lo: &[f64; 3], hi: &[f64; 3]) -> f64 {
-    let e = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-    e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
-}
-
-/// Builds the subtree over `prims` (placed from `offset`) and returns its node index. Splits
-/// where the surface-area heuristic is cheapest, over the primitives sorted by centre along
-/// each axis: a room's furniture is many small boxes (drawer trays, doors) beside a few large
-/// ones, which a median split handles poorly.
-fn build(prims: &mut [Primitive], offset: usize, depth: usize, nodes: &mut Vec<Node>) -> usize {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in prims.iter() {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p.lo[a]);
-            hi[a] = hi[a].max(p.hi[a]);
-        }
-    }
-    let index = nodes.len();
-    nodes.push(Node {
-        lo,
-        hi,
-        start: offset,
-        count: prims.len(),
-        right: 0,
-    });
-    let n = prims.len();
-    if n <= 2 {
-        return index;
-    }
-    let centre = |p: &Primitive, axis: usize| p.lo[axis] + p.hi[axis];
-    // The cheapest (cost, axis, split) over the three axes.
-    let mut best: Option<(f64, usize, usize)> = None;
-    let mut right_area = vec![0.0; n];
-    for axis in 0..3 {
-        prims.sort_by(|p, q| centre(p, axis).total_cmp(&centre(q, axis)));
-        let (mut rlo, mut rhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        for i in (1..n).rev() {
-            for a in 0..3 {
-                rlo[a] = rlo[a].min(prims[i].lo[a]);
-                rhi[a] = rhi[a].max(prims[i].hi[a]);
-            }
-            right_area[i] = half_area(&rlo, &rhi);
-        }
-        let (mut llo, mut lhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        for i in 1..n {
-            for a in 0..3 {
-                llo[a] = llo[a].min(prims[i - 1].lo[a]);
-                lhi[a] = lhi[a].max(prims[i - 1].hi[a]);
-            }
-            let cost = half_area(&llo, &lhi) * i as f64 + right_area[i] * (n - i) as f64;
-            if best.is_none_or(|(c, _, _)| cost < c) {
-                best = Some((cost, axis, i));
-            }
-        }
-    }
-    let area = half_area(&lo, &hi).max(1e-12);
-    let Some((cost, axis, mid)) = best else {
-        return index;
-    };
-    if n <= LEAF && TRAVERSAL_COST + cost / area >= n as f64 {
-        return index;
-    }
-    // Deep down (the traversal stack holds `STACK`), halve instead.
-    let mid = if depth >= 40 { n / 2 } else { mid };
-    prims.sort_by(|p, q| centre(p, axis).total_cmp(&centre(q, axis)));
-    let (left, right) = prims.split_at_mut(mid);
-    let l = build(left, offset, depth + 1, nodes);
-    let r = build(right, offset + mid, depth + 1, nodes);
-    nodes[index].start = l;
-    nodes[index].right = r;
-    nodes[index].count = 0;
-    index
-}
-
-/// The ray's entry distance into the axis-aligned box `[lo, hi]` (less the ray's origin), if
-/// it enters before `t_max`.
-fn slab(bounds: &[[f64; 3]; 2], inv_d: [f64; 3], t_max: f64) -> Option<f64> {
-    let [lo, hi] = bounds;
-    let (mut t0, mut t1) = (0.0f64, t_max);
-    for a in 0..3 {
-        let (mut ta, mut tb) = (lo[a] * inv_d[a], hi[a] * inv_d[a]);
-        if ta > tb {
-            std::mem::swap(&mut ta, &mut tb);
-        }
-        t0 = t0.max(ta);
-        t1 = t1.min(tb);
-        if t0 > t1 {
-            return None;
-        }
-    }
-    Some(t0)
-}
 
 /// What one ray sees.
 #[derive(Clone, Copy, Debug)]
@@ -355,133 +109,6 @@ impl Scene {
     }
 }
 
-/// The scene as seen from one point: what every ray from there shares, taken once (a frame's
-/// rays share their origin). Each figure is the same f64 operation a ray would do, so the
-/// frames are the same to the bit: the shell's planes, each node's bounds and each
-/// primitive's local frame, all less the origin.
-struct Eye<'a> {
-    scene: &'a Scene,
-    /// Whether the origin is inside the shell, and the shell's bounds less the origin.
-    inside: bool,
-    shell: [[f64; 3]; 2],
-    nodes: Vec<[[f64; 3]; 2]>,
-    /// The origin in each primitive's local frame.
-    local: Vec<[f64; 3]>,
-}
-
-impl<'a> Eye<'a> {
-    fn new(scene: &'a Scene, o: [f64; 3]) -> Self {
-        let less = |v: &[f64; 3]| std::array::from_fn(|a| v[a] - o[a]);
-        Self {
-            scene,
-            inside: (0..3).all(|a| o[a] >= 0.0 && o[a] <= scene.shell_hi[a]),
-            shell: [less(&[0.0; 3]), less(&scene.shell_hi)],
-            nodes: scene
-                .nodes
-                .iter()
-                .map(|n| [less(&n.lo), less(&n.hi)])
-                .collect(),
-            local: scene.prims.iter().map(|p| p.local_origin(o)).collect(),
-        }
-    }
-
-    /// The nearest hit along `d`, with the traversal's stack given: a renderer keeps one a
-    /// thread rather than zero 1 KiB a ray (13% of the rendering's time).
-    fn trace(&self, stack: &mut [(usize, f64); STACK], d: [f64; 3]) -> Option<Hit> {
-        let scene = self.scene;
-        let inv_d = d.map(|v| {
-            if v.abs() > 1e-300 {
-                1.0 / v
-            } else {
-                f64::INFINITY.copysign(v)
-            }
-        });
-        // The shell first: from inside it, the ray leaves through the nearest of the planes
-        // it heads for. Its distance bounds the search of the hierarchy.
-        let mut best: Option<Hit> = None;
-        let mut t_max = f64::INFINITY;
-        if self.inside {
-            let mut axis = 0;
-            for a in 0..3 {
-                let bound = self.shell[usize::from(d[a] > 0.0)][a];
-                let t = bound * inv_d[a];
-                if t < t_max {
-                    t_max = t;
-                    axis = a;
-                }
-            }
-            if t_max.is_finite() {
-                let mut normal = [0.0; 3];
-                normal[axis] = -d[axis].signum();
-                let colour = match (axis, d[1] < 0.0) {
-                    (1, true) => FLOOR,
-                    (1, false) => CEILING,
-                    _ => WALL,
-                };
-                best = Some(Hit {
-                    t: t_max,
-                    normal,
-                    colour,
-                    id: 0,
-                });
-            }
-        }
-        if scene.nodes.is_empty() {
-            return best;
-        }
-        // Front to back: the nearer child is visited first, so most far boxes are culled by
-        // the hit found there.
-        let mut top = 0;
-        if let Some(t) = slab(&self.nodes[0], inv_d, t_max) {
-            stack[0] = (0, t);
-            top = 1;
-        }
-        while top > 0 {
-            top -= 1;
-            let (index, entry) = stack[top];
-            if entry > t_max {
-                continue;
-            }
-            let node = &scene.nodes[index];
-            if node.count > 0 {
-                let range = node.start..node.start + node.count;
-                for (p, lo) in scene.prims[range.clone()].iter().zip(&self.local[range]) {
-                    if let Some((t, normal)) = p.hit(*lo, d, t_max) {
-                        t_max = t;
-                        best = Some(Hit {
-                            t,
-                            normal,
-                            colour: p.colour,
-                            id: p.id,
-                        });
-                    }
-                }
-                continue;
-            }
-            let tl = slab(&self.nodes[node.start], inv_d, t_max);
-            let tr = slab(&self.nodes[node.right], inv_d, t_max);
-            let mut push = |i: usize, t: f64| {
-                stack[top] = (i, t);
-                top += 1;
-            };
-            match (tl, tr) {
-                (Some(a), Some(b)) if a <= b => {
-                    push(node.right, b);
-                    push(node.start, a);
-                }
-                (Some(a), Some(b)) => {
-                    push(node.start, a);
-                    push(node.right, b);
-                }
-                (Some(a), None) => push(node.start, a),
-                (None, Some(b)) => push(node.right, b),
-                (None, None) => {}
-            }
-        }
-        best
-    }
-}
-
 /// One rendered frame, row-major `[H, W]` (rgb `[H, W, 3]`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Frame {
@@ -513,23 +140,43 @@ const LIGHT: [f64; 3] = [0.27, 0.92, 0.28];
 /// Renders what the camera sees. Pixel (u, v) looks along ((u + 1/2 - cx)/fx, -(v + 1/2 -
 /// cy)/fy, 1) in the camera frame; its depth is the hit's distance along the optical axis.
 pub fn render(scene: &Scene, intr: &Intrinsics, cam: &CameraPose) -> Frame {
+    render_with(scene, intr, cam, Traversal::Tiles)
+}
+
+/// How rays find their hits: the frames are the same either way (`eye`'s module note says
+/// when they could differ); `bench render` times both.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Traversal {
+    /// Each ray through the hierarchy from its root (the renderer before tiles).
+    OneRay,
+    /// A tile of `TILE` x `TILE` rays keeps the leaves its cone can reach, and each ray tests
+    /// those alone.
+    Tiles,
+}
+
+/// The side of a tile of rays, pixels.
+pub const TILE: usize = 8;
+
+/// `render` by the given traversal.
+pub fn render_with(scene: &Scene, intr: &Intrinsics, cam: &CameraPose, how: Traversal) -> Frame {
     let n = intr.width as usize * intr.height as usize;
     let mut f = Frame {
         depth: vec![0.0; n],
         rgb: vec![0; n * 3],
         ids: vec![0; n],
     };
-    render_into(scene, intr, cam, &mut f.depth, &mut f.rgb, &mut f.ids);
+    render_into(scene, intr, cam, how, &mut f.depth, &mut f.rgb, &mut f.ids);
     f
 }
 
 /// `render` into a frame's slices of a stage's buffers (`[H, W]`, `[H, W, 3]`, `[H, W]`): a
 /// stage is rendered without a frame allocated and copied a view. Pixels that see nothing get
-/// depth 0, black and id 0.
+/// depth 0, black and id 0. Bands of `TILE` rows run side by side.
 pub fn render_into(
     scene: &Scene,
     intr: &Intrinsics,
     cam: &CameraPose,
+    how: Traversal,
     depth: &mut [f32],
     rgb: &mut [u8],
     ids: &mut [u32],
@@ -539,41 +186,45 @@ pub fn render_into(
         depth.len() == w * h && rgb.len() == w * h * 3 && ids.len() == w * h,
         "a frame's buffers are [H, W], [H, W, 3] and [H, W]"
     );
+    if w == 0 || h == 0 {
+        return;
+    }
     let rotation = cam.rotation();
     let eye = Eye::new(scene, cam.position);
     let columns: Vec<f64> = (0..w)
         .map(|u| (u as f64 + 0.5 - intr.cx) / intr.fx)
         .collect();
+    let rows: Vec<f64> = (0..h)
+        .map(|v| -(v as f64 + 0.5 - intr.cy) / intr.fy)
+        .collect();
+    let ray = |u: usize, v: usize| rotation.apply([columns[u], rows[v], 1.0]);
     depth
-        .par_chunks_mut(w)
-        .zip(rgb.par_chunks_mut(w * 3))
-        .zip(ids.par_chunks_mut(w))
+        .par_chunks_mut(w * TILE)
+        .zip(rgb.par_chunks_mut(w * 3 * TILE))
+        .zip(ids.par_chunks_mut(w * TILE))
         .enumerate()
         .for_each_init(
-            || {
-                (
-                    [(0, 0.0); STACK],
-                    Vec::with_capacity(w),
-                    Vec::with_capacity(w),
-                )
-            },
-            |(stack, dirs, hits), (v, ((drow, crow), irow))| {
-                // A row in three passes: its rays' directions, their hits, their shading. The
-                // traversal's branches then never stall on the shading's divisions, which
-                // run side by side for the whole row.
-                let y = -(v as f64 + 0.5 - intr.cy) / intr.fy;
-                dirs.clear();
-                dirs.extend(columns.iter().map(|&x| rotation.apply([x, y, 1.0])));
-                hits.clear();
-                hits.extend(dirs.iter().map(|&d| eye.trace(stack, d)));
-                for (u, (d, hit)) in dirs.iter().zip(hits.iter()).enumerate() {
-                    shade(
-                        *d,
-                        hit.as_ref(),
-                        &mut drow[u],
-                        &mut crow[u * 3..u * 3 + 3],
-                        &mut irow[u],
-                    );
+            || ([(0, 0.0); STACK], Vec::new()),
+            |(stack, leaves), (band, ((depth, rgb), ids))| {
+                let v0 = band * TILE;
+                let v1 = v0 + ids.len() / w - 1;
+                for u0 in (0..w).step_by(TILE) {
+                    let u1 = (u0 + TILE).min(w) - 1;
+                    if how == Traversal::Tiles {
+                        eye.leaves([ray(u0, v0), ray(u1, v0), ray(u1, v1), ray(u0, v1)], leaves);
+                    }
+                    for v in v0..=v1 {
+                        for u in u0..=u1 {
+                            let d = ray(u, v);
+                            let hit = match how {
+                                Traversal::OneRay => eye.trace(stack, d),
+                                Traversal::Tiles => eye.trace_leaves(leaves, d),
+                            };
+                            let i = (v - v0) * w + u;
+                            let rgb = &mut rgb[i * 3..i * 3 + 3];
+                            shade(d, hit.as_ref(), &mut depth[i], rgb, &mut ids[i]);
+                        }
+                    }
                 }
             },
         );
@@ -707,6 +358,28 @@ mod tests {
                 .map(|(a, b)| a.depth.iter().zip(&b.depth).filter(|(x, y)| x != y).count())
                 .sum::<usize>();
             assert!(changed > 500, "opening changed only {changed} depth pixels");
+        }
+    }
+
+    /// Tiles see what one ray at a time sees, to the bit: frames whose sides are not
+    /// multiples of the tile, from the trajectory and from outside the room.
+    #[test]
+    fn tiles_see_what_one_ray_at_a_time_sees() {
+        for (layout, (w, h)) in [(0, (61, 43)), (3, (8, 1)), (7, (1, 30))] {
+            let intr = Intrinsics::with_fov(w, h, 90.0);
+            let e = Episode::generate(Split::Val, layout, 0, false, intr);
+            let scene = stage_scene(&e, Stage::Unshuffle);
+            let mut cams = trajectory(&e.goal_room(), 64);
+            cams.push(CameraPose {
+                position: [-1.0, 1.5, -1.0],
+                yaw: 45.0,
+                horizon: 10.0,
+            });
+            for cam in cams.iter().step_by(5) {
+                let a = render_with(&scene, &intr, cam, Traversal::OneRay);
+                let b = render_with(&scene, &intr, cam, Traversal::Tiles);
+                assert_eq!(a, b, "layout {layout}, {w}x{h}, camera {cam:?}");
+            }
         }
     }
 
