@@ -10,7 +10,7 @@ use crate::backend::Device;
 use crate::error::{Error, Result};
 use crate::io::{Shard, ShardOf};
 use crate::perception::pipeline::{fit_mixtures, observe, token_set, Perceived, Record, Settings};
-use crate::scene::frames::Stage;
+use crate::scene::frames::{Stage, StageFrames};
 use crate::sim::episode::Episode;
 use crate::sim::frames::{episode_fingerprint, stage_frames};
 use crate::tokens::TokenDataset;
@@ -66,29 +66,42 @@ pub fn perceive(
         noise_components: 0,
         openable_components: 0,
     };
-    for chunk in dirs.chunks(batch.max(1)) {
-        let mut observed = Vec::with_capacity(chunk.len());
-        for dir in chunk {
-            let mut e = Episode::read(dir)?;
-            condition.observe(dir, &mut e)?;
-            let frames = [Stage::Walkthrough, Stage::Unshuffle]
-                .map(|stage| stage_frames(dir, &e, stage, depth_noise));
-            let [w, u] = frames;
-            let (mut w, mut u) = (w?, u?);
-            condition.photometric(&e, Stage::Walkthrough, &mut w);
-            condition.photometric(&e, Stage::Unshuffle, &mut u);
-            let counts = [&w, &u].map(|f| f.pixel_counts(e.objects.len()));
-            let changed: Vec<usize> = e.changed().collect();
-            out.seen
-                .push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
-            let o = observe(dev, &scene(&e), [&w, &u], s)?;
-            out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
-            out.openable_components += o.sides.iter().map(|s| s.openable_components).sum::<usize>();
-            observed.push(o);
-            out.episodes.push(e);
-            tick();
+    // An episode as observed: its frames rendered (or read) under the condition.
+    let load = |dir: &PathBuf| -> Result<(Episode, [StageFrames; 2])> {
+        let mut e = Episode::read(dir)?;
+        condition.observe(dir, &mut e)?;
+        let [w, u] = [Stage::Walkthrough, Stage::Unshuffle]
+            .map(|stage| stage_frames(dir, &e, stage, depth_noise));
+        let (mut w, mut u) = (w?, u?);
+        condition.photometric(&e, Stage::Walkthrough, &mut w);
+        condition.photometric(&e, Stage::Unshuffle, &mut u);
+        Ok((e, [w, u]))
+    };
+    let mut next = dirs.first().map(load);
+    let mut observed = Vec::with_capacity(batch.min(dirs.len()));
+    for i in 0..dirs.len() {
+        let (e, [w, u]) = next.take().expect("loaded one ahead")?;
+        // The next episode's frames are made while this one is perceived: the threads that
+        // perception's serial parts leave idle render them.
+        let (o, ahead) = rayon::join(
+            || observe(dev, &scene(&e), [&w, &u], s),
+            || dirs.get(i + 1).map(load),
+        );
+        next = ahead;
+        let o = o?;
+        let counts = [&w, &u].map(|f| f.pixel_counts(e.objects.len()));
+        let changed: Vec<usize> = e.changed().collect();
+        out.seen
+            .push(e.seen_in_both(&changed, [&counts[0], &counts[1]]));
+        out.noise_components += o.sides.iter().map(|s| s.noise_components).sum::<usize>();
+        out.openable_components += o.sides.iter().map(|s| s.openable_components).sum::<usize>();
+        observed.push(o);
+        out.episodes.push(e);
+        tick();
+        if observed.len() == batch || i + 1 == dirs.len() {
+            out.perceived.extend(fit_mixtures(dev, &observed, &s.em)?);
+            observed.clear();
         }
-        out.perceived.extend(fit_mixtures(dev, &observed, &s.em)?);
     }
     Ok(out)
 }

@@ -214,15 +214,21 @@ pub fn render_into(
                         eye.leaves([ray(u0, v0), ray(u1, v0), ray(u1, v1), ray(u0, v1)], leaves);
                     }
                     for v in v0..=v1 {
-                        for u in u0..=u1 {
+                        // A tile's row traced, then shaded: the traversal's branches never
+                        // stall on the shading's divisions, which run side by side.
+                        let mut rays = [([0.0; 3], None); TILE];
+                        for (u, r) in (u0..=u1).zip(&mut rays) {
                             let d = ray(u, v);
                             let hit = match how {
                                 Traversal::OneRay => eye.trace(stack, d),
                                 Traversal::Tiles => eye.trace_leaves(leaves, d),
                             };
+                            *r = (d, hit);
+                        }
+                        for (u, (d, hit)) in (u0..=u1).zip(&rays) {
                             let i = (v - v0) * w + u;
                             let rgb = &mut rgb[i * 3..i * 3 + 3];
-                            shade(d, hit.as_ref(), &mut depth[i], rgb, &mut ids[i]);
+                            shade(*d, hit.as_ref(), &mut depth[i], rgb, &mut ids[i]);
                         }
                     }
                 }

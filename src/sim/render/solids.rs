@@ -61,6 +61,7 @@ impl Primitive {
 
     /// The nearest hit distance along the ray (origin `lo` in the local frame, world
     /// direction d) below `t_max`, and the world normal there.
+    #[inline]
     pub(super) fn hit(&self, lo: [f64; 3], d: [f64; 3], t_max: f64) -> Option<(f64, [f64; 3])> {
         let (s, c) = (self.sin, self.cos);
         let ld = self.to_local(d);
