@@ -21,8 +21,8 @@ fn format(path: &Path, msg: impl Into<String>) -> Error {
     }
 }
 
-/// The most bytes a header may take (numpy writes them under 4 KiB).
-const MAX_HEADER: u64 = 1 << 16;
+/// The most bytes of a header read (numpy writes them under 4 KiB).
+const MAX_HEADER: u64 = 1 << 20;
 
 /// An array file whose header passed every check: its shape, and where its elements start.
 struct Opened {
@@ -37,12 +37,31 @@ struct Opened {
 /// arithmetic, so this is checked before anything is allocated).
 fn open<T: npyz::AutoSerialize>(path: &Path, rank: usize) -> Result<Opened> {
     let mut file = std::fs::File::open(path).map_err(Error::io(path))?;
-    let len = file.metadata().map_err(Error::io(path))?.len();
+    let meta = file.metadata().map_err(Error::io(path))?;
+    if !meta.is_file() {
+        return Err(format(
+            path,
+            "not a regular file (a pipe or a device): arrays are read by seeking",
+        ));
+    }
+    let len = meta.len();
     let mut head = Vec::new();
     (&mut file)
         .take(MAX_HEADER)
         .read_to_end(&mut head)
         .map_err(Error::io(path))?;
+    // npyz multiplies the header's shape out (its strides too) with unchecked arithmetic,
+    // which panics in a debug build: a shape whose nonzero dimensions overflow is refused
+    // before it sees the header.
+    if let Some(shape) = header_shape(&head) {
+        let nonzero = shape
+            .iter()
+            .filter(|&&d| d != 0)
+            .try_fold(std::mem::size_of::<T>() as u64, |n, &d| n.checked_mul(d));
+        if nonzero.is_none() {
+            return Err(format(path, format!("shape {shape:?} does not fit memory")));
+        }
+    }
     let mut rest = &head[..];
     let header = npyz::NpyHeader::from_reader(&mut rest)
         .map_err(|e| format(path, format!("not a valid .npy file: {e}")))?;
@@ -54,17 +73,21 @@ fn open<T: npyz::AutoSerialize>(path: &Path, rank: usize) -> Result<Opened> {
         .map(|&d| usize::try_from(d))
         .collect::<std::result::Result<_, _>>()
         .map_err(|_| format(path, format!("shape {:?} does not fit memory", npy.shape())))?;
-    let need = shape
+    // Every product of dimensions taken below (a row's elements, the whole) fits.
+    let nonzero = shape
         .iter()
-        .try_fold(std::mem::size_of::<T>(), |n, &d| n.checked_mul(d))
-        .ok_or_else(|| format(path, format!("shape {shape:?} does not fit memory")))?;
-    if need as u64 > len - start {
+        .try_fold(std::mem::size_of::<T>(), |n, &d| n.checked_mul(d.max(1)));
+    if nonzero.is_none() {
+        return Err(format(path, format!("shape {shape:?} does not fit memory")));
+    }
+    let need = std::mem::size_of::<T>() * shape.iter().product::<usize>();
+    let after = len.saturating_sub(start);
+    if need as u64 > after {
         return Err(format(
             path,
             format!(
                 "cannot read the elements: shape {shape:?} needs {need} bytes, the file \
-                 holds {} after its header",
-                len - start
+                 holds {after} after its header"
             ),
         ));
     }
@@ -140,14 +163,23 @@ where
             read_at(start + (k * stride) as u64 * row_bytes, out)?;
         }
     }
-    if cfg!(target_endian = "big") {
-        // The dtype is the little-endian one (checked): each element's bytes reversed.
-        let size = std::mem::size_of::<T>();
-        for e in bytemuck::cast_slice_mut::<T, u8>(&mut data).chunks_mut(size) {
-            e.reverse();
-        }
-    }
+    // The dtype is the machine's own (checked): the bytes are the elements as they lie.
     Ok(Array { shape, data })
+}
+
+/// The `'shape': (..)` of a `.npy` header, if the header has one that parses (a malformed
+/// header is left to npyz to describe).
+fn header_shape(bytes: &[u8]) -> Option<Vec<u64>> {
+    let text = String::from_utf8_lossy(&bytes[..bytes.len().min(4096)]);
+    let start = text.find("'shape'")?;
+    let open = start + text[start..].find('(')?;
+    let close = open + text[open..].find(')')?;
+    text[open + 1..close]
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .map(|d| d.trim_end_matches('L').parse::<u64>().ok())
+        .collect()
 }
 
 /// Reads an f32 array and rejects NaN or infinite elements (they would travel on silently).
@@ -229,6 +261,30 @@ mod tests {
             err.contains("a.npy") && err.contains("cannot read the elements"),
             "{err}"
         );
+        // Shapes whose products overflow (even beside a zero dimension) are refused before
+        // npyz multiplies them out.
+        for shape in [
+            "(4611686018427387904, 4, 24)",
+            "(0, 8589934592, 4294967296)",
+        ] {
+            let dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+            let mut header = format!("{dict:<117}\n");
+            header.truncate(118);
+            let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+            bytes.extend((header.len() as u16).to_le_bytes());
+            bytes.extend(header.as_bytes());
+            std::fs::write(&p, &bytes).unwrap();
+            let err = read_f32(&p, 3).unwrap_err().to_string();
+            assert!(err.contains("does not fit memory"), "{shape}: {err}");
+        }
+        let err = read_f32(Path::new("/dev/null"), 1).unwrap_err().to_string();
+        assert!(err.contains("not a regular file"), "{err}");
+        // Every second row, read by seeking.
+        let rows: Vec<f32> = (0..15).map(|i| i as f32).collect();
+        write(&p, &[5, 3], &rows).unwrap();
+        let a = read_every::<f32>(&p, 2, 2).unwrap();
+        assert_eq!(a.shape, [3, 3]);
+        assert_eq!(a.data, [0.0, 1.0, 2.0, 6.0, 7.0, 8.0, 12.0, 13.0, 14.0]);
         std::fs::write(&p, b"garbage").unwrap();
         assert!(read_f32(&p, 1)
             .unwrap_err()

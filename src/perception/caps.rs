@@ -42,7 +42,7 @@ pub const MAX_THROUGH_FRAMES: usize = 64;
 
 /// The stride of the frames tested for seen-through among `frames` (1: all of them).
 pub fn through_stride(frames: usize) -> usize {
-    frames.saturating_sub(1).div_ceil(MAX_THROUGH_FRAMES).max(1)
+    frames.div_ceil(MAX_THROUGH_FRAMES).max(1)
 }
 
 /// Warns when a stage of `frames` frames is tested for seen-through in every n-th alone.

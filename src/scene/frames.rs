@@ -224,6 +224,12 @@ fn agreed_shape(
     }
     let f = majority(&counts);
     let [h, w] = majority(&sizes);
+    if h.checked_mul(w).and_then(|p| p.checked_mul(3)).is_none() {
+        return Err(Error::Format {
+            path: name("depth.npy"),
+            msg: format!("frames of {h} x {w} pixels do not fit memory"),
+        });
+    }
     let mut checks = vec![
         ("depth.npy", depth, vec![f, h, w]),
         ("rgb.npy", rgb, vec![f, h, w, 3]),

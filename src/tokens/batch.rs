@@ -250,6 +250,9 @@ impl TokenBatch {
         }
         // Each episode's first `keep` of `n` rows of `per` values.
         fn cut<T: Copy>(data: &[T], n: usize, keep: usize, per: usize) -> Vec<T> {
+            if n * per == 0 {
+                return Vec::new();
+            }
             data.chunks(n * per)
                 .flat_map(|e| &e[..keep * per])
                 .copied()
@@ -336,6 +339,37 @@ impl TokenBatch {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Trailing columns no episode uses are cut, one kept where all are masked, and a side of
+    /// no tokens at all is left as it is.
+    #[test]
+    fn trimming_cuts_unused_trailing_columns() {
+        let batch = |nq: usize, nc: usize, qm: Vec<u8>, cm: Vec<u8>| TokenBatch {
+            episodes: 2,
+            query_tokens: nq,
+            context_tokens: nc,
+            query: (0..2 * nq * TOKEN).map(|i| i as f32).collect(),
+            context: (0..2 * nc * TOKEN).map(|i| -(i as f32)).collect(),
+            query_mask: qm,
+            context_mask: cm,
+            meta: None,
+            points: Some(vec![1.0; 2 * (nq + nc) * PLACEMENT_POINTS * 3]),
+        };
+        let b = batch(3, 4, vec![1, 0, 0, 1, 1, 0], vec![1, 0, 0, 0, 0, 0, 0, 0]);
+        let t = b.trimmed().unwrap();
+        assert_eq!((t.query_tokens, t.context_tokens), (2, 1));
+        assert_eq!(t.query_mask, [1, 0, 1, 1]);
+        assert_eq!(
+            &t.query[TOKEN * 2..TOKEN * 3],
+            &b.query[TOKEN * 3..TOKEN * 4]
+        );
+        assert_eq!(t.points.unwrap().len(), 2 * 3 * PLACEMENT_POINTS * 3);
+        assert!(batch(3, 1, vec![1, 1, 1, 0, 0, 1], vec![1, 1])
+            .trimmed()
+            .is_none());
+        let none = batch(0, 2, vec![], vec![1, 0, 0, 0]).trimmed().unwrap();
+        assert_eq!((none.query_tokens, none.context_tokens), (0, 1));
+    }
 
     #[test]
     fn token_batches_round_trip_and_bad_masks_are_named() {
