@@ -469,13 +469,18 @@ fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Res
                     colour_squared: observed::sqrt_at_most(prm.colour),
                 };
                 let rgb_a = this.rgb.host().expect("native tensors");
+                // A frame of points a task, each judged against that frame's nearest.
+                let (pixels, view) = (prm.pixels_a as usize, &view);
                 points
-                    .par_iter()
+                    .par_chunks(pixels)
                     .enumerate()
-                    .filter_map(|(i, x)| {
-                        let near = nearest[i / prm.pixels_a as usize];
-                        view.judge(x, unpack_rgb(rgb_a[i]), near)
-                            .map(|g| (i as u32, [x[0], x[1], x[2]], g))
+                    .flat_map_iter(|(f, frame)| {
+                        let (first, near) = (f * pixels, nearest[f]);
+                        frame.iter().enumerate().filter_map(move |(j, x)| {
+                            let i = first + j;
+                            view.judge(x, unpack_rgb(rgb_a[i]), near)
+                                .map(|g| (i as u32, [x[0], x[1], x[2]], g))
+                        })
                     })
                     .collect::<Vec<_>>()
             }

@@ -252,8 +252,8 @@ fn shade(d: [f64; 3], hit: Option<&Hit>, depth: &mut f32, rgb: &mut [u8], id: &m
     let lambert = (n[0] * LIGHT[0] + n[1] * LIGHT[1] + n[2] * LIGHT[2]).max(0.0);
     let head = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
     let shade = (0.25 + 0.45 * lambert + 0.3 * head) as f32;
-    for c in 0..3 {
-        rgb[c] = (hit.colour[c] * shade * 255.0).clamp(0.0, 255.0) as u8;
+    for (out, c) in rgb.iter_mut().zip(hit.colour) {
+        *out = (c * shade * 255.0).clamp(0.0, 255.0) as u8;
     }
 }
 

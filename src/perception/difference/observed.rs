@@ -175,7 +175,8 @@ mod tests {
                 assert_eq!(x.sqrt() <= c, x <= t, "c {c}, x {x}");
             }
         }
-        assert!(!(0.0 <= sqrt_at_most(-1.0)) && !(0.0 <= sqrt_at_most(f32::NAN)));
+        // No distance is within a negative or NaN tolerance.
+        assert!(0.0 > sqrt_at_most(-1.0) && sqrt_at_most(f32::NAN).is_nan());
         assert!(f32::MAX <= sqrt_at_most(f32::INFINITY));
     }
 }
