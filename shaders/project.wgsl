@@ -65,9 +65,16 @@ struct Look {
     gap: f32,       // the sum of their depths minus z
 }
 
-// What frame f of B shows around the projection of c.
-fn look(f: u32, c: vec4<f32>, colour_a: vec3<f32>) -> Look {
-    var out = Look(false, false, 0u, 0.0);
+// Where frame f of B sees c: its camera depth and pixel, if in front and inside.
+struct Seen {
+    inside: bool,
+    z: f32,
+    iu: i32,
+    iv: i32,
+}
+
+fn seen_at(f: u32, c: vec4<f32>) -> Seen {
+    var out = Seen(false, 0.0, 0, 0);
     let z = dot(world_to_cam_b[f * 3u + 2u], c);
     if (z <= 0.0) {
         return out;
@@ -77,9 +84,20 @@ fn look(f: u32, c: vec4<f32>, colour_a: vec3<f32>) -> Look {
     if (u < 0.0 || v < 0.0 || u >= f32(p.width) || v >= f32(p.height)) {
         return out;
     }
+    return Seen(true, z, i32(u), i32(v));
+}
+
+// What frame f of B shows around the projection of c.
+fn look(f: u32, c: vec4<f32>, colour_a: vec3<f32>) -> Look {
+    var out = Look(false, false, 0u, 0.0);
+    let seen = seen_at(f, c);
+    if (!seen.inside) {
+        return out;
+    }
+    let z = seen.z;
     let m = p.margin + p.margin_per_metre * z;
-    let iu = i32(u);
-    let iv = i32(v);
+    let iu = seen.iu;
+    let iv = seen.iv;
     var through = true;
     for (var dv = -1; dv <= 1; dv++) {
         for (var du = -1; du <= 1; du++) {
@@ -105,18 +123,14 @@ fn look(f: u32, c: vec4<f32>, colour_a: vec3<f32>) -> Look {
 // look(f, c, _).through alone: the centre pixel first (it rejects most frames that see the
 // point at all), and the first pixel not beyond the point ends the test.
 fn seen_through(f: u32, c: vec4<f32>) -> bool {
-    let z = dot(world_to_cam_b[f * 3u + 2u], c);
-    if (z <= 0.0) {
+    let seen = seen_at(f, c);
+    if (!seen.inside) {
         return false;
     }
-    let u = p.fx * dot(world_to_cam_b[f * 3u], c) / z + p.cx;
-    let v = p.cy - p.fy * dot(world_to_cam_b[f * 3u + 1u], c) / z;
-    if (u < 0.0 || v < 0.0 || u >= f32(p.width) || v >= f32(p.height)) {
-        return false;
-    }
+    let z = seen.z;
     let beyond = z + (p.margin + p.margin_per_metre * z);
-    let iu = i32(u);
-    let iv = i32(v);
+    let iu = seen.iu;
+    let iv = seen.iv;
     for (var k = 0; k < 9; k++) {
         // The centre (k = 0) first, then the eight around it.
         let j = (k + 4) % 9;

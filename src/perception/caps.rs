@@ -18,11 +18,17 @@ pub const MAX_CHANGED_POINTS: usize = 1 << 20;
 /// The stride that keeps a side's `points` changed points within `MAX_CHANGED_POINTS` (1: all
 /// of them), with a warning when it is over 1.
 pub fn changed_stride(id: &str, side: usize, points: usize) -> usize {
-    let stride = points.div_ceil(MAX_CHANGED_POINTS).max(1);
+    stride_within(id, side, points, MAX_CHANGED_POINTS, "perception keeps")
+}
+
+/// The stride that keeps `points` changed points of a side within `cap`, with a warning
+/// saying what `then` does when it is over 1.
+fn stride_within(id: &str, side: usize, points: usize, cap: usize, then: &str) -> usize {
+    let stride = points.div_ceil(cap).max(1);
     if stride > 1 {
         eprintln!(
             "warning: episode {id}: {points} changed points on the {} side, more than \
-             {MAX_CHANGED_POINTS}: perception keeps one in {stride}",
+             {cap}: {then} one in {stride}",
             ["goal", "shuffled"][side]
         );
     }
@@ -89,15 +95,7 @@ pub fn warn_if_misaligned(id: &str, changed: [usize; 2], valid: [usize; 2]) {
 /// The stride of the sample EM fits of a side's `points` (1: all of them), with a warning
 /// when it is over 1.
 pub fn em_stride(id: &str, side: usize, points: usize) -> usize {
-    let stride = points.div_ceil(MAX_EM_POINTS).max(1);
-    if stride > 1 {
-        eprintln!(
-            "warning: episode {id}: {points} changed points on the {} side, more than \
-             {MAX_EM_POINTS}: EM fits one in {stride}",
-            ["goal", "shuffled"][side]
-        );
-    }
-    stride
+    stride_within(id, side, points, MAX_EM_POINTS, "EM fits")
 }
 
 /// The most tokens (components) a side gives the sampler: a RoomR episode moves at most five

@@ -43,20 +43,28 @@ struct Look {
 }
 
 impl View<'_> {
-    fn look(&self, f: usize, c: &[f32; 4], colour: [f32; 3]) -> Look {
+    /// Where frame f sees c: its camera depth z and pixel (u, v), if in front and inside.
+    fn project(&self, f: usize, c: &[f32; 4]) -> Option<(f32, i32, i32)> {
         let p = self.p;
-        let mut out = Look::default();
         let z = dot4(&self.to_cam[f * 3 + 2], c);
         if z <= 0.0 {
-            return out;
+            return None;
         }
         let u = p.fx * dot4(&self.to_cam[f * 3], c) / z + p.cx;
         let v = p.cy - p.fy * dot4(&self.to_cam[f * 3 + 1], c) / z;
         if u < 0.0 || v < 0.0 || u >= p.width as f32 || v >= p.height as f32 {
-            return out;
+            return None;
         }
+        Some((z, u as i32, v as i32))
+    }
+
+    fn look(&self, f: usize, c: &[f32; 4], colour: [f32; 3]) -> Look {
+        let p = self.p;
+        let mut out = Look::default();
+        let Some((z, iu, iv)) = self.project(f, c) else {
+            return out;
+        };
         let m = p.margin + p.margin_per_metre * z;
-        let (iu, iv) = (u as i32, v as i32);
         let same_colour = |px: usize| {
             let b = unpack_rgb(self.rgb[px]);
             let (dr, dg, db) = (b[0] - colour[0], b[1] - colour[1], b[2] - colour[2]);
@@ -100,17 +108,10 @@ impl View<'_> {
     /// not beyond the point ends the test.
     fn seen_through(&self, f: usize, c: &[f32; 4]) -> bool {
         let p = self.p;
-        let z = dot4(&self.to_cam[f * 3 + 2], c);
-        if z <= 0.0 {
+        let Some((z, iu, iv)) = self.project(f, c) else {
             return false;
-        }
-        let u = p.fx * dot4(&self.to_cam[f * 3], c) / z + p.cx;
-        let v = p.cy - p.fy * dot4(&self.to_cam[f * 3 + 1], c) / z;
-        if u < 0.0 || v < 0.0 || u >= p.width as f32 || v >= p.height as f32 {
-            return false;
-        }
+        };
         let beyond = z + (p.margin + p.margin_per_metre * z);
-        let (iu, iv) = (u as i32, v as i32);
         let frame = f * p.height as usize;
         let at = |du: i32, dv: i32| {
             let pu = (iu + du).clamp(0, p.width as i32 - 1) as usize;
