@@ -15,7 +15,7 @@
 mod observed;
 
 use super::caps::through_stride;
-use super::fuse::{dot4, nearest_views, unpack_rgb, valid_depth, Bounds, Fused};
+use super::fuse::{dot4, nearest_views, valid_depth, Bounds, Fused};
 use crate::backend::Device;
 use crate::backend::{check_binding, device_range, device_rows};
 use crate::error::{shape_err, Result};
@@ -473,14 +473,10 @@ fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Res
                 let (pixels, view) = (prm.pixels_a as usize, &view);
                 points
                     .par_chunks(pixels)
+                    .zip(rgb_a.par_chunks(pixels))
                     .enumerate()
-                    .flat_map_iter(|(f, frame)| {
-                        let (first, near) = (f * pixels, nearest[f]);
-                        frame.iter().enumerate().filter_map(move |(j, x)| {
-                            let i = first + j;
-                            view.judge(x, unpack_rgb(rgb_a[i]), near)
-                                .map(|g| (i as u32, [x[0], x[1], x[2]], g))
-                        })
+                    .flat_map_iter(|(f, (frame, colours))| {
+                        view.judge_frame(frame, colours, nearest[f], f * pixels)
                     })
                     .collect::<Vec<_>>()
             }
