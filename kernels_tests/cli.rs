@@ -363,7 +363,7 @@ fn eval_with_a_model_perceives_with_its_rule_unless_told() {
 }
 
 /// A run split in shards (`--skip/--limit`, a dump each) and merged gives the whole run's
-/// metrics, diffusion included (its noise is keyed by the episode's index in the whole set);
+/// metrics and failure breakdown, diffusion included (its noise is keyed by the episode's index in the whole set);
 /// overlapping shards are refused.
 #[test]
 fn sharded_runs_merge_into_the_whole_runs_table() {
@@ -404,6 +404,9 @@ fn sharded_runs_merge_into_the_whole_runs_table() {
         assert_eq!(w["method"], m["method"]);
         assert_eq!(w["summary"], m["summary"], "{}", w["method"]);
         assert_eq!(m["episodes"], 5);
+        // The failure breakdown travels through the dumps with the metrics.
+        let failed = &m["summary"]["failures"]["failed_episodes"];
+        assert!(failed.is_number(), "{}: {}", w["method"], m["summary"]);
     }
     let out = unshuffle(&["merge", &dump("a"), &dump("a")]);
     assert!(!out.status.success());

@@ -2,7 +2,9 @@
 //! section 8) and `unshuffle run` (the main job: eval on the shipped data).
 
 use super::perceive::PerceptionArgs;
-use super::results::{condition_table, metrics_table, paired_table, write_dump, Row};
+use super::results::{
+    condition_table, failures_table, metrics_table, paired_table, write_dump, Row,
+};
 use super::{progress, CliResult, Replace};
 use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
@@ -368,6 +370,9 @@ pub fn eval(dev: &Device, a: &EvalArgs) -> CliResult {
     for these in &rows {
         let these: Vec<Row> = these.iter().map(Row::from).collect();
         println!("{}", metrics_table(&these));
+        if let Some(failures) = failures_table(&these) {
+            println!("\n{failures}");
+        }
         if let Some(diffs) = paired_table(&these) {
             println!("\n{diffs}");
         }

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use unshuffle::bench::table;
 use unshuffle::episodes::condition::Condition;
-use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, Summary};
+use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, FailureRates, Failures, Summary};
 use unshuffle::eval::run::MethodResult;
 use unshuffle::io::shard::check_shards;
 use unshuffle::io::{DirKind, Output, ShardOf};
@@ -69,6 +69,29 @@ pub fn metrics_table(rows: &[Row]) -> String {
         "latency ms",
     ];
     table(&header, &cells)
+}
+
+/// Every row's failures per 100 episodes by kind (`Failures`), when every row has them.
+pub fn failures_table(rows: &[Row]) -> Option<String> {
+    let rates: Vec<FailureRates> = rows
+        .iter()
+        .map(|r| r.summary.failures)
+        .collect::<Option<_>>()?;
+    let cells: Vec<Vec<String>> = rows
+        .iter()
+        .zip(&rates)
+        .map(|(r, f)| {
+            let mut line = vec![r.method.clone(), format!("{:.1}", f.failed_episodes)];
+            line.extend(f.kinds().iter().map(|v| format!("{v:.1}")));
+            line
+        })
+        .collect();
+    let mut header = vec!["method", "episodes failed"];
+    header.extend(Failures::default().kinds().map(|k| k.1));
+    Some(format!(
+        "failures per 100 episodes (objects of each kind):\n{}",
+        table(&header, &cells)
+    ))
 }
 
 /// The first row minus each other row on the same episodes (paired bootstrap intervals).
@@ -441,6 +464,9 @@ pub fn merge(a: MergeArgs) -> CliResult {
     }
     println!("{n} episodes from {} dumps", a.dumps.len());
     println!("{}", metrics_table(&rows));
+    if let Some(failures) = failures_table(&rows) {
+        println!("\n{failures}");
+    }
     if let Some(diffs) = paired_table(&rows) {
         println!("\n{diffs}");
     }

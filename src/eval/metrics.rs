@@ -57,6 +57,69 @@ pub struct EpisodeMetrics {
     pub misplaced: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub energy: Option<f64>,
+    /// What went wrong, object by object (dumps written before it was counted have none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failures: Option<Failures>,
+}
+
+/// An episode's failures by kind, objects counted (every object the end pose leaves with a
+/// pose-difference energy is in exactly one kind).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Failures {
+    /// Displaced pickupables the plan left where the shuffle put them.
+    pub left_alone: u32,
+    /// Displaced pickupables moved but put more than `NEAR` from their goal (centres).
+    pub put_elsewhere: u32,
+    /// Displaced pickupables moved to within `NEAR` of their goal, off by IoU (<= 0.5) or yaw.
+    pub near_but_off: u32,
+    /// Objects the shuffle left in place that end displaced (pickupables and openables).
+    pub disturbed: u32,
+    /// Openables the shuffle changed whose openness ends off by more than the tolerance.
+    pub openables_not_set_back: u32,
+}
+
+/// The distance that tells a near miss from a wrong place, metres (`Failures`).
+pub const NEAR: f64 = 0.3;
+
+impl Failures {
+    /// Each kind's count and name, in the order tables print them.
+    pub fn kinds(&self) -> [(u32, &'static str); 5] {
+        [
+            (self.left_alone, "moved objects left alone"),
+            (self.put_elsewhere, "put > 0.3 m from goal"),
+            (self.near_but_off, "within 0.3 m, IoU <= 0.5"),
+            (self.disturbed, "unmoved objects disturbed"),
+            (self.openables_not_set_back, "openables not set back"),
+        ]
+    }
+
+    /// Sorts every object `score` finds displaced at the end into its kind.
+    fn of(goal: &[Pose], start: &[Pose], end: &[Pose], s: &[f64], e: &[f64]) -> Self {
+        let mut f = Self::default();
+        for k in 0..goal.len() {
+            if e[k] == 0.0 {
+                continue;
+            }
+            let count = if s[k] == 0.0 {
+                &mut f.disturbed
+            } else if goal[k].openness.is_some() {
+                &mut f.openables_not_set_back
+            } else if end[k] == start[k] {
+                &mut f.left_alone
+            } else {
+                let d2: f64 = (0..3)
+                    .map(|a| (end[k].center[a] - goal[k].center[a]).powi(2))
+                    .sum();
+                if d2 > NEAR * NEAR {
+                    &mut f.put_elsewhere
+                } else {
+                    &mut f.near_but_off
+                }
+            };
+            *count += 1;
+        }
+        f
+    }
 }
 
 /// Scores an episode from every object's goal, start and end poses, pickupables and
@@ -100,6 +163,7 @@ pub fn score(goal: &[Pose], start: &[Pose], end: &[Pose]) -> EpisodeMetrics {
         },
         misplaced: (n0 > 0).then(|| e.iter().filter(|&&v| v > 0.0).count() as f64 / n0 as f64),
         energy: (sum_s > 0.0).then(|| sum_e / sum_s),
+        failures: Some(Failures::of(goal, start, end, &s, &e)),
     }
 }
 
@@ -146,6 +210,51 @@ pub struct Summary {
     pub fixed_strict: Estimate,
     pub misplaced: Estimate,
     pub energy: Estimate,
+    /// Failures per 100 episodes by kind (`Failures::kinds`' order), with the share of
+    /// episodes failed; `None` when some episode's dump has no failures counted.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub failures: Option<FailureRates>,
+}
+
+/// `Summary`'s failures: each kind's objects per 100 episodes, and the failed episodes per
+/// 100 (those without Success).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct FailureRates {
+    pub failed_episodes: f64,
+    pub left_alone: f64,
+    pub put_elsewhere: f64,
+    pub near_but_off: f64,
+    pub disturbed: f64,
+    pub openables_not_set_back: f64,
+}
+
+impl FailureRates {
+    fn of(m: &[EpisodeMetrics]) -> Option<Self> {
+        let f: Vec<Failures> = m.iter().map(|e| e.failures).collect::<Option<_>>()?;
+        let per_100 = |k: fn(&Failures) -> u32| {
+            100.0 * f.iter().map(|x| k(x) as f64).sum::<f64>() / f.len().max(1) as f64
+        };
+        let failed = m.iter().filter(|e| e.success == 0.0).count();
+        Some(Self {
+            failed_episodes: 100.0 * failed as f64 / m.len().max(1) as f64,
+            left_alone: per_100(|x| x.left_alone),
+            put_elsewhere: per_100(|x| x.put_elsewhere),
+            near_but_off: per_100(|x| x.near_but_off),
+            disturbed: per_100(|x| x.disturbed),
+            openables_not_set_back: per_100(|x| x.openables_not_set_back),
+        })
+    }
+
+    /// The kinds' rates in `Failures::kinds`' order.
+    pub fn kinds(&self) -> [f64; 5] {
+        [
+            self.left_alone,
+            self.put_elsewhere,
+            self.near_but_off,
+            self.disturbed,
+            self.openables_not_set_back,
+        ]
+    }
 }
 
 impl Summary {
@@ -158,6 +267,7 @@ impl Summary {
             fixed_strict: bootstrap(&pick(&|e| Some(e.fixed_strict)), 2),
             misplaced: bootstrap(&pick(&|e| e.misplaced), 3),
             energy: bootstrap(&pick(&|e| e.energy), 4),
+            failures: FailureRates::of(m),
         }
     }
 }
@@ -187,6 +297,7 @@ mod tests {
             fixed_strict,
             misplaced: None,
             energy: None,
+            failures: None,
         };
         let a: Vec<_> = (0..50).map(|i| m((i % 3 == 0) as u8 as f64, 0.5)).collect();
         let same = paired(&a, &a);
@@ -214,6 +325,64 @@ mod tests {
 
     fn cube(x: f64, z: f64) -> Pose {
         Pose::from(&cube_box(x, z))
+    }
+
+    /// Every object the end leaves displaced is counted in exactly one kind: a moved object
+    /// left alone, put 1 m off, put 0.15 m off (no overlap), an unmoved cube and an unmoved
+    /// drawer disturbed, a drawer left open; a fixed object is in none.
+    #[test]
+    fn failures_sort_each_displaced_object_into_one_kind() {
+        let drawer = |o: f64| Pose::openable(&cube_box(5.0, 0.0), o);
+        let goal = [
+            cube(0.0, 0.0),
+            cube(0.0, 2.0),
+            cube(0.0, 4.0),
+            cube(3.0, 0.0),
+            cube(0.0, 6.0),
+            drawer(0.0),
+            drawer(0.0),
+        ];
+        let start = [
+            cube(1.0, 0.0),
+            cube(1.0, 2.0),
+            cube(1.0, 4.0),
+            cube(3.0, 0.0),
+            cube(1.0, 6.0),
+            drawer(0.8),
+            drawer(0.0),
+        ];
+        let end = [
+            cube(1.0, 0.0),
+            cube(0.0, 3.0),
+            cube(0.15, 4.0),
+            cube(3.5, 0.0),
+            cube(0.0, 6.0),
+            drawer(0.8),
+            drawer(0.9),
+        ];
+        let m = score(&goal, &start, &end);
+        let f = m.failures.unwrap();
+        let want = Failures {
+            left_alone: 1,
+            put_elsewhere: 1,
+            near_but_off: 1,
+            disturbed: 2,
+            openables_not_set_back: 1,
+        };
+        assert_eq!(f, want);
+        assert_eq!(m.success, 0.0);
+        // Per 100 episodes: this one and a perfect one.
+        let perfect = score(&goal, &start, &goal);
+        assert_eq!(perfect.failures, Some(Failures::default()));
+        let r = Summary::of(&[m, perfect]).failures.unwrap();
+        assert_eq!(r.kinds(), [50.0, 50.0, 50.0, 100.0, 50.0]);
+        assert_eq!(r.failed_episodes, 50.0);
+        // A dump without counts leaves the rates out rather than counting it as no failure.
+        let old = EpisodeMetrics {
+            failures: None,
+            ..perfect
+        };
+        assert!(Summary::of(&[m, old]).failures.is_none());
     }
 
     /// A drawer left open (0.8 vs goal 0) is misplaced; 0.15 off is within tolerance; it
