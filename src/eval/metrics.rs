@@ -431,7 +431,8 @@ mod tests {
                 success: 1.0,
                 fixed_strict: 1.0,
                 misplaced: None,
-                energy: None
+                energy: None,
+                failures: Some(Failures::default()),
             }
         );
         // Two displaced.
