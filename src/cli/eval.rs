@@ -72,7 +72,8 @@ pub struct EvalArgs {
     confidence: Vec<Confidence>,
     #[arg(long, default_value_t = PlanParams::default().pick_radius)]
     pick_radius: f64,
-    /// The geometry + colour baseline's cost weights RGB,SHAPE,COUNT,STAY (repeatable: a sweep).
+    /// The geometry + colour baseline's cost weights RGB,SHAPE,COUNT,STAY, optionally with
+    /// ,DISTANCE,HEIGHT,WEIGHT (metres, metres, ln pi; repeatable: a sweep).
     #[arg(long = "geometry-cost", default_values_t = [GeometryCost::default()])]
     geometry_cost: Vec<GeometryCost>,
     /// Episodes per perception batch.

@@ -7,7 +7,7 @@ use crate::error::Result;
 use crate::model::{Transformer, Weights};
 use crate::plan::assign::assign_with_stay;
 use crate::plan::predict::{real_rows, side_tokens};
-use crate::tokens::{TokenBatch, FEATURES, TOKEN};
+use crate::tokens::{TokenBatch, ANCHOR, FEATURES, POSITION_SCALE, TOKEN};
 use serde::Serialize;
 
 /// A state's log pi (SPEC section 5).
@@ -86,15 +86,20 @@ pub fn km_embedding(emb: &Embeddings, batch: &TokenBatch, e: usize) -> Vec<Optio
 
 /// The geometry + colour baseline's cost (SPEC section 8): `rgb` ||rgb_i - rgb_j||_2 + `shape`
 /// sum |token slots 3..5 difference| + `count` |ln count_i - ln count_j|, and `stay` for
-/// leaving a query where it is. SPEC's starting point is 5, 1, 3, 2; the default was chosen on
-/// 200 validation episodes from a 320-point grid (README, Results): 33.0% Success there against
-/// 8.5% for the starting point, most of it from the higher stay cost.
+/// leaving a query where it is; beyond SPEC, optional terms `distance` ||mu_i - mu_j|| and
+/// `height` |y_i - y_j| (metres) and `weight` |ln pi_i - ln pi_j|. SPEC's starting point is 5,
+/// 1, 3, 2; the default was chosen on 200 validation episodes from a 320-point grid (README,
+/// Results): 33.0% Success there against 8.5% for the starting point, most of it from the
+/// higher stay cost.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct GeometryCost {
     pub rgb: f64,
     pub shape: f64,
     pub count: f64,
     pub stay: f64,
+    pub distance: f64,
+    pub height: f64,
+    pub weight: f64,
 }
 
 impl Default for GeometryCost {
@@ -104,46 +109,69 @@ impl Default for GeometryCost {
             shape: 1.0,
             count: 1.0,
             stay: 6.0,
+            distance: 0.0,
+            height: 0.0,
+            weight: 0.0,
         }
     }
 }
 
 impl std::fmt::Display for GeometryCost {
+    /// `RGB,SHAPE,COUNT,STAY`, with `,DISTANCE,HEIGHT,WEIGHT` when any of those is set.
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
         write!(
             f,
             "{},{},{},{}",
             self.rgb, self.shape, self.count, self.stay
-        )
+        )?;
+        if [self.distance, self.height, self.weight] != [0.0; 3] {
+            write!(f, ",{},{},{}", self.distance, self.height, self.weight)?;
+        }
+        Ok(())
     }
 }
 
 impl std::str::FromStr for GeometryCost {
     type Err = String;
 
-    /// `RGB,SHAPE,COUNT,STAY`, four finite non-negative weights.
+    /// `RGB,SHAPE,COUNT,STAY[,DISTANCE,HEIGHT,WEIGHT]`, four or seven finite non-negative
+    /// weights (the last three 0 when left out).
     fn from_str(text: &str) -> std::result::Result<Self, String> {
         let w: Vec<f64> = text
             .split(',')
             .map(|x| x.trim().parse::<f64>())
             .collect::<std::result::Result<_, _>>()
             .map_err(|e| format!("{text:?}: {e}"))?;
-        match w[..] {
-            [rgb, shape, count, stay] if w.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok(Self {
-                rgb,
-                shape,
-                count,
-                stay,
-            }),
-            _ => Err(format!(
-                "{text:?}: expected RGB,SHAPE,COUNT,STAY, four non-negative numbers"
-            )),
+        let extra = match w.len() {
+            4 => [0.0; 3],
+            7 => [w[4], w[5], w[6]],
+            _ => [f64::NAN; 3],
+        };
+        if extra.iter().chain(&w).any(|x| !x.is_finite() || *x < 0.0) {
+            return Err(format!(
+                "{text:?}: expected RGB,SHAPE,COUNT,STAY or RGB,SHAPE,COUNT,STAY,DISTANCE,HEIGHT,WEIGHT, non-negative numbers"
+            ));
         }
+        Ok(Self {
+            rgb: w[0],
+            shape: w[1],
+            count: w[2],
+            stay: w[3],
+            distance: extra[0],
+            height: extra[1],
+            weight: extra[2],
+        })
     }
 }
 
+/// Kuhn-Munkres on `GeometryCost` between episode e's shuffled (query) and goal (context)
+/// components.
 pub fn km_geometry(batch: &TokenBatch, e: usize, w: &GeometryCost) -> Vec<Option<usize>> {
     let (q, c) = (side_tokens(batch, e, 1), side_tokens(batch, e, 0));
+    let s_p = batch
+        .meta
+        .as_ref()
+        .map_or(POSITION_SCALE, |m| m.position_scale);
     let cost: Vec<f64> = q
         .iter()
         .flat_map(|a| {
@@ -152,9 +180,55 @@ pub fn km_geometry(batch: &TokenBatch, e: usize, w: &GeometryCost) -> Vec<Option
                 let rgb = (0..3).map(|c| d(FEATURES + c).powi(2)).sum::<f64>().sqrt();
                 let shape: f64 = (3..6).map(|s| d(s).abs()).sum();
                 // Slot 23 is ln(count) / 10.
-                w.rgb * rgb + w.shape * shape + w.count * (10.0 * d(FEATURES + 3)).abs()
+                let mut cost =
+                    w.rgb * rgb + w.shape * shape + w.count * (10.0 * d(FEATURES + 3)).abs();
+                // The optional terms from the components' own states (the anchor slots).
+                if w.distance > 0.0 {
+                    let squared: f64 = (0..3).map(|s| d(ANCHOR + s).powi(2)).sum();
+                    cost += w.distance * s_p * squared.sqrt();
+                }
+                if w.height > 0.0 {
+                    cost += w.height * s_p * d(ANCHOR + 1).abs();
+                }
+                if w.weight > 0.0 {
+                    cost += w.weight * d(ANCHOR + LOG_WEIGHT).abs();
+                }
+                cost
             })
         })
         .collect();
     assign_with_stay(&cost, q.len(), c.len(), &vec![w.stay; q.len()])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::GeometryCost;
+
+    /// Four weights leave the optional terms off, seven set them; both print back as given,
+    /// and any other count, a negative or a non-finite weight is refused.
+    #[test]
+    fn geometry_costs_parse_with_and_without_the_optional_terms() {
+        let four: GeometryCost = "10,1,1,6".parse().unwrap();
+        assert_eq!(four, GeometryCost::default());
+        assert_eq!(four.to_string(), "10,1,1,6");
+        let seven: GeometryCost = "10,1,1,6,0.5,2,0.25".parse().unwrap();
+        assert_eq!(
+            (seven.distance, seven.height, seven.weight),
+            (0.5, 2.0, 0.25)
+        );
+        assert_eq!(seven.to_string(), "10,1,1,6,0.5,2,0.25");
+        assert_eq!(seven.to_string().parse::<GeometryCost>(), Ok(seven));
+        for bad in [
+            "",
+            "1",
+            "1,2,3",
+            "1,2,3,4,5",
+            "1,2,3,4,5,6",
+            "1,2,3,-4",
+            "1,2,3,4,5,6,inf",
+            "a,b,c,d",
+        ] {
+            assert!(bad.parse::<GeometryCost>().is_err(), "{bad:?} accepted");
+        }
+    }
 }
