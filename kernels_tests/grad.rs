@@ -130,3 +130,87 @@ fn gather_backward_matches_finite_differences() {
         dot(&r, &rows::gather_reference(v, d, &idx))
     });
 }
+
+/// The attention backward's formulas in f64 (dV = P^T dO, dS = P (dP - rowsum(dP P)),
+/// dq = dS k scale, dk = dS^T q scale), every element of every token.
+fn attention_backward_f64(
+    qkv: &[f32],
+    mask: &[u32],
+    dout: &[f32],
+    dm: attention::Dims,
+) -> Vec<f64> {
+    let (n, d, heads) = (dm.tokens, dm.d, dm.heads);
+    let dh = d / heads;
+    let scale = 1.0 / (dh as f64).sqrt();
+    let mut g = vec![0.0f64; qkv.len()];
+    for b in 0..dm.batch {
+        let x = |i: usize, c: usize| qkv[(b * n + i) * 3 * d + c] as f64;
+        let keys: Vec<usize> = (0..n).filter(|&j| mask[b * n + j] != 0).collect();
+        for h in 0..heads {
+            for &i in &keys {
+                let dot = |a: &dyn Fn(usize) -> f64, j: usize, part: usize| -> f64 {
+                    (0..dh).map(|c| a(c) * x(j, part * d + h * dh + c)).sum()
+                };
+                let qi = |c: usize| x(i, h * dh + c);
+                let doi = |c: usize| dout[(b * n + i) * d + h * dh + c] as f64;
+                let s: Vec<f64> = keys.iter().map(|&j| dot(&qi, j, 1) * scale).collect();
+                let max = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = s.iter().map(|v| (v - max).exp()).collect();
+                let total: f64 = e.iter().sum();
+                let p: Vec<f64> = e.iter().map(|v| v / total).collect();
+                let dp: Vec<f64> = keys.iter().map(|&j| dot(&doi, j, 2)).collect();
+                let rowsum: f64 = p.iter().zip(&dp).map(|(a, b)| a * b).sum();
+                for (t, &j) in keys.iter().enumerate() {
+                    let ds = p[t] * (dp[t] - rowsum) * scale;
+                    for c in 0..dh {
+                        let row =
+                            |tok: usize, part: usize| (b * n + tok) * 3 * d + part * d + h * dh + c;
+                        g[row(i, 0)] += ds * x(j, d + h * dh + c);
+                        g[row(j, 1)] += ds * qi(c);
+                        g[row(j, 2)] += p[t] * doi(c);
+                    }
+                }
+            }
+        }
+    }
+    g
+}
+
+/// The native attention backward against its formulas in f64 on every element: key counts
+/// past one block of 16 and not a multiple of it, head widths of 20 and 1, a scene of one
+/// real token and one of none. Padded tokens get exactly zero. Tolerance: each gradient is a
+/// sum of at most 37 products of f32 terms of order 1, so its f32 error is near 1e-6 of the
+/// largest; 1e-4 of the largest leaves room and still fails a dropped or doubled term.
+#[test]
+fn attention_backward_matches_its_f64_formulas_on_odd_shapes() {
+    let (mut rng, seed) = rng("attention backward f64");
+    for (n, d, heads) in [(37, 60, 3), (19, 8, 8)] {
+        let dims = attention::Dims {
+            batch: 4,
+            tokens: n,
+            d,
+            heads,
+        };
+        let qkv = normal(&mut rng, 4 * n * 3 * d, 1.0);
+        // Scene 0: 21 real keys spread out; 1: all real; 2: one real; 3: none.
+        let mask: Vec<u32> = (0..4 * n)
+            .map(|t| match t / n {
+                0 => (t % n % 7 != 3 && t % n < 25) as u32,
+                1 => 1,
+                2 => (t % n == n / 2) as u32,
+                _ => 0,
+            })
+            .collect();
+        let dout = normal(&mut rng, 4 * n * d, 1.0);
+        let got = attention::backward(&qkv, &mask, &dout, dims);
+        let want = attention_backward_f64(&qkv, &mask, &dout, dims);
+        let largest = want.iter().fold(1e-30f64, |a, b| a.max(b.abs()));
+        for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+            if mask[i / (3 * d)] == 0 {
+                assert_eq!(g, 0.0, "padded token element {i} got a gradient");
+            }
+            let err = (g as f64 - w).abs() / largest;
+            assert!(err < 1e-4, "(seed {seed}) {n} tokens, d {d}, {heads} heads, element {i}: {g} vs {w} ({err:.1e} of {largest:.2e})");
+        }
+    }
+}

@@ -316,52 +316,144 @@ pub fn reference(qkv: &[f32], mask: &[u32], dm: Dims) -> Vec<f64> {
 /// Backward of [`Device::attention`] on host data: dqkv `[batch, tokens, 3d]` from dout
 /// `[batch, tokens, d]`. Per scene and head, with P recomputed: dV = P^T dO,
 /// dS = P (dP - rowsum(dP P)) with dP = dO V^T, dq = dS k scale, dk = dS^T q scale. Padded
-/// queries (zero outputs) pass no gradient; padded keys get none.
+/// queries (zero outputs) pass no gradient; padded keys get none. A scene a task, compiled
+/// for the widest vector unit: scores and dP run across 16 keys at a time (keys and values
+/// transposed once a head), the three gradient updates across a head's channels.
 pub fn backward(qkv: &[f32], mask: &[u32], dout: &[f32], dm: Dims) -> Vec<f32> {
-    let (n, d, dh) = (dm.tokens, dm.d, dm.head_dim());
-    let scale = 1.0 / (dh as f32).sqrt();
+    let (n, d) = (dm.tokens, dm.d);
     let mut dqkv = vec![0.0f32; qkv.len()];
     if n * d == 0 {
         return dqkv;
     }
-    dqkv.par_chunks_mut(n * 3 * d)
-        .enumerate()
-        .for_each(|(b, g)| {
+    dqkv.par_chunks_mut(n * 3 * d).enumerate().for_each_init(
+        BackScratch::default,
+        |scratch, (b, g)| {
             let q = &qkv[b * n * 3 * d..][..n * 3 * d];
             let m = &mask[b * n..][..n];
             let o = &dout[b * n * d..][..n * d];
-            let keys: Vec<usize> = (0..n).filter(|&j| m[j] != 0).collect();
-            let at = |i: usize, part: usize, h: usize| &q[i * 3 * d + part * d + h * dh..][..dh];
-            for h in 0..dm.heads {
-                for i in (0..n).filter(|&i| m[i] != 0) {
-                    let qi = at(i, 0, h);
-                    let s: Vec<f32> = keys
-                        .iter()
-                        .map(|&j| {
-                            qi.iter().zip(at(j, 1, h)).map(|(a, b)| a * b).sum::<f32>() * scale
-                        })
-                        .collect();
-                    let max = s.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-                    let e: Vec<f32> = s.iter().map(|v| (v - max).exp()).collect();
-                    let total: f32 = e.iter().sum();
-                    let p: Vec<f32> = e.iter().map(|v| v / total).collect();
-                    let doi = &o[i * d + h * dh..][..dh];
-                    let dp: Vec<f32> = keys
-                        .iter()
-                        .map(|&j| doi.iter().zip(at(j, 2, h)).map(|(a, b)| a * b).sum::<f32>())
-                        .collect();
-                    let rowsum: f32 = p.iter().zip(&dp).map(|(a, b)| a * b).sum();
-                    for (idx, &j) in keys.iter().enumerate() {
-                        let ds = p[idx] * (dp[idx] - rowsum) * scale;
-                        // dV_j += p_ij dO_i; dq_i += ds k_j; dk_j += ds q_i.
-                        for c in 0..dh {
-                            g[j * 3 * d + 2 * d + h * dh + c] += p[idx] * doi[c];
-                            g[i * 3 * d + h * dh + c] += ds * at(j, 1, h)[c];
-                            g[j * 3 * d + d + h * dh + c] += ds * qi[c];
-                        }
-                    }
+            backward_scene(dm, q, m, o, g, scratch)
+        },
+    );
+    dqkv
+}
+
+/// Per-thread scratch of the native attention backward: one head's keys and values
+/// transposed (`[dh, padded]`), its keys by rows, the key gradients, one query's scores and
+/// dP, its query gradient.
+#[derive(Default)]
+struct BackScratch {
+    keys: Vec<usize>,
+    kt: Vec<f32>,
+    vt: Vec<f32>,
+    k: Vec<f32>,
+    dk: Vec<f32>,
+    dv: Vec<f32>,
+    p: Vec<f32>,
+    dp: Vec<f32>,
+    dq: Vec<f32>,
+}
+
+fn backward_scene(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &mut BackScratch) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &mut BackScratch) {
+            backward_body(dm, q, m, o, g, s)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &mut BackScratch) {
+            backward_body(dm, q, m, o, g, s)
+        }
+        // SAFETY: each variant runs only where its features were detected.
+        match Isa::detect() {
+            Isa::Avx512 => return unsafe { avx512(dm, q, m, o, g, s) },
+            Isa::Avx2 => return unsafe { avx2(dm, q, m, o, g, s) },
+            Isa::Portable => {}
+        }
+    }
+    backward_body(dm, q, m, o, g, s)
+}
+
+#[inline(always)]
+fn backward_body(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &mut BackScratch) {
+    let (n, d, dh) = (dm.tokens, dm.d, dm.head_dim());
+    let scale = 1.0 / (dh as f32).sqrt();
+    s.keys.clear();
+    s.keys.extend((0..n).filter(|&j| m[j] != 0));
+    let nk = s.keys.len();
+    if nk == 0 {
+        return;
+    }
+    let padded = nk.div_ceil(LANES) * LANES;
+    for v in [&mut s.kt, &mut s.vt] {
+        v.clear();
+        v.resize(dh * padded, 0.0);
+    }
+    for v in [&mut s.k, &mut s.dk, &mut s.dv] {
+        v.clear();
+        v.resize(nk * dh, 0.0);
+    }
+    s.p.resize(padded, 0.0);
+    s.dp.resize(padded, 0.0);
+    s.dq.resize(dh, 0.0);
+    let at = |token: usize, part: usize, h: usize| &q[token * 3 * d + part * d + h * dh..][..dh];
+    for h in 0..dm.heads {
+        for (j, &key) in s.keys.iter().enumerate() {
+            let (k, v) = (at(key, 1, h), at(key, 2, h));
+            s.k[j * dh..][..dh].copy_from_slice(k);
+            for c in 0..dh {
+                s.kt[c * padded + j] = k[c];
+                s.vt[c * padded + j] = v[c];
+            }
+        }
+        s.dk.fill(0.0);
+        s.dv.fill(0.0);
+        for &i in &s.keys {
+            let (qi, doi) = (at(i, 0, h), &o[i * d + h * dh..][..dh]);
+            // Scores and dP for every key, summed over the channels in order.
+            s.p.fill(0.0);
+            s.dp.fill(0.0);
+            for c in 0..dh {
+                let (a, b) = (qi[c], doi[c]);
+                let (kc, vc) = (&s.kt[c * padded..][..padded], &s.vt[c * padded..][..padded]);
+                for (((p, dp), &k), &v) in s.p.iter_mut().zip(s.dp.iter_mut()).zip(kc).zip(vc) {
+                    *p = a.mul_add(k, *p);
+                    *dp = b.mul_add(v, *dp);
                 }
             }
-        });
-    dqkv
+            let p = &mut s.p[..nk];
+            let mut max = f32::NEG_INFINITY;
+            for pj in p.iter_mut() {
+                *pj *= scale;
+                max = if *pj > max { *pj } else { max };
+            }
+            for pj in p.iter_mut() {
+                *pj = exp_f32(*pj - max);
+            }
+            let total: f32 = p.iter().sum();
+            for pj in p.iter_mut() {
+                *pj /= total;
+            }
+            let rowsum: f32 = p.iter().zip(&s.dp[..nk]).map(|(a, b)| a * b).sum();
+            // dq_i = sum_j ds_j k_j; dk_j += ds_j q_i; dv_j += p_j dO_i.
+            let dq = &mut s.dq[..dh];
+            dq.fill(0.0);
+            let rows = s.k.chunks_exact(dh).zip(s.dk.chunks_exact_mut(dh));
+            for (((&pj, &dpj), (k, dk)), dv) in
+                p.iter().zip(&s.dp).zip(rows).zip(s.dv.chunks_exact_mut(dh))
+            {
+                let ds = pj * (dpj - rowsum) * scale;
+                for c in 0..dh {
+                    dq[c] = ds.mul_add(k[c], dq[c]);
+                    dk[c] = ds.mul_add(qi[c], dk[c]);
+                    dv[c] = pj.mul_add(doi[c], dv[c]);
+                }
+            }
+            g[i * 3 * d + h * dh..][..dh].copy_from_slice(&s.dq);
+        }
+        for (j, &key) in s.keys.iter().enumerate() {
+            g[key * 3 * d + d + h * dh..][..dh].copy_from_slice(&s.dk[j * dh..][..dh]);
+            g[key * 3 * d + 2 * d + h * dh..][..dh].copy_from_slice(&s.dv[j * dh..][..dh]);
+        }
+    }
 }
