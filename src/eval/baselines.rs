@@ -88,9 +88,10 @@ pub fn km_embedding(emb: &Embeddings, batch: &TokenBatch, e: usize) -> Vec<Optio
 /// sum |token slots 3..5 difference| + `count` |ln count_i - ln count_j|, and `stay` for
 /// leaving a query where it is; beyond SPEC, optional terms `distance` ||mu_i - mu_j|| and
 /// `height` |y_i - y_j| (metres) and `weight` |ln pi_i - ln pi_j|. SPEC's starting point is 5,
-/// 1, 3, 2; the default was chosen on 200 validation episodes from a 320-point grid (README,
-/// Results): 33.0% Success there against 8.5% for the starting point, most of it from the
-/// higher stay cost.
+/// 1, 3, 2. The default, 7.5,1,0,6,0.1,0.25,0, was tuned by coordinate descent on `TUNE` under
+/// six conditions (`benches/tune_geometry.py`; README, "The geometry + colour matcher
+/// re-tuned"): 71.25% Success averaged over them against 68.75% for the earlier default
+/// 10,1,1,6 (chosen on version 1's episodes), most of it from dropping the count term.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct GeometryCost {
     pub rgb: f64,
@@ -105,12 +106,12 @@ pub struct GeometryCost {
 impl Default for GeometryCost {
     fn default() -> Self {
         Self {
-            rgb: 10.0,
+            rgb: 7.5,
             shape: 1.0,
-            count: 1.0,
+            count: 0.0,
             stay: 6.0,
-            distance: 0.0,
-            height: 0.0,
+            distance: 0.1,
+            height: 0.25,
             weight: 0.0,
         }
     }
@@ -209,8 +210,19 @@ mod tests {
     #[test]
     fn geometry_costs_parse_with_and_without_the_optional_terms() {
         let four: GeometryCost = "10,1,1,6".parse().unwrap();
-        assert_eq!(four, GeometryCost::default());
+        assert_eq!(
+            (
+                four.rgb,
+                four.count,
+                four.distance,
+                four.height,
+                four.weight
+            ),
+            (10.0, 1.0, 0.0, 0.0, 0.0)
+        );
         assert_eq!(four.to_string(), "10,1,1,6");
+        let default = GeometryCost::default();
+        assert_eq!(default.to_string().parse::<GeometryCost>(), Ok(default));
         let seven: GeometryCost = "10,1,1,6,0.5,2,0.25".parse().unwrap();
         assert_eq!(
             (seven.distance, seven.height, seven.weight),
