@@ -45,6 +45,13 @@ pub fn random_batch(rng: &mut StdRng, episodes: usize, nq: usize, nc: usize) -> 
 /// backends store them), one scene at a time (the x_t slots
 /// of the query tokens as in the batch, chains = 1).
 fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
+    reference_forward_with_probs(w, b, t).0
+}
+
+/// `reference_forward` and, with the pointer decoder, every query's assignment probabilities
+/// `[E, Nq, Nc + 1]` (the last column: stay).
+fn reference_forward_with_probs(w: &Weights, b: &TokenBatch, t: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut probs = Vec::new();
     let c = &w.config;
     let net = w.net();
     let (d, nq, nc) = (c.d, b.query_tokens, b.context_tokens);
@@ -110,7 +117,7 @@ fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
         let y = mlp(&x[..nq * d], &net.decoder, nq);
         let y = match &net.pointer {
             None => y,
-            Some(head) => pointer_reference(w, head, b, e, &x, &y, t, &mask),
+            Some(head) => pointer_reference(w, head, b, e, (&x, &y), t, &mask, &mut probs),
         };
         for k in 0..nq {
             let real = b.query_mask[e * nq + k] != 0;
@@ -121,7 +128,7 @@ fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
             );
         }
     }
-    out
+    (out, probs)
 }
 
 /// The model's output `[E, 1, Nq, 10]` with x_t = x_T, and its assignment probabilities.
@@ -133,10 +140,10 @@ fn pointer_reference(
     head: &PointerHead<&Param>,
     b: &TokenBatch,
     e: usize,
-    h: &[f64],
-    dec: &[f64],
+    (h, dec): (&[f64], &[f64]),
     t: usize,
     mask: &[u32],
+    probs: &mut Vec<f64>,
 ) -> Vec<f64> {
     let c = &w.config;
     let (d, nq, nc) = (c.d, b.query_tokens, b.context_tokens);
@@ -183,6 +190,7 @@ fn pointer_reference(
             .map(|s| s.map_or(0.0, |v| (v - max).exp()))
             .collect();
         let total: f64 = ex.iter().sum();
+        probs.extend(ex.iter().map(|v| v / total));
         for s in 0..10 {
             let mut x0 = ex[nc] / total * token(i)[10 + s] as f64
                 + POINTER_RESIDUAL as f64 * dec[i * 10 + s];
@@ -469,11 +477,15 @@ fn each_chain_choice_is_its_own_argmax() {
 #[test]
 fn model_gradients_match_finite_differences() {
     for (decoder, objective) in VARIANTS {
-        model_gradients(decoder, objective);
+        model_gradients(decoder, objective, 0.0);
+        if decoder == Decoder::Pointer {
+            // With the pairing loss: -ln p_i(partner), weighted, added to the error.
+            model_gradients(decoder, objective, 0.7);
+        }
     }
 }
 
-fn model_gradients(decoder: Decoder, objective: Objective) {
+fn model_gradients(decoder: Decoder, objective: Objective, pairing: f32) {
     use unshuffle::tokens::anchors;
     use unshuffle::train::trainer::assemble_on_host;
     use unshuffle::train::{loss_and_grads, TrainBatch};
@@ -506,10 +518,21 @@ fn model_gradients(decoder: Decoder, objective: Objective) {
             .collect(),
         t: vec![t, t],
         target: target.clone(),
+        // Each query's partner: a real context token or stay (-1).
+        partner: (0..2 * nq)
+            .map(|r| {
+                let real: Vec<i32> = (0..nc as i32)
+                    .filter(|&j| b.context_mask[(r / nq) * nc + j as usize] != 0)
+                    .collect();
+                let k = rng.random_range(0..=real.len());
+                real.get(k).copied().unwrap_or(-1)
+            })
+            .collect(),
+        pairing,
     };
-    let (_, grads) = loss_and_grads(&w, &batch).unwrap();
+    let (loss, grads) = loss_and_grads(&w, &batch).unwrap();
     let reference_loss = |w: &Weights| {
-        let y = reference_forward(w, &b, t);
+        let (y, probs) = reference_forward_with_probs(w, &b, t);
         let (mut sum, mut count) = (0.0, 0usize);
         for (r, chunk) in y.chunks(10).enumerate() {
             if b.query_mask[r] != 0 {
@@ -521,8 +544,21 @@ fn model_gradients(decoder: Decoder, objective: Objective) {
                 count += 10;
             }
         }
-        sum / count as f64
+        let mut ce = (0.0, 0usize);
+        for (r, &j) in batch.partner.iter().enumerate() {
+            if pairing > 0.0 && b.query_mask[r] != 0 {
+                let label = if j < 0 { nc } else { j as usize };
+                ce.0 -= probs[r * (nc + 1) + label].ln();
+                ce.1 += 1;
+            }
+        }
+        sum / count as f64 + pairing as f64 * ce.0 / ce.1.max(1) as f64
     };
+    let want = reference_loss(&w);
+    assert!(
+        (loss - want).abs() < 1e-3 * want.abs().max(1.0),
+        "pairing {pairing} (seed {seed}): loss {loss} against the reference's {want}"
+    );
     let names: Vec<String> = w.params.keys().cloned().collect();
     for name in names {
         let g = &grads[&name];

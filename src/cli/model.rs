@@ -174,6 +174,11 @@ pub struct TrainArgs {
     /// Standard deviation of the jitter of input means, token units.
     #[arg(long, default_value_t = 0.005)]
     augment_sigma: f64,
+    /// Weight of the pairing loss: cross-entropy of the pointer decoder's assignment
+    /// probabilities against each query's stored partner (stay when it has none), added to
+    /// the bridge objective; 0 leaves it out.
+    #[arg(long, default_value_t = 0.0)]
+    pairing_loss: f64,
     #[arg(long, default_value_t = 500)]
     checkpoint_every: u64,
     #[arg(long, default_value_t = 100)]
@@ -268,6 +273,7 @@ pub fn train_model(a: TrainArgs) -> CliResult {
         augment_sigma: a.augment_sigma,
         checkpoint_every: a.checkpoint_every,
         val_every: a.val_every,
+        pairing: a.pairing_loss,
         ..TrainConfig::default()
     };
     let bar = progress(a.steps, "steps");

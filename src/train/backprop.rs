@@ -37,6 +37,12 @@ pub struct TrainBatch {
     /// `[B, N, 24]`: query tokens' slots 0..10 hold x_T, slots 10.. the token-masked anchors
     /// (the pointer decoder's attention values), as `Transformer::scenes` builds them.
     pub anchors: Vec<f32>,
+    /// `[B, Nq]` each query's partner context token (`pair.npy`; -1: it stays).
+    pub partner: Vec<i32>,
+    /// Weight of the pairing loss: the mean over real queries of -ln p_i(partner) of the
+    /// pointer decoder's assignment probabilities (stay when there is no partner), added to
+    /// the bridge objective. 0 leaves it out; a decoder without p refuses any other value.
+    pub pairing: f32,
 }
 
 /// Gradients by parameter name (what the optimiser and its checkpoints key on).
@@ -220,13 +226,42 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
             dy[r * STATE + s] = 2.0 * e / count as f32;
         }
     }
-    let loss = loss / count as f64;
+    let mut loss = loss / count as f64;
+    // The pairing loss's gradient on the pointer's logits, (p - onehot) w / rows.
+    let d_logits = if batch.pairing == 0.0 {
+        None
+    } else {
+        let Some(tp) = &pointer_tape else {
+            return Err(crate::Error::InvalidConfig(format!(
+                "a pairing loss (weight {}) needs the pointer decoder's assignment probabilities",
+                batch.pairing
+            )));
+        };
+        let width = nc + 1;
+        let rows = real.iter().filter(|&&r| r).count().max(1);
+        let w = batch.pairing / rows as f32;
+        let mut d = vec![0.0f32; q_rows * width];
+        let mut ce = 0.0f64;
+        for r in (0..q_rows).filter(|&r| real[r]) {
+            let label = usize::try_from(batch.partner[r]).map_or(nc, |j| j.min(nc));
+            let p = &tp.p[r * width..][..width];
+            ce -= (p[label] as f64).max(f64::MIN_POSITIVE).ln();
+            let dr = &mut d[r * width..][..width];
+            for (dj, &pj) in dr.iter_mut().zip(p) {
+                *dj = w * pj;
+            }
+            dr[label] -= w;
+        }
+        loss += batch.pairing as f64 * ce / rows as f64;
+        Some(d)
+    };
 
     // Backward.
     let mut g: GradNet = net.map(&mut |p| vec![0.0f32; p.data.len()]);
     let (dy, d_hq_pointer, d_hc) = match (&pointer_tape, &net.pointer, &mut g.pointer) {
         (Some(tp), Some(head), Some(grad)) => {
-            let (ddec, d_hq, d_hc) = pointer_backward(head, grad, batch, tp, &hq, &dy);
+            let (ddec, d_hq, d_hc) =
+                pointer_backward(head, grad, batch, tp, &hq, &dy, d_logits.as_deref());
             (ddec, Some(d_hq), Some(d_hc))
         }
         _ => (dy, None, None),
@@ -429,6 +464,7 @@ fn pointer_backward(
     tp: &PointerTape,
     hq: &[f32],
     dout: &[f32],
+    d_logits: Option<&[f32]>,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let (b_n, nq, nc, d) = (b.scenes, b.queries, b.contexts, head.key.weight.shape[1]);
     let n = nq + nc;
@@ -456,8 +492,11 @@ fn pointer_backward(
                 })
                 .collect();
             let mean: f32 = pr.iter().zip(&dp).map(|(a, b)| a * b).sum();
+            // Gradients on the logits: the output's through the softmax, plus the pairing
+            // loss's where there is one.
+            let extra = |j: usize| d_logits.map_or(0.0, |d| d[r * width + j]);
             for j in 0..nc {
-                let ds = pr[j] * (dp[j] - mean) * scale;
+                let ds = (pr[j] * (dp[j] - mean) + extra(j)) * scale;
                 if ds != 0.0 {
                     for c in 0..d {
                         dq[r * d + c] += ds * tp.k[(s * nc + j) * d + c];
@@ -465,7 +504,7 @@ fn pointer_backward(
                     }
                 }
             }
-            dstay[r] = pr[nc] * (dp[nc] - mean);
+            dstay[r] = pr[nc] * (dp[nc] - mean) + extra(nc);
         }
     }
     let (rows_q, none) = (b_n * nq, Activation::None);

@@ -11,7 +11,7 @@ use crate::bridge::{Schedule, STATE};
 use crate::error::{Error, Result};
 use crate::io::fingerprint::Fingerprint;
 use crate::io::Output;
-use crate::model::{ModelConfig, Weights};
+use crate::model::{Decoder, ModelConfig, Weights};
 use crate::rng::{key_of, normal, philox4x32_10};
 use crate::tokens::{anchors, assemble, TokenDataset, ANCHOR, TOKEN};
 use std::collections::HashMap;
@@ -33,6 +33,9 @@ pub struct TrainConfig {
     pub val_every: u64,
     /// Validation episodes used (the first ones of the split).
     pub val_episodes: usize,
+    /// Weight of the pairing loss (`TrainBatch::pairing`; 0: the bridge objective alone).
+    #[serde(default)]
+    pub pairing: f64,
 }
 
 impl Default for TrainConfig {
@@ -46,6 +49,7 @@ impl Default for TrainConfig {
             checkpoint_every: 500,
             val_every: 100,
             val_episodes: 256,
+            pairing: 0.0,
         }
     }
 }
@@ -119,7 +123,7 @@ fn batch(
     ts: &[usize],
     key: [u32; 2],
     stream: u32,
-    sigma: f64,
+    (sigma, pairing): (f64, f64),
 ) -> (TrainBatch, f64) {
     let b = &data.batch;
     let (nq, nc) = (b.query_tokens, b.context_tokens);
@@ -206,6 +210,11 @@ fn batch(
         target,
         x_t,
         anchors,
+        partner: episodes
+            .iter()
+            .flat_map(|&e| data.pair[e * nq..][..nq].to_vec())
+            .collect(),
+        pairing: pairing as f32,
     };
     (tb, zero / count.max(1) as f64)
 }
@@ -253,7 +262,17 @@ pub fn fixed_batch(w: &Weights, data: &TokenDataset, cfg: &TrainConfig) -> Resul
     let schedule = Schedule::new(w.config.schedule)?;
     let episodes: Vec<usize> = (0..cfg.batch.min(data.batch.episodes)).collect();
     let (key, ts) = fixed_draws(cfg, &schedule, &episodes);
-    Ok(batch(w, &schedule, data, &episodes, &ts, key, 0, 0.0).0)
+    Ok(batch(
+        w,
+        &schedule,
+        data,
+        &episodes,
+        &ts,
+        key,
+        0,
+        (0.0, cfg.pairing),
+    )
+    .0)
 }
 
 /// Mean validation loss and the zero-prediction loss, over the first `val_episodes` episodes at
@@ -265,7 +284,16 @@ pub fn validate(w: &Weights, val: &TokenDataset, cfg: &TrainConfig) -> Result<(f
     for start in (0..n).step_by(cfg.batch.max(1)) {
         let episodes: Vec<usize> = (start..(start + cfg.batch).min(n)).collect();
         let (key, ts) = fixed_draws(cfg, &schedule, &episodes);
-        let (b, z) = batch(w, &schedule, val, &episodes, &ts, key, 0, 0.0);
+        let (b, z) = batch(
+            w,
+            &schedule,
+            val,
+            &episodes,
+            &ts,
+            key,
+            0,
+            (0.0, cfg.pairing),
+        );
         let weight = episodes.len() as f64;
         loss += loss_and_grads(w, &b)?.0 * weight;
         zero += z * weight;
@@ -470,6 +498,12 @@ impl TrainConfig {
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad(format!("lr {}: must be finite and positive", self.lr));
         }
+        if !(self.pairing.is_finite() && self.pairing >= 0.0) {
+            return bad(format!(
+                "pairing loss weight {}: must be finite and not negative",
+                self.pairing
+            ));
+        }
         if !(self.augment_sigma.is_finite() && self.augment_sigma >= 0.0) {
             return bad(format!(
                 "augment sigma {}: must be finite and not negative",
@@ -494,6 +528,12 @@ pub fn train(
     on_step: &mut dyn FnMut(u64, f64),
 ) -> Result<TrainReport> {
     cfg.validate()?;
+    if cfg.pairing > 0.0 && weights.config.decoder != Decoder::Pointer {
+        return Err(Error::InvalidConfig(format!(
+            "a pairing loss (weight {}) needs the pointer decoder; this model's is {:?}",
+            cfg.pairing, weights.config.decoder
+        )));
+    }
     if data.batch.episodes == 0 || val.batch.episodes == 0 {
         return Err(Error::InvalidConfig(format!(
             "the training set has {} episodes and the validation set {}: both need some",
@@ -572,7 +612,7 @@ pub fn train(
             &ts,
             key,
             s,
-            cfg.augment_sigma,
+            (cfg.augment_sigma, cfg.pairing),
         );
         let (loss, grads) = loss_and_grads(&weights, &b)?;
         if !loss.is_finite() {
