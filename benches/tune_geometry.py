@@ -5,8 +5,8 @@
 
 Each NAME=EPISODES:TOKENS is one condition of the mixture: its episodes and the token set
 `perceive` made of them (`perceive --condition C --episodes EPISODES --out TOKENS`). A point's
-score is its Success averaged over the conditions (Fixed Strict breaks ties). From
-`GeometryCost::default()`, each weight in turn takes every value of its list with the others
+score is its Success averaged over the conditions (Fixed Strict breaks ties). From `START`
+(the default before this tuning, 10,1,1,6), each weight in turn takes every value of its list with the others
 held (one `eval` a condition scores them all), and keeps the best; the passes repeat until one
 changes nothing (at most three). OUT.json gets every point scored, by condition, and the best.
 Only the standard library: it drives the release binary.
@@ -63,6 +63,8 @@ def canonical(cost):
 
 
 def mean(by_condition):
+    if not by_condition:
+        sys.exit("a point's rows were not found in eval's output")
     s = [v[0] for v in by_condition.values()]
     f = [v[1] for v in by_condition.values()]
     return (sum(s) / len(s), sum(f) / len(f))

@@ -70,7 +70,7 @@ pub struct Failures {
     pub left_alone: u32,
     /// Displaced pickupables moved but put more than `NEAR` from their goal (centres).
     pub put_elsewhere: u32,
-    /// Displaced pickupables moved to within `NEAR` of their goal, off by IoU (<= 0.5) or yaw.
+    /// Displaced pickupables moved to within `NEAR` of their goal but at IoU under 0.5.
     pub near_but_off: u32,
     /// Objects the shuffle left in place that end displaced (pickupables and openables).
     pub disturbed: u32,
@@ -87,7 +87,7 @@ impl Failures {
         [
             (self.left_alone, "moved objects left alone"),
             (self.put_elsewhere, "put > 0.3 m from goal"),
-            (self.near_but_off, "within 0.3 m, IoU <= 0.5"),
+            (self.near_but_off, "within 0.3 m, IoU < 0.5"),
             (self.disturbed, "unmoved objects disturbed"),
             (self.openables_not_set_back, "openables not set back"),
         ]

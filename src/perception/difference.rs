@@ -469,6 +469,7 @@ fn project(dev: &Device, grid: Grid, stages: [&Fused; 2], p: &DiffParams) -> Res
                     colour_squared: observed::sqrt_at_most(prm.colour),
                 };
                 let rgb_a = this.rgb.host().expect("native tensors");
+                debug_assert_eq!(points.len(), rgb_a.len(), "a colour a point");
                 // A frame of points a task, each judged against that frame's nearest.
                 let (pixels, view) = (prm.pixels_a as usize, &view);
                 points

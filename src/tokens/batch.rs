@@ -419,6 +419,20 @@ mod tests {
         };
         bare.write(&dir).unwrap();
         assert_eq!(TokenBatch::read(&dir).unwrap(), bare);
+        // A data set's partners: real context tokens of their episode, or -1 (stay).
+        let set = TokenDataset {
+            batch: batch.clone(),
+            target: vec![0.5; 2 * 3 * 10],
+            pair: vec![2, -1, -1, 1, -1, -1],
+        };
+        let set_dir = dir.with_extension("set");
+        set.write(&set_dir).unwrap();
+        assert_eq!(TokenDataset::read(&set_dir).unwrap(), set);
+        // Episode 1's context token 2 is padding.
+        npy::write(&set_dir.join("pair.npy"), &[2, 3], &[2i32, -1, -1, 2, -1, -1]).unwrap();
+        let err = TokenDataset::read(&set_dir).unwrap_err().to_string();
+        assert!(err.contains("pair.npy") && err.contains("padding"), "{err}");
+        std::fs::remove_dir_all(&set_dir).unwrap();
         npy::write(&dir.join("query_mask.npy"), &[2, 3], &[1u8, 2, 0, 1, 0, 0]).unwrap();
         let err = TokenBatch::read(&dir).unwrap_err().to_string();
         assert!(
@@ -467,6 +481,20 @@ impl TokenDataset {
             return Err(format(
                 dir.join("pair.npy"),
                 format!("element {i} is {}, outside -1..{nc}", pair.data[i]),
+            ));
+        }
+        // A partner is a real context token of the same episode (the pairing loss reads it).
+        let padded = |i: usize| {
+            let p = pair.data[i];
+            p >= 0 && batch.context_mask[(i / nq.max(1)) * nc + p as usize] == 0
+        };
+        if let Some(i) = (0..pair.data.len()).find(|&i| padded(i)) {
+            return Err(format(
+                dir.join("pair.npy"),
+                format!(
+                    "element {i} names context token {}, which context_mask.npy marks as padding",
+                    pair.data[i]
+                ),
             ));
         }
         Ok(Self {

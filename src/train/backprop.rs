@@ -238,11 +238,18 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
             )));
         };
         let width = nc + 1;
+        if batch.partner.len() != q_rows {
+            return Err(crate::Error::InvalidConfig(format!(
+                "a pairing loss needs a partner for each of the {q_rows} queries; the batch has {}",
+                batch.partner.len()
+            )));
+        }
         let rows = real.iter().filter(|&&r| r).count().max(1);
         let w = batch.pairing / rows as f32;
         let mut d = vec![0.0f32; q_rows * width];
         let mut ce = 0.0f64;
         for r in (0..q_rows).filter(|&r| real[r]) {
+            // -1 stays; `TokenDataset::read` holds every other partner to a real context.
             let label = usize::try_from(batch.partner[r]).map_or(nc, |j| j.min(nc));
             let p = &tp.p[r * width..][..width];
             ce -= (p[label] as f64).max(f64::MIN_POSITIVE).ln();

@@ -88,7 +88,7 @@ impl View<'_> {
             dr * dr + dg * dg + db * db <= self.colour_squared
         };
         // Most points are what the frame saw at their own pixel: the window cannot be seen
-        // through there, and the colour matches. `judge` then decides as the full window
+        // through there, and the colour matches. `judge_at` then decides as the full window
         // would (not seen through, same colour); band and gap are left unset, which it does
         // not read in that case.
         let centre = (f * p.height as usize + iv as usize) * p.width as usize + iu as usize;
@@ -119,7 +119,7 @@ impl View<'_> {
         out
     }
 
-    /// `look(f, c, _).through` without the rest of the window's figures: the centre pixel
+    /// `look(f, project(f, c), _).through` without the rest of the window's figures: the centre pixel
     /// first, which rejects most frames that see a point at all, and the first pixel that is
     /// not beyond the point ends the test.
     fn seen_through(&self, f: usize, c: &[f32; 4]) -> bool {
@@ -241,7 +241,8 @@ impl View<'_> {
 }
 
 /// Points `View::judge_frame` projects side by side: a 256-bit register's f32 lanes (an
-/// AVX-512 build splits nothing finer; the block's tail goes one point at a time).
+/// AVX-512 build uses the same blocks); a frame's last block, when shorter, goes one point at
+/// a time.
 const LANES: usize = 8;
 
 #[cfg(test)]
