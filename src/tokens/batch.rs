@@ -429,7 +429,12 @@ mod tests {
         set.write(&set_dir).unwrap();
         assert_eq!(TokenDataset::read(&set_dir).unwrap(), set);
         // Episode 1's context token 2 is padding.
-        npy::write(&set_dir.join("pair.npy"), &[2, 3], &[2i32, -1, -1, 2, -1, -1]).unwrap();
+        npy::write(
+            &set_dir.join("pair.npy"),
+            &[2, 3],
+            &[2i32, -1, -1, 2, -1, -1],
+        )
+        .unwrap();
         let err = TokenDataset::read(&set_dir).unwrap_err().to_string();
         assert!(err.contains("pair.npy") && err.contains("padding"), "{err}");
         std::fs::remove_dir_all(&set_dir).unwrap();
