@@ -7,7 +7,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use unshuffle::bench::table;
 use unshuffle::episodes::condition::Condition;
-use unshuffle::eval::metrics::{paired, EpisodeMetrics, Estimate, FailureRates, Failures, Summary};
+use unshuffle::eval::metrics::{
+    paired, EpisodeMetrics, Estimate, FailureRates, Summary, FAILURE_KINDS,
+};
 use unshuffle::eval::run::MethodResult;
 use unshuffle::io::shard::check_shards;
 use unshuffle::io::{DirKind, Output, ShardOf};
@@ -87,7 +89,7 @@ pub fn failures_table(rows: &[Row]) -> Option<String> {
         })
         .collect();
     let mut header = vec!["method", "episodes failed"];
-    header.extend(Failures::default().kinds().map(|k| k.1));
+    header.extend(FAILURE_KINDS);
     Some(format!(
         "failures per 100 episodes (objects of each kind):\n{}",
         table(&header, &cells)

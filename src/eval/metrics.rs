@@ -81,18 +81,16 @@ pub struct Failures {
 /// The distance that tells a near miss from a wrong place, metres (`Failures`).
 pub const NEAR: f64 = 0.3;
 
-impl Failures {
-    /// Each kind's count and name, in the order tables print them.
-    pub fn kinds(&self) -> [(u32, &'static str); 5] {
-        [
-            (self.left_alone, "moved objects left alone"),
-            (self.put_elsewhere, "put > 0.3 m from goal"),
-            (self.near_but_off, "within 0.3 m, IoU < 0.5"),
-            (self.disturbed, "unmoved objects disturbed"),
-            (self.openables_not_set_back, "openables not set back"),
-        ]
-    }
+/// The kinds' names, in the order tables print them (`FailureRates::kinds`).
+pub const FAILURE_KINDS: [&str; 5] = [
+    "moved objects left alone",
+    "put > 0.3 m from goal",
+    "within 0.3 m, IoU < 0.5",
+    "unmoved objects disturbed",
+    "openables not set back",
+];
 
+impl Failures {
     /// Sorts every object `score` finds displaced at the end into its kind.
     fn of(goal: &[Pose], start: &[Pose], end: &[Pose], s: &[f64], e: &[f64]) -> Self {
         let mut f = Self::default();
@@ -210,7 +208,7 @@ pub struct Summary {
     pub fixed_strict: Estimate,
     pub misplaced: Estimate,
     pub energy: Estimate,
-    /// Failures per 100 episodes by kind (`Failures::kinds`' order), with the share of
+    /// Failures per 100 episodes by kind (`FAILURE_KINDS`' order), with the share of
     /// episodes failed; `None` when some episode's dump has no failures counted.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub failures: Option<FailureRates>,
@@ -245,7 +243,7 @@ impl FailureRates {
         })
     }
 
-    /// The kinds' rates in `Failures::kinds`' order.
+    /// The kinds' rates in `FAILURE_KINDS`' order.
     pub fn kinds(&self) -> [f64; 5] {
         [
             self.left_alone,
