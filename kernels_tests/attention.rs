@@ -30,32 +30,47 @@ fn masks(rng: &mut StdRng, batch: usize, n: usize) -> Vec<u32> {
     m
 }
 
-fn check(dev: &Device, name: &str, dims: Dims) {
+/// `chains`: with `Some(c)`, a random bias `[batch / c, heads, n, n]` of scale 2 shared by
+/// each c scenes.
+fn check_biased(dev: &Device, name: &str, dims: Dims, chains: Option<usize>) {
     let Dims {
         batch,
         tokens: n,
         d,
         heads,
     } = dims;
-    let (mut rng, seed) = rng(&format!("attention {name} {dims:?}"));
+    let (mut rng, seed) = rng(&format!("attention {name} {dims:?} {chains:?}"));
     let qkv = normal(&mut rng, batch * n * 3 * d, 1.0);
     let mask = masks(&mut rng, batch, n);
+    let bias = chains.map(|c| (c, normal(&mut rng, batch / c * heads * n * n, 2.0)));
+    let biased = bias
+        .as_ref()
+        .map(|(c, b)| dev.upload(b, &[batch / c, heads, n, n]).unwrap());
     let out = dev
         .attention(
             &dev.upload(&qkv, &[batch, n, 3 * d]).unwrap(),
             &dev.upload(&mask, &[batch, n]).unwrap(),
             heads,
+            biased.as_ref(),
         )
         .unwrap();
     let got = dev.to_vec(&out).unwrap();
-    let want = reference(&qkv, &mask, dims);
+    // The reference takes a block per scene.
+    let per_scene: Option<Vec<f32>> = bias.as_ref().map(|(c, b)| {
+        let per = heads * n * n;
+        (0..batch)
+            .flat_map(|s| b[s / c * per..][..per].to_vec())
+            .collect()
+    });
+    let per_scene = per_scene.as_deref();
+    let want = reference(&qkv, &mask, dims, per_scene);
     // The weighted sum of v can cancel: scale by the same weights applied to |v|.
     let abs_v: Vec<f32> = qkv
         .iter()
         .enumerate()
         .map(|(i, &v)| if i % (3 * d) >= 2 * d { v.abs() } else { v })
         .collect();
-    let scale = reference(&abs_v, &mask, dims);
+    let scale = reference(&abs_v, &mask, dims, per_scene);
     assert_close_scaled(
         &format!("attention {name} {dims:?}"),
         seed,
@@ -80,18 +95,24 @@ const CASES: &[(usize, usize, usize, usize)] = &[
     (2, 7, 160, 1), // dh = 160: more than one 64-wide block
 ];
 
+fn check(dev: &Device, name: &str, dims: Dims) {
+    check_biased(dev, name, dims, None)
+}
+
 fn all_cases(dev: &Device, name: &str) {
     for &(batch, tokens, d, heads) in CASES {
-        check(
-            dev,
-            name,
-            Dims {
-                batch,
-                tokens,
-                d,
-                heads,
-            },
-        );
+        let dims = Dims {
+            batch,
+            tokens,
+            d,
+            heads,
+        };
+        check(dev, name, dims);
+        // A bias per scene, and one shared by each of the chains of an episode.
+        check_biased(dev, name, dims, Some(1));
+        if batch % 2 == 0 {
+            check_biased(dev, name, dims, Some(2));
+        }
     }
 }
 
@@ -118,6 +139,9 @@ fn attention_fallback_chunked_over_scenes() {
         heads: 2,
     };
     check(&dev, "chunked", dims);
+    // Each chunk's scenes find their episode's bias past the chunk's start.
+    check_biased(&dev, "chunked", dims, Some(1));
+    check_biased(&dev, "chunked", dims, Some(3));
 }
 
 #[test]
@@ -135,6 +159,7 @@ fn padded_tokens_never_change_real_outputs() {
                     &dev.upload(qkv, &[batch, n, 3 * d]).unwrap(),
                     &dev.upload(&mask, &[batch, n]).unwrap(),
                     heads,
+                    None,
                 )
                 .unwrap();
             dev.to_vec(&out).unwrap()

@@ -2,7 +2,7 @@
 //! paired differences, dumps), and errors that name the bad file.
 
 use crate::common::*;
-use crate::model::random_batch;
+use crate::model_reference::random_batch;
 use std::path::Path;
 use unshuffle::io::npy;
 

@@ -106,14 +106,32 @@ fn attention_backward_matches_finite_differences() {
         })
         .collect();
     let r = normal(&mut rng, 3 * 6 * 8, 1.0);
-    let g = attention::backward(&qkv, &mask, &r, dims);
+    let (g, none) = attention::backward(&qkv, &mask, &r, dims, None);
+    assert!(none.is_none());
     check("attention dqkv", seed, &mut rng, &qkv, &g, &|v| {
-        dot(&r, &attention::reference(v, &mask, dims))
+        dot(&r, &attention::reference(v, &mask, dims, None))
     });
     // Padded tokens receive no gradient at all.
     for (i, &v) in g.iter().enumerate() {
         if mask[i / 24] == 0 {
             assert_eq!(v, 0.0, "padded token element {i} got a gradient");
+        }
+    }
+    // With an additive bias on the logits [3, 2, 6, 6]: dqkv and the bias's own gradient.
+    let bias = normal(&mut rng, 3 * 2 * 36, 1.0);
+    let (g, d_bias) = attention::backward(&qkv, &mask, &r, dims, Some(&bias));
+    let d_bias = d_bias.expect("a bias gradient");
+    check("attention dqkv (biased)", seed, &mut rng, &qkv, &g, &|v| {
+        dot(&r, &attention::reference(v, &mask, dims, Some(&bias)))
+    });
+    check("attention dbias", seed, &mut rng, &bias, &d_bias, &|v| {
+        dot(&r, &attention::reference(&qkv, &mask, dims, Some(v)))
+    });
+    // Entries of a padded query or key get none.
+    for (i, &v) in d_bias.iter().enumerate() {
+        let (scene, q, k) = (i / 72, i / 6 % 6, i % 6);
+        if mask[scene * 6 + q] == 0 || mask[scene * 6 + k] == 0 {
+            assert_eq!(v, 0.0, "bias entry {i} of a padded token got a gradient");
         }
     }
 }
@@ -202,7 +220,7 @@ fn attention_backward_matches_its_f64_formulas_on_odd_shapes() {
             })
             .collect();
         let dout = normal(&mut rng, 4 * n * d, 1.0);
-        let got = attention::backward(&qkv, &mask, &dout, dims);
+        let (got, _) = attention::backward(&qkv, &mask, &dout, dims, None);
         let want = attention_backward_f64(&qkv, &mask, &dout, dims);
         let largest = want.iter().fold(1e-30f64, |a, b| a.max(b.abs()));
         for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {

@@ -22,6 +22,7 @@ mod kill;
 mod linear;
 mod median;
 mod model;
+mod model_reference;
 mod norm;
 mod outputs;
 mod perception;

@@ -2,207 +2,14 @@
 //! the op references, padding invariance, and the token assembly kernel.
 
 use crate::common::*;
-use rand::{rngs::StdRng, Rng};
-use unshuffle::bridge::{Objective, Schedule};
-use unshuffle::model::net::{Linear, Mlp, Norm, PointerHead, LN_EPS, POINTER_RESIDUAL};
-use unshuffle::model::transformer::step_embedding;
-use unshuffle::model::weights::Param;
+use crate::model_reference::*;
+use rand::Rng;
+use unshuffle::bridge::Objective;
+use unshuffle::model::pairs;
 use unshuffle::model::{Decoder, ModelConfig, Transformer, Weights};
-use unshuffle::ops::{attention, linear, norm};
 use unshuffle::tokens::assemble;
 use unshuffle::tokens::{TokenBatch, TOKEN};
-use unshuffle::{Activation, Device};
-
-fn tiny() -> ModelConfig {
-    ModelConfig {
-        d: 32,
-        layers: 2,
-        heads: 4,
-        ..ModelConfig::small()
-    }
-}
-
-/// A random token batch with ragged real-token counts (at least one real query per episode).
-pub fn random_batch(rng: &mut StdRng, episodes: usize, nq: usize, nc: usize) -> TokenBatch {
-    let mask = |rng: &mut StdRng, n: usize| -> Vec<u8> {
-        let real = rng.random_range(1..=n);
-        (0..n).map(|k| (k < real) as u8).collect()
-    };
-    TokenBatch {
-        episodes,
-        query_tokens: nq,
-        context_tokens: nc,
-        query: normal(rng, episodes * nq * TOKEN, 0.5),
-        context: normal(rng, episodes * nc * TOKEN, 0.5),
-        query_mask: (0..episodes).flat_map(|_| mask(rng, nq)).collect(),
-        context_mask: (0..episodes).flat_map(|_| mask(rng, nc)).collect(),
-        meta: None,
-        points: None,
-    }
-}
-
-/// The whole forward pass from the ops' f64 references (rounded to f32 between ops, as the
-/// backends store them), one scene at a time (the x_t slots
-/// of the query tokens as in the batch, chains = 1).
-fn reference_forward(w: &Weights, b: &TokenBatch, t: usize) -> Vec<f64> {
-    reference_forward_with_probs(w, b, t).0
-}
-
-/// `reference_forward` and, with the pointer decoder, every query's assignment probabilities
-/// `[E, Nq, Nc + 1]` (the last column: stay).
-fn reference_forward_with_probs(w: &Weights, b: &TokenBatch, t: usize) -> (Vec<f64>, Vec<f64>) {
-    let mut probs = Vec::new();
-    let c = &w.config;
-    let net = w.net();
-    let (d, nq, nc) = (c.d, b.query_tokens, b.context_tokens);
-    let n = nq + nc;
-    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let lin = |x: &[f64], l: &Linear<&Param>, rows: usize, act| {
-        let (out, inp) = (l.weight.shape[0], l.weight.shape[1]);
-        linear::reference(
-            &f32s(x),
-            &l.weight.data,
-            Some(&l.bias.data),
-            [rows, out, inp],
-            act,
-        )
-    };
-    let norm = |x: &[f64], l: &Norm<&Param>| {
-        // The backends' epsilon is the f32 nearest 1e-5 (PyTorch keeps 1e-5 in f64; the
-        // difference, 2.5e-13, is far below the tolerance).
-        norm::reference(&f32s(x), &l.weight.data, &l.bias.data, d, LN_EPS as f64)
-    };
-    let mlp = |x: &[f64], m: &Mlp<&Param>, rows: usize| {
-        let h = lin(x, &m.hidden, rows, Activation::Gelu);
-        lin(&h, &m.out, rows, Activation::None)
-    };
-    let steps = step_embedding(c.schedule.timesteps, d);
-    let types = &net.types.data;
-    let mut out = Vec::new();
-    for e in 0..b.episodes {
-        let tokens: Vec<f64> = b.query[e * nq * TOKEN..][..nq * TOKEN]
-            .iter()
-            .chain(&b.context[e * nc * TOKEN..][..nc * TOKEN])
-            .map(|&v| v as f64)
-            .collect();
-        let mask: Vec<u32> = b.query_mask[e * nq..][..nq]
-            .iter()
-            .chain(&b.context_mask[e * nc..][..nc])
-            .map(|&m| m as u32)
-            .collect();
-        let mut x = mlp(&tokens, &net.encoder, n);
-        for k in 0..n {
-            for j in 0..d {
-                x[k * d + j] += types[(k >= nq) as usize * d + j] as f64 + steps[t * d + j] as f64;
-            }
-        }
-        for layer in &net.layers {
-            let a = norm(&x, &layer.norm1);
-            let qkv = lin(&a, &layer.in_proj, n, Activation::None);
-            let dims = attention::Dims {
-                batch: 1,
-                tokens: n,
-                d,
-                heads: c.heads,
-            };
-            let att = attention::reference(&f32s(&qkv), &mask, dims);
-            let o = lin(&att, &layer.out_proj, n, Activation::None);
-            x.iter_mut().zip(&o).for_each(|(x, o)| *x += o);
-            let a = norm(&x, &layer.norm2);
-            let f = lin(&a, &layer.linear1, n, Activation::Gelu);
-            let f = lin(&f, &layer.linear2, n, Activation::None);
-            x.iter_mut().zip(&f).for_each(|(x, f)| *x += f);
-        }
-        let x = norm(&x, &net.final_norm);
-        let y = mlp(&x[..nq * d], &net.decoder, nq);
-        let y = match &net.pointer {
-            None => y,
-            Some(head) => pointer_reference(w, head, b, e, (&x, &y), t, &mask, &mut probs),
-        };
-        for k in 0..nq {
-            let real = b.query_mask[e * nq + k] != 0;
-            out.extend(
-                y[k * 10..][..10]
-                    .iter()
-                    .map(|&v| if real { v } else { 0.0 }),
-            );
-        }
-    }
-    (out, probs)
-}
-
-/// The model's output `[E, 1, Nq, 10]` with x_t = x_T, and its assignment probabilities.
-/// The pointer decoder of SPEC section 6 in f64 for one episode, x_t = x_T (the query tokens'
-/// first 10 slots), all token slots kept.
-#[allow(clippy::too_many_arguments)] // the decoder's inputs, as the model has them
-fn pointer_reference(
-    w: &Weights,
-    head: &PointerHead<&Param>,
-    b: &TokenBatch,
-    e: usize,
-    (h, dec): (&[f64], &[f64]),
-    t: usize,
-    mask: &[u32],
-    probs: &mut Vec<f64>,
-) -> Vec<f64> {
-    let c = &w.config;
-    let (d, nq, nc) = (c.d, b.query_tokens, b.context_tokens);
-    let dense = |x: &[f64], l: &Linear<&Param>, out: usize| -> Vec<f64> {
-        (0..out)
-            .map(|o| {
-                l.bias.data[o] as f64
-                    + (0..d)
-                        .map(|k| l.weight.data[o * d + k] as f64 * x[k])
-                        .sum::<f64>()
-            })
-            .collect()
-    };
-    let schedule = Schedule::new(c.schedule).unwrap();
-    let [alpha, beta, gamma] = c.objective.output_coefficients(&schedule, t);
-    let token = |k: usize| -> &[f32] {
-        if k < nq {
-            &b.query[(e * nq + k) * TOKEN..][..TOKEN]
-        } else {
-            &b.context[(e * nc + k - nq) * TOKEN..][..TOKEN]
-        }
-    };
-    let mut out = vec![0.0; nq * 10];
-    for i in 0..nq {
-        let hq = &h[i * d..][..d];
-        let q = dense(hq, &head.query, d);
-        let stay = dense(hq, &head.stay, 1)[0];
-        let mut scores: Vec<Option<f64>> = (0..nc)
-            .map(|j| {
-                (mask[nq + j] != 0).then(|| {
-                    let k = dense(&h[(nq + j) * d..][..d], &head.key, d);
-                    q.iter().zip(&k).map(|(a, b)| a * b).sum::<f64>() / (d as f64).sqrt()
-                })
-            })
-            .collect();
-        scores.push(Some(stay));
-        let max = scores
-            .iter()
-            .flatten()
-            .cloned()
-            .fold(f64::NEG_INFINITY, f64::max);
-        let ex: Vec<f64> = scores
-            .iter()
-            .map(|s| s.map_or(0.0, |v| (v - max).exp()))
-            .collect();
-        let total: f64 = ex.iter().sum();
-        probs.extend(ex.iter().map(|v| v / total));
-        for s in 0..10 {
-            let mut x0 = ex[nc] / total * token(i)[10 + s] as f64
-                + POINTER_RESIDUAL as f64 * dec[i * 10 + s];
-            for j in 0..nc {
-                x0 += ex[j] / total * token(nq + j)[10 + s] as f64;
-            }
-            let xt = token(i)[s] as f64;
-            out[i * 10 + s] = alpha * xt + beta * xt + gamma * x0;
-        }
-    }
-    out
-}
+use unshuffle::Device;
 
 fn forward_both(
     dev: &Device,
@@ -234,12 +41,39 @@ fn check_forward(dev: &Device, name: &str, decoder: Decoder, objective: Objectiv
         objective,
         ..tiny()
     };
-    let w = Weights::init(config, rng.random()).unwrap();
+    let w = Weights::init(config.clone(), rng.random()).unwrap();
     let b = random_batch(&mut rng, 3, 4, 6);
     let t = rng.random_range(0..1000);
     let got = forward(dev, &w, &b, t);
     let want = reference_forward(&w, &b, t);
     assert_close(&format!("forward {name} t={t}"), seed, &got, &want, 1e-4);
+    if decoder == Decoder::Pointer {
+        // Standardised tokens and the pair bias on every layer and the pointer.
+        let w = extended_weights(&mut rng, config);
+        let (got, p) = forward_both(dev, &w, &b, t);
+        let (want, mut probs) = reference_forward_with_probs(&w, &b, t);
+        // Padded queries have no assignment (zeros).
+        let width = b.context_tokens + 1;
+        for (r, row) in probs.chunks_mut(width).enumerate() {
+            if b.query_mask[r] == 0 {
+                row.fill(0.0);
+            }
+        }
+        assert_close(
+            &format!("forward {name} t={t} (pair bias)"),
+            seed,
+            &got,
+            &want,
+            1e-4,
+        );
+        assert_close(
+            &format!("assignment {name} (pair bias)"),
+            seed,
+            &p.unwrap(),
+            &probs,
+            1e-4,
+        );
+    }
 }
 
 const VARIANTS: [(Decoder, Objective); 4] = [
@@ -477,15 +311,17 @@ fn each_chain_choice_is_its_own_argmax() {
 #[test]
 fn model_gradients_match_finite_differences() {
     for (decoder, objective) in VARIANTS {
-        model_gradients(decoder, objective, 0.0);
+        model_gradients(decoder, objective, 0.0, false);
         if decoder == Decoder::Pointer {
             // With the pairing loss: -ln p_i(partner), weighted, added to the error.
-            model_gradients(decoder, objective, 0.7);
+            model_gradients(decoder, objective, 0.7, false);
+            // Standardised tokens and the pair bias (the pair MLP's gradients among them).
+            model_gradients(decoder, objective, 0.7, true);
         }
     }
 }
 
-fn model_gradients(decoder: Decoder, objective: Objective, pairing: f32) {
+fn model_gradients(decoder: Decoder, objective: Objective, pairing: f32, extended: bool) {
     use unshuffle::tokens::anchors;
     use unshuffle::train::trainer::assemble_on_host;
     use unshuffle::train::{loss_and_grads, TrainBatch};
@@ -495,7 +331,11 @@ fn model_gradients(decoder: Decoder, objective: Objective, pairing: f32) {
         objective,
         ..tiny()
     };
-    let mut w = Weights::init(config, rng.random()).unwrap();
+    let mut w = if extended {
+        extended_weights(&mut rng, config)
+    } else {
+        Weights::init(config, rng.random()).unwrap()
+    };
     let b = random_batch(&mut rng, 2, 3, 4);
     let t = rng.random_range(0..1000);
     let (nq, nc) = (b.query_tokens, b.context_tokens);
@@ -529,6 +369,11 @@ fn model_gradients(decoder: Decoder, objective: Objective, pairing: f32) {
             })
             .collect(),
         pairing,
+        pairs: if extended {
+            pairs::batch_comparisons(&b, w.config.position_scale)
+        } else {
+            Vec::new()
+        },
     };
     let (loss, grads) = loss_and_grads(&w, &batch).unwrap();
     let reference_loss = |w: &Weights| {

@@ -1,7 +1,11 @@
 // Multi-head self-attention core with a key-padding mask, PyTorch's MultiheadAttention layout.
 //   qkv [batch, tokens, 3d]: q | k | v along the last axis, head h owning columns h*dh..(h+1)*dh
 //   of each (dh = d / heads); mask [batch, tokens] u32 (1 = real token);
-//   out [batch, tokens, d] = softmax(q k^T / sqrt(dh), padded keys excluded) v, per head.
+//   out [batch, tokens, d] = softmax(q k^T / sqrt(dh) + B, padded keys excluded) v, per head.
+//   With p.biased, bias [episodes, heads, tokens, tokens] is the additive B: scene b of the
+//   chunk reads episode (p.first + b) / p.chains of the bound ones (an episode's chains share
+//   it; p.first is the chunk's first scene's place among its first episode's chains, p.skip the
+//   elements bound before that episode's bias).
 // Padded queries and queries with no real key get zeros (PyTorch leaves them undefined).
 //
 // One invocation per (batch, head, query). Pass 1 finds the row maximum and the softmax
@@ -15,6 +19,10 @@ struct Params {
     d: u32,
     heads: u32,
     scale: f32,
+    biased: u32,
+    chains: u32,
+    first: u32,
+    skip: u32,
     _pad0: u32,
     _pad1: u32,
     _pad2: u32,
@@ -23,14 +31,20 @@ struct Params {
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> qkv: array<f32>;
 @group(0) @binding(2) var<storage, read> mask: array<u32>;
-@group(0) @binding(3) var<storage, read_write> out: array<f32>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> out: array<f32>;
 
 const BLOCK: u32 = 64u;
 
-fn score(q_base: u32, k_base: u32, dh: u32) -> f32 {
+// The logit of the query at q_base and the key at k_base; b_row: the start of the query's
+// bias row (read when p.biased), j the key's token.
+fn score(q_base: u32, k_base: u32, dh: u32, b_row: u32, j: u32) -> f32 {
     var s = 0.0;
     for (var c = 0u; c < dh; c++) {
         s = fma(qkv[q_base + c], qkv[k_base + c], s);
+    }
+    if (p.biased != 0u) {
+        return fma(s, p.scale, bias[b_row + j]);
     }
     return s * p.scale;
 }
@@ -53,6 +67,7 @@ fn attention(
     let stride = 3u * p.d;
     let q_base = (b * n + i) * stride + h * dh;
     let out_base = (b * n + i) * p.d + h * dh;
+    let b_row = p.skip + ((((p.first + b) / p.chains) * p.heads + h) * n + i) * n;
 
     // Pass 1: running maximum m and denominator l over the real keys.
     var m = -3.0e38;
@@ -62,7 +77,7 @@ fn attention(
             if (mask[b * n + j] == 0u) {
                 continue;
             }
-            let s = score(q_base, (b * n + j) * stride + p.d + h * dh, dh);
+            let s = score(q_base, (b * n + j) * stride + p.d + h * dh, dh, b_row, j);
             if (s > m) {
                 l = l * exp(m - s) + 1.0;
                 m = s;
@@ -83,7 +98,7 @@ fn attention(
                     continue;
                 }
                 let row = (b * n + j) * stride;
-                let pj = exp(score(q_base, row + p.d + h * dh, dh) - m) * inv_l;
+                let pj = exp(score(q_base, row + p.d + h * dh, dh, b_row, j) - m) * inv_l;
                 let v_base = row + 2u * p.d + h * dh + c0;
                 for (var c = 0u; c < width; c++) {
                     acc[c] = fma(pj, qkv[v_base + c], acc[c]);

@@ -8,7 +8,9 @@
 //   kp  [scenes * Nc, d]:     pointer.key(h_j)
 //   dec [scenes * Nq, 10]:    the MLP decoder
 //   x_t [scenes * Nq, 10]
-//   anchors [episodes, Nq + Nc, 24]: slots 0..10 of query tokens hold x_T, slots 10..20 anchors
+//   anchors [episodes, Nq + Nc, 24]: slots 0..10 of query tokens hold x_T, slots 10..20 anchors;
+//     with p.biased, followed by the pointer bias [episodes, Nq, Nc + 1] added to s_ij (the
+//     last column to the stay score)
 //   mask [scenes, Nq + Nc] u32
 //   out [scenes * Nq, 10], p [scenes * Nq, Nc + 1] (last column: stay). Padded queries: zeros.
 
@@ -23,8 +25,8 @@ struct Params {
     beta: f32,
     gamma: f32,
     residual: f32,
-    _pad1: u32,
-    _pad2: u32,
+    biased: u32,
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -40,12 +42,26 @@ struct Params {
 const TOKEN: u32 = 24u;
 const STATE: u32 = 10u;
 
+// The pointer bias of query row `row`'s column j (0 without one).
+fn bias(row: u32, j: u32) -> f32 {
+    if (p.biased == 0u) {
+        return 0.0;
+    }
+    let n = p.queries + p.contexts;
+    let e = row / p.queries / p.chains;
+    let start = p.scenes / p.chains * n * TOKEN;
+    return anchors[start + ((e * p.queries + row % p.queries) * (p.contexts + 1u) + j)];
+}
+
 fn score(row: u32, j: u32) -> f32 {
     let q = row * (p.d + 1u);
     let k = (row / p.queries * p.contexts + j) * p.d;
     var s = 0.0;
     for (var c = 0u; c < p.d; c++) {
         s = fma(qs[q + c], kp[k + c], s);
+    }
+    if (p.biased != 0u) {
+        return fma(s, p.scale, bias(row, j));
     }
     return s * p.scale;
 }
@@ -74,7 +90,7 @@ fn pointer(
         }
         return;
     }
-    let stay = qs[row * (p.d + 1u) + p.d];
+    let stay = qs[row * (p.d + 1u) + p.d] + bias(row, p.contexts);
     var m = stay;
     for (var j = 0u; j < p.contexts; j++) {
         if (mask[s * n + p.queries + j] != 0u) {

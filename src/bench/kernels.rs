@@ -159,7 +159,7 @@ fn cases(dev: &Device, batch: usize, tokens: usize, d: usize, heads: usize) -> R
         shape: format!("[{batch},{tokens},{}] h={heads}", 3 * d),
         flops: 4.0 * (batch * tokens * tokens * d) as f64,
         bytes: 4.0 * (rows * 3 * d + rows + rows * d) as f64,
-        run: Box::new(move |dev| dev.attention(&qkv, &mask, heads)),
+        run: Box::new(move |dev| dev.attention(&qkv, &mask, heads, None)),
     });
     let picked = rows / 2;
     let idx: Vec<u32> = (0..picked as u32).map(|i| 2 * i + 1).collect();

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use unshuffle::bridge::{Denoiser, Objective, SamplerConfig, STATE};
 use unshuffle::io::{npy, DirKind, Output};
 use unshuffle::model::config::TrainingSet;
+use unshuffle::model::pairs;
 use unshuffle::model::{self, BatchDenoiser, Decoder, ModelConfig, Transformer, Weights};
 use unshuffle::perception::pipeline::Record;
 use unshuffle::tokens::{TokenBatch, TokenDataset, TOKEN};
@@ -198,6 +199,15 @@ pub struct TrainArgs {
     /// coordinates (the token mask, recorded in the weights' metadata).
     #[arg(long)]
     coordinates_only: bool,
+    /// Standardise every token slot by its mean and standard deviation over the training
+    /// tokens (recorded in the weights' metadata; issue 32's item 3).
+    #[arg(long)]
+    standardise: bool,
+    /// The pairwise bias (pointer decoder): a small MLP maps each query-context comparison
+    /// (colour, extents, count, weight, distance and height differences, standardised on the
+    /// training pairs) to a bias on every layer's attention logits and on the pointer scores.
+    #[arg(long)]
+    pair_bias: bool,
 }
 
 /// The training sets as one (`tokens::merge::mix`) and what the weights record of them: each
@@ -249,6 +259,31 @@ fn training_data(dirs: &[PathBuf]) -> unshuffle::Result<(TokenDataset, Vec<Train
     Ok((unshuffle::tokens::merge::mix(&parts)?, sets))
 }
 
+/// Every slot's mean and 1/std over the real tokens of both sides; slots the mask zeroes stay
+/// zero (shift 0, scale 1).
+fn token_standardisation(b: &TokenBatch, keep: &[u8]) -> pairs::Affine {
+    let real = |tokens: &[f32], mask: &[u8]| -> Vec<f32> {
+        tokens
+            .chunks_exact(TOKEN)
+            .zip(mask)
+            .filter(|(_, &m)| m != 0)
+            .flat_map(|(t, _)| t.to_vec())
+            .collect()
+    };
+    let rows = [
+        real(&b.query, &b.query_mask),
+        real(&b.context, &b.context_mask),
+    ]
+    .concat();
+    let mut a = pairs::Affine::fit(&rows, TOKEN);
+    for (s, &k) in keep.iter().enumerate() {
+        if k == 0 {
+            (a.shift[s], a.scale[s]) = (0.0, 1.0);
+        }
+    }
+    a
+}
+
 pub fn train_model(a: TrainArgs) -> CliResult {
     let (data, training_sets) = training_data(&a.data)?;
     let val = TokenDataset::read(&a.val)?;
@@ -261,9 +296,29 @@ pub fn train_model(a: TrainArgs) -> CliResult {
         ..ModelConfig::preset(&a.config)?
     };
     if a.coordinates_only {
+        if a.pair_bias {
+            return Err(unshuffle::Error::InvalidConfig(
+                "--pair-bias compares colours and extents, which --coordinates-only hides".into(),
+            )
+            .into());
+        }
         model.token_mask = (0..TOKEN)
             .map(|s| matches!(s, 0..=2 | 10..=12) as u8)
             .collect();
+    }
+    if a.standardise {
+        model.standardise = Some(token_standardisation(&data.batch, &model.token_mask));
+    }
+    if a.pair_bias {
+        let s_p = data
+            .batch
+            .meta
+            .as_ref()
+            .map_or(model.position_scale, |m| m.position_scale);
+        let rows = pairs::real_comparisons(&data.batch, s_p);
+        model.pair_bias = Some(pairs::PairBias {
+            features: pairs::Affine::fit(&rows, pairs::PAIR_FEATURES),
+        });
     }
     let cfg = TrainConfig {
         steps: a.steps,

@@ -1,6 +1,7 @@
 //! The model configuration, stored as JSON in the weights file's `__metadata__` (SPEC section 6)
 //! so a weights file says everything needed to sample with it.
 
+use super::pairs::{Affine, PairBias, PAIR_FEATURES};
 use crate::bridge::{Objective, ScheduleConfig};
 use crate::error::{Error, Result};
 use crate::tokens::{POSITION_SCALE, TOKEN};
@@ -54,6 +55,14 @@ pub struct ModelConfig {
     /// record is `perception`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub training_sets: Vec<TrainingSet>,
+    /// Beyond SPEC (issue 32): the token slots' standardisation, fitted on the training tokens
+    /// and applied before the token encoder (folded into its first layer on upload). Absent:
+    /// the tokens go in as they are (the models before it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub standardise: Option<Affine>,
+    /// Beyond SPEC (issue 32): the pairwise attention and pointer bias (`model::pairs`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pair_bias: Option<PairBias>,
 }
 
 /// One token set of a model's training mixture.
@@ -103,6 +112,8 @@ impl ModelConfig {
             token_mask: vec![1; TOKEN],
             perception: None,
             training_sets: Vec::new(),
+            standardise: None,
+            pair_bias: None,
         }
     }
 
@@ -143,6 +154,17 @@ impl ModelConfig {
                 "token_mask has {} slots, tokens have {TOKEN}",
                 self.token_mask.len()
             ));
+        }
+        if let Some(a) = &self.standardise {
+            a.check(TOKEN, "standardise").or_else(bad)?;
+        }
+        if let Some(p) = &self.pair_bias {
+            p.features
+                .check(PAIR_FEATURES, "pair_bias.features")
+                .or_else(bad)?;
+            if self.decoder != Decoder::Pointer {
+                return bad("the pair bias needs the pointer decoder".into());
+            }
         }
         crate::bridge::Schedule::new(self.schedule).map(|_| ())
     }

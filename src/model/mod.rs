@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod net;
+pub mod pairs;
 pub mod pointer;
 pub mod transformer;
 pub mod weights;

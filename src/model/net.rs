@@ -5,6 +5,7 @@
 //! tests all walk the same structs, and the forward passes of its layers live here.
 
 use super::config::{Decoder, ModelConfig};
+use super::pairs::{PAIR_FEATURES, PAIR_HIDDEN};
 use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::error::Result;
@@ -96,6 +97,9 @@ pub struct Net<P> {
     pub final_norm: Norm<P>,
     pub decoder: Mlp<P>,
     pub pointer: Option<PointerHead<P>>,
+    /// Beyond SPEC (`model::pairs`): Linear(13, 32) -> GELU -> Linear(32, L h + 1) on the
+    /// standardised comparison vectors, `pair.0.*` and `pair.2.*`.
+    pub pair: Option<Mlp<P>>,
 }
 
 impl<P> Linear<P> {
@@ -189,6 +193,7 @@ impl<P> Net<P> {
             final_norm: self.final_norm.map(f),
             decoder: self.decoder.map(f),
             pointer: self.pointer.as_ref().map(|p| p.map(f)),
+            pair: self.pair.as_ref().map(|p| p.map(f)),
         }
     }
 
@@ -200,6 +205,9 @@ impl<P> Net<P> {
         self.final_norm.each_mut(f);
         self.decoder.each_mut(f);
         if let Some(p) = self.pointer.as_mut() {
+            p.each_mut(f);
+        }
+        if let Some(p) = self.pair.as_mut() {
             p.each_mut(f);
         }
     }
@@ -268,6 +276,16 @@ impl Net<Spec> {
                 key: linear("pointer.key", d, d),
                 stay: linear("pointer.stay", 1, d),
             }),
+            // The output layer starts at zero: a fresh model's biases are 0, as without them.
+            pair: c.pair_bias.as_ref().map(|_| {
+                let mut out = linear("pair.2", c.layers * c.heads + 1, PAIR_HIDDEN);
+                out.weight.init = Init::Constant(0.0);
+                out.bias.init = Init::Constant(0.0);
+                Mlp {
+                    hidden: linear("pair.0", PAIR_HIDDEN, PAIR_FEATURES),
+                    out,
+                }
+            }),
         }
     }
 }
@@ -299,6 +317,7 @@ impl EncoderLayer<Tensor> {
     /// With `keep`, indices into the `B*N` token rows, only those rows go on past attention
     /// (every token still serves as a key and value): `[keep.len(), d]`, each row the same as
     /// the whole layer's. The last layer needs nothing more when only some tokens are read.
+    /// `bias`: the attention logits' additive bias (`Device::attention`).
     pub fn forward(
         &self,
         dev: &Device,
@@ -306,6 +325,7 @@ impl EncoderLayer<Tensor> {
         mask: &Tensor<u32>,
         heads: usize,
         keep: Option<&Tensor<u32>>,
+        bias: Option<&Tensor>,
     ) -> Result<Tensor> {
         fn normed(n: &Norm<Tensor>) -> Fused<'_> {
             Fused {
@@ -325,7 +345,7 @@ impl EncoderLayer<Tensor> {
             Activation::None,
             normed(&self.norm1),
         )?;
-        let mut att = dev.attention(&qkv, mask, heads)?;
+        let mut att = dev.attention(&qkv, mask, heads, bias)?;
         let mut x = x.clone();
         if let Some(rows) = keep {
             let flat = |t: &Tensor| t.reshape(&[t.rows(), t.last_dim()]).expect("len");

@@ -40,7 +40,8 @@ struct Params {
     beta: f32,
     gamma: f32,
     residual: f32,
-    _pad: [u32; 2],
+    biased: u32,
+    _pad: u32,
 }
 
 /// The problem's sizes and the objective's output coefficients (alpha, beta, gamma).
@@ -54,12 +55,14 @@ pub struct PointerDims {
     pub objective: [f64; 3],
 }
 
-/// Returns (out `[scenes*Nq, 10]`, p `[scenes*Nq, Nc+1]`).
+/// Returns (out `[scenes*Nq, 10]`, p `[scenes*Nq, Nc+1]`). `anchors` holds `[episodes, N, 24]`,
+/// then with `biased` the pointer bias `[episodes, Nq, Nc + 1]` (see the shader).
 pub fn pointer(
     dev: &Device,
     dims: PointerDims,
     [qs, kp, dec, x_t, anchors]: [&Tensor; 5],
     mask: &Tensor<u32>,
+    biased: bool,
 ) -> Result<(Tensor, Tensor)> {
     let PointerDims {
         scenes,
@@ -71,11 +74,13 @@ pub fn pointer(
     } = dims;
     let rows = scenes * nq;
     let n = nq + nc;
+    let episodes = scenes / chains.max(1);
+    let bias_len = if biased { episodes * nq * (nc + 1) } else { 0 };
     if qs.len() != rows * (d + 1)
         || kp.len() != scenes * nc * d
         || dec.len() != rows * STATE
         || x_t.len() != rows * STATE
-        || anchors.len() != scenes / chains.max(1) * n * TOKEN
+        || anchors.len() != episodes * n * TOKEN + bias_len
         || mask.len() != scenes * n
     {
         return Err(shape_err!("pointer", "inputs do not match {dims:?}"));
@@ -106,12 +111,18 @@ pub fn pointer(
                         return;
                     }
                     let q = &qs[row * (d + 1)..][..d + 1];
-                    let stay = q[d];
+                    let bias =
+                        biased.then(|| &an[episodes * n * TOKEN + (e * nq + i) * width..][..width]);
+                    let stay = q[d] + bias.map_or(0.0, |b| b[nc]);
                     let scores: Vec<Option<f32>> = (0..nc)
                         .map(|j| {
                             (m[s * n + nq + j] != 0).then(|| {
                                 let k = &kp[(s * nc + j) * d..][..d];
-                                q[..d].iter().zip(k).map(|(a, b)| a * b).sum::<f32>() * scale
+                                let dot = q[..d].iter().zip(k).map(|(a, b)| a * b).sum::<f32>();
+                                match bias {
+                                    None => dot * scale,
+                                    Some(b) => dot.mul_add(scale, b[j]),
+                                }
                             })
                         })
                         .collect();
@@ -153,7 +164,8 @@ pub fn pointer(
                 beta: beta as f32,
                 gamma: gamma as f32,
                 residual: POINTER_RESIDUAL,
-                _pad: [0; 2],
+                biased: biased as u32,
+                _pad: 0,
             };
             let buffers = [
                 device_range("pointer", qs)?,

@@ -4,8 +4,10 @@
 //! query tokens.
 
 use super::config::{Decoder, ModelConfig};
-use super::net::{Linear, Net};
+use super::net::{Linear, Mlp, Net};
+use super::pairs;
 use super::pointer::{pointer, PointerDims};
+use super::weights::Param;
 use super::weights::Weights;
 use crate::backend::tensor::Tensor;
 use crate::backend::Device;
@@ -42,6 +44,8 @@ pub struct Transformer {
     /// The type embedding `[2, d]` on the host, for building layouts.
     types: Vec<f32>,
     schedule: Schedule,
+    /// The pair MLP on the host (`model::pairs`): the bias is built once per batch.
+    pair: Option<Mlp<Param>>,
 }
 
 /// A token batch as the model sees it, each episode repeated over `chains` chains: built once
@@ -73,6 +77,9 @@ pub struct Scenes {
     /// gather puts the R outputs back with zeros in the padding, and no read-back on a GPU,
     /// which a scatter's index check needs).
     real_query_of_slot: Tensor<u32>,
+    /// With the pair bias, each layer's attention bias `[E, heads, N, N]` (the pointer's
+    /// follows the anchors).
+    attention_bias: Vec<Tensor>,
 }
 
 impl Scenes {
@@ -86,7 +93,26 @@ impl Transformer {
     pub fn new(dev: &Device, weights: &Weights) -> Result<Self> {
         let config = weights.config.clone();
         config.validate()?;
-        let host = weights.net();
+        let mut host = weights.net();
+        // The token standardisation folded into the encoder's first layer: W' = W diag(k),
+        // b' = b - W' shift.
+        let folded = config.standardise.as_ref().map(|a| {
+            let l = &host.encoder.hidden;
+            let (out, inp) = (l.weight.shape[0], l.weight.shape[1]);
+            let mut weight = l.weight.clone();
+            let mut bias = l.bias.clone();
+            for o in 0..out {
+                let row = &mut weight.data[o * inp..][..inp];
+                for (w, k) in row.iter_mut().zip(&a.scale) {
+                    *w *= k;
+                }
+                bias.data[o] -= row.iter().zip(&a.shift).map(|(w, s)| w * s).sum::<f32>();
+            }
+            (weight, bias)
+        });
+        if let Some((weight, bias)) = &folded {
+            host.encoder.hidden = Linear { weight, bias };
+        }
         let mut uploaded = host
             .params()
             .into_iter()
@@ -111,7 +137,12 @@ impl Transformer {
         };
         let t = config.schedule.timesteps;
         let steps = dev.upload(&step_embedding(t, config.d), &[t, config.d])?;
+        let pair = host
+            .pair
+            .as_ref()
+            .map(|m| m.map(&mut |p: &&Param| (*p).clone()));
         Ok(Self {
+            pair,
             schedule: Schedule::new(config.schedule)?,
             types: host.types.data.clone(),
             config,
@@ -169,12 +200,31 @@ impl Transformer {
         let types: Vec<f32> = (0..n)
             .flat_map(|k| self.types[(k >= nq) as usize * d..][..d].to_vec())
             .collect();
-        let anchors = anchors(
+        let mut anchors = anchors(
             &self.config.token_mask,
             &batch.query,
             &batch.context,
             [episodes, nq, nc],
         );
+        let mut attention_bias = Vec::new();
+        if let (Some(mlp), Some(pb)) = (&self.pair, &self.config.pair_bias) {
+            let s_p = batch
+                .meta
+                .as_ref()
+                .map_or(self.config.position_scale, |m| m.position_scale);
+            let raw = pairs::pair_mlp(
+                &mlp.map(&mut |p| p),
+                &pb.features,
+                &pairs::batch_comparisons(batch, s_p),
+            )
+            .raw;
+            let (heads, dims) = (self.config.heads, [episodes, nq, nc]);
+            for l in 0..self.config.layers {
+                let bias = pairs::attention_bias(&raw, dims, heads, l);
+                attention_bias.push(dev.upload(&bias, &[episodes, heads, n, n])?);
+            }
+            anchors.extend(pairs::pointer_bias(&raw, self.config.layers * heads + 1));
+        }
         Ok(Scenes {
             episodes,
             chains,
@@ -182,7 +232,8 @@ impl Transformer {
             contexts: nc,
             query: dev.upload(&batch.query, &[episodes, nq, TOKEN])?,
             context: dev.upload(&batch.context, &[episodes, nc, TOKEN])?,
-            anchors: dev.upload(&anchors, &[episodes, n, TOKEN])?,
+            anchors: dev.upload(&anchors, &[anchors.len()])?,
+            attention_bias,
             mask: dev.upload(&mask, &[scenes, n])?,
             types: dev.upload(&types, &[1, n * d])?,
             query_rows: dev.upload(&query_rows, &[scenes * nq])?,
@@ -246,7 +297,7 @@ impl Transformer {
                 // only their rows are computed.
                 for (i, layer) in net.layers.iter().enumerate() {
                     let keep = (i + 1 == layers).then_some(&scenes.real_queries);
-                    x = layer.forward(dev, &x, &scenes.mask, heads, keep)?;
+                    x = layer.forward(dev, &x, &scenes.mask, heads, keep, None)?;
                 }
                 if layers == 0 {
                     let flat = x.reshape(&[s_n * n, d]).expect("len");
@@ -258,8 +309,9 @@ impl Transformer {
                 Ok((y.reshape(&shape).expect("len"), None))
             }
             Decoder::Pointer => {
-                for layer in &net.layers {
-                    x = layer.forward(dev, &x, &scenes.mask, heads, None)?;
+                for (l, layer) in net.layers.iter().enumerate() {
+                    let bias = scenes.attention_bias.get(l);
+                    x = layer.forward(dev, &x, &scenes.mask, heads, None, bias)?;
                 }
                 let x = net.final_norm.forward(dev, &x)?;
                 let flat = x.reshape(&[s_n * n, d]).expect("len");
@@ -284,6 +336,7 @@ impl Transformer {
                     dims,
                     [&qs, &kp, &y, x_t, &scenes.anchors],
                     &scenes.mask,
+                    self.pair.is_some(),
                 )?;
                 Ok((out.reshape(&shape).expect("len"), Some(p)))
             }

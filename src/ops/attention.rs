@@ -2,12 +2,16 @@
 //!
 //! qkv `[batch, tokens, 3d]` is the output of PyTorch's `in_proj` (q | k | v), head h owning
 //! columns `h*dh..(h+1)*dh` of each part; mask `[batch, tokens]` u32 (1 = real token).
-//! out `[batch, tokens, d]` = per head softmax(q k^T / sqrt(dh)) v over the real keys. Padded
+//! out `[batch, tokens, d]` = per head softmax(q k^T / sqrt(dh) + B) v over the real keys. Padded
 //! queries, and queries of a scene with no real key, get zeros (PyTorch gives NaN there).
+//!
+//! The additive bias B is optional (issue 32's pairwise bias): `[episodes, heads, tokens,
+//! tokens]`, scene b reading episode `b / (batch / episodes)` (the chains of an episode share
+//! it); entry (h, i, j) is added to head h's logit of query i and key j after the scale.
 
 use crate::backend::tensor::Tensor;
 use crate::backend::Device;
-use crate::backend::{device_rows, host};
+use crate::backend::{device_range, device_rows, host};
 use crate::error::shape_err;
 use crate::error::Result;
 use crate::gpu::{Access, Kernel};
@@ -19,7 +23,7 @@ use rayon::prelude::*;
 static ATTENTION: Kernel = Kernel {
     shader: &shaders::ATTENTION,
     entry: "attention",
-    bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+    bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
 };
 
 /// Invocations per workgroup in attention.wgsl.
@@ -33,6 +37,13 @@ struct Params {
     d: u32,
     heads: u32,
     scale: f32,
+    /// 1 when the bias binding holds a bias.
+    biased: u32,
+    /// Scenes per bias episode, the chunk's first scene among its first episode's, and the
+    /// elements before that episode's bias in the binding.
+    chains: u32,
+    first: u32,
+    skip: u32,
     _pad: [u32; 3],
 }
 
@@ -49,6 +60,22 @@ impl Dims {
     fn head_dim(&self) -> usize {
         self.d / self.heads
     }
+}
+
+/// Scenes per episode of the bias (`bias [episodes, heads, n, n]`), checked against the
+/// dimensions.
+fn bias_chains(bias: &Tensor, dm: Dims) -> Result<usize> {
+    let s = bias.shape();
+    let n = dm.tokens;
+    if s.len() != 4 || s[1..] != [dm.heads, n, n] || s[0] == 0 || !dm.batch.is_multiple_of(s[0]) {
+        return Err(shape_err!(
+            "attention",
+            "bias {s:?} should be [episodes, {}, {n}, {n}] with episodes dividing {} scenes",
+            dm.heads,
+            dm.batch
+        ));
+    }
+    Ok(dm.batch / s[0])
 }
 
 fn dims(qkv: &Tensor, mask: &Tensor<u32>, heads: usize) -> Result<Dims> {
@@ -84,8 +111,15 @@ fn dims(qkv: &Tensor, mask: &Tensor<u32>, heads: usize) -> Result<Dims> {
     Ok(dims)
 }
 
-pub(crate) fn run(dev: &Device, qkv: &Tensor, mask: &Tensor<u32>, heads: usize) -> Result<Tensor> {
+pub(crate) fn run(
+    dev: &Device,
+    qkv: &Tensor,
+    mask: &Tensor<u32>,
+    heads: usize,
+    bias: Option<&Tensor>,
+) -> Result<Tensor> {
     let dm = dims(qkv, mask, heads)?;
+    let chains = bias.map(|b| bias_chains(b, dm)).transpose()?.unwrap_or(1);
     let Dims {
         batch,
         tokens: n,
@@ -96,13 +130,16 @@ pub(crate) fn run(dev: &Device, qkv: &Tensor, mask: &Tensor<u32>, heads: usize) 
     match dev {
         Device::Cpu(cpu) => {
             let (q, m) = (host("attention", qkv)?, host("attention", mask)?);
+            let bias = bias.map(|b| host("attention", b)).transpose()?;
+            let per = heads * n * n;
             let mut out = cpu.alloc::<f32>(batch * n * d);
             if n * d > 0 {
                 out.par_chunks_mut(n * d).enumerate().for_each_init(
                     Scratch::default,
                     |scratch, (b, o)| {
                         let (q, m) = (&q[b * n * 3 * d..][..n * 3 * d], &m[b * n..][..n]);
-                        native_scene(dm, q, m, o, scratch)
+                        let bias = bias.map(|a| &a[b / chains * per..][..per]);
+                        native_scene(dm, q, m, bias, o, scratch)
                     },
                 );
             }
@@ -117,18 +154,52 @@ pub(crate) fn run(dev: &Device, qkv: &Tensor, mask: &Tensor<u32>, heads: usize) 
                 out.reshape(&[batch, n * d]).expect("same length"),
             );
             let row_bytes = [(n * 3 * d * 4) as u64, (n * 4) as u64, (n * d * 4) as u64];
+            // Without a bias the binding holds one unread element.
+            let none = Device::output_gpu::<f32>(ctx, &[1]);
+            let per = (heads * n * n) as u64 * 4;
+            let align = ctx.storage_alignment().max(4);
             for chunk in ctx.row_chunks(batch, &row_bytes, usize::MAX) {
+                // The chunk's episodes' bias, bound from the aligned offset at or before the
+                // first, which the kernel skips.
+                let episodes = chunk.start / chains..(chunk.end - 1) / chains + 1;
+                let (bias_buffer, skip) = match bias {
+                    Some(b) => {
+                        let whole = device_range("attention", b)?;
+                        let start = whole.offset + episodes.start as u64 * per;
+                        let offset = start / align * align;
+                        let end = whole.offset + episodes.end as u64 * per;
+                        let range = crate::gpu::BufferRange {
+                            offset,
+                            size: end - offset,
+                            buffer: whole.buffer,
+                        };
+                        (range, ((start - offset) / 4) as u32)
+                    }
+                    None => (device_range("attention", &none)?, 0),
+                };
+                if bias_buffer.size > ctx.max_binding() {
+                    return Err(shape_err!(
+                        "attention",
+                        "{} episodes' bias exceed one storage binding; sample in smaller batches",
+                        episodes.len()
+                    ));
+                }
                 let params = Params {
                     batch: chunk.len() as u32,
                     tokens: n as u32,
                     d: d as u32,
                     heads: heads as u32,
                     scale: 1.0 / (dm.head_dim() as f32).sqrt(),
+                    biased: bias.is_some() as u32,
+                    chains: chains as u32,
+                    first: (chunk.start - episodes.start * chains) as u32,
+                    skip,
                     _pad: [0; 3],
                 };
                 let buffers = [
                     device_rows("attention", &qkv2, chunk.clone())?,
                     device_rows("attention", &mask2, chunk.clone())?,
+                    bias_buffer.clone(),
                     device_rows("attention", &out2, chunk.clone())?,
                 ];
                 let invocations = (chunk.len() * heads * n) as u32;
@@ -148,28 +219,45 @@ struct Scratch {
     p: Vec<f32>,
 }
 
-/// One scene on the native backend: qkv `[n, 3d]`, mask `[n]`, out `[n, d]`, compiled for the
-/// widest vector unit (the loops vectorise over keys and over head channels; the operations
-/// and their order are the same in every build).
-fn native_scene(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], scratch: &mut Scratch) {
+/// One scene's inputs on the native backend: qkv `[n, 3d]`, mask `[n]`, its bias `[heads, n,
+/// n]` if any.
+#[derive(Clone, Copy)]
+struct SceneIn<'a> {
+    qkv: &'a [f32],
+    mask: &'a [u32],
+    bias: Option<&'a [f32]>,
+}
+
+/// One scene on the native backend into out `[n, d]`, compiled for the widest vector unit (the
+/// loops vectorise over keys and over head channels; the operations and their order are the
+/// same in every build).
+fn native_scene(
+    dm: Dims,
+    qkv: &[f32],
+    mask: &[u32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    scratch: &mut Scratch,
+) {
+    let input = SceneIn { qkv, mask, bias };
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]
-        fn avx512(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scratch) {
-            scene_body(dm, qkv, mask, out, s)
+        fn avx512(dm: Dims, input: SceneIn, out: &mut [f32], s: &mut Scratch) {
+            scene_body(dm, input, out, s)
         }
         #[target_feature(enable = "avx2,fma")]
-        fn avx2(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scratch) {
-            scene_body(dm, qkv, mask, out, s)
+        fn avx2(dm: Dims, input: SceneIn, out: &mut [f32], s: &mut Scratch) {
+            scene_body(dm, input, out, s)
         }
         // SAFETY: each variant runs only where its features were detected.
         match Isa::detect() {
-            Isa::Avx512 => return unsafe { avx512(dm, qkv, mask, out, scratch) },
-            Isa::Avx2 => return unsafe { avx2(dm, qkv, mask, out, scratch) },
+            Isa::Avx512 => return unsafe { avx512(dm, input, out, scratch) },
+            Isa::Avx2 => return unsafe { avx2(dm, input, out, scratch) },
             Isa::Portable => {}
         }
     }
-    scene_body(dm, qkv, mask, out, scratch)
+    scene_body(dm, input, out, scratch)
 }
 
 /// Keys (and head channels) a register block of the native attention holds.
@@ -181,7 +269,8 @@ const QUERIES: usize = 4;
 // The group loops index the queries' accumulators, scores and rows by one index.
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
-fn scene_body(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scratch) {
+fn scene_body(dm: Dims, input: SceneIn, out: &mut [f32], s: &mut Scratch) {
+    let SceneIn { qkv, mask, bias } = input;
     let (n, d, dh) = (dm.tokens, dm.d, dm.head_dim());
     let scale = 1.0 / (dh as f32).sqrt();
     out.fill(0.0);
@@ -225,11 +314,19 @@ fn scene_body(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scra
                 }
             }
             // Softmax weights p_j / sum over the real keys.
-            for p in s.p.chunks_exact_mut(padded) {
+            for (g, p) in s.p.chunks_exact_mut(padded).enumerate() {
                 let p = &mut p[..nk];
+                match bias {
+                    None => p.iter_mut().for_each(|pj| *pj *= scale),
+                    Some(b) => {
+                        let row = &b[(h * n + qi[g]) * n..][..n];
+                        for (pj, &key) in p.iter_mut().zip(&s.keys) {
+                            *pj = pj.mul_add(scale, row[key]);
+                        }
+                    }
+                }
                 let mut max = f32::NEG_INFINITY;
-                for pj in p.iter_mut() {
-                    *pj *= scale;
+                for pj in p.iter() {
                     max = if *pj > max { *pj } else { max };
                 }
                 for pj in p.iter_mut() {
@@ -272,8 +369,8 @@ fn scene_body(dm: Dims, qkv: &[f32], mask: &[u32], out: &mut [f32], s: &mut Scra
     }
 }
 
-/// f64 reference of the whole batch.
-pub fn reference(qkv: &[f32], mask: &[u32], dm: Dims) -> Vec<f64> {
+/// f64 reference of the whole batch; `bias` `[batch, heads, n, n]`, one block a scene.
+pub fn reference(qkv: &[f32], mask: &[u32], dm: Dims, bias: Option<&[f32]>) -> Vec<f64> {
     let Dims {
         batch,
         tokens: n,
@@ -295,6 +392,7 @@ pub fn reference(qkv: &[f32], mask: &[u32], dm: Dims) -> Vec<f64> {
                             .map(|c| at(b, i, h * dh + c) * at(b, j, d + h * dh + c))
                             .sum::<f64>()
                             * scale
+                            + bias.map_or(0.0, |a| a[((b * heads + h) * n + i) * n + j] as f64)
                     })
                     .collect();
                 let max = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
@@ -314,27 +412,45 @@ pub fn reference(qkv: &[f32], mask: &[u32], dm: Dims) -> Vec<f64> {
 }
 
 /// Backward of [`Device::attention`] on host data: dqkv `[batch, tokens, 3d]` from dout
-/// `[batch, tokens, d]`. Per scene and head, with P recomputed: dV = P^T dO,
+/// `[batch, tokens, d]`, and with a bias `[batch, heads, n, n]` (one block a scene) its
+/// gradient, dS of the same shape. Per scene and head, with P recomputed: dV = P^T dO,
 /// dS = P (dP - rowsum(dP P)) with dP = dO V^T, dq = dS k scale, dk = dS^T q scale. Padded
 /// queries (zero outputs) pass no gradient; padded keys get none. A scene a task, compiled
 /// for the widest vector unit: scores and dP run across 16 keys at a time (keys and values
 /// transposed once a head), the three gradient updates across a head's channels.
-pub fn backward(qkv: &[f32], mask: &[u32], dout: &[f32], dm: Dims) -> Vec<f32> {
-    let (n, d) = (dm.tokens, dm.d);
+pub fn backward(
+    qkv: &[f32],
+    mask: &[u32],
+    dout: &[f32],
+    dm: Dims,
+    bias: Option<&[f32]>,
+) -> (Vec<f32>, Option<Vec<f32>>) {
+    let (n, d, per) = (dm.tokens, dm.d, dm.heads * dm.tokens * dm.tokens);
     let mut dqkv = vec![0.0f32; qkv.len()];
+    let mut dbias = bias.map(|b| vec![0.0f32; b.len()]);
     if n * d == 0 {
-        return dqkv;
+        return (dqkv, dbias);
     }
-    dqkv.par_chunks_mut(n * 3 * d).enumerate().for_each_init(
-        BackScratch::default,
-        |scratch, (b, g)| {
-            let q = &qkv[b * n * 3 * d..][..n * 3 * d];
-            let m = &mask[b * n..][..n];
-            let o = &dout[b * n * d..][..n * d];
-            backward_scene(dm, q, m, o, g, scratch)
-        },
-    );
-    dqkv
+    let scene = |b: usize, g: &mut [f32], db: &mut [f32], scratch: &mut BackScratch| {
+        let input = SceneIn {
+            qkv: &qkv[b * n * 3 * d..][..n * 3 * d],
+            mask: &mask[b * n..][..n],
+            bias: bias.map(|a| &a[b * per..][..per]),
+        };
+        backward_scene(dm, input, &dout[b * n * d..][..n * d], (g, db), scratch)
+    };
+    let grads = dqkv.par_chunks_mut(n * 3 * d).enumerate();
+    match dbias.as_mut() {
+        Some(db) => grads
+            .zip(db.par_chunks_mut(per))
+            .for_each_init(BackScratch::default, |scratch, ((b, g), db)| {
+                scene(b, g, db, scratch)
+            }),
+        None => grads.for_each_init(BackScratch::default, |scratch, (b, g)| {
+            scene(b, g, &mut [], scratch)
+        }),
+    }
+    (dqkv, dbias)
 }
 
 /// Per-thread scratch of the native attention backward: one head's keys and values
@@ -353,29 +469,37 @@ struct BackScratch {
     dq: Vec<f32>,
 }
 
-fn backward_scene(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &mut BackScratch) {
+/// One scene's gradients: dqkv `[n, 3d]` and, with a bias, dS `[heads, n, n]` (else empty).
+type SceneGrads<'a> = (&'a mut [f32], &'a mut [f32]);
+
+fn backward_scene(dm: Dims, input: SceneIn, o: &[f32], g: SceneGrads, s: &mut BackScratch) {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]
-        fn avx512(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &mut BackScratch) {
-            backward_body(dm, q, m, o, g, s)
+        fn avx512(dm: Dims, input: SceneIn, o: &[f32], g: SceneGrads, s: &mut BackScratch) {
+            backward_body(dm, input, o, g, s)
         }
         #[target_feature(enable = "avx2,fma")]
-        fn avx2(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &mut BackScratch) {
-            backward_body(dm, q, m, o, g, s)
+        fn avx2(dm: Dims, input: SceneIn, o: &[f32], g: SceneGrads, s: &mut BackScratch) {
+            backward_body(dm, input, o, g, s)
         }
         // SAFETY: each variant runs only where its features were detected.
         match Isa::detect() {
-            Isa::Avx512 => return unsafe { avx512(dm, q, m, o, g, s) },
-            Isa::Avx2 => return unsafe { avx2(dm, q, m, o, g, s) },
+            Isa::Avx512 => return unsafe { avx512(dm, input, o, g, s) },
+            Isa::Avx2 => return unsafe { avx2(dm, input, o, g, s) },
             Isa::Portable => {}
         }
     }
-    backward_body(dm, q, m, o, g, s)
+    backward_body(dm, input, o, g, s)
 }
 
 #[inline(always)]
-fn backward_body(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &mut BackScratch) {
+fn backward_body(dm: Dims, input: SceneIn, o: &[f32], (g, db): SceneGrads, s: &mut BackScratch) {
+    let SceneIn {
+        qkv: q,
+        mask: m,
+        bias,
+    } = input;
     let (n, d, dh) = (dm.tokens, dm.d, dm.head_dim());
     let scale = 1.0 / (dh as f32).sqrt();
     s.keys.clear();
@@ -422,9 +546,17 @@ fn backward_body(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &m
                 }
             }
             let p = &mut s.p[..nk];
+            match bias {
+                None => p.iter_mut().for_each(|pj| *pj *= scale),
+                Some(b) => {
+                    let row = &b[(h * n + i) * n..][..n];
+                    for (pj, &key) in p.iter_mut().zip(&s.keys) {
+                        *pj = pj.mul_add(scale, row[key]);
+                    }
+                }
+            }
             let mut max = f32::NEG_INFINITY;
-            for pj in p.iter_mut() {
-                *pj *= scale;
+            for pj in p.iter() {
                 max = if *pj > max { *pj } else { max };
             }
             for pj in p.iter_mut() {
@@ -435,6 +567,12 @@ fn backward_body(dm: Dims, q: &[f32], m: &[u32], o: &[f32], g: &mut [f32], s: &m
                 *pj /= total;
             }
             let rowsum: f32 = p.iter().zip(&s.dp[..nk]).map(|(a, b)| a * b).sum();
+            if bias.is_some() {
+                let row = &mut db[(h * n + i) * n..][..n];
+                for ((&pj, &dpj), &key) in p.iter().zip(&s.dp).zip(&s.keys) {
+                    row[key] = pj * (dpj - rowsum);
+                }
+            }
             // dq_i = sum_j ds_j k_j; dk_j += ds_j q_i; dv_j += p_j dO_i.
             let dq = &mut s.dq[..dh];
             dq.fill(0.0);

@@ -111,9 +111,17 @@ impl Device {
     }
 
     /// Multi-head self-attention core. qkv `[batch, tokens, 3d]` (PyTorch's in_proj output),
-    /// mask `[batch, tokens]` (1 = real) -> `[batch, tokens, d]`, zeros for padded queries.
-    pub fn attention(&self, qkv: &Tensor, mask: &Tensor<u32>, heads: usize) -> Result<Tensor> {
-        attention::run(self, qkv, mask, heads)
+    /// mask `[batch, tokens]` (1 = real) -> `[batch, tokens, d]`, zeros for padded queries;
+    /// optionally an additive bias on the logits `[episodes, heads, tokens, tokens]` shared by
+    /// each episode's `batch / episodes` scenes.
+    pub fn attention(
+        &self,
+        qkv: &Tensor,
+        mask: &Tensor<u32>,
+        heads: usize,
+        bias: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        attention::run(self, qkv, mask, heads, bias)
     }
 
     /// `out[r] = src[idx[r]]`; an index past the end gives a zero row. src `[rows, d]`,

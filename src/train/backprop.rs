@@ -10,6 +10,7 @@ use crate::backend::Device;
 use crate::bridge::STATE;
 use crate::error::Result;
 use crate::model::net::{Linear, Net, Norm, PointerHead, LN_EPS, POINTER_RESIDUAL};
+use crate::model::pairs::{self, PAIR_FEATURES};
 use crate::model::transformer::step_embedding;
 use crate::model::weights::Param;
 use crate::model::{ModelConfig, Weights};
@@ -43,6 +44,9 @@ pub struct TrainBatch {
     /// pointer decoder's assignment probabilities (stay when there is no partner), added to
     /// the bridge objective. 0 leaves it out; a decoder without p refuses any other value.
     pub pairing: f32,
+    /// With the pair bias, the comparison vectors `[B, Nq, Nc + 1, 13]`
+    /// (`model::pairs::comparisons`, unstandardised); else empty.
+    pub pairs: Vec<f32>,
 }
 
 /// Gradients by parameter name (what the optimiser and its checkpoints key on).
@@ -82,12 +86,21 @@ impl Host {
         self.dev.to_vec(&self.dev.layer_norm(&xt, &g, &b, LN_EPS)?)
     }
 
-    fn attention(&self, qkv: &[f32], mask: &[u32], dims: attention::Dims) -> Result<Vec<f32>> {
-        let q = self
-            .dev
-            .upload(qkv, &[dims.batch, dims.tokens, 3 * dims.d])?;
-        let m = self.dev.upload(mask, &[dims.batch, dims.tokens])?;
-        self.dev.to_vec(&self.dev.attention(&q, &m, dims.heads)?)
+    fn attention(
+        &self,
+        qkv: &[f32],
+        mask: &[u32],
+        dims: attention::Dims,
+        bias: Option<&[f32]>,
+    ) -> Result<Vec<f32>> {
+        let (b, n) = (dims.batch, dims.tokens);
+        let q = self.dev.upload(qkv, &[b, n, 3 * dims.d])?;
+        let m = self.dev.upload(mask, &[b, n])?;
+        let bias = bias
+            .map(|v| self.dev.upload(v, &[b, dims.heads, n, n]))
+            .transpose()?;
+        self.dev
+            .to_vec(&self.dev.attention(&q, &m, dims.heads, bias.as_ref())?)
     }
 }
 
@@ -101,6 +114,8 @@ struct LayerTape {
     a2: Vec<f32>,
     f1_pre: Vec<f32>,
     f1: Vec<f32>,
+    /// The attention bias `[B, heads, N, N]` (with the pair bias; else empty).
+    bias: Vec<f32>,
 }
 
 fn add(a: &mut [f32], b: &[f32]) {
@@ -148,8 +163,31 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     let n = nq + nc;
     let rows_all = b_n * n;
     // Encoder MLP, then type and per-scene step embeddings.
+    // The tokens as the encoder reads them: standardised when the model is.
+    let tokens = match &c.standardise {
+        None => std::borrow::Cow::Borrowed(&batch.tokens[..]),
+        Some(a) => {
+            let mut t = batch.tokens.clone();
+            a.apply(&mut t);
+            std::borrow::Cow::Owned(t)
+        }
+    };
+    // The pair MLP's biases, one set per batch.
+    let pair = match (&net.pair, &c.pair_bias) {
+        (Some(mlp), Some(pb)) => {
+            if batch.pairs.len() != b_n * nq * (nc + 1) * PAIR_FEATURES {
+                return Err(crate::Error::InvalidConfig(format!(
+                    "the pair bias needs {} comparison values; the batch has {}",
+                    b_n * nq * (nc + 1) * PAIR_FEATURES,
+                    batch.pairs.len()
+                )));
+            }
+            Some(pairs::pair_mlp(mlp, &pb.features, &batch.pairs))
+        }
+        _ => None,
+    };
     let enc = &net.encoder;
-    let h1_pre = host.linear(&enc.hidden, &batch.tokens, rows_all, Activation::None)?;
+    let h1_pre = host.linear(&enc.hidden, &tokens, rows_all, Activation::None)?;
     let h1 = gelu_vec(&h1_pre);
     let mut x = host.linear(&enc.out, &h1, rows_all, Activation::None)?;
     let steps = step_embedding(c.schedule.timesteps, d);
@@ -168,10 +206,14 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
         heads: c.heads,
     };
     let mut tapes = Vec::with_capacity(c.layers);
-    for layer in &net.layers {
+    for (l, layer) in net.layers.iter().enumerate() {
+        let bias = pair.as_ref().map_or_else(Vec::new, |po| {
+            pairs::attention_bias(&po.raw, [b_n, nq, nc], c.heads, l)
+        });
         let a1 = host.norm(&layer.norm1, &x, d)?;
         let qkv = host.linear(&layer.in_proj, &a1, rows_all, Activation::None)?;
-        let att = host.attention(&qkv, &batch.mask, dims)?;
+        let biased = (!bias.is_empty()).then_some(&bias[..]);
+        let att = host.attention(&qkv, &batch.mask, dims, biased)?;
         let o = host.linear(&layer.out_proj, &att, rows_all, Activation::None)?;
         let mut x_mid = x.clone();
         add(&mut x_mid, &o);
@@ -190,6 +232,7 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
             a2,
             f1_pre,
             f1,
+            bias,
         });
     }
     let xf = host.norm(&net.final_norm, &x, d)?;
@@ -208,7 +251,18 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
 
     let pointer_tape = match &net.pointer {
         None => None,
-        Some(head) => Some(pointer_forward(&host, c, head, batch, &xf, &hq, &y)?),
+        Some(head) => {
+            let outs = c.layers * c.heads + 1;
+            let bias = pair.as_ref().map(|po| pairs::pointer_bias(&po.raw, outs));
+            Some(pointer_forward(
+                &host,
+                c,
+                head,
+                batch,
+                (&xf, &hq, &y),
+                bias,
+            )?)
+        }
     };
     let y = pointer_tape.as_ref().map_or(y, |tp| tp.out.clone());
 
@@ -265,14 +319,26 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
 
     // Backward.
     let mut g: GradNet = net.map(&mut |p| vec![0.0f32; p.data.len()]);
-    let (dy, d_hq_pointer, d_hc) = match (&pointer_tape, &net.pointer, &mut g.pointer) {
+    let (dy, d_hq_pointer, d_hc, d_scores) = match (&pointer_tape, &net.pointer, &mut g.pointer) {
         (Some(tp), Some(head), Some(grad)) => {
-            let (ddec, d_hq, d_hc) =
+            let (ddec, d_hq, d_hc, d_scores) =
                 pointer_backward(head, grad, batch, tp, &hq, &dy, d_logits.as_deref());
-            (ddec, Some(d_hq), Some(d_hc))
+            (ddec, Some(d_hq), Some(d_hc), Some(d_scores))
         }
-        _ => (dy, None, None),
+        _ => (dy, None, None, None),
     };
+    // The pair MLP's output gradients: [B * Nq * (Nc + 1), L h + 1], the pointer's column now,
+    // each layer's as its attention backward gives them.
+    let outs = c.layers * c.heads + 1;
+    let mut d_raw = pair.as_ref().map(|_| {
+        let mut d = vec![0.0f32; b_n * nq * (nc + 1) * outs];
+        if let Some(ds) = &d_scores {
+            for (row, &v) in d.chunks_exact_mut(outs).zip(ds) {
+                row[outs - 1] = v;
+            }
+        }
+        d
+    });
     let d_dh = dec
         .out
         .backward(&mut g.decoder.out, &dh, &[], &dy, q_rows, Activation::None);
@@ -298,7 +364,8 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
         );
     }
     let mut dx = net.final_norm.backward(&mut g.final_norm, &x, &d_xf, d);
-    for ((layer, grad), tape) in net.layers.iter().zip(&mut g.layers).zip(&tapes).rev() {
+    let layers = net.layers.iter().zip(&mut g.layers).zip(&tapes).enumerate();
+    for (l, ((layer, grad), tape)) in layers.rev() {
         // x_out = x_mid + linear2(gelu(linear1(norm2(x_mid)))).
         let none = Activation::None;
         let d_f1 = layer
@@ -319,7 +386,11 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
             layer
                 .out_proj
                 .backward(&mut grad.out_proj, &tape.att, &[], &d_mid, rows_all, none);
-        let d_qkv = attention::backward(&tape.qkv, &batch.mask, &d_att, dims);
+        let biased = (!tape.bias.is_empty()).then_some(&tape.bias[..]);
+        let (d_qkv, d_bias) = attention::backward(&tape.qkv, &batch.mask, &d_att, dims, biased);
+        if let (Some(d_raw), Some(db)) = (d_raw.as_mut(), d_bias) {
+            pairs::attention_bias_backward(&db, d_raw, [b_n, nq, nc], c.heads, l);
+        }
         let d_a1 = layer
             .in_proj
             .backward(&mut grad.in_proj, &tape.a1, &[], &d_qkv, rows_all, none);
@@ -346,12 +417,29 @@ pub fn loss_and_grads(w: &Weights, batch: &TrainBatch) -> Result<(f64, Grads)> {
     );
     enc.hidden.backward(
         &mut g.encoder.hidden,
-        &batch.tokens,
+        &tokens,
         &h1_pre,
         &d_h1,
         rows_all,
         Activation::Gelu,
     );
+    if let (Some(po), Some(d_raw), Some(mlp), Some(grad)) =
+        (&pair, &d_raw, &net.pair, g.pair.as_mut())
+    {
+        let rows = d_raw.len() / outs;
+        let none = Activation::None;
+        let d_hidden = mlp
+            .out
+            .backward(&mut grad.out, &po.hidden, &[], d_raw, rows, none);
+        mlp.hidden.backward(
+            &mut grad.hidden,
+            &po.inputs,
+            &po.pre,
+            &d_hidden,
+            rows,
+            Activation::Gelu,
+        );
+    }
     Ok((loss, named(c, g)))
 }
 
@@ -390,9 +478,8 @@ fn pointer_forward(
     c: &ModelConfig,
     head: &PointerHead<&Param>,
     b: &TrainBatch,
-    xf: &[f32],
-    hq: &[f32],
-    dec: &[f32],
+    (xf, hq, dec): (&[f32], &[f32], &[f32]),
+    bias: Option<Vec<f32>>,
 ) -> Result<PointerTape> {
     let (b_n, nq, nc, d) = (b.scenes, b.queries, b.contexts, c.d);
     let n = nq + nc;
@@ -420,15 +507,20 @@ fn pointer_forward(
             let r = s * nq + i;
             let qi = &q[r * d..][..d];
             let pr = &mut p[r * width..][..width];
-            let mut max = stay[r];
+            let row_bias = bias.as_ref().map(|v| &v[r * width..][..width]);
+            let stay_r = stay[r] + row_bias.map_or(0.0, |v| v[nc]);
+            let mut max = stay_r;
             for j in 0..nc {
                 if b.mask[s * n + nq + j] != 0 {
-                    pr[j] = qi
+                    let dot = qi
                         .iter()
                         .zip(&k[(s * nc + j) * d..][..d])
                         .map(|(a, b)| a * b)
-                        .sum::<f32>()
-                        * scale;
+                        .sum::<f32>();
+                    pr[j] = match row_bias {
+                        None => dot * scale,
+                        Some(v) => dot.mul_add(scale, v[j]),
+                    };
                     max = max.max(pr[j]);
                 }
             }
@@ -439,7 +531,7 @@ fn pointer_forward(
                     0.0
                 };
             }
-            pr[nc] = (stay[r] - max).exp();
+            pr[nc] = (stay_r - max).exp();
             let total: f32 = pr.iter().sum();
             pr.iter_mut().for_each(|v| *v /= total);
             let own = &b.anchors[(s * n + i) * TOKEN..][..TOKEN];
@@ -463,7 +555,8 @@ fn pointer_forward(
 }
 
 /// Backward of [`pointer_forward`]: accumulates the pointer layers' gradients and returns the
-/// gradient of the MLP decoder's output, of hq and of hc.
+/// gradient of the MLP decoder's output, of hq and of hc, and of the scores s_ij and the stay
+/// score `[B * Nq, Nc + 1]` (the pointer bias's).
 fn pointer_backward(
     head: &PointerHead<&Param>,
     grad: &mut PointerHead<Vec<f32>>,
@@ -472,7 +565,7 @@ fn pointer_backward(
     hq: &[f32],
     dout: &[f32],
     d_logits: Option<&[f32]>,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
     let (b_n, nq, nc, d) = (b.scenes, b.queries, b.contexts, head.key.weight.shape[1]);
     let n = nq + nc;
     let width = nc + 1;
@@ -481,6 +574,7 @@ fn pointer_backward(
     let mut dq = vec![0.0f32; b_n * nq * d];
     let mut dstay = vec![0.0f32; b_n * nq];
     let mut dk = vec![0.0f32; b_n * nc * d];
+    let mut d_scores = vec![0.0f32; b_n * nq * width];
     for s in 0..b_n {
         for i in (0..nq).filter(|&i| b.mask[s * n + i] != 0) {
             let r = s * nq + i;
@@ -503,7 +597,9 @@ fn pointer_backward(
             // loss's where there is one.
             let extra = |j: usize| d_logits.map_or(0.0, |d| d[r * width + j]);
             for j in 0..nc {
-                let ds = (pr[j] * (dp[j] - mean) + extra(j)) * scale;
+                let d_score = pr[j] * (dp[j] - mean) + extra(j);
+                d_scores[r * width + j] = d_score;
+                let ds = d_score * scale;
                 if ds != 0.0 {
                     for c in 0..d {
                         dq[r * d + c] += ds * tp.k[(s * nc + j) * d + c];
@@ -512,6 +608,7 @@ fn pointer_backward(
                 }
             }
             dstay[r] = pr[nc] * (dp[nc] - mean) + extra(nc);
+            d_scores[r * width + nc] = dstay[r];
         }
     }
     let (rows_q, none) = (b_n * nq, Activation::None);
@@ -525,7 +622,7 @@ fn pointer_backward(
     let d_hc = head
         .key
         .backward(&mut grad.key, &tp.hc, &[], &dk, b_n * nc, none);
-    (ddec, d_hq, d_hc)
+    (ddec, d_hq, d_hc, d_scores)
 }
 
 /// The loss alone (validation).

@@ -11,7 +11,7 @@ use crate::bridge::{Schedule, STATE};
 use crate::error::{Error, Result};
 use crate::io::fingerprint::Fingerprint;
 use crate::io::Output;
-use crate::model::{Decoder, ModelConfig, Weights};
+use crate::model::{pairs, Decoder, ModelConfig, Weights};
 use crate::rng::{key_of, normal, philox4x32_10};
 use crate::tokens::{anchors, assemble, TokenDataset, ANCHOR, TOKEN};
 use std::collections::HashMap;
@@ -200,6 +200,32 @@ fn batch(
         &context,
         [episodes.len(), nq, nc],
     );
+    // The pair bias's comparison vectors, of the tokens as augmented.
+    let pairs = match &w.config.pair_bias {
+        None => Vec::new(),
+        Some(_) => {
+            let take_mask = |m: &[u8], per: usize| -> Vec<u8> {
+                episodes
+                    .iter()
+                    .flat_map(|&e| m[e * per..][..per].to_vec())
+                    .collect()
+            };
+            let s_p = b
+                .meta
+                .as_ref()
+                .map_or(w.config.position_scale, |m| m.position_scale);
+            pairs::comparisons(
+                &query,
+                &context,
+                [episodes.len(), nq, nc],
+                (
+                    &take_mask(&b.query_mask, nq),
+                    &take_mask(&b.context_mask, nc),
+                ),
+                s_p,
+            )
+        }
+    };
     let tb = TrainBatch {
         scenes: episodes.len(),
         queries: nq,
@@ -215,6 +241,7 @@ fn batch(
             .flat_map(|&e| data.pair[e * nq..][..nq].to_vec())
             .collect(),
         pairing: pairing as f32,
+        pairs,
     };
     (tb, zero / count.max(1) as f64)
 }

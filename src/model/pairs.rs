@@ -1,0 +1,274 @@
+//! What the denoiser is given beyond SPEC section 6's tokens (issue 32): the token slots
+//! standardised, and for every query i and context j a comparison vector that a small MLP maps
+//! to an additive bias per layer and head on the attention logits between i and j and to a
+//! bias on the pointer score s_ij. The bias is a function of the tokens alone: it is computed
+//! once per batch on the host and shared by every chain and step.
+
+use super::net::Mlp;
+use crate::model::weights::Param;
+use crate::ops::elementwise::gelu_vec;
+use crate::tokens::{gaussian_of, TokenBatch, ANCHOR, FEATURES, STATE, TOKEN};
+
+/// Length of the comparison vector (see [`compare`]).
+pub const PAIR_FEATURES: usize = 13;
+
+/// Hidden width of the pair MLP.
+pub const PAIR_HIDDEN: usize = 32;
+
+/// A per-slot affine map x -> (x - shift) * scale, fitted on the training tokens (mean and
+/// 1/std, the std floored at [`MIN_STD`]).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Affine {
+    pub shift: Vec<f32>,
+    pub scale: Vec<f32>,
+}
+
+/// Standard deviations below this are taken as this (constant slots stay finite).
+pub const MIN_STD: f64 = 1e-3;
+
+impl Affine {
+    /// Mean and 1/std of each of the `width` columns of `rows` (row-major).
+    pub fn fit(rows: &[f32], width: usize) -> Self {
+        let n = (rows.len() / width).max(1) as f64;
+        let mut mean = vec![0.0f64; width];
+        for row in rows.chunks_exact(width) {
+            mean.iter_mut().zip(row).for_each(|(m, &v)| *m += v as f64);
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        let mut var = vec![0.0f64; width];
+        for row in rows.chunks_exact(width) {
+            for ((s, &v), m) in var.iter_mut().zip(row).zip(&mean) {
+                *s += (v as f64 - m).powi(2);
+            }
+        }
+        Self {
+            shift: mean.iter().map(|&m| m as f32).collect(),
+            scale: var
+                .iter()
+                .map(|&v| (1.0 / (v / n).sqrt().max(MIN_STD)) as f32)
+                .collect(),
+        }
+    }
+
+    pub fn apply(&self, rows: &mut [f32]) {
+        let w = self.shift.len();
+        for row in rows.chunks_exact_mut(w) {
+            for ((v, s), k) in row.iter_mut().zip(&self.shift).zip(&self.scale) {
+                *v = (*v - s) * k;
+            }
+        }
+    }
+
+    /// Holds `width` finite columns with positive scales.
+    pub fn check(&self, width: usize, what: &str) -> Result<(), String> {
+        if self.shift.len() != width || self.scale.len() != width {
+            return Err(format!(
+                "{what} has {} shifts and {} scales, expected {width}",
+                self.shift.len(),
+                self.scale.len()
+            ));
+        }
+        let bad = self.shift.iter().any(|v| !v.is_finite())
+            || self.scale.iter().any(|v| !(v.is_finite() && *v > 0.0));
+        if bad {
+            return Err(format!("{what} holds a non-finite shift or a scale <= 0"));
+        }
+        Ok(())
+    }
+}
+
+/// The pair bias's settings, in the model config.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PairBias {
+    /// The comparison vectors' standardisation, fitted on the training pairs.
+    pub features: Affine,
+}
+
+/// Yaw-invariant extents of a component: ln of the standard deviation along the vertical and
+/// along the two principal horizontal axes (largest first), from its state's covariance.
+fn extents(state: &[f32]) -> [f64; 3] {
+    let (_, c) = gaussian_of(state, [0.0; 3], 1.0);
+    // The horizontal block is x, z (y is up).
+    let (a, b, d) = (c[0][0], c[0][2], c[2][2]);
+    let mid = 0.5 * (a + d);
+    let half = (0.25 * (a - d).powi(2) + b * b).sqrt();
+    [c[1][1], mid + half, mid - half].map(|v| 0.5 * v.max(1e-12).ln())
+}
+
+/// The comparison vector of query token `q` and context token `c` (24 slots each, positions in
+/// token units of `s_p` metres), from their anchor states and features:
+/// |d r|, |d g|, |d b|, ||d rgb||, |d| of the three [`extents`], |d ln count|, |d ln pi|, the
+/// distance between the means and their height difference (metres), and the query's own ln
+/// count and ln pi. The query compared with itself ([`compare_self`]) is the stay option's.
+pub fn compare(q: &[f32], c: &[f32], s_p: f64) -> [f32; PAIR_FEATURES] {
+    let d = |s: usize| (q[s] - c[s]) as f64;
+    let rgb = [0, 1, 2].map(|k| d(FEATURES + k).abs());
+    let (eq, ec) = (
+        extents(&q[ANCHOR..ANCHOR + STATE]),
+        extents(&c[ANCHOR..ANCHOR + STATE]),
+    );
+    let distance = (0..3).map(|k| d(ANCHOR + k).powi(2)).sum::<f64>().sqrt() * s_p;
+    [
+        rgb[0],
+        rgb[1],
+        rgb[2],
+        rgb.iter().map(|v| v * v).sum::<f64>().sqrt(),
+        (eq[0] - ec[0]).abs(),
+        (eq[1] - ec[1]).abs(),
+        (eq[2] - ec[2]).abs(),
+        10.0 * d(FEATURES + 3).abs(),
+        d(ANCHOR + STATE - 1).abs(),
+        distance,
+        d(ANCHOR + 1).abs() * s_p,
+        10.0 * q[FEATURES + 3] as f64,
+        q[ANCHOR + STATE - 1] as f64,
+    ]
+    .map(|v| v as f32)
+}
+
+/// The stay option's comparison: the query with itself (every difference zero, its own terms).
+pub fn compare_self(q: &[f32], s_p: f64) -> [f32; PAIR_FEATURES] {
+    compare(q, q, s_p)
+}
+
+/// Every episode's comparison vectors, unstandardised: `[E, Nq, Nc + 1, F]`, column Nc the
+/// stay option's; padded queries and contexts give zeros. Tokens `[E, Nq, 24]`, `[E, Nc, 24]`.
+pub fn comparisons(
+    query: &[f32],
+    context: &[f32],
+    [e_n, nq, nc]: [usize; 3],
+    masks: (&[u8], &[u8]),
+    s_p: f64,
+) -> Vec<f32> {
+    let width = nc + 1;
+    let mut out = vec![0.0f32; e_n * nq * width * PAIR_FEATURES];
+    for e in 0..e_n {
+        for i in (0..nq).filter(|&i| masks.0[e * nq + i] != 0) {
+            let q = &query[(e * nq + i) * TOKEN..][..TOKEN];
+            let row = &mut out[(e * nq + i) * width * PAIR_FEATURES..][..width * PAIR_FEATURES];
+            for (j, f) in row.chunks_exact_mut(PAIR_FEATURES).enumerate() {
+                if j == nc {
+                    f.copy_from_slice(&compare_self(q, s_p));
+                } else if masks.1[e * nc + j] != 0 {
+                    f.copy_from_slice(&compare(q, &context[(e * nc + j) * TOKEN..][..TOKEN], s_p));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// A batch's comparison vectors (see [`comparisons`]).
+pub fn batch_comparisons(b: &TokenBatch, s_p: f64) -> Vec<f32> {
+    comparisons(
+        &b.query,
+        &b.context,
+        [b.episodes, b.query_tokens, b.context_tokens],
+        (&b.query_mask, &b.context_mask),
+        s_p,
+    )
+}
+
+/// The real pairs' comparison vectors of a batch (the rows [`Affine::fit`] standardises).
+pub fn real_comparisons(b: &TokenBatch, s_p: f64) -> Vec<f32> {
+    let (nq, nc) = (b.query_tokens, b.context_tokens);
+    let all = batch_comparisons(b, s_p);
+    all.chunks_exact(PAIR_FEATURES)
+        .enumerate()
+        .filter(|(r, _)| {
+            let (e, i, j) = (r / (nq * (nc + 1)), r / (nc + 1) % nq, r % (nc + 1));
+            b.query_mask[e * nq + i] != 0 && (j == nc || b.context_mask[e * nc + j] != 0)
+        })
+        .flat_map(|(_, f)| f.to_vec())
+        .collect()
+}
+
+/// What the pair MLP gives: for each episode, query i and column j (context, then stay),
+/// `layers * heads` attention biases and the pointer's bias.
+pub struct PairOutputs {
+    /// `[E * Nq * (Nc + 1), layers * heads + 1]`.
+    pub raw: Vec<f32>,
+    /// The MLP's pre-activation and hidden layer (training's backward pass).
+    pub pre: Vec<f32>,
+    pub hidden: Vec<f32>,
+    /// The standardised inputs.
+    pub inputs: Vec<f32>,
+}
+
+/// The pair MLP on standardised comparison vectors, on the host in f32 (each output a sum in
+/// input order, as the native linear layer's reference is).
+pub fn pair_mlp(mlp: &Mlp<&Param>, norm: &Affine, comparisons: &[f32]) -> PairOutputs {
+    let mut inputs = comparisons.to_vec();
+    norm.apply(&mut inputs);
+    let dense = |x: &[f32], w: &Param, b: &Param| -> Vec<f32> {
+        let (out, inp) = (w.shape[0], w.shape[1]);
+        x.chunks_exact(inp)
+            .flat_map(|row| {
+                (0..out).map(move |o| {
+                    let w = &w.data[o * inp..][..inp];
+                    w.iter()
+                        .zip(row)
+                        .fold(b.data[o], |acc, (a, x)| a.mul_add(*x, acc))
+                })
+            })
+            .collect()
+    };
+    let pre = dense(&inputs, mlp.hidden.weight, mlp.hidden.bias);
+    let hidden = gelu_vec(&pre);
+    let raw = dense(&hidden, mlp.out.weight, mlp.out.bias);
+    PairOutputs {
+        raw,
+        pre,
+        hidden,
+        inputs,
+    }
+}
+
+/// The attention bias of layer `l` `[E, heads, N, N]` (N = Nq + Nc, queries first) from the
+/// MLP's outputs: entry (i, Nq + j) and (Nq + j, i) the bias of query i and context j, every
+/// other entry 0.
+pub fn attention_bias(raw: &[f32], [e_n, nq, nc]: [usize; 3], heads: usize, l: usize) -> Vec<f32> {
+    let (n, width, outs) = (nq + nc, nc + 1, raw.len() / (e_n * nq * (nc + 1)).max(1));
+    let mut bias = vec![0.0f32; e_n * heads * n * n];
+    for e in 0..e_n {
+        for h in 0..heads {
+            let block = &mut bias[(e * heads + h) * n * n..][..n * n];
+            for i in 0..nq {
+                for j in 0..nc {
+                    let v = raw[((e * nq + i) * width + j) * outs + l * heads + h];
+                    block[i * n + nq + j] = v;
+                    block[(nq + j) * n + i] = v;
+                }
+            }
+        }
+    }
+    bias
+}
+
+/// The backward of [`attention_bias`] for layer `l`: adds the gradient of each query-context
+/// pair's two entries of `d_bias` `[E, heads, N, N]` into `d_raw` (the MLP outputs' gradient).
+pub fn attention_bias_backward(
+    d_bias: &[f32],
+    d_raw: &mut [f32],
+    [e_n, nq, nc]: [usize; 3],
+    heads: usize,
+    l: usize,
+) {
+    let (n, width, outs) = (nq + nc, nc + 1, d_raw.len() / (e_n * nq * (nc + 1)).max(1));
+    for e in 0..e_n {
+        for h in 0..heads {
+            let block = &d_bias[(e * heads + h) * n * n..][..n * n];
+            for i in 0..nq {
+                for j in 0..nc {
+                    d_raw[((e * nq + i) * width + j) * outs + l * heads + h] +=
+                        block[i * n + nq + j] + block[(nq + j) * n + i];
+                }
+            }
+        }
+    }
+}
+
+/// The pointer's bias `[E, Nq, Nc + 1]` (the last column: stay), the MLP's last output.
+pub fn pointer_bias(raw: &[f32], outs: usize) -> Vec<f32> {
+    raw.chunks_exact(outs).map(|r| r[outs - 1]).collect()
+}
