@@ -180,6 +180,14 @@ pub struct TrainArgs {
     /// the bridge objective; 0 leaves it out.
     #[arg(long, default_value_t = 0.0)]
     pairing_loss: f64,
+    /// Scale of the augmentation of the other token slots: each axis's extent (5%), ln pi
+    /// (0.1), colour (0.02 a channel) and count (10%) at 1; 0 leaves them as perceived.
+    #[arg(long, default_value_t = 0.0)]
+    augment_slots: f64,
+    /// Share of real queries whose bridge is drawn toward a wrong end (another context token
+    /// or staying) in the upper half of the steps, the target still their partner.
+    #[arg(long, default_value_t = 0.0)]
+    wrong_share: f64,
     #[arg(long, default_value_t = 500)]
     checkpoint_every: u64,
     #[arg(long, default_value_t = 100)]
@@ -329,6 +337,8 @@ pub fn train_model(a: TrainArgs) -> CliResult {
         checkpoint_every: a.checkpoint_every,
         val_every: a.val_every,
         pairing: a.pairing_loss,
+        augment_slots: a.augment_slots,
+        wrong_share: a.wrong_share,
         ..TrainConfig::default()
     };
     let bar = progress(a.steps, "steps");

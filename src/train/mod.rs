@@ -2,6 +2,7 @@
 
 pub mod adam;
 pub mod backprop;
+pub mod batch;
 pub mod fixture;
 pub mod plot;
 pub mod trainer;

@@ -3,17 +3,17 @@
 //! keyed by (seed, step), so a run is deterministic and `--resume` continues bit for bit.
 
 use super::adam::Adam;
-use super::backprop::{loss_and_grads, TrainBatch};
+use super::backprop::loss_and_grads;
+pub use super::batch::{assemble_on_host, fixed_batch};
+use super::batch::{batch, draw, fixed_draws, Draws};
 use super::plot::loss_plot;
-use crate::backend::Device;
-use crate::bridge::objective::q_sample;
-use crate::bridge::{Schedule, STATE};
+use crate::bridge::Schedule;
 use crate::error::{Error, Result};
 use crate::io::fingerprint::Fingerprint;
 use crate::io::Output;
-use crate::model::{pairs, Decoder, ModelConfig, Weights};
-use crate::rng::{key_of, normal, philox4x32_10};
-use crate::tokens::{anchors, assemble, TokenDataset, ANCHOR, TOKEN};
+use crate::model::{Decoder, ModelConfig, Weights};
+use crate::rng::key_of;
+use crate::tokens::TokenDataset;
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -36,6 +36,15 @@ pub struct TrainConfig {
     /// Weight of the pairing loss (`TrainBatch::pairing`; 0: the bridge objective alone).
     #[serde(default)]
     pub pairing: f64,
+    /// Scale of the augmentation of every other token slot (extents, weight, colour, count;
+    /// `train::batch`'s per-slot deviations at 1); 0 leaves them as perceived.
+    #[serde(default)]
+    pub augment_slots: f64,
+    /// Share of the real queries whose bridge is drawn toward a wrong end (another real
+    /// context token, or staying) at the upper half of the steps, the target still the
+    /// partner: the denoiser learns to leave a wrong path. 0: every bridge toward its partner.
+    #[serde(default)]
+    pub wrong_share: f64,
 }
 
 impl Default for TrainConfig {
@@ -50,6 +59,8 @@ impl Default for TrainConfig {
             val_every: 100,
             val_episodes: 256,
             pairing: 0.0,
+            augment_slots: 0.0,
+            wrong_share: 0.0,
         }
     }
 }
@@ -108,200 +119,6 @@ pub struct TrainReport {
     pub seconds: f64,
 }
 
-fn draw(key: [u32; 2], counter: [u32; 4]) -> u32 {
-    philox4x32_10(counter, key)[0]
-}
-
-/// One batch: episodes `episodes` at steps `ts`, noise and augmentation from `stream` (the
-/// training step, or a fixed value for validation).
-#[allow(clippy::too_many_arguments)] // the batch's inputs and its random stream
-fn batch(
-    w: &Weights,
-    schedule: &Schedule,
-    data: &TokenDataset,
-    episodes: &[usize],
-    ts: &[usize],
-    key: [u32; 2],
-    stream: u32,
-    (sigma, pairing): (f64, f64),
-) -> (TrainBatch, f64) {
-    let b = &data.batch;
-    let (nq, nc) = (b.query_tokens, b.context_tokens);
-    let take = |v: &[f32], per: usize| -> Vec<f32> {
-        episodes
-            .iter()
-            .flat_map(|&e| v[e * per..][..per].to_vec())
-            .collect()
-    };
-    let mut query = take(&b.query, nq * TOKEN);
-    let mut context = take(&b.context, nc * TOKEN);
-    let x0 = take(&data.target, nq * STATE);
-    // Augmentation: jitter every component's mean (slots 0..3 of the state and of the anchor).
-    if sigma > 0.0 {
-        for (which, tokens) in [(0u32, &mut query), (1, &mut context)] {
-            for (i, tok) in tokens.chunks_mut(TOKEN).enumerate() {
-                for s in 0..3 {
-                    let z = sigma as f32 * normal([i as u32, s as u32, which, 20 + stream], key);
-                    tok[s] += z;
-                    tok[ANCHOR + s] += z;
-                }
-            }
-        }
-    }
-    let x_big_t: Vec<f32> = query
-        .chunks(TOKEN)
-        .flat_map(|t| t[..STATE].to_vec())
-        .collect();
-    let mut x_t = Vec::with_capacity(x_big_t.len());
-    let mut target = Vec::with_capacity(x_big_t.len());
-    for (s, &t) in ts.iter().enumerate() {
-        let range = s * nq * STATE..(s + 1) * nq * STATE;
-        let eps: Vec<f32> = range
-            .clone()
-            .map(|i| normal([i as u32, stream, 7, 0], key))
-            .collect();
-        x_t.extend(q_sample(
-            schedule,
-            t,
-            &x0[range.clone()],
-            &x_big_t[range.clone()],
-            &eps,
-        ));
-        target.extend(w.config.objective.target(
-            schedule,
-            t,
-            &x0[range.clone()],
-            &x_big_t[range],
-            &eps,
-        ));
-    }
-    let mask: Vec<u32> = episodes
-        .iter()
-        .flat_map(|&e| {
-            b.query_mask[e * nq..][..nq]
-                .iter()
-                .chain(&b.context_mask[e * nc..][..nc])
-                .map(|&m| m as u32)
-                .collect::<Vec<_>>()
-        })
-        .collect();
-    // The loss of predicting zero on the same tokens.
-    let (mut zero, mut count) = (0.0f64, 0usize);
-    for (r, chunk) in target.chunks(STATE).enumerate() {
-        if mask[(r / nq) * (nq + nc) + r % nq] != 0 {
-            zero += chunk.iter().map(|&v| (v as f64).powi(2)).sum::<f64>();
-            count += STATE;
-        }
-    }
-    let tokens = assemble_on_host(&w.config, &x_t, &query, &context, [episodes.len(), nq, nc]);
-    let anchors = anchors(
-        &w.config.token_mask,
-        &query,
-        &context,
-        [episodes.len(), nq, nc],
-    );
-    // The pair bias's comparison vectors, of the tokens as augmented.
-    let pairs = match &w.config.pair_bias {
-        None => Vec::new(),
-        Some(_) => {
-            let take_mask = |m: &[u8], per: usize| -> Vec<u8> {
-                episodes
-                    .iter()
-                    .flat_map(|&e| m[e * per..][..per].to_vec())
-                    .collect()
-            };
-            let s_p = b
-                .meta
-                .as_ref()
-                .map_or(w.config.position_scale, |m| m.position_scale);
-            pairs::comparisons(
-                &query,
-                &context,
-                [episodes.len(), nq, nc],
-                (
-                    &take_mask(&b.query_mask, nq),
-                    &take_mask(&b.context_mask, nc),
-                ),
-                s_p,
-            )
-        }
-    };
-    let tb = TrainBatch {
-        scenes: episodes.len(),
-        queries: nq,
-        contexts: nc,
-        tokens,
-        mask,
-        t: ts.to_vec(),
-        target,
-        x_t,
-        anchors,
-        partner: episodes
-            .iter()
-            .flat_map(|&e| data.pair[e * nq..][..nq].to_vec())
-            .collect(),
-        pairing: pairing as f32,
-        pairs,
-    };
-    (tb, zero / count.max(1) as f64)
-}
-
-/// The transformer's input tokens `[B, Nq + Nc, 24]` (x_t in the query tokens' first slots,
-/// the token mask applied): the assembly kernel on the native backend.
-pub fn assemble_on_host(
-    config: &ModelConfig,
-    x_t: &[f32],
-    query: &[f32],
-    context: &[f32],
-    [b, nq, nc]: [usize; 3],
-) -> Vec<f32> {
-    let dev = Device::cpu();
-    let up = |v: &[f32], shape: &[usize]| dev.upload(v, shape).expect("batch shapes");
-    let tokens = assemble(
-        &dev,
-        &up(x_t, &[b, 1, nq, STATE]),
-        &up(query, &[b, nq, TOKEN]),
-        &up(context, &[b, nc, TOKEN]),
-        config.slot_bits(),
-    )
-    .expect("batch shapes");
-    dev.to_vec(&tokens).expect("host tensor")
-}
-
-/// The key and the fixed steps of validation-style batches: episode e is always drawn at the
-/// same t, with the same noise, whatever the training step.
-fn fixed_draws(
-    cfg: &TrainConfig,
-    schedule: &Schedule,
-    episodes: &[usize],
-) -> ([u32; 2], Vec<usize>) {
-    let key = key_of(cfg.seed ^ 0x005e_ed0f_7a11);
-    let ts = episodes
-        .iter()
-        .map(|&e| draw(key, [e as u32, 0, 0, 9]) as usize % schedule.timesteps())
-        .collect();
-    (key, ts)
-}
-
-/// The first `cfg.batch` episodes at fixed steps and noise, without augmentation, as one
-/// training batch (benchmarks).
-pub fn fixed_batch(w: &Weights, data: &TokenDataset, cfg: &TrainConfig) -> Result<TrainBatch> {
-    let schedule = Schedule::new(w.config.schedule)?;
-    let episodes: Vec<usize> = (0..cfg.batch.min(data.batch.episodes)).collect();
-    let (key, ts) = fixed_draws(cfg, &schedule, &episodes);
-    Ok(batch(
-        w,
-        &schedule,
-        data,
-        &episodes,
-        &ts,
-        key,
-        0,
-        (0.0, cfg.pairing),
-    )
-    .0)
-}
-
 /// Mean validation loss and the zero-prediction loss, over the first `val_episodes` episodes at
 /// fixed steps and noise.
 pub fn validate(w: &Weights, val: &TokenDataset, cfg: &TrainConfig) -> Result<(f64, f64)> {
@@ -311,16 +128,7 @@ pub fn validate(w: &Weights, val: &TokenDataset, cfg: &TrainConfig) -> Result<(f
     for start in (0..n).step_by(cfg.batch.max(1)) {
         let episodes: Vec<usize> = (start..(start + cfg.batch).min(n)).collect();
         let (key, ts) = fixed_draws(cfg, &schedule, &episodes);
-        let (b, z) = batch(
-            w,
-            &schedule,
-            val,
-            &episodes,
-            &ts,
-            key,
-            0,
-            (0.0, cfg.pairing),
-        );
+        let (b, z) = batch(w, &schedule, val, &episodes, &ts, key, 0, Draws::fixed(cfg));
         let weight = episodes.len() as f64;
         loss += loss_and_grads(w, &b)?.0 * weight;
         zero += z * weight;
@@ -537,6 +345,18 @@ impl TrainConfig {
                 self.augment_sigma
             ));
         }
+        if !(self.augment_slots.is_finite() && self.augment_slots >= 0.0) {
+            return bad(format!(
+                "slot augmentation {}: must be finite and not negative",
+                self.augment_slots
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.wrong_share) {
+            return bad(format!(
+                "wrong-end share {}: must be between 0 and 1",
+                self.wrong_share
+            ));
+        }
         Ok(())
     }
 }
@@ -639,7 +459,7 @@ pub fn train(
             &ts,
             key,
             s,
-            (cfg.augment_sigma, cfg.pairing),
+            Draws::of(cfg),
         );
         let (loss, grads) = loss_and_grads(&weights, &b)?;
         if !loss.is_finite() {
