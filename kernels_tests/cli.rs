@@ -363,7 +363,7 @@ fn eval_with_a_model_perceives_with_its_rule_unless_told() {
 }
 
 /// A run split in shards (`--skip/--limit`, a dump each) and merged gives the whole run's
-/// metrics and failure breakdown, diffusion included (its noise is keyed by the episode's index in the whole set);
+/// metrics and failure breakdown, diffusion and the stored partners included (its noise is keyed by the episode's index in the whole set);
 /// overlapping shards are refused.
 #[test]
 fn sharded_runs_merge_into_the_whole_runs_table() {
@@ -386,7 +386,7 @@ fn sharded_runs_merge_into_the_whole_runs_table() {
             "5".into(),
             "--json".into(),
         ];
-        for m in ["diffusion", "direct", "km-geometry"] {
+        for m in ["diffusion", "direct", "km-geometry", "partners"] {
             args.extend(["--method".to_string(), m.to_string()]);
         }
         args.extend(extra.iter().map(|s| s.to_string()));

@@ -41,6 +41,9 @@ pub enum Method {
     /// perception: true centres of the moved, visible objects, and the true openness actions
     /// of the changed, visible openables.
     Oracle,
+    /// The stored training partners of `--tokens` (`pair.npy`) as the assignment: the
+    /// ceiling of any matcher on these tokens (what perception leaves to matching).
+    Partners,
 }
 
 #[derive(Clone, Debug)]
@@ -189,7 +192,25 @@ struct Perceptions {
     /// The oracle's openness actions per episode: each changed openable seen in both stages
     /// set back to its goal openness, found at its goal-state place.
     oracle_openness: Vec<Vec<OpennessAction>>,
+    /// With `--tokens`, each query's stored partner `[E, Nq]` (-1: stay).
+    partners: Option<Vec<i32>>,
     seconds: f64,
+}
+
+/// Episode e's stored partners as a matcher's pairing: for each real query (in order) the
+/// place of its partner among the real context tokens, `None` to stay.
+fn stored_partners(batch: &TokenBatch, e: usize, pair: &[i32]) -> Vec<Option<usize>> {
+    let (nq, nc) = (batch.query_tokens, batch.context_tokens);
+    let real = |j: usize| batch.context_mask[e * nc + j] != 0;
+    (0..nq)
+        .filter(|&i| batch.query_mask[e * nq + i] != 0)
+        .map(|i| {
+            usize::try_from(pair[e * nq + i])
+                .ok()
+                .filter(|&j| j < nc && real(j))
+                .map(|j| (0..j).filter(|&k| real(k)).count())
+        })
+        .collect()
 }
 
 /// The true openness actions of an episode's changed openables seen (>= VISIBLE_PIXELS) in both
@@ -226,6 +247,7 @@ fn perceive_all(
     let mut episodes = Vec::with_capacity(dirs.len());
     let mut oracles = Vec::new();
     let mut oracle_actions = Vec::new();
+    let mut partners = None;
     let batch = match &cfg.tokens {
         Some(path) => {
             let all = TokenBatch::read(path)?;
@@ -279,6 +301,25 @@ fn perceive_all(
                 episodes.push(e);
                 tick();
             }
+            let pair = crate::io::npy::read::<i32>(&path.join("pair.npy"), 2)?;
+            if pair.data.len() != all.episodes * all.query_tokens {
+                return Err(Error::Format {
+                    path: path.join("pair.npy"),
+                    msg: format!(
+                        "holds {} partners for {} episodes of {} queries",
+                        pair.data.len(),
+                        all.episodes,
+                        all.query_tokens
+                    ),
+                });
+            }
+            let nq = all.query_tokens;
+            partners = Some(
+                picked
+                    .iter()
+                    .flat_map(|&e| pair.data[e * nq..][..nq].to_vec())
+                    .collect(),
+            );
             all.select(&picked)
         }
         None => {
@@ -313,6 +354,7 @@ fn perceive_all(
         tokens: batch,
         oracle: with_oracle.then(|| tokens(&oracles)),
         oracle_openness: oracle_actions,
+        partners,
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
@@ -402,6 +444,7 @@ pub fn evaluate(
         tokens: batch,
         oracle: oracle_batch,
         oracle_openness,
+        partners,
         seconds: perception_s,
     } = perceive_all(dev, dirs, cfg, with_oracle, tick)?;
     let n = episodes.len();
@@ -527,6 +570,22 @@ pub fn evaluate(
                     );
                 }
             }
+            Method::Partners => {
+                let Some(pair) = &partners else {
+                    return Err(Error::InvalidConfig(
+                        "--method partners reads the stored partners of --tokens".into(),
+                    ));
+                };
+                let p = (0..n)
+                    .map(|e| paired(&batch, e, &stored_partners(&batch, e, pair)))
+                    .collect();
+                add(
+                    "stored partners".into(),
+                    p,
+                    &openness,
+                    t.elapsed().as_secs_f64(),
+                );
+            }
             Method::Oracle => {
                 // One oracle row per matcher: how much each loses to perception.
                 if let (Some((name, w)), Some(ob), Some(sampler)) =
@@ -578,4 +637,30 @@ pub fn evaluate(
         }
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::stored_partners;
+    use crate::tokens::TokenBatch;
+
+    /// A stored partner names a context column; the pairing counts real contexts only, and a
+    /// query that stays, or names a padded column, stays.
+    #[test]
+    fn stored_partners_count_real_contexts_only() {
+        let batch = TokenBatch {
+            episodes: 2,
+            query_tokens: 3,
+            context_tokens: 4,
+            query: vec![0.0; 2 * 3 * 24],
+            context: vec![0.0; 2 * 4 * 24],
+            query_mask: vec![1, 1, 0, 1, 1, 1],
+            context_mask: vec![1, 0, 1, 1, 0, 1, 1, 1],
+            meta: None,
+            points: None,
+        };
+        let pair = [3, -1, 2, 1, 3, 0];
+        assert_eq!(stored_partners(&batch, 0, &pair), [Some(2), None]);
+        assert_eq!(stored_partners(&batch, 1, &pair), [Some(0), Some(2), None]);
+    }
 }
