@@ -5,8 +5,10 @@
 //! once per batch on the host and shared by every chain and step.
 
 use super::net::Mlp;
+use crate::backend::Device;
 use crate::model::weights::Param;
 use crate::ops::elementwise::gelu_vec;
+use crate::ops::Activation;
 use crate::tokens::{gaussian_of, TokenBatch, ANCHOR, FEATURES, STATE, TOKEN};
 
 /// Length of the comparison vector (see [`compare`]).
@@ -195,23 +197,21 @@ pub struct PairOutputs {
     pub inputs: Vec<f32>,
 }
 
-/// The pair MLP on standardised comparison vectors, on the host in f32 (each output a sum in
-/// input order, as the native linear layer's reference is).
+/// The pair MLP on standardised comparison vectors, with the native backend's linear layers
+/// (a batch has `E Nq (Nc + 1)` rows, padding included: tens of thousands in training).
 pub fn pair_mlp(mlp: &Mlp<&Param>, norm: &Affine, comparisons: &[f32]) -> PairOutputs {
     let mut inputs = comparisons.to_vec();
     norm.apply(&mut inputs);
+    let dev = Device::cpu();
     let dense = |x: &[f32], w: &Param, b: &Param| -> Vec<f32> {
-        let (out, inp) = (w.shape[0], w.shape[1]);
-        x.chunks_exact(inp)
-            .flat_map(|row| {
-                (0..out).map(move |o| {
-                    let w = &w.data[o * inp..][..inp];
-                    w.iter()
-                        .zip(row)
-                        .fold(b.data[o], |acc, (a, x)| a.mul_add(*x, acc))
-                })
-            })
-            .collect()
+        let up = |p: &Param| dev.upload(&p.data, &p.shape).expect("parameter shapes");
+        let x = dev
+            .upload(x, &[x.len() / w.shape[1], w.shape[1]])
+            .expect("row shapes");
+        let y = dev
+            .linear(&x, &up(w), Some(&up(b)), Activation::None)
+            .expect("row shapes");
+        dev.to_vec(&y).expect("host tensor")
     };
     let pre = dense(&inputs, mlp.hidden.weight, mlp.hidden.bias);
     let hidden = gelu_vec(&pre);
