@@ -1,7 +1,6 @@
 //! The model configuration, stored as JSON in the weights file's `__metadata__` (SPEC section 6)
 //! so a weights file says everything needed to sample with it.
 
-use super::pairs::{Affine, PairBias, PAIR_FEATURES};
 use crate::bridge::{Objective, ScheduleConfig};
 use crate::error::{Error, Result};
 use crate::tokens::{POSITION_SCALE, TOKEN};
@@ -168,4 +167,79 @@ impl ModelConfig {
         }
         crate::bridge::Schedule::new(self.schedule).map(|_| ())
     }
+}
+
+/// Length of the comparison vector (see [`compare`]).
+pub const PAIR_FEATURES: usize = 13;
+
+/// Hidden width of the pair MLP.
+pub const PAIR_HIDDEN: usize = 32;
+
+/// A per-slot affine map x -> (x - shift) * scale, fitted on the training tokens (mean and
+/// 1/std, the std floored at [`MIN_STD`]).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Affine {
+    pub shift: Vec<f32>,
+    pub scale: Vec<f32>,
+}
+
+/// Standard deviations below this are taken as this (constant slots stay finite).
+pub const MIN_STD: f64 = 1e-3;
+
+impl Affine {
+    /// Mean and 1/std of each of the `width` columns of `rows` (row-major).
+    pub fn fit(rows: &[f32], width: usize) -> Self {
+        let n = (rows.len() / width).max(1) as f64;
+        let mut mean = vec![0.0f64; width];
+        for row in rows.chunks_exact(width) {
+            mean.iter_mut().zip(row).for_each(|(m, &v)| *m += v as f64);
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        let mut var = vec![0.0f64; width];
+        for row in rows.chunks_exact(width) {
+            for ((s, &v), m) in var.iter_mut().zip(row).zip(&mean) {
+                *s += (v as f64 - m).powi(2);
+            }
+        }
+        Self {
+            shift: mean.iter().map(|&m| m as f32).collect(),
+            scale: var
+                .iter()
+                .map(|&v| (1.0 / (v / n).sqrt().max(MIN_STD)) as f32)
+                .collect(),
+        }
+    }
+
+    pub fn apply(&self, rows: &mut [f32]) {
+        let w = self.shift.len();
+        for row in rows.chunks_exact_mut(w) {
+            for ((v, s), k) in row.iter_mut().zip(&self.shift).zip(&self.scale) {
+                *v = (*v - s) * k;
+            }
+        }
+    }
+
+    /// Holds `width` finite columns with positive scales.
+    pub fn check(&self, width: usize, what: &str) -> Result<(), String> {
+        if self.shift.len() != width || self.scale.len() != width {
+            return Err(format!(
+                "{what} has {} shifts and {} scales, expected {width}",
+                self.shift.len(),
+                self.scale.len()
+            ));
+        }
+        let bad = self.shift.iter().any(|v| !v.is_finite())
+            || self.scale.iter().any(|v| !(v.is_finite() && *v > 0.0));
+        if bad {
+            return Err(format!("{what} holds a non-finite shift or a scale <= 0"));
+        }
+        Ok(())
+    }
+}
+
+/// The pair bias's settings, in the model config.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PairBias {
+    /// The comparison vectors' standardisation, fitted on the training pairs.
+    pub features: Affine,
 }

@@ -4,8 +4,7 @@
 //! that spells PyTorch's parameter names; inference, training and the f64 reference of the
 //! tests all walk the same structs, and the forward passes of its layers live here.
 
-use super::config::{Decoder, ModelConfig};
-use super::pairs::{PAIR_FEATURES, PAIR_HIDDEN};
+use super::config::{Decoder, ModelConfig, PAIR_FEATURES, PAIR_HIDDEN};
 use crate::backend::tensor::Tensor;
 use crate::backend::Device;
 use crate::error::Result;

@@ -4,87 +4,13 @@
 //! bias on the pointer score s_ij. The bias is a function of the tokens alone: it is computed
 //! once per batch on the host and shared by every chain and step.
 
+pub use super::config::{Affine, PairBias, MIN_STD, PAIR_FEATURES, PAIR_HIDDEN};
 use super::net::Mlp;
+use super::weights::Param;
 use crate::backend::Device;
-use crate::model::weights::Param;
 use crate::ops::elementwise::gelu_vec;
 use crate::ops::Activation;
 use crate::tokens::{gaussian_of, TokenBatch, ANCHOR, FEATURES, STATE, TOKEN};
-
-/// Length of the comparison vector (see [`compare`]).
-pub const PAIR_FEATURES: usize = 13;
-
-/// Hidden width of the pair MLP.
-pub const PAIR_HIDDEN: usize = 32;
-
-/// A per-slot affine map x -> (x - shift) * scale, fitted on the training tokens (mean and
-/// 1/std, the std floored at [`MIN_STD`]).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Affine {
-    pub shift: Vec<f32>,
-    pub scale: Vec<f32>,
-}
-
-/// Standard deviations below this are taken as this (constant slots stay finite).
-pub const MIN_STD: f64 = 1e-3;
-
-impl Affine {
-    /// Mean and 1/std of each of the `width` columns of `rows` (row-major).
-    pub fn fit(rows: &[f32], width: usize) -> Self {
-        let n = (rows.len() / width).max(1) as f64;
-        let mut mean = vec![0.0f64; width];
-        for row in rows.chunks_exact(width) {
-            mean.iter_mut().zip(row).for_each(|(m, &v)| *m += v as f64);
-        }
-        mean.iter_mut().for_each(|m| *m /= n);
-        let mut var = vec![0.0f64; width];
-        for row in rows.chunks_exact(width) {
-            for ((s, &v), m) in var.iter_mut().zip(row).zip(&mean) {
-                *s += (v as f64 - m).powi(2);
-            }
-        }
-        Self {
-            shift: mean.iter().map(|&m| m as f32).collect(),
-            scale: var
-                .iter()
-                .map(|&v| (1.0 / (v / n).sqrt().max(MIN_STD)) as f32)
-                .collect(),
-        }
-    }
-
-    pub fn apply(&self, rows: &mut [f32]) {
-        let w = self.shift.len();
-        for row in rows.chunks_exact_mut(w) {
-            for ((v, s), k) in row.iter_mut().zip(&self.shift).zip(&self.scale) {
-                *v = (*v - s) * k;
-            }
-        }
-    }
-
-    /// Holds `width` finite columns with positive scales.
-    pub fn check(&self, width: usize, what: &str) -> Result<(), String> {
-        if self.shift.len() != width || self.scale.len() != width {
-            return Err(format!(
-                "{what} has {} shifts and {} scales, expected {width}",
-                self.shift.len(),
-                self.scale.len()
-            ));
-        }
-        let bad = self.shift.iter().any(|v| !v.is_finite())
-            || self.scale.iter().any(|v| !(v.is_finite() && *v > 0.0));
-        if bad {
-            return Err(format!("{what} holds a non-finite shift or a scale <= 0"));
-        }
-        Ok(())
-    }
-}
-
-/// The pair bias's settings, in the model config.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct PairBias {
-    /// The comparison vectors' standardisation, fitted on the training pairs.
-    pub features: Affine,
-}
 
 /// Yaw-invariant extents of a component: ln of the standard deviation along the vertical and
 /// along the two principal horizontal axes (largest first), from its state's covariance.

@@ -3,7 +3,7 @@
 //! is Philox keyed by (seed, step).
 
 use super::backprop::TrainBatch;
-use super::trainer::TrainConfig;
+use super::config::TrainConfig;
 use crate::backend::Device;
 use crate::bridge::objective::q_sample;
 use crate::bridge::{Schedule, STATE};
