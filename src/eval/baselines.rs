@@ -203,7 +203,60 @@ pub fn km_geometry(batch: &TokenBatch, e: usize, w: &GeometryCost) -> Vec<Option
 
 #[cfg(test)]
 mod tests {
-    use super::GeometryCost;
+    use super::{km_geometry, GeometryCost, LOG_WEIGHT};
+    use crate::tokens::{TokenBatch, ANCHOR, FEATURES, TOKEN};
+
+    /// One query and two contexts alike in colour, shape and count: context 0 one metre up
+    /// and of another weight, context 1 two metres away on the floor, of the query's weight.
+    fn alike_but_placed() -> TokenBatch {
+        let token = |pos: [f32; 3], log_weight: f32| {
+            let mut t = vec![0.0f32; TOKEN];
+            for base in [0, ANCHOR] {
+                t[base..base + 3].copy_from_slice(&pos);
+                t[base + LOG_WEIGHT] = log_weight;
+            }
+            t[FEATURES..].copy_from_slice(&[0.5, 0.2, 0.1, 0.3]);
+            t
+        };
+        // Token units of s_p = 2 m.
+        TokenBatch {
+            episodes: 1,
+            query_tokens: 1,
+            context_tokens: 2,
+            query: token([0.0; 3], -1.0),
+            context: [token([0.0, 0.5, 0.0], -3.0), token([1.0, 0.0, 0.0], -1.0)].concat(),
+            query_mask: vec![1],
+            context_mask: vec![1, 1],
+            meta: None,
+            points: None,
+        }
+    }
+
+    /// Each optional term decides between otherwise equal partners: the distance term picks
+    /// the nearer one (1 m against 2 m), the height term the one at the query's height, the
+    /// weight term the one of its weight; a high stay cost makes it move at all.
+    #[test]
+    fn the_optional_terms_pick_the_partner_they_measure() {
+        let b = alike_but_placed();
+        let cost = |distance, height, weight| GeometryCost {
+            stay: 100.0,
+            distance,
+            height,
+            weight,
+            ..GeometryCost::default()
+        };
+        assert_eq!(km_geometry(&b, 0, &cost(1.0, 0.0, 0.0)), [Some(0)]);
+        assert_eq!(km_geometry(&b, 0, &cost(0.0, 1.0, 0.0)), [Some(1)]);
+        assert_eq!(km_geometry(&b, 0, &cost(0.0, 0.0, 1.0)), [Some(1)]);
+        // 1 m of height at weight 2 outweighs 1 m more of distance at weight 1.
+        assert_eq!(km_geometry(&b, 0, &cost(1.0, 2.0, 0.0)), [Some(1)]);
+        // A cheap stay wins over any partner that costs more.
+        let stay = GeometryCost {
+            stay: 0.5,
+            ..cost(1.0, 0.0, 0.0)
+        };
+        assert_eq!(km_geometry(&b, 0, &stay), [None]);
+    }
 
     /// Four weights leave the optional terms off, seven set them; both print back as given,
     /// and any other count, a negative or a non-finite weight is refused.
