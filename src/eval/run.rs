@@ -236,7 +236,7 @@ fn perceive_all(
     dev: &Device,
     dirs: &[PathBuf],
     cfg: &EvalConfig,
-    with_oracle: bool,
+    (with_oracle, with_partners): (bool, bool),
     tick: &mut dyn FnMut(),
 ) -> Result<Perceptions> {
     let t0 = Instant::now();
@@ -301,25 +301,27 @@ fn perceive_all(
                 episodes.push(e);
                 tick();
             }
-            let pair = crate::io::npy::read::<i32>(&path.join("pair.npy"), 2)?;
-            if pair.data.len() != all.episodes * all.query_tokens {
-                return Err(Error::Format {
-                    path: path.join("pair.npy"),
-                    msg: format!(
-                        "holds {} partners for {} episodes of {} queries",
-                        pair.data.len(),
-                        all.episodes,
-                        all.query_tokens
-                    ),
-                });
+            if with_partners {
+                let pair = crate::io::npy::read::<i32>(&path.join("pair.npy"), 2)?;
+                if pair.data.len() != all.episodes * all.query_tokens {
+                    return Err(Error::Format {
+                        path: path.join("pair.npy"),
+                        msg: format!(
+                            "holds {} partners for {} episodes of {} queries",
+                            pair.data.len(),
+                            all.episodes,
+                            all.query_tokens
+                        ),
+                    });
+                }
+                let nq = all.query_tokens;
+                partners = Some(
+                    picked
+                        .iter()
+                        .flat_map(|&e| pair.data[e * nq..][..nq].to_vec())
+                        .collect(),
+                );
             }
-            let nq = all.query_tokens;
-            partners = Some(
-                picked
-                    .iter()
-                    .flat_map(|&e| pair.data[e * nq..][..nq].to_vec())
-                    .collect(),
-            );
             all.select(&picked)
         }
         None => {
@@ -446,7 +448,13 @@ pub fn evaluate(
         oracle_openness,
         partners,
         seconds: perception_s,
-    } = perceive_all(dev, dirs, cfg, with_oracle, tick)?;
+    } = perceive_all(
+        dev,
+        dirs,
+        cfg,
+        (with_oracle, methods.contains(&Method::Partners)),
+        tick,
+    )?;
     let n = episodes.len();
     let mut rows = Vec::new();
     let sweep = cfg.plans.len() > 1;

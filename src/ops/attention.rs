@@ -158,7 +158,12 @@ pub(crate) fn run(
             let none = Device::output_gpu::<f32>(ctx, &[1]);
             let per = (heads * n * n) as u64 * 4;
             let align = ctx.storage_alignment().max(4);
-            for chunk in ctx.row_chunks(batch, &row_bytes, usize::MAX) {
+            // A chunk's bias binding must fit too: its episodes' blocks and the alignment slack.
+            let max_scenes = match bias {
+                Some(_) => ((ctx.max_binding() / per).saturating_sub(1).max(1) as usize) * chains,
+                None => usize::MAX,
+            };
+            for chunk in ctx.row_chunks(batch, &row_bytes, max_scenes) {
                 // The chunk's episodes' bias, bound from the aligned offset at or before the
                 // first, which the kernel skips.
                 let episodes = chunk.start / chains..(chunk.end - 1) / chains + 1;
@@ -426,6 +431,13 @@ pub fn backward(
     bias: Option<&[f32]>,
 ) -> (Vec<f32>, Option<Vec<f32>>) {
     let (n, d, per) = (dm.tokens, dm.d, dm.heads * dm.tokens * dm.tokens);
+    if let Some(b) = bias {
+        assert_eq!(
+            b.len(),
+            dm.batch * per,
+            "attention backward: one bias block a scene"
+        );
+    }
     let mut dqkv = vec![0.0f32; qkv.len()];
     let mut dbias = bias.map(|b| vec![0.0f32; b.len()]);
     if n * d == 0 {

@@ -127,6 +127,23 @@ pub(super) fn batch(
         .iter()
         .flat_map(|&e| data.pair[e * nq..][..nq].to_vec())
         .collect();
+    // With the slots augmented the bridge ends at the partner as augmented (x_0 is the
+    // partner's state: the context token's, or its own x_T for staying), so a copy of the
+    // partner's anchor is still the exact answer. (The means' jitter alone keeps the stored x_0,
+    // as it always has.)
+    let x0 = if draws.slots > 0.0 {
+        (0..x0.len() / STATE)
+            .flat_map(|r| {
+                let (s, own) = (r / nq, &query[r * TOKEN..][..STATE]);
+                match usize::try_from(partner[r]) {
+                    Ok(j) if j < nc => context[(s * nc + j) * TOKEN..][..STATE].to_vec(),
+                    _ => own.to_vec(),
+                }
+            })
+            .collect()
+    } else {
+        x0
+    };
     let x_big_t: Vec<f32> = query
         .chunks(TOKEN)
         .flat_map(|t| t[..STATE].to_vec())
@@ -400,7 +417,8 @@ mod tests {
     }
 
     /// Slot augmentation moves each token's extents, weight, colour and count, the state and
-    /// anchor copies alike, and leaves the means to `sigma` (0 here).
+    /// anchor copies alike, and leaves the means to `sigma` (0 here); the bridges end at the
+    /// partners as augmented.
     #[test]
     fn slot_augmentation_moves_every_slot_but_the_means() {
         let (w, schedule, data) = setup();
@@ -449,5 +467,23 @@ mod tests {
             assert!(changed[s], "slot {s} never augmented");
         }
         assert!(changed[3] && changed[ANCHOR + 9] && changed[FEATURES + 3]);
+        // The bridge ends at the partner as augmented (grad objective: target = x_t - x_0).
+        for r in 0..12 * nq {
+            let (s, i) = (r / nq, r % nq);
+            if b.mask[s * n + i] == 0 {
+                continue;
+            }
+            let end = match usize::try_from(data.pair[s * nq + i]) {
+                Ok(j) => &b.anchors[(s * n + nq + j) * TOKEN + ANCHOR..][..STATE],
+                Err(_) => &b.anchors[(s * n + i) * TOKEN + ANCHOR..][..STATE],
+            };
+            for k in 0..STATE {
+                let want = b.x_t[r * STATE + k] - end[k];
+                assert!(
+                    (b.target[r * STATE + k] - want).abs() < 1e-4,
+                    "row {r} slot {k}"
+                );
+            }
+        }
     }
 }
