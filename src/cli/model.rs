@@ -267,33 +267,6 @@ fn training_data(dirs: &[PathBuf]) -> unshuffle::Result<(TokenDataset, Vec<Train
     Ok((unshuffle::tokens::merge::mix(&parts)?, sets))
 }
 
-/// Every slot's mean and 1/std over the real tokens of both sides; slots the mask zeroes stay
-/// zero (shift 0, scale 1), and so do the state slots 0..10, which hold the chain's x_t: its
-/// bridge noise (standard deviation up to 0.7) would be blown up in slots whose spread over the
-/// data is small (the Cholesky factor's off-diagonal entries).
-fn token_standardisation(b: &TokenBatch, keep: &[u8]) -> pairs::Affine {
-    let real = |tokens: &[f32], mask: &[u8]| -> Vec<f32> {
-        tokens
-            .chunks_exact(TOKEN)
-            .zip(mask)
-            .filter(|(_, &m)| m != 0)
-            .flat_map(|(t, _)| t.to_vec())
-            .collect()
-    };
-    let rows = [
-        real(&b.query, &b.query_mask),
-        real(&b.context, &b.context_mask),
-    ]
-    .concat();
-    let mut a = pairs::Affine::fit(&rows, TOKEN);
-    for (s, &k) in keep.iter().enumerate() {
-        if k == 0 || s < STATE {
-            (a.shift[s], a.scale[s]) = (0.0, 1.0);
-        }
-    }
-    a
-}
-
 pub fn train_model(a: TrainArgs) -> CliResult {
     let (data, training_sets) = training_data(&a.data)?;
     let val = TokenDataset::read(&a.val)?;
@@ -317,7 +290,7 @@ pub fn train_model(a: TrainArgs) -> CliResult {
             .collect();
     }
     if a.standardise {
-        model.standardise = Some(token_standardisation(&data.batch, &model.token_mask));
+        model.standardise = Some(pairs::token_standardisation(&data.batch, &model.token_mask));
     }
     if a.pair_bias {
         let s_p = data
@@ -387,38 +360,4 @@ pub fn train_model(a: TrainArgs) -> CliResult {
         );
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::token_standardisation;
-    use unshuffle::train::fixture::synthetic_dataset;
-
-    /// Fitted slots are those past the state (the chain's x_t is left as it is) that the token
-    /// mask keeps; padded tokens do not count.
-    #[test]
-    fn standardisation_leaves_the_state_and_masked_slots_alone() {
-        let data = synthetic_dataset(2, 20, 5);
-        let mut keep = vec![1u8; 24];
-        keep[21] = 0;
-        let a = token_standardisation(&data.batch, &keep);
-        for s in (0..10).chain([21]) {
-            assert_eq!((a.shift[s], a.scale[s]), (0.0, 1.0), "slot {s}");
-        }
-        // Slot 20 (red) over the real tokens alone: mean and 1/std.
-        let b = &data.batch;
-        let reds: Vec<f64> = [(&b.query, &b.query_mask), (&b.context, &b.context_mask)]
-            .iter()
-            .flat_map(|(t, m)| {
-                t.chunks(24)
-                    .zip(m.iter())
-                    .filter(|(_, &m)| m != 0)
-                    .map(|(t, _)| t[20] as f64)
-            })
-            .collect();
-        let mean = reds.iter().sum::<f64>() / reds.len() as f64;
-        let var = reds.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / reds.len() as f64;
-        assert!((a.shift[20] as f64 - mean).abs() < 1e-6);
-        assert!((a.scale[20] as f64 * var.sqrt() - 1.0).abs() < 1e-4);
-    }
 }

@@ -12,6 +12,33 @@ use crate::ops::elementwise::gelu_vec;
 use crate::ops::Activation;
 use crate::tokens::{gaussian_of, TokenBatch, ANCHOR, FEATURES, STATE, TOKEN};
 
+/// Every slot's mean and 1/std over the real tokens of both sides; slots the mask zeroes stay
+/// zero (shift 0, scale 1), and so do the state slots 0..10, which hold the chain's x_t: its
+/// bridge noise (standard deviation up to 0.7) would be blown up in slots whose spread over the
+/// data is small (the Cholesky factor's off-diagonal entries).
+pub fn token_standardisation(b: &TokenBatch, keep: &[u8]) -> Affine {
+    let real = |tokens: &[f32], mask: &[u8]| -> Vec<f32> {
+        tokens
+            .chunks_exact(TOKEN)
+            .zip(mask)
+            .filter(|(_, &m)| m != 0)
+            .flat_map(|(t, _)| t.to_vec())
+            .collect()
+    };
+    let rows = [
+        real(&b.query, &b.query_mask),
+        real(&b.context, &b.context_mask),
+    ]
+    .concat();
+    let mut a = Affine::fit(&rows, TOKEN);
+    for (s, &k) in keep.iter().enumerate() {
+        if k == 0 || s < STATE {
+            (a.shift[s], a.scale[s]) = (0.0, 1.0);
+        }
+    }
+    a
+}
+
 /// Yaw-invariant extents of a component: ln of the standard deviation along the vertical and
 /// along the two principal horizontal axes (largest first), from its state's covariance.
 fn extents(state: &[f32]) -> [f64; 3] {
@@ -197,4 +224,46 @@ pub fn attention_bias_backward(
 /// The pointer's bias `[E, Nq, Nc + 1]` (the last column: stay), the MLP's last output.
 pub fn pointer_bias(raw: &[f32], outs: usize) -> Vec<f32> {
     raw.chunks_exact(outs).map(|r| r[outs - 1]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::token_standardisation;
+    use crate::tokens::{TokenBatch, TOKEN};
+
+    /// Fitted slots are those past the state (the chain's x_t is left as it is) that the token
+    /// mask keeps; padded tokens do not count.
+    #[test]
+    fn standardisation_leaves_the_state_and_masked_slots_alone() {
+        // Token k's slot s holds k + s / 10; the padded ones hold 100.
+        let token = |k: usize| {
+            (0..TOKEN)
+                .map(|s| k as f32 + s as f32 / 10.0)
+                .collect::<Vec<_>>()
+        };
+        let b = TokenBatch {
+            episodes: 1,
+            query_tokens: 2,
+            context_tokens: 3,
+            query: [token(0), vec![100.0; TOKEN]].concat(),
+            context: [token(1), token(2), vec![100.0; TOKEN]].concat(),
+            query_mask: vec![1, 0],
+            context_mask: vec![1, 1, 0],
+            meta: None,
+            points: None,
+        };
+        let mut keep = vec![1u8; TOKEN];
+        keep[21] = 0;
+        let a = token_standardisation(&b, &keep);
+        for s in (0..10).chain([21]) {
+            assert_eq!((a.shift[s], a.scale[s]), (0.0, 1.0), "slot {s}");
+        }
+        // Slot 20 over the three real tokens: 0 + 2, 1 + 2, 2 + 2, mean 3, std sqrt(2/3).
+        assert!((a.shift[20] - 3.0).abs() < 1e-6, "{}", a.shift[20]);
+        assert!(
+            (a.scale[20] as f64 - (1.5f64).sqrt()).abs() < 1e-5,
+            "{}",
+            a.scale[20]
+        );
+    }
 }

@@ -477,8 +477,8 @@ mod tests {
                 Ok(j) => &b.anchors[(s * n + nq + j) * TOKEN + ANCHOR..][..STATE],
                 Err(_) => &b.anchors[(s * n + i) * TOKEN + ANCHOR..][..STATE],
             };
-            for k in 0..STATE {
-                let want = b.x_t[r * STATE + k] - end[k];
+            for (k, e) in end.iter().enumerate() {
+                let want = b.x_t[r * STATE + k] - e;
                 assert!(
                     (b.target[r * STATE + k] - want).abs() < 1e-4,
                     "row {r} slot {k}"
