@@ -90,6 +90,47 @@ fn forward_cpu_matches_the_f64_composition() {
     }
 }
 
+/// With the pair bias, every chain of an episode reads its episode's attention and pointer
+/// bias: three chains at the same x_t give the one-chain outputs and assignments of their
+/// episode, on cpu and fallback (within 1e-5 of the largest: the same ops on other rows).
+#[test]
+fn chains_of_an_episode_share_its_pair_bias() {
+    let (mut rng, seed) = rng("pair bias over chains");
+    let config = ModelConfig {
+        decoder: Decoder::Pointer,
+        ..tiny()
+    };
+    let w = extended_weights(&mut rng, config);
+    let b = random_batch(&mut rng, 3, 4, 6);
+    let t = rng.random_range(0..1000);
+    let (nq, chains) = (b.query_tokens, 3);
+    let mut devices = vec![cpu()];
+    devices.extend(fallback());
+    for dev in devices {
+        let (one, p_one) = forward_both(&dev, &w, &b, t);
+        let model = Transformer::new(&dev, &w).unwrap();
+        let scenes = model.scenes(&dev, &b, chains).unwrap();
+        let x: Vec<f32> = b
+            .x_big_t()
+            .chunks(nq * 10)
+            .flat_map(|e| e.repeat(chains))
+            .collect();
+        let x_t = dev.upload(&x, &[b.episodes, chains, nq, 10]).unwrap();
+        let (out, p) = model.forward(&dev, &scenes, &x_t, t).unwrap();
+        let (out, p) = (dev.to_vec(&out).unwrap(), dev.to_vec(&p.unwrap()).unwrap());
+        let repeat = |v: &[f32], per: usize| -> Vec<f64> {
+            v.chunks(per)
+                .flat_map(|e| e.repeat(chains))
+                .map(|v| v as f64)
+                .collect()
+        };
+        let width = b.context_tokens + 1;
+        assert_close("chains' outputs", seed, &out, &repeat(&one, nq * 10), 1e-5);
+        let p_one = repeat(&p_one.unwrap(), nq * width);
+        assert_close("chains' assignments", seed, &p, &p_one, 1e-5);
+    }
+}
+
 #[test]
 fn forward_fallback_matches_the_f64_composition() {
     if let Some(dev) = fallback() {
