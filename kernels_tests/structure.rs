@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 /// simulator comes after perception and planning: a producer of frames, which they never
 /// import (the test tails aside, which `the_real_observation_path_imports_nothing_of_the_simulator`
 /// holds to the same rule).
-const STAGES: [&str; 19] = [
+const STAGES: [&str; 20] = [
     "error",
     "gpu",
     "shaders",
@@ -30,6 +30,7 @@ const STAGES: [&str; 19] = [
     "sim",
     "episodes",
     "eval",
+    "view",
     "bench",
 ];
 

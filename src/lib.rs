@@ -23,6 +23,7 @@ pub mod shaders;
 pub mod sim;
 pub mod tokens;
 pub mod train;
+pub mod view;
 
 pub use backend::tensor::Tensor;
 pub use backend::{BackendKind, Device};

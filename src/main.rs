@@ -4,7 +4,7 @@
 mod cli;
 
 use clap::{Parser, Subcommand};
-use cli::{bench, data, eval, info, model, perceive, plan, results, CliResult};
+use cli::{bench, data, eval, info, model, perceive, plan, results, view, CliResult};
 use std::process::ExitCode;
 use unshuffle::{BackendKind, Device};
 
@@ -62,6 +62,9 @@ enum Command {
     /// Plans from two recorded walkthroughs (depth, rgb and camera poses of each stage, and
     /// the intrinsics): plan.json with the moves and openness actions, no simulator needed.
     Plan(plan::PlanArgs),
+    /// One self-contained HTML page of an episode's perception and plans in 3D (a simulator
+    /// episode, an `eval --dump` row or a recording), drawn with WebGL2, no network needed.
+    View(view::ViewArgs),
     /// The main job: `eval` on the shipped test subset (data/episodes) with the shipped models.
     Run(eval::RunArgs),
     /// The table of a run split over episode ranges: `eval --skip/--limit --dump` shards merged.
@@ -100,6 +103,7 @@ fn run(cli: Cli) -> CliResult {
         Command::FitGmm(a) => perceive::fit_gmm(&open()?, a),
         Command::Eval(a) => eval::eval(&open()?, &a),
         Command::Plan(a) => plan::plan(&open()?, a),
+        Command::View(a) => view::view(&open()?, a),
         Command::Run(a) => eval::run(&open()?, a),
         Command::Merge(a) => results::merge(a),
         Command::Bench { what } => bench::bench(&open, what),

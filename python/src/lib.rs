@@ -187,26 +187,11 @@ fn plan<'py>(
         Some(p) => read_intrinsics(&p).map_err(err)?,
         None => from_json(intrinsics, "intrinsics")?,
     };
-    let openables: Vec<Openable> = match openables {
-        None => {
-            let warning = py.get_type::<pyo3::exceptions::PyUserWarning>();
-            PyErr::warn(
-                py,
-                &warning,
-                c"unshuffle.plan: no openables, so an opened or closed drawer or door plans as a move",
-                1,
-            )?;
-            Vec::new()
-        }
-        Some(o) => match as_path(o) {
-            Some(p) => read_openables(&p).map_err(err)?,
-            None => {
-                let ops: Vec<Openable> = from_json(o, "openables")?;
-                check_openables(&ops).map_err(err)?;
-                ops
-            }
-        },
-    };
+    let openables = openables_of(
+        py,
+        openables,
+        c"unshuffle.plan: no openables, so an opened or closed drawer or door plans as a move",
+    )?;
     let defaults = PlanParams::default();
     let params = PlanParams {
         move_threshold: move_threshold.unwrap_or(defaults.move_threshold),
@@ -254,6 +239,101 @@ fn plan<'py>(
         })
         .map_err(err)?;
     json_to_py(py, &text)
+}
+
+/// `openables` as a path to a JSON list or the list itself; without them, `warning`.
+fn openables_of(
+    py: Python<'_>,
+    openables: Option<&Bound<'_, PyAny>>,
+    warning: &std::ffi::CStr,
+) -> PyResult<Vec<Openable>> {
+    Ok(match openables {
+        None => {
+            let category = py.get_type::<pyo3::exceptions::PyUserWarning>();
+            PyErr::warn(py, &category, warning, 1)?;
+            Vec::new()
+        }
+        Some(o) => match as_path(o) {
+            Some(p) => read_openables(&p).map_err(err)?,
+            None => {
+                let ops: Vec<Openable> = from_json(o, "openables")?;
+                check_openables(&ops).map_err(err)?;
+                ops
+            }
+        },
+    })
+}
+
+/// Writes `unshuffle view`'s page of a recording and its plan to `out`: `walkthrough`,
+/// `unshuffle`, `intrinsics` and `openables` as `plan` takes them, `plan` the dict `plan`
+/// returned (or a plan.json path). Perception runs with the settings of `weights` (the
+/// weights the plan came from; the defaults without them) to draw the clouds and the
+/// components; `points` bounds the clouds. Returns the page's size in bytes.
+#[pyfunction]
+#[pyo3(signature = (walkthrough, unshuffle, intrinsics, plan, out, *, openables=None,
+    weights=None, points=unshuffle::view::DEFAULT_POINTS, backend=None))]
+#[allow(clippy::too_many_arguments)]
+fn view(
+    py: Python<'_>,
+    walkthrough: &Bound<'_, PyAny>,
+    unshuffle: &Bound<'_, PyAny>,
+    intrinsics: &Bound<'_, PyAny>,
+    plan: &Bound<'_, PyAny>,
+    out: PathBuf,
+    openables: Option<&Bound<'_, PyAny>>,
+    weights: Option<PathBuf>,
+    points: usize,
+    backend: Option<&str>,
+) -> PyResult<usize> {
+    use unshuffle::view::build::{record_of, recording, RecordedPlan, ViewSettings};
+    let (w, w_name) = stage(walkthrough, "walkthrough")?;
+    let (u, u_name) = stage(unshuffle, "unshuffle")?;
+    let k: Intrinsics = match as_path(intrinsics) {
+        Some(p) => read_intrinsics(&p).map_err(err)?,
+        None => from_json(intrinsics, "intrinsics")?,
+    };
+    let openables = openables_of(py, openables, c"unshuffle.view: no openables, so an opened or closed drawer or door is drawn as components")?;
+    let (file, plan_name) = match as_path(plan) {
+        Some(p) => (PlanFile::read(&p).map_err(err)?, p),
+        None => (from_json::<PlanFile>(plan, "plan")?, PathBuf::from("plan")),
+    };
+    if file.version != unshuffle::plan::recorded::PLAN_VERSION {
+        return Err(err(format!(
+            "plan: version {}; this build reads version {}",
+            file.version,
+            unshuffle::plan::recorded::PLAN_VERSION
+        )));
+    }
+    if !(1..=5_000_000).contains(&points) {
+        return Err(err(format!("points {points}: 1 to 5000000")));
+    }
+    py.detach(|| -> unshuffle::Result<usize> {
+        check_frames([&w, &u], &k, [&w_name, &u_name])?;
+        let output = Output::file(&out, &[])?;
+        let weights = weights
+            .map(|p| Weights::load(&p).map(|w| (p, w)))
+            .transpose()?;
+        let named = weights
+            .as_ref()
+            .map(|(p, w)| (p.to_str().unwrap_or("weights"), w));
+        let record = record_of(named)?;
+        let dev = device(backend)?;
+        let scene = Scene {
+            id: "recording",
+            intrinsics: &k,
+            openables: openables.into(),
+        };
+        let settings = ViewSettings {
+            points,
+            sampler: SamplerConfig::default(),
+            plan: PlanParams::default(),
+        };
+        let planned = RecordedPlan::File(&plan_name, &file);
+        let page = recording(&dev, &scene, [&w, &u], &record, planned, &settings)?.page()?;
+        output.write(page.as_bytes())?;
+        Ok(page.len())
+    })
+    .map_err(err)
 }
 
 /// Perceives the episodes in `episodes` (a directory of episode directories; the first
@@ -398,6 +478,7 @@ fn python_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("UnshuffleError", m.py().get_type::<UnshuffleError>())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(plan, m)?)?;
+    m.add_function(wrap_pyfunction!(view, m)?)?;
     m.add_function(wrap_pyfunction!(perceive, m)?)?;
     m.add_function(wrap_pyfunction!(merge, m)?)?;
     m.add_function(wrap_pyfunction!(sample, m)?)?;

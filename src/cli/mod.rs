@@ -9,6 +9,7 @@ pub mod model;
 pub mod perceive;
 pub mod plan;
 pub mod results;
+pub mod view;
 
 use indicatif::{ProgressBar, ProgressStyle};
 

@@ -1,7 +1,7 @@
 //! `unshuffle plan`: two recorded walkthroughs in, `plan.json` out (SPEC section 9).
 
 use super::CliResult;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use unshuffle::bridge::SamplerConfig;
 use unshuffle::io::Output;
 use unshuffle::model::Weights;
@@ -10,7 +10,9 @@ use unshuffle::plan::recorded::{
     check_frames, plan_recorded, read_intrinsics, read_openables, Additions, PlanFile,
 };
 use unshuffle::plan::{Confidence, PlanParams};
+use unshuffle::scene::camera::Intrinsics;
 use unshuffle::scene::frames::StageFrames;
+use unshuffle::scene::openable::Openable;
 use unshuffle::Device;
 
 #[derive(clap::Args)]
@@ -64,41 +66,14 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
     inputs.extend(&a.openables);
     let inputs: Vec<&std::path::Path> = inputs.into_iter().map(PathBuf::as_path).collect();
     let out = Output::file(&a.out, &inputs)?;
-    let intrinsics = read_intrinsics(&a.intrinsics)?;
-    let openables = a
-        .openables
-        .as_deref()
-        .map(read_openables)
-        .transpose()?
-        .unwrap_or_else(|| {
-            eprintln!(
-                "warning: no --openables: an opened or closed drawer or door plans as a move"
-            );
-            Vec::new()
-        });
-    let frames = [
-        StageFrames::read_recorded(&a.walkthrough)?,
-        StageFrames::read_recorded(&a.unshuffle)?,
-    ];
-    check_frames(
-        [&frames[0], &frames[1]],
-        &intrinsics,
-        [
-            &a.walkthrough.join("depth.npy"),
-            &a.unshuffle.join("depth.npy"),
-        ],
+    let rec = Recording::read(
+        &a.walkthrough,
+        &a.unshuffle,
+        &a.intrinsics,
+        a.openables.as_deref(),
     )?;
     let weights = Weights::load(&a.weights)?;
-    let id = a
-        .unshuffle
-        .parent()
-        .and_then(|p| p.file_name())
-        .map_or("recording".into(), |n| n.to_string_lossy().to_string());
-    let scene = Scene {
-        id: &id,
-        intrinsics: &intrinsics,
-        openables: openables.into(),
-    };
+    let scene = rec.scene();
     let sampler = SamplerConfig {
         sample_steps: a.sample_steps,
         chains: a.chains,
@@ -116,7 +91,7 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
         dev,
         &weights,
         &scene,
-        [&frames[0], &frames[1]],
+        [&rec.frames[0], &rec.frames[1]],
         Additions {
             register: a.register,
             photometric: a.photometric,
@@ -139,4 +114,61 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
         a.out.display()
     );
     Ok(())
+}
+
+/// Two recorded walkthroughs as `plan` and `view` read them: the stages' frames (checked
+/// against the intrinsics), the intrinsics, the openables, and a name for the scene (the
+/// folder holding the unshuffle walk).
+pub struct Recording {
+    pub frames: [StageFrames; 2],
+    pub intrinsics: Intrinsics,
+    pub openables: Vec<Openable>,
+    pub id: String,
+}
+
+impl Recording {
+    pub fn read(
+        walkthrough: &Path,
+        unshuffle: &Path,
+        intrinsics: &Path,
+        openables: Option<&Path>,
+    ) -> unshuffle::Result<Self> {
+        let intrinsics = read_intrinsics(intrinsics)?;
+        let openables = openables
+            .map(read_openables)
+            .transpose()?
+            .unwrap_or_else(|| {
+                eprintln!(
+                    "warning: no --openables: an opened or closed drawer or door plans as a move"
+                );
+                Vec::new()
+            });
+        let frames = [
+            StageFrames::read_recorded(walkthrough)?,
+            StageFrames::read_recorded(unshuffle)?,
+        ];
+        check_frames(
+            [&frames[0], &frames[1]],
+            &intrinsics,
+            [&walkthrough.join("depth.npy"), &unshuffle.join("depth.npy")],
+        )?;
+        let id = unshuffle
+            .parent()
+            .and_then(|p| p.file_name())
+            .map_or("recording".into(), |n| n.to_string_lossy().to_string());
+        Ok(Self {
+            frames,
+            intrinsics,
+            openables,
+            id,
+        })
+    }
+
+    pub fn scene(&self) -> Scene<'_> {
+        Scene {
+            id: &self.id,
+            intrinsics: &self.intrinsics,
+            openables: self.openables.as_slice().into(),
+        }
+    }
 }

@@ -10,16 +10,19 @@ use crate::scene::openable::Motion;
 use crate::sim::episode::{Episode, Pose};
 use crate::sim::room::Surface;
 use crate::tokens::OpennessAction;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// One move of a plan and what execution made of it.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Move {
     pub from: [f64; 3],
     pub to: [f64; 3],
     /// The yaw to place with (the current one unless Sigma~'s floor-plane part is elongated).
     pub yaw: Option<f64>,
     pub confidence: f64,
+    /// The share of chains that chose this partner (1 for the baselines).
+    #[serde(default)]
+    pub agreement: f64,
     /// The object moved (index into the episode's objects), or `None` when nothing was within
     /// the pick radius, the object was already moved, or no free spot was found.
     pub object: Option<usize>,
@@ -28,7 +31,7 @@ pub struct Move {
 
 /// An openness action and what execution made of it: the openable acted on (index into the
 /// episode's objects), `None` when no openable part was within `OPENABLE_RADIUS`.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Opened {
     pub at: [f64; 3],
     pub openness: f64,
@@ -119,6 +122,7 @@ pub fn execute(
             to: m.to,
             yaw: None,
             confidence: m.confidence,
+            agreement: m.agreement,
             object: pick,
             placed: None,
         };

@@ -14,13 +14,14 @@ use crate::perception::pipeline::{
     fit_mixtures, observe, tokens, Gaussian, Observed, Perceived, Record, Settings,
 };
 use crate::plan::{
-    nearest_partners, paired, plan, predictions, OpennessAction, PlanParams, Prediction,
+    components, nearest_partners, paired, plan, predictions, Component, OpennessAction, PlanParams,
+    Prediction,
 };
 use crate::scene::frames::Stage;
 use crate::sim::episode::{Episode, Pose};
 use crate::sim::frames::{stage_frames, VISIBLE_PIXELS};
 use crate::tokens::TokenBatch;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -110,16 +111,23 @@ pub struct MethodResult {
 }
 
 /// What `--dump` writes for one episode and method.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EpisodeResult {
     pub id: String,
     pub objects: Vec<DumpObject>,
     pub moves: Vec<Move>,
     pub openness: Vec<Opened>,
     pub metrics: EpisodeMetrics,
+    /// The goal side's and the shuffled side's components as the method saw them, and every
+    /// prediction in query order, planned or not (what `unshuffle view` draws; dumps made
+    /// before it have none).
+    #[serde(default)]
+    pub components: [Vec<Component>; 2],
+    #[serde(default)]
+    pub predictions: Vec<Prediction>,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DumpObject {
     pub name: String,
     pub pickupable: bool,
@@ -465,56 +473,59 @@ pub fn evaluate(
         .as_ref()
         .map(|m| m.episodes.iter().map(|e| e.openness.clone()).collect())
         .unwrap_or_default();
-    let mut add =
-        |name: String, preds: Vec<Vec<Prediction>>, openness: &[Vec<OpennessAction>], secs: f64| {
-            for pp in &cfg.plans {
-                let results: Vec<EpisodeResult> = episodes
-                    .iter()
-                    .zip(&preds)
-                    .enumerate()
-                    .map(|(i, (e, p))| {
-                        let actions = openness.get(i).map_or(&[][..], Vec::as_slice);
-                        let Execution { end, moves, opened } =
-                            execute(e, &plan(p, pp), actions, pp);
-                        let goal: Vec<_> = e.objects.iter().map(|o| o.goal.clone()).collect();
-                        let start: Vec<_> = e.objects.iter().map(|o| o.start.clone()).collect();
-                        EpisodeResult {
-                            id: e.id.clone(),
-                            metrics: score(&goal, &start, &end),
-                            objects: e
-                                .objects
-                                .iter()
-                                .zip(&end)
-                                .map(|(o, b)| DumpObject {
-                                    name: o.name.clone(),
-                                    pickupable: o.pickupable,
-                                    goal: o.goal.clone(),
-                                    start: o.start.clone(),
-                                    end: b.clone(),
-                                })
-                                .collect(),
-                            moves,
-                            openness: opened,
-                        }
-                    })
-                    .collect();
-                let metrics: Vec<EpisodeMetrics> = results.iter().map(|r| r.metrics).collect();
-                rows.push(MethodResult {
-                    method: if sweep {
-                        format!(
-                            "{name} (move > {} m, {:?} >= {}, {:?} placement)",
-                            pp.move_threshold, pp.confidence, pp.min_confidence, pp.placement
-                        )
-                    } else {
-                        name.clone()
-                    },
-                    summary: Summary::of(&metrics),
-                    episodes_per_s: n as f64 / (perception_s + secs),
-                    latency_ms: 1e3 * (perception_s + secs) / n.max(1) as f64,
-                    episodes: results,
-                });
-            }
-        };
+    let mut add = |name: String,
+                   preds: Vec<Vec<Prediction>>,
+                   (tokens, openness): (&TokenBatch, &[Vec<OpennessAction>]),
+                   secs: f64| {
+        for pp in &cfg.plans {
+            let results: Vec<EpisodeResult> = episodes
+                .iter()
+                .zip(&preds)
+                .enumerate()
+                .map(|(i, (e, p))| {
+                    let actions = openness.get(i).map_or(&[][..], Vec::as_slice);
+                    let Execution { end, moves, opened } = execute(e, &plan(p, pp), actions, pp);
+                    let goal: Vec<_> = e.objects.iter().map(|o| o.goal.clone()).collect();
+                    let start: Vec<_> = e.objects.iter().map(|o| o.start.clone()).collect();
+                    EpisodeResult {
+                        id: e.id.clone(),
+                        metrics: score(&goal, &start, &end),
+                        objects: e
+                            .objects
+                            .iter()
+                            .zip(&end)
+                            .map(|(o, b)| DumpObject {
+                                name: o.name.clone(),
+                                pickupable: o.pickupable,
+                                goal: o.goal.clone(),
+                                start: o.start.clone(),
+                                end: b.clone(),
+                            })
+                            .collect(),
+                        moves,
+                        openness: opened,
+                        components: [0, 1].map(|side| components(tokens, i, side)),
+                        predictions: p.clone(),
+                    }
+                })
+                .collect();
+            let metrics: Vec<EpisodeMetrics> = results.iter().map(|r| r.metrics).collect();
+            rows.push(MethodResult {
+                method: if sweep {
+                    format!(
+                        "{name} (move > {} m, {:?} >= {}, {:?} placement)",
+                        pp.move_threshold, pp.confidence, pp.min_confidence, pp.placement
+                    )
+                } else {
+                    name.clone()
+                },
+                summary: Summary::of(&metrics),
+                episodes_per_s: n as f64 / (perception_s + secs),
+                latency_ms: 1e3 * (perception_s + secs) / n.max(1) as f64,
+                episodes: results,
+            });
+        }
+    };
     for &m in methods {
         let t = Instant::now();
         match m {
@@ -537,9 +548,14 @@ pub fn evaluate(
                         let near = (w.config.decoder == Decoder::Regress)
                             .then(|| nearest_partners(&batch, &p));
                         let secs = t.elapsed().as_secs_f64();
-                        add(name.clone(), p, &openness, secs);
+                        add(name.clone(), p, (&batch, &openness), secs);
                         if let Some(near) = near {
-                            add(format!("{name}, nearest partner"), near, &openness, secs);
+                            add(
+                                format!("{name}, nearest partner"),
+                                near,
+                                (&batch, &openness),
+                                secs,
+                            );
                         }
                     }
                 }
@@ -548,7 +564,12 @@ pub fn evaluate(
                 let p = (0..n)
                     .map(|e| paired(&batch, e, &direct(&batch, e)))
                     .collect();
-                add("direct".into(), p, &openness, t.elapsed().as_secs_f64());
+                add(
+                    "direct".into(),
+                    p,
+                    (&batch, &openness),
+                    t.elapsed().as_secs_f64(),
+                );
             }
             Method::KmGeometry => {
                 for w in &cfg.geometry {
@@ -561,7 +582,7 @@ pub fn evaluate(
                     } else {
                         "km geometry+colour".into()
                     };
-                    add(name, p, &openness, t.elapsed().as_secs_f64());
+                    add(name, p, (&batch, &openness), t.elapsed().as_secs_f64());
                 }
             }
             Method::KmEmbedding => {
@@ -573,7 +594,7 @@ pub fn evaluate(
                     add(
                         format!("km embedding ({name})"),
                         p,
-                        &openness,
+                        (&batch, &openness),
                         t.elapsed().as_secs_f64(),
                     );
                 }
@@ -590,7 +611,7 @@ pub fn evaluate(
                 add(
                     "stored partners".into(),
                     p,
-                    &openness,
+                    (&batch, &openness),
                     t.elapsed().as_secs_f64(),
                 );
             }
@@ -605,7 +626,7 @@ pub fn evaluate(
                     add(
                         label(&format!("diffusion {name}")),
                         p,
-                        &oracle_openness,
+                        (ob, &oracle_openness),
                         t.elapsed().as_secs_f64(),
                     );
                     let t = Instant::now();
@@ -613,7 +634,7 @@ pub fn evaluate(
                     add(
                         label("direct"),
                         p,
-                        &oracle_openness,
+                        (ob, &oracle_openness),
                         t.elapsed().as_secs_f64(),
                     );
                     let t = Instant::now();
@@ -625,7 +646,7 @@ pub fn evaluate(
                     add(
                         label(&format!("km embedding ({name})")),
                         p,
-                        &oracle_openness,
+                        (ob, &oracle_openness),
                         secs,
                     );
                     for g in &cfg.geometry {
@@ -638,7 +659,12 @@ pub fn evaluate(
                         } else {
                             "km geometry+colour".into()
                         };
-                        add(label(&m), p, &oracle_openness, t.elapsed().as_secs_f64());
+                        add(
+                            label(&m),
+                            p,
+                            (ob, &oracle_openness),
+                            t.elapsed().as_secs_f64(),
+                        );
                     }
                 }
             }

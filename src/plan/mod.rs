@@ -8,7 +8,7 @@ pub mod assign;
 pub mod predict;
 pub mod recorded;
 
-pub use predict::{infer, nearest_partners, paired, predictions, Plan};
+pub use predict::{components, infer, nearest_partners, paired, predictions, Component, Plan};
 
 use crate::scene::geometry::angle_between_yaws;
 pub use crate::tokens::OpennessAction;

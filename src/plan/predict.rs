@@ -10,7 +10,8 @@ use crate::backend::Device;
 use crate::bridge::{SampleOutput, SamplerConfig};
 use crate::error::{Error, Result};
 use crate::model::{sample_batch, Transformer};
-use crate::tokens::{gaussian_of, TokenBatch, ANCHOR, STATE, TOKEN};
+use crate::tokens::{gaussian_of, TokenBatch, ANCHOR, FEATURES, STATE, TOKEN};
+use serde::{Deserialize, Serialize};
 
 /// Chains within this distance of their mean prediction agree (the confidence of a diffusion
 /// prediction is the share that do).
@@ -36,6 +37,37 @@ pub fn side_tokens(batch: &TokenBatch, e: usize, side: usize) -> Vec<&[f32]> {
     };
     real_rows(batch, e, side)
         .map(|r| &toks[r * TOKEN..][..TOKEN])
+        .collect()
+}
+
+/// A component as its token holds it (SPEC section 5's state and features read back).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Component {
+    pub mean: [f64; 3],
+    pub covariance: [[f64; 3]; 3],
+    /// Mean colour, 0..1.
+    pub rgb: [f64; 3],
+    pub weight: f64,
+    /// Its hard-assigned points (the token's ln count / 10, read back).
+    pub points: usize,
+}
+
+/// Episode `e`'s real components on one side (0 goal, 1 shuffled), in token order.
+pub fn components(batch: &TokenBatch, e: usize, side: usize) -> Vec<Component> {
+    let meta = batch.meta.as_ref().expect("perceived tokens carry meta");
+    let (centre, s_p) = (meta.episodes[e].centre, meta.position_scale);
+    side_tokens(batch, e, side)
+        .into_iter()
+        .map(|tok| {
+            let (mean, covariance) = gaussian_of(&tok[ANCHOR..ANCHOR + STATE], centre, s_p);
+            Component {
+                mean,
+                covariance,
+                rgb: std::array::from_fn(|c| tok[FEATURES + c] as f64),
+                weight: (tok[ANCHOR + STATE - 1] as f64).exp(),
+                points: (10.0 * tok[FEATURES + 3] as f64).exp().round() as usize,
+            }
+        })
         .collect()
 }
 

@@ -72,6 +72,26 @@ impl PlanFile {
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("plans serialise")
     }
+
+    /// A `plan.json` of this build's version (its numbers are checked by whoever draws or
+    /// executes it).
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(Error::io(path))?;
+        let file: PlanFile = serde_json::from_str(&text).map_err(|e| Error::Format {
+            path: path.to_path_buf(),
+            msg: format!("invalid plan: {e}"),
+        })?;
+        if file.version != PLAN_VERSION {
+            return Err(Error::Format {
+                path: path.to_path_buf(),
+                msg: format!(
+                    "plan version {}; this build reads version {PLAN_VERSION}",
+                    file.version
+                ),
+            });
+        }
+        Ok(file)
+    }
 }
 
 /// Reads an intrinsics file `{"width", "height", "fx", "fy", "cx", "cy"}` and checks it.

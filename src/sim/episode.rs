@@ -327,10 +327,11 @@ impl Episode {
             for pose in [&o.goal, &o.start] {
                 let finite = pose.center.iter().chain(&pose.size).all(|v| v.is_finite())
                     && pose.yaw.is_finite();
-                if !finite || pose.size.iter().any(|&s| s <= 0.0 || s > MAX_ROOM_SIZE) {
+                let far = pose.center.iter().any(|c| c.abs() > 2.0 * MAX_ROOM_SIZE);
+                if !finite || far || pose.size.iter().any(|&s| s <= 0.0 || s > MAX_ROOM_SIZE) {
                     return Err(format!(
-                        "objects[{i}] ({}): pose centre {:?}, yaw {}, size {:?} (finite, sizes positive)",
-                        o.name, pose.center, pose.yaw, pose.size
+                        "objects[{i}] ({}): pose centre {:?}, yaw {}, size {:?} (finite, centres within {} m of the origin, sizes positive)",
+                        o.name, pose.center, pose.yaw, pose.size, 2.0 * MAX_ROOM_SIZE
                     ));
                 }
             }
