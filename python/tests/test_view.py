@@ -13,6 +13,7 @@ import os
 import re
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -92,6 +93,73 @@ def assert_drawn(contract, page):
     assert not re.search(r"(src|href)\s*=\s*[\"']?(https?:)?//", text)
 
 
+class Browser:
+    """A headless browser driven over the DevTools protocol on a pipe (fds 3 and 4 of the
+    child, `--remote-debugging-pipe`): one page, real mouse events, scripts evaluated in it."""
+
+    def __init__(self, url):
+        to_child, self._write = os.pipe()
+        self._read, from_child = os.pipe()
+
+        def fds():
+            a, b = os.dup(to_child), os.dup(from_child)
+            os.dup2(a, 3)
+            os.dup2(b, 4)
+
+        self.proc = subprocess.Popen(
+            [browser(), *FLAGS, "--remote-debugging-pipe", "about:blank"],
+            pass_fds=(3, 4), preexec_fn=fds,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        os.close(to_child)
+        os.close(from_child)
+        self._id, self._buffer, self.session = 0, b"", None
+        target = self.call("Target.createTarget", url=url)["targetId"]
+        self.session = self.call("Target.attachToTarget", targetId=target, flatten=True)["sessionId"]
+
+    def call(self, method, **params):
+        self._id += 1
+        message = {"id": self._id, "method": method, "params": params}
+        if self.session and not method.startswith("Target."):
+            message["sessionId"] = self.session
+        os.write(self._write, json.dumps(message).encode() + b"\0")
+        while True:
+            while b"\0" not in self._buffer:
+                chunk = os.read(self._read, 1 << 16)
+                assert chunk, "the browser closed its pipe"
+                self._buffer += chunk
+            line, self._buffer = self._buffer.split(b"\0", 1)
+            reply = json.loads(line)
+            if reply.get("id") == self._id:
+                assert "error" not in reply, reply
+                return reply["result"]
+
+    def eval(self, expression):
+        r = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+        assert "exceptionDetails" not in r, r
+        return r["result"].get("value")
+
+    def click(self, x, y):
+        for kind in ["mouseMoved", "mousePressed", "mouseReleased"]:
+            self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left",
+                      clickCount=1)
+
+    def close(self):
+        self.proc.kill()
+        self.proc.wait()
+        os.close(self._write)
+        os.close(self._read)
+
+
+# Where a world point is drawn on the page, in CSS pixels (the viewer's own camera matrix).
+PROJECT = """(([x, y, z]) => {
+  const v = [x - C[0], y - C[1], z - C[2]], m = current.m, r = canvas.getBoundingClientRect();
+  const w = m[3] * v[0] + m[7] * v[1] + m[11] * v[2] + m[15];
+  return [r.left + ((m[0] * v[0] + m[4] * v[1] + m[8] * v[2] + m[12]) / w * 0.5 + 0.5) * r.width,
+          r.top + (0.5 - (m[1] * v[0] + m[5] * v[1] + m[9] * v[2] + m[13]) / w * 0.5) * r.height];
+})"""
+
+
 def episode(name):
     return json.loads((EPISODES / name / "episode.json").read_text())
 
@@ -130,6 +198,43 @@ def test_a_dumped_episode_draws_what_the_dump_and_the_episode_hold(dump, tmp_pat
         "--points", "1", "--out", tmp_path / "empty.html")
     empty = screenshot(tmp_path / "empty.html", tmp_path / "empty.png")
     assert drawn_share(empty, (int(0.3 * w), int(0.2 * h), int(0.7 * w), int(0.8 * h))) < 0.1
+
+
+def test_a_click_on_an_object_or_a_move_shows_its_numbers(dump, tmp_path):
+    page = tmp_path / "view.html"
+    cli("view", "--dump", dump, "--method", "diffusion_pointer", "--episodes", EPISODES,
+        "--out", page)
+    result = json.loads((dump / "diffusion_pointer" / "test_004_00.json").read_text())
+    e = episode("test_004_00")
+    b = Browser(f"file://{page}#top")
+    try:
+        for _ in range(100):
+            if b.eval("document.body.dataset.ready") == "1":
+                break
+            time.sleep(0.1)
+        info = "document.getElementById('info').textContent"
+        # The spoon, fixed by the plan: its box is where the plan put it.
+        k = next(k for k, o in enumerate(e["objects"]) if o["name"] == "spoon_0")
+        end = result["objects"][k]["end"]["center"]
+        # The clouds off, so nothing but the objects layer answers near the box.
+        b.eval("layers.forEach((l) => { l.shown = l.key === 'objects'; }); draw(); 0")
+        b.click(*b.eval(f"{PROJECT}({json.dumps(end)})"))
+        text = b.eval(info)
+        assert "spoon_0" in text and "category  spoon" in text and "status    fixed" in text, text
+        assert re.search(r"IoU with goal 0\.7\d\d", text), text
+        # The plan's first move, clicked at its midpoint.
+        b.eval("layers.forEach((l) => { l.shown = l.key === 'moves0'; }); draw(); 0")
+        m = result["moves"][0]
+        mid = [(a + c) / 2 for a, c in zip(m["from"], m["to"])]
+        b.click(*b.eval(f"{PROJECT}({json.dumps(mid)})"))
+        text = b.eval(info)
+        assert f"confidence {m['confidence']:.3f}" in text and "agreement" in text, text
+        assert e["objects"][m["object"]]["name"] in text, text
+        # A click on empty floor hides the numbers.
+        b.click(5, 795)
+        assert b.eval("getComputedStyle(document.getElementById('info')).display") == "none"
+    finally:
+        b.close()
 
 
 def test_an_episode_planned_here_has_one_layer_a_plan(tmp_path):

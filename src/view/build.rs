@@ -387,7 +387,10 @@ pub fn recording(
 ) -> Result<View> {
     let (perceived, tokens) = perceive(dev, scene, frames, record)?;
     let (name, file, source) = match planned {
-        RecordedPlan::File(path, file) => (path.display().to_string(), file.clone(), Some(path)),
+        RecordedPlan::File(path, file) => {
+            let name = path.file_name().map_or("plan".into(), |n| n.to_string_lossy().into());
+            (name, file.clone(), Some(path))
+        }
         RecordedPlan::Model(name, weights) => {
             let model = Transformer::new(dev, weights)?;
             let mut plans = infer(dev, &model, &tokens, s.sampler, &s.plan)?;
@@ -432,7 +435,10 @@ pub fn recording(
     let view = View {
         version: VIEW_VERSION,
         title: format!("recording {}", scene.id),
-        notes: vec![format!("plan: {name}")],
+        notes: vec![match source {
+            Some(path) => format!("the plan of {}", path.display()),
+            None => format!("planned here: {name}"),
+        }],
         centre: perceived.centre,
         clouds,
         components: perceived_components(&perceived, |_| None),

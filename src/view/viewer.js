@@ -199,8 +199,9 @@ if (D.objects.length) {
 
 D.plans.forEach((plan, p) => {
   const moves = new Lines(), pairs = new Lines(), open = new Lines();
+  // The pairs first, so the moves are drawn over them.
+  const pl = layer(`pairs${p}`, `${plan.name}: every prediction (matched pairs)`, COLOUR.pair);
   const ml = layer(`moves${p}`, `${plan.name}: moves (colour: confidence)`, confidenceColour(1));
-  const pl = layer(`pairs${p}`, `${plan.name}: every prediction`, COLOUR.pair, null, false);
   const ol = layer(`open${p}`, `${plan.name}: openness actions`, COLOUR.openness);
   ml.plan = pl.plan = ol.plan = p;
   plan.moves.forEach((m, i) => {
