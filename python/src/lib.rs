@@ -292,21 +292,23 @@ fn view(
         Some(p) => read_intrinsics(&p).map_err(err)?,
         None => from_json(intrinsics, "intrinsics")?,
     };
-    let openables = openables_of(py, openables, c"unshuffle.view: no openables, so an opened or closed drawer or door is drawn as components")?;
+    let warning =
+        c"unshuffle.view: no openables, so an opened or closed drawer or door is drawn as components";
+    let openables = openables_of(py, openables, warning)?;
     let (file, plan_name) = match as_path(plan) {
         Some(p) => (PlanFile::read(&p).map_err(err)?, p),
-        None => (from_json::<PlanFile>(plan, "plan")?, PathBuf::from("plan")),
+        None => {
+            let file: PlanFile = from_json(plan, "plan")?;
+            let version = unshuffle::plan::recorded::PLAN_VERSION;
+            if file.version != version {
+                return Err(err(format!(
+                    "plan: version {}; this build reads version {version}",
+                    file.version
+                )));
+            }
+            (file, PathBuf::from("plan"))
+        }
     };
-    if file.version != unshuffle::plan::recorded::PLAN_VERSION {
-        return Err(err(format!(
-            "plan: version {}; this build reads version {}",
-            file.version,
-            unshuffle::plan::recorded::PLAN_VERSION
-        )));
-    }
-    if !(1..=5_000_000).contains(&points) {
-        return Err(err(format!("points {points}: 1 to 5000000")));
-    }
     py.detach(|| -> unshuffle::Result<usize> {
         check_frames([&w, &u], &k, [&w_name, &u_name])?;
         let output = Output::file(&out, &[])?;

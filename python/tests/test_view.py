@@ -218,6 +218,20 @@ def test_a_click_on_an_object_or_a_move_shows_its_numbers(dump, tmp_path):
         end = result["objects"][k]["end"]["center"]
         # The clouds off, so nothing but the objects layer answers near the box.
         b.eval("layers.forEach((l) => { l.shown = l.key === 'objects'; }); draw(); 0")
+        # Where the test projects the box's corners, the GPU drew them: pixels there are not
+        # the background (the projection the clicks use is the one the shader draws with).
+        corners = b.eval(f"D.plans[0].objects[{k}].corners")
+        for corner in corners[:2]:
+            x, y = b.eval(f"{PROJECT}({json.dumps(corner)})")
+            drawn = b.eval(f"""(() => {{
+              const d = window.devicePixelRatio || 1, px = new Uint8Array(4 * 49);
+              gl.readPixels(Math.round({x} * d) - 3, canvas.height - Math.round({y} * d) - 3, 7, 7,
+                            gl.RGBA, gl.UNSIGNED_BYTE, px);
+              let n = 0;
+              for (let i = 0; i < 49; i++) n += Math.abs(px[4 * i] - 21) + Math.abs(px[4 * i + 1] - 23) > 30;
+              return n;
+            }})()""")
+            assert drawn > 0, (corner, x, y)
         b.click(*b.eval(f"{PROJECT}({json.dumps(end)})"))
         text = b.eval(info)
         assert "spoon_0" in text and "category  spoon" in text and "status    fixed" in text, text
@@ -341,6 +355,18 @@ def test_hostile_plans_and_episodes_get_clear_errors(recording, dump, tmp_path):
     err = run_failing("view", "--dump", bad, "--method", "nothing", "--episodes", EPISODES,
                       "--out", tmp_path / "d.html")
     assert "diffusion_pointer" in err, err
+    # A row of a dump made before dumps held components, and a row renamed to another id.
+    old = {k: v for k, v in r.items() if k not in ("components", "predictions")}
+    row.write_text(json.dumps(old))
+    err = run_failing("view", "--dump", bad, "--method", "diffusion_pointer", "--episodes",
+                      EPISODES, "--out", tmp_path / "d.html")
+    assert str(row) in err and "made before" in err, err
+    r["id"] = "../test_000_00"
+    r["moves"][0]["to"][0] = 1.0
+    row.write_text(json.dumps(r))
+    err = run_failing("view", "--dump", bad, "--method", "diffusion_pointer", "--episodes",
+                      EPISODES, "--out", tmp_path / "d.html")
+    assert "not of the episode its name says" in err, err
 
 
 def test_names_from_an_episode_reach_the_page_as_text(tmp_path):

@@ -106,9 +106,6 @@ fn dump_file(
 }
 
 pub fn view(dev: &Device, a: ViewArgs) -> CliResult {
-    if !(1..=5_000_000).contains(&a.points) {
-        return Err(invalid(format!("--points {}: 1 to 5000000", a.points)));
-    }
     let s = ViewSettings {
         points: a.points,
         sampler: SamplerConfig {
@@ -119,6 +116,7 @@ pub fn view(dev: &Device, a: ViewArgs) -> CliResult {
         },
         plan: PlanParams::default(),
     };
+    s.validate()?;
     let load = |paths: &[PathBuf]| -> unshuffle::Result<Vec<(String, Weights)>> {
         paths
             .iter()

@@ -20,8 +20,9 @@ pub struct Move {
     /// The yaw to place with (the current one unless Sigma~'s floor-plane part is elongated).
     pub yaw: Option<f64>,
     pub confidence: f64,
-    /// The share of chains that chose this partner (1 for the baselines).
-    #[serde(default)]
+    /// The share of chains that chose this partner (1 for the baselines, and in dumps made
+    /// before it was recorded).
+    #[serde(default = "one")]
     pub agreement: f64,
     /// The object moved (index into the episode's objects), or `None` when nothing was within
     /// the pick radius, the object was already moved, or no free spot was found.
@@ -45,6 +46,10 @@ pub struct Execution {
     pub end: Vec<Pose>,
     pub moves: Vec<Move>,
     pub opened: Vec<Opened>,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 fn contains_point(s: &Surface, x: f64, z: f64) -> bool {

@@ -122,7 +122,7 @@ pub struct EpisodeResult {
     /// prediction in query order, planned or not (what `unshuffle view` draws; dumps made
     /// before it have none).
     #[serde(default)]
-    pub components: [Vec<Component>; 2],
+    pub components: Option<[Vec<Component>; 2]>,
     #[serde(default)]
     pub predictions: Vec<Prediction>,
 }
@@ -504,7 +504,7 @@ pub fn evaluate(
                             .collect(),
                         moves,
                         openness: opened,
-                        components: [0, 1].map(|side| components(tokens, i, side)),
+                        components: Some([0, 1].map(|side| components(tokens, i, side))),
                         predictions: p.clone(),
                     }
                 })

@@ -35,6 +35,21 @@ pub struct ViewSettings {
     pub plan: PlanParams,
 }
 
+impl ViewSettings {
+    /// The point budget in its range, the sampler and the plan rule in theirs.
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=super::MAX_POINTS).contains(&self.points) {
+            return Err(Error::InvalidConfig(format!(
+                "points {}: 1 to {}",
+                self.points,
+                super::MAX_POINTS
+            )));
+        }
+        self.plan.validate()?;
+        self.sampler.validate()
+    }
+}
+
 const STAGE_NAMES: [&str; 2] = ["walkthrough (goal) cloud", "unshuffle (shuffled) cloud"];
 
 /// Perception of one scene as the weights' record says (the default settings without one):
@@ -85,11 +100,10 @@ fn clouds(
     } else {
         std::array::from_fn(|a| 0.5 * (lo[a] + hi[a]))
     };
-    let half = budget.div_ceil(2);
-    let views = (0..2)
-        .map(|s| cloud_view(STAGE_NAMES[s], &fused[s], centre, half))
-        .collect();
-    (centre, views)
+    // Half the budget each; what the walkthrough leaves unused goes to the unshuffle stage.
+    let first = cloud_view(STAGE_NAMES[0], &fused[0], centre, budget / 2);
+    let second = cloud_view(STAGE_NAMES[1], &fused[1], centre, budget - first.points);
+    (centre, vec![first, second])
 }
 
 /// A perceived scene's components; `object` names the object of a frame id (0: none).
@@ -98,18 +112,37 @@ fn perceived_components(
     object: impl Fn(u32) -> Option<String>,
 ) -> [Vec<ComponentView>; 2] {
     [0, 1].map(|side| {
-        p.sides[side]
+        let gaussians = &p.sides[side];
+        let as_tokens: Vec<Component> = gaussians
             .iter()
-            .map(|g| ComponentView {
+            .map(|g| Component {
                 mean: g.mean,
                 covariance: g.covariance,
                 rgb: g.rgb,
                 weight: g.weight,
                 points: g.hard_count,
-                object: object(g.majority_id()),
             })
-            .collect()
+            .collect();
+        component_views(&as_tokens, |i| object(gaussians[i].majority_id()))
     })
+}
+
+/// Components as drawn; `object(i)` names the object of the i-th, where known.
+fn component_views(
+    side: &[Component],
+    object: impl Fn(usize) -> Option<String>,
+) -> Vec<ComponentView> {
+    side.iter()
+        .enumerate()
+        .map(|(i, c)| ComponentView {
+            mean: c.mean,
+            covariance: c.covariance,
+            rgb: c.rgb,
+            weight: c.weight,
+            points: c.points,
+            object: object(i),
+        })
+        .collect()
 }
 
 /// A pose's box, its corners made from its centre, yaw and size (not read from a file).
@@ -206,19 +239,6 @@ fn executed(
     }
 }
 
-fn component_views(side: &[Component]) -> Vec<ComponentView> {
-    side.iter()
-        .map(|c| ComponentView {
-            mean: c.mean,
-            covariance: c.covariance,
-            rgb: c.rgb,
-            weight: c.weight,
-            points: c.points,
-            object: None,
-        })
-        .collect()
-}
-
 /// A simulator episode perceived (exact depth, the first model's perception settings) and
 /// planned by every model (and by Kuhn-Munkres on geometry + colour with `baseline`), each
 /// plan executed and scored.
@@ -234,10 +254,21 @@ pub fn episode(
             "nothing to plan with: give --weights or --baseline".into(),
         ));
     }
-    s.plan.validate()?;
-    s.sampler.validate()?;
+    s.validate()?;
     let e = Episode::read(dir)?;
     let record = record_of(models.first().map(|(n, w)| (n.as_str(), w)))?;
+    // One perception serves every model: each must have been trained on tokens made alike.
+    for (name, w) in models.iter().skip(1) {
+        let theirs = record_of(Some((name, w)))?.settings;
+        if !theirs.same_tokens(&record.settings) {
+            return Err(Error::InvalidConfig(format!(
+                "model {name} was trained on tokens perceived with other settings than {}'s \
+                 ({}): view them one at a time",
+                models[0].0,
+                theirs.differences(&record.settings).join(", ")
+            )));
+        }
+    }
     let [w, u] = [Stage::Walkthrough, Stage::Unshuffle].map(|st| stage_frames(dir, &e, st, 0.0));
     let (w, u) = (w?, u?);
     let (perceived, tokens) = perceive(dev, &scene(&e), [&w, &u], &record)?;
@@ -303,6 +334,7 @@ pub fn episode(
 /// One method's row of an `eval --dump` (`DUMP/METHOD/ID.json`) drawn with its episode (from
 /// `episodes/ID`, frames rendered again on exact depth).
 pub fn dump(file: &Path, episodes: &Path, s: &ViewSettings) -> Result<View> {
+    s.validate()?;
     let text = std::fs::read_to_string(file).map_err(Error::io(file))?;
     let r: EpisodeResult = serde_json::from_str(&text).map_err(|e| Error::Format {
         path: file.to_path_buf(),
@@ -312,12 +344,19 @@ pub fn dump(file: &Path, episodes: &Path, s: &ViewSettings) -> Result<View> {
         path: file.to_path_buf(),
         msg,
     };
-    if r.components.iter().all(Vec::is_empty) && !r.predictions.is_empty() {
+    let Some(components) = &r.components else {
         return Err(bad(
             "holds no components: a dump made before `eval --dump` recorded \
                         them; run eval again"
                 .into(),
         ));
+    };
+    // The id names the episode's directory: it must be the file's own name.
+    if file.file_stem().and_then(|n| n.to_str()) != Some(r.id.as_str()) {
+        return Err(bad(format!(
+            "is the result of episode {:?}, not of the episode its name says",
+            r.id
+        )));
     }
     let dir = episodes.join(&r.id);
     let e = Episode::read(&dir)?;
@@ -359,7 +398,7 @@ pub fn dump(file: &Path, episodes: &Path, s: &ViewSettings) -> Result<View> {
         )],
         centre,
         clouds,
-        components: [0, 1].map(|side| component_views(&r.components[side])),
+        components: [0, 1].map(|side| component_views(&components[side], |_| None)),
         plans: vec![plan],
         objects: objects(&e),
     };
@@ -385,10 +424,13 @@ pub fn recording(
     planned: RecordedPlan,
     s: &ViewSettings,
 ) -> Result<View> {
+    s.validate()?;
     let (perceived, tokens) = perceive(dev, scene, frames, record)?;
     let (name, file, source) = match planned {
         RecordedPlan::File(path, file) => {
-            let name = path.file_name().map_or("plan".into(), |n| n.to_string_lossy().into());
+            let name = path
+                .file_name()
+                .map_or("plan".into(), |n| n.to_string_lossy().into());
             (name, file.clone(), Some(path))
         }
         RecordedPlan::Model(name, weights) => {
@@ -409,15 +451,10 @@ pub fn recording(
             object: None,
         })
         .collect();
+    // A plan file holds the moves alone: there are no other predictions to join.
     let plan = PlanView {
         name: name.clone(),
-        pairs: moves
-            .iter()
-            .map(|m| PairView {
-                from: m.from,
-                to: m.to,
-            })
-            .collect(),
+        pairs: Vec::new(),
         moves,
         openness: file
             .openness

@@ -16,6 +16,9 @@ use serde::Serialize;
 /// near 2.5 MB and draws in well under a second in a software-rendered browser.
 pub const DEFAULT_POINTS: usize = 200_000;
 
+/// The most points a page may be asked for (a 12 MB page holds about a million).
+pub const MAX_POINTS: usize = 5_000_000;
+
 /// The page format version: the viewer script reads this shape.
 pub const VIEW_VERSION: u32 = 1;
 
@@ -163,7 +166,8 @@ impl Status {
 }
 
 /// `cloud` subsampled to at most `budget` points: one point per 1 cm voxel (the first in the
-/// cloud's order), then every k-th of those; positions quantised to i16 steps from `origin`.
+/// cloud's order), then `budget` of those evenly spaced in that order (all of them when there
+/// are fewer); positions quantised to i16 steps from `origin`.
 pub fn cloud_view(name: &str, cloud: &Cloud, origin: [f64; 3], budget: usize) -> CloudView {
     let mut seen = std::collections::HashSet::with_capacity(cloud.xyz.len() / 4);
     let kept: Vec<usize> = (0..cloud.xyz.len())
@@ -172,15 +176,16 @@ pub fn cloud_view(name: &str, cloud: &Cloud, origin: [f64; 3], budget: usize) ->
             seen.insert(key)
         })
         .collect();
-    let stride = kept.len().div_ceil(budget.max(1)).max(1);
-    let picked: Vec<usize> = kept.into_iter().step_by(stride).take(budget).collect();
+    let n = budget.min(kept.len());
+    let picked: Vec<usize> = (0..n).map(|i| kept[i * kept.len() / n]).collect();
     let offset =
         |i: usize| std::array::from_fn::<f64, 3, _>(|a| cloud.xyz[i][a] as f64 - origin[a]);
     let radius = picked
         .iter()
         .map(|&i| offset(i).iter().map(|v| v * v).sum::<f64>().sqrt())
         .fold(0.0, f64::max);
-    // The farthest coordinate maps to +-32767 steps (at least 0.1 mm a step).
+    // The farthest coordinate maps to +-32767 steps (a step of at least 0.1 mm; under 1 mm
+    // for anything within 32 m of the origin).
     let extent = picked
         .iter()
         .flat_map(|&i| offset(i))
@@ -221,6 +226,28 @@ fn check_point(what: &str, p: &[f64; 3], centre: &[f64; 3]) -> std::result::Resu
     }
 }
 
+/// Finite, within 1e6 m^2 and with a Cholesky factor (what the page draws an ellipsoid from).
+fn positive_definite(m: &[[f64; 3]; 3]) -> bool {
+    if !m.iter().flatten().all(|v| v.is_finite() && v.abs() <= 1e6) {
+        return false;
+    }
+    let mut l = [[0.0f64; 3]; 3];
+    for i in 0..3 {
+        for j in 0..=i {
+            let s = m[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
+            if i == j {
+                if s.is_nan() || s <= 0.0 {
+                    return false;
+                }
+                l[i][i] = s.sqrt();
+            } else {
+                l[i][j] = s / l[j][j];
+            }
+        }
+    }
+    true
+}
+
 fn check_unit(what: &str, v: f64) -> std::result::Result<(), String> {
     if (0.0..=1.0).contains(&v) {
         Ok(())
@@ -236,19 +263,30 @@ impl View {
         if !c.iter().all(|v| v.is_finite()) {
             return Err(format!("the scene centre {c:?} is not finite"));
         }
+        for cloud in &self.clouds {
+            if !(cloud.scale.is_finite() && cloud.radius.is_finite() && cloud.radius <= MAX_EXTENT)
+            {
+                return Err(format!(
+                    "{}: points {} m from the scene's centre (at most {MAX_EXTENT} m)",
+                    cloud.name, cloud.radius
+                ));
+            }
+            check_point(&format!("{}'s origin", cloud.name), &cloud.origin, c)?;
+        }
         for (s, side) in self.components.iter().enumerate() {
             for (i, g) in side.iter().enumerate() {
                 let what = format!("side {s}'s component {i}");
                 check_point(&format!("{what}'s mean"), &g.mean, c)?;
-                if !g
-                    .covariance
-                    .iter()
-                    .flatten()
-                    .all(|v| v.is_finite() && v.abs() <= 1e6)
-                {
-                    return Err(format!("{what}'s covariance is not finite"));
+                if !positive_definite(&g.covariance) {
+                    return Err(format!(
+                        "{what}'s covariance {:?} is not a finite positive definite matrix",
+                        g.covariance
+                    ));
                 }
                 check_unit(&format!("{what}'s weight"), g.weight)?;
+                for v in g.rgb {
+                    check_unit(&format!("{what}'s colour"), v)?;
+                }
             }
         }
         for p in &self.plans {
@@ -277,14 +315,26 @@ impl View {
                 ));
             }
             for (o, end) in self.objects.iter().zip(&p.objects) {
-                for corner in &end.corners {
-                    check_point(&format!("{}: {}'s end box", p.name, o.name), corner, c)?;
+                let what = format!("{}: {}'s end", p.name, o.name);
+                for corner in end.corners.iter().chain([&end.center]) {
+                    check_point(&format!("{what} box"), corner, c)?;
+                }
+                check_unit(&format!("{what} IoU"), end.iou)?;
+                if let Some(v) = end.openness {
+                    check_unit(&format!("{what} openness"), v)?;
                 }
             }
         }
         for o in &self.objects {
-            for corner in o.goal.corners.iter().chain(&o.start.corners) {
+            let boxes = [&o.goal, &o.start];
+            for corner in boxes
+                .iter()
+                .flat_map(|b| b.corners.iter().chain([&b.center]))
+            {
                 check_point(&format!("object {}'s box", o.name), corner, c)?;
+            }
+            for v in [o.goal_openness, o.start_openness].into_iter().flatten() {
+                check_unit(&format!("object {}'s openness", o.name), v)?;
             }
         }
         Ok(())
@@ -452,6 +502,12 @@ mod tests {
             "{e}"
         );
         let mut v = small("cup");
+        v.components[0][0].covariance[1][1] = -0.01;
+        assert!(v
+            .validate()
+            .unwrap_err()
+            .contains("not a finite positive definite"));
+        let mut v = small("cup");
         v.plans[0].moves[0].confidence = 1.5;
         assert!(v.validate().unwrap_err().contains("confidence is 1.5"));
         let mut v = small("cup");
@@ -477,7 +533,8 @@ mod tests {
         }
         let origin = [0.25, 0.0, -0.5];
         let v = cloud_view("c", &cloud, origin, 1000);
-        assert!(v.points <= 1000 && v.points >= 900, "{}", v.points);
+        // 5000 voxels kept, 1000 of them picked evenly.
+        assert_eq!(v.points, 1000);
         assert_eq!(v.fused, 10_000);
         let again = cloud_view("c", &cloud, origin, 1000);
         assert_eq!(
@@ -495,8 +552,10 @@ mod tests {
             assert!((back - cloud.xyz[0][a] as f64).abs() <= 0.5 * v.scale + 1e-6);
         }
         assert_eq!(&rgb[..3], &cloud.rgb[0]);
-        let small = cloud_view("c", &cloud, origin, 10);
-        assert!(small.points <= 10 && small.points > 0);
+        // Exactly the budget, odd or not; all the voxels when it is larger.
+        assert_eq!(cloud_view("c", &cloud, origin, 7).points, 7);
+        assert_eq!(cloud_view("c", &cloud, origin, 4999).points, 4999);
+        assert_eq!(cloud_view("c", &cloud, origin, 1 << 20).points, 5000);
     }
 
     #[test]

@@ -191,7 +191,10 @@ if (D.objects.length) {
   D.objects.forEach((o) => {
     if (!o.moved) return;
     arrows++;
-    lines.arrow(o.start.center, o.goal.center, COLOUR.truth);
+    // An openable's change is its openness: an arrow down onto its goal-state part.
+    const c = o.goal.center;
+    if (o.goal_openness !== null) lines.arrow([c[0], c[1] + 0.4, c[2]], c, COLOUR.truth);
+    else lines.arrow(o.start.center, c, COLOUR.truth);
     lines.box(o.goal.corners, COLOUR.truth.map((v) => 0.5 * v));
   });
   l.draws.push(lines.drawable());
@@ -269,10 +272,8 @@ const cam = { yaw: 0.6, pitch: 0.7, distance: 8, target: [0, 0, 0] };
 function mat(yaw, pitch, distance, target, aspect) {
   const cp = Math.cos(pitch), eye = [target[0] + distance * cp * Math.sin(yaw), target[1] + distance * Math.sin(pitch), target[2] + distance * cp * Math.cos(yaw)];
   const f = [target[0] - eye[0], target[1] - eye[1], target[2] - eye[2]].map((v) => v / distance);
-  let up = Math.abs(f[1]) > 0.999 ? [0, 0, -1] : [0, 1, 0];
-  const s = [f[1] * up[2] - f[2] * up[1], f[2] * up[0] - f[0] * up[2], f[0] * up[1] - f[1] * up[0]];
-  const sl = Math.hypot(...s);
-  for (let i = 0; i < 3; i++) s[i] /= sl;
+  // Screen right is f x +y normalised, which is this for every pitch (the top view included).
+  const s = [Math.cos(yaw), 0, -Math.sin(yaw)];
   const u = [s[1] * f[2] - s[2] * f[1], s[2] * f[0] - s[0] * f[2], s[0] * f[1] - s[1] * f[0]];
   const near = Math.max(0.01, distance / 1000), far = distance * 10 + 100;
   const t = 1 / Math.tan(Math.PI / 8); // 45 degrees vertical field of view
