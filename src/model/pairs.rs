@@ -228,8 +228,8 @@ pub fn pointer_bias(raw: &[f32], outs: usize) -> Vec<f32> {
 
 #[cfg(test)]
 mod tests {
-    use super::token_standardisation;
-    use crate::tokens::{TokenBatch, TOKEN};
+    use super::{compare, compare_self, token_standardisation, PAIR_FEATURES};
+    use crate::tokens::{state, TokenBatch, ANCHOR, FEATURES, STATE, TOKEN};
 
     /// Fitted slots are those past the state (the chain's x_t is left as it is) that the token
     /// mask keeps; padded tokens do not count.
@@ -265,5 +265,102 @@ mod tests {
             "{}",
             a.scale[20]
         );
+    }
+
+    /// A token of a component: its anchor state (centre 0, s_p 2), colour and ln count / 10.
+    fn token(mean: [f64; 3], cov: [[f64; 3]; 3], rgb: [f32; 3], count: f64, pi: f64) -> Vec<f32> {
+        let mut t = vec![0.0f32; TOKEN];
+        t[ANCHOR..ANCHOR + STATE].copy_from_slice(&state(pi, mean, &cov, [0.0; 3], 2.0));
+        t[FEATURES..FEATURES + 3].copy_from_slice(&rgb);
+        t[FEATURES + 3] = (count.ln() / 10.0) as f32;
+        t
+    }
+
+    /// `cov` and `mean` turned by `yaw` radians about the vertical, then moved by `shift`.
+    fn turned(
+        mean: [f64; 3],
+        cov: [[f64; 3]; 3],
+        yaw: f64,
+        shift: [f64; 3],
+    ) -> ([f64; 3], [[f64; 3]; 3]) {
+        let (s, c) = yaw.sin_cos();
+        let r = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]];
+        let m = std::array::from_fn(|i| (0..3).map(|k| r[i][k] * mean[k]).sum::<f64>() + shift[i]);
+        let rc = std::array::from_fn(|i| {
+            std::array::from_fn(|j| {
+                (0..3)
+                    .flat_map(|a| (0..3).map(move |b| (a, b)))
+                    .map(|(a, b)| r[i][a] * cov[a][b] * r[j][b])
+                    .sum::<f64>()
+            })
+        });
+        (m, rc)
+    }
+
+    /// The comparison is what its name says: the same when both components turn about the
+    /// vertical or move together (extents are yaw-invariant, only differences and the
+    /// vertical count), its first 11 numbers the same with the two swapped, zero for the stay
+    /// option but for the query's own ln count and ln pi.
+    #[test]
+    fn comparisons_are_invariant_to_a_common_turn_and_shift_and_symmetric() {
+        let (qm, qc) = (
+            [0.4, 0.8, -0.3],
+            [
+                [0.02, 0.004, 0.006],
+                [0.004, 0.01, 0.001],
+                [0.006, 0.001, 0.005],
+            ],
+        );
+        let (cm, cc) = (
+            [1.5, 0.7, 0.9],
+            [
+                [0.004, 0.0, -0.001],
+                [0.0, 0.03, 0.002],
+                [-0.001, 0.002, 0.012],
+            ],
+        );
+        let (qrgb, crgb) = ([0.6, 0.2, 0.1], [0.5, 0.25, 0.3]);
+        let at = |yaw: f64, shift: [f64; 3]| {
+            let (a, ac) = turned(qm, qc, yaw, shift);
+            let (b, bc) = turned(cm, cc, yaw, shift);
+            (
+                token(a, ac, qrgb, 400.0, 0.3),
+                token(b, bc, crgb, 90.0, 0.1),
+            )
+        };
+        let (q, c) = at(0.0, [0.0; 3]);
+        let base = compare(&q, &c, 2.0);
+        assert!(base.iter().all(|v| v.is_finite()) && base[4..7].iter().any(|&v| v > 0.1));
+        for (yaw, shift) in [
+            (0.7, [0.0; 3]),
+            (2.9, [0.3, 0.0, -1.2]),
+            (-1.3, [0.0, 0.25, 0.0]),
+        ] {
+            let (q, c) = at(yaw, shift);
+            let f = compare(&q, &c, 2.0);
+            for k in 0..PAIR_FEATURES {
+                // f32 tokens: states are rounded to 1e-7 relative; extents come from their
+                // Cholesky factors, distances from positions of up to 2 m.
+                assert!(
+                    (f[k] - base[k]).abs() < 2e-5,
+                    "feature {k}: {} vs {} (yaw {yaw})",
+                    f[k],
+                    base[k]
+                );
+            }
+        }
+        let swapped = compare(&c, &q, 2.0);
+        assert_eq!(&swapped[..11], &base[..11]);
+        let own = compare_self(&q, 2.0);
+        assert!(own[..11].iter().all(|&v| v == 0.0), "{own:?}");
+        assert_eq!(&own[11..], &base[11..]);
+        assert!(
+            (base[11] - (400.0f64).ln() as f32).abs() < 1e-5
+                && (base[12] - (0.3f64).ln() as f32).abs() < 1e-6
+        );
+        // Height difference and distance in metres, from the means.
+        assert!((base[10] - 0.1).abs() < 1e-5, "{}", base[10]);
+        let d = ((1.1f64).powi(2) + 0.01 + 1.44).sqrt() as f32;
+        assert!((base[9] - d).abs() < 1e-5, "{} vs {d}", base[9]);
     }
 }
