@@ -159,7 +159,7 @@ pub fn episodes_per_chunk(
 /// assignment), one chunk's sampler states and token rows, and on the native backend the
 /// activations of the parts that run at once (every activation of a layer: the residual
 /// stream, q/k/v, attention's output and scores, the feed-forward hidden layer and packed
-/// copies). Measured on the small pointer model and the 20 shipped episodes, maximum RSS
+/// copies), and a pair bias's tensors. Measured on the small pointer model and the 20 shipped episodes, maximum RSS
 /// against this: 1024 chains 0.20 against 0.28 GB, 8192 chains 1.41 against 1.43 GB.
 pub fn sample_memory(dev: &Device, model: &Transformer, batch: &TokenBatch, chains: usize) -> u64 {
     let (b, c) = (batch.episodes as u64, chains as u64);
@@ -187,7 +187,18 @@ pub fn sample_memory(dev: &Device, model: &Transformer, batch: &TokenBatch, chai
         let per_row = f * (TOKEN as u64 + 12 * d + h * t);
         at_once * part * c * t * per_row + e * c * t * f * (TOKEN as u64 + d) + 4 * states
     };
-    outputs + chunk
+    // With a pair bias, every layer's attention bias of the chunk stays resident, and the
+    // comparisons (raw and standardised), the pair MLP's hidden layer (before and after its
+    // GELU) and its outputs are made on the host for it.
+    let pair = match &model.config.pair_bias {
+        Some(_) => {
+            let l = model.config.layers as u64;
+            let per_pair = 2 * config::PAIR_FEATURES as u64 + 2 * config::PAIR_HIDDEN as u64;
+            l * e * h * t * t * f + e * wq * (wc + 1) * f * (per_pair + l * h + 1)
+        }
+        None => 0,
+    };
+    outputs + chunk + pair
 }
 
 /// Samples every episode of `batch` with `config.chains` chains, in chunks of episodes that fit
