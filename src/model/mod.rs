@@ -159,8 +159,9 @@ pub fn episodes_per_chunk(
 /// assignment), one chunk's sampler states and token rows, and on the native backend the
 /// activations of the parts that run at once (every activation of a layer: the residual
 /// stream, q/k/v, attention's output and scores, the feed-forward hidden layer and packed
-/// copies), and a pair bias's tensors. Measured on the small pointer model and the 20 shipped episodes, maximum RSS
-/// against this: 1024 chains 0.20 against 0.28 GB, 8192 chains 1.41 against 1.43 GB.
+/// copies), and a pair bias's tensors. Measured on the small pointer model and the 20 shipped
+/// episodes, maximum RSS against this: 1024 chains 0.20 against 0.28 GB, 8192 chains 1.41
+/// against 1.43 GB (before pair biases).
 pub fn sample_memory(dev: &Device, model: &Transformer, batch: &TokenBatch, chains: usize) -> u64 {
     let (b, c) = (batch.episodes as u64, chains as u64);
     let (nq, nc) = (batch.query_tokens as u64, batch.context_tokens as u64);
