@@ -9,6 +9,7 @@ Without a browser these tests are skipped with a message, except under `CI=true`
 fail: CI installs one (.ci/run)."""
 
 import json
+import math
 import os
 import re
 import shutil
@@ -247,6 +248,34 @@ def test_a_click_on_an_object_or_a_move_shows_its_numbers(dump, tmp_path):
         # A click on empty floor hides the numbers.
         b.click(5, 795)
         assert b.eval("getComputedStyle(document.getElementById('info')).display") == "none"
+        # A drag orbits (yaw by 0.008 a pixel), a shift-drag pans, the wheel zooms.
+        camera = "[cam.yaw, cam.pitch, cam.distance, ...cam.target]"
+        before = b.eval(camera)
+        b.call("Input.dispatchMouseEvent", type="mousePressed", x=700, y=400, button="left",
+               clickCount=1)
+        b.call("Input.dispatchMouseEvent", type="mouseMoved", x=800, y=400, button="left")
+        b.call("Input.dispatchMouseEvent", type="mouseReleased", x=800, y=400, button="left",
+               clickCount=1)
+        after = b.eval(camera)
+        assert abs(after[0] - (before[0] - 0.8)) < 1e-6 and after[2:] == before[2:], after
+        b.call("Input.dispatchMouseEvent", type="mousePressed", x=700, y=400, button="left",
+               clickCount=1, modifiers=8)
+        b.call("Input.dispatchMouseEvent", type="mouseMoved", x=650, y=420, button="left",
+               modifiers=8)
+        b.call("Input.dispatchMouseEvent", type="mouseReleased", x=650, y=420, button="left",
+               clickCount=1, modifiers=8)
+        panned = b.eval(camera)
+        assert panned[:3] == after[:3] and panned[3:] != after[3:], panned
+        b.call("Input.dispatchMouseEvent", type="mouseWheel", x=700, y=400, deltaX=0, deltaY=200)
+        for _ in range(50):
+            zoomed = b.eval(camera)
+            if zoomed[2] != panned[2]:
+                break
+            time.sleep(0.05)
+        assert abs(zoomed[2] / panned[2] - math.exp(0.2)) < 1e-6, zoomed
+        # The top view button looks straight down.
+        b.eval("[...document.querySelectorAll('button')].find((x) => x.textContent === 'top view').click(); 0")
+        assert b.eval("cam.pitch") > 1.57
     finally:
         b.close()
 
