@@ -25,6 +25,28 @@ pub struct Replace {
     pub force: bool,
 }
 
+/// The sampler of a command that plans one scene (`plan`, `view`): SPEC's defaults, seed 0.
+#[derive(clap::Args, Clone, Copy, Debug)]
+pub struct SamplerArgs {
+    #[arg(long, default_value_t = unshuffle::bridge::SamplerConfig::default().sample_steps)]
+    pub sample_steps: usize,
+    #[arg(long, default_value_t = unshuffle::bridge::SamplerConfig::default().chains)]
+    pub chains: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl SamplerArgs {
+    pub fn config(&self) -> unshuffle::bridge::SamplerConfig {
+        unshuffle::bridge::SamplerConfig {
+            sample_steps: self.sample_steps,
+            chains: self.chains,
+            seed: self.seed,
+            ..Default::default()
+        }
+    }
+}
+
 /// A progress bar on stderr with rate and ETA.
 pub fn progress(len: u64, unit: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);

@@ -1,8 +1,7 @@
 //! `unshuffle plan`: two recorded walkthroughs in, `plan.json` out (SPEC section 9).
 
-use super::CliResult;
+use super::{CliResult, SamplerArgs};
 use std::path::{Path, PathBuf};
-use unshuffle::bridge::SamplerConfig;
 use unshuffle::io::Output;
 use unshuffle::model::Weights;
 use unshuffle::perception::pipeline::Scene;
@@ -44,12 +43,8 @@ pub struct PlanArgs {
     /// between the walks).
     #[arg(long)]
     photometric: bool,
-    #[arg(long, default_value_t = SamplerConfig::default().sample_steps)]
-    sample_steps: usize,
-    #[arg(long, default_value_t = SamplerConfig::default().chains)]
-    chains: usize,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    #[command(flatten)]
+    sampler: SamplerArgs,
     #[arg(long, default_value_t = PlanParams::default().move_threshold)]
     move_threshold: f64,
     #[arg(long, default_value_t = PlanParams::default().min_confidence)]
@@ -74,12 +69,7 @@ pub fn plan(dev: &Device, a: PlanArgs) -> CliResult {
     )?;
     let weights = Weights::load(&a.weights)?;
     let scene = rec.scene();
-    let sampler = SamplerConfig {
-        sample_steps: a.sample_steps,
-        chains: a.chains,
-        seed: a.seed,
-        ..SamplerConfig::default()
-    };
+    let sampler = a.sampler.config();
     let params = PlanParams {
         move_threshold: a.move_threshold,
         min_confidence: a.min_confidence,

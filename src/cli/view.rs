@@ -2,9 +2,8 @@
 //! simulator episode, an `eval --dump` or a recording.
 
 use super::plan::Recording;
-use super::CliResult;
+use super::{CliResult, SamplerArgs};
 use std::path::{Path, PathBuf};
-use unshuffle::bridge::SamplerConfig;
 use unshuffle::error::Error;
 use unshuffle::io::Output;
 use unshuffle::model::Weights;
@@ -53,12 +52,8 @@ pub struct ViewArgs {
     /// Points drawn of both stages' clouds together.
     #[arg(long, default_value_t = DEFAULT_POINTS)]
     points: usize,
-    #[arg(long, default_value_t = SamplerConfig::default().sample_steps)]
-    sample_steps: usize,
-    #[arg(long, default_value_t = SamplerConfig::default().chains)]
-    chains: usize,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    #[command(flatten)]
+    sampler: SamplerArgs,
     #[arg(long)]
     out: PathBuf,
 }
@@ -108,12 +103,7 @@ fn dump_file(
 pub fn view(dev: &Device, a: ViewArgs) -> CliResult {
     let s = ViewSettings {
         points: a.points,
-        sampler: SamplerConfig {
-            sample_steps: a.sample_steps,
-            chains: a.chains,
-            seed: a.seed,
-            ..SamplerConfig::default()
-        },
+        sampler: a.sampler.config(),
         plan: PlanParams::default(),
     };
     s.validate()?;
